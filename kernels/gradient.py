@@ -1,0 +1,38 @@
+"""Image gradient of rendered features.
+
+Rule: 1-pixel central differences ``g_u = (F[x+1] - F[x-1]) / 2``, ``g_v = (F[y+1] - F[y-1]) / 2`` over
+every pixel of every channel, with zero padding outside the image (each object's image is padded on its own).
+Background pixels of ``F_rend`` hold the renderer's background value (0), so a stencil that straddles the
+silhouette differences against it. Which of these gradients enter the normal equations is decided by the
+region rule of :mod:`.normal_eqs`, not here.
+"""
+
+import warp as wp
+
+
+@wp.kernel
+def central_differences(
+    features: wp.array2d(dtype=float),
+    height: int,
+    width: int,
+    grad_u: wp.array2d(dtype=float),
+    grad_v: wp.array2d(dtype=float),
+):
+    """Launch dim (pixels, d). Units: feature units per pixel."""
+    i, c = wp.tid()
+    x = i % width
+    y = (i // width) % height
+    right = 0.0
+    left = 0.0
+    down = 0.0
+    up = 0.0
+    if x + 1 < width:
+        right = features[i + 1, c]
+    if x > 0:
+        left = features[i - 1, c]
+    if y + 1 < height:
+        down = features[i + width, c]
+    if y > 0:
+        up = features[i - width, c]
+    grad_u[i, c] = 0.5 * (right - left)
+    grad_v[i, c] = 0.5 * (down - up)

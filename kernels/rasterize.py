@@ -1,0 +1,119 @@
+"""Z-buffer rasterisation: face id, perspective-correct barycentrics and depth per pixel.
+
+Two passes:
+
+1. :func:`rasterize_faces` - one thread per face; every pixel centre inside the projected triangle gets an
+   ``atomic_min`` of a packed 64-bit key ``(quantised depth << 32) | face``: nearest face wins, ties go to the
+   lower face index, so the result is deterministic.
+2. :func:`resolve_pixels` - one thread per pixel; decodes the winning face and recomputes exact
+   perspective-correct barycentrics and depth in float32 from the projected vertices.
+
+Near plane: a triangle with any vertex at ``z < near`` is discarded whole (not clipped). Objects behind the
+camera therefore render empty instead of wrapping around.
+"""
+
+import warp as wp
+
+EMPTY_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
+DEPTH_QUANTUM = wp.constant(1048576.0)  # key units per metre (~1 um); depths are clamped below 2000 m
+MAX_KEY_DEPTH = wp.constant(2000.0)
+INSIDE_EPS = wp.constant(1.0e-6)  # tolerance on normalised edge functions, keeps shared edges watertight
+
+
+@wp.func
+def edge_function(a: wp.vec3, b: wp.vec3, px: float, py: float):
+    """Twice the signed area of (a, b, p) in the image plane."""
+    return (b[0] - a[0]) * (py - a[1]) - (b[1] - a[1]) * (px - a[0])
+
+
+@wp.kernel
+def clear_depth_keys(depth_keys: wp.array(dtype=wp.int64)):
+    i = wp.tid()
+    depth_keys[i] = EMPTY_KEY
+
+
+@wp.kernel
+def rasterize_faces(
+    faces: wp.array(dtype=wp.vec3i),
+    face_object: wp.array(dtype=wp.int32),
+    vertices_px: wp.array(dtype=wp.vec3),
+    near: float,
+    height: int,
+    width: int,
+    depth_keys: wp.array(dtype=wp.int64),
+):
+    """Scatter each face into the z-buffer of its object (pixel centres at integer coordinates)."""
+    f = wp.tid()
+    tri = faces[f]
+    p0 = vertices_px[tri[0]]
+    p1 = vertices_px[tri[1]]
+    p2 = vertices_px[tri[2]]
+    if wp.min(wp.min(p0[2], p1[2]), p2[2]) < near:
+        return
+    area = edge_function(p0, p1, p2[0], p2[1])
+    if wp.abs(area) < 1.0e-12:
+        return
+    x_min = wp.max(int(wp.ceil(wp.min(wp.min(p0[0], p1[0]), p2[0]))), 0)
+    x_max = wp.min(int(wp.floor(wp.max(wp.max(p0[0], p1[0]), p2[0]))), width - 1)
+    y_min = wp.max(int(wp.ceil(wp.min(wp.min(p0[1], p1[1]), p2[1]))), 0)
+    y_max = wp.min(int(wp.floor(wp.max(wp.max(p0[1], p1[1]), p2[1]))), height - 1)
+    if x_min > x_max or y_min > y_max:
+        return
+    inv_area = 1.0 / area
+    base = face_object[f] * height * width
+    for y in range(y_min, y_max + 1):
+        py = float(y)
+        for x in range(x_min, x_max + 1):
+            px = float(x)
+            l0 = edge_function(p1, p2, px, py) * inv_area
+            l1 = edge_function(p2, p0, px, py) * inv_area
+            l2 = 1.0 - l0 - l1
+            if l0 >= -INSIDE_EPS and l1 >= -INSIDE_EPS and l2 >= -INSIDE_EPS:
+                inv_z = l0 / p0[2] + l1 / p1[2] + l2 / p2[2]
+                z = wp.min(1.0 / inv_z, MAX_KEY_DEPTH)
+                key = (wp.int64(z * DEPTH_QUANTUM) << wp.int64(32)) | wp.int64(f)
+                wp.atomic_min(depth_keys, base + y * width + x, key)
+
+
+@wp.kernel
+def resolve_pixels(
+    depth_keys: wp.array(dtype=wp.int64),
+    faces: wp.array(dtype=wp.vec3i),
+    vertices_px: wp.array(dtype=wp.vec3),
+    height: int,
+    width: int,
+    face_id: wp.array(dtype=wp.int32),
+    bary: wp.array(dtype=wp.vec3),
+    depth: wp.array(dtype=float),
+):
+    """Per pixel: winning face (``-1`` = background), perspective-correct barycentrics, depth (metres).
+
+    Barycentrics ``b_k = (l_k / z_k) / sum_j (l_j / z_j)`` from the screen-space weights ``l_k``; depth
+    ``z = sum_k b_k z_k``. Background pixels get ``bary = 0`` and ``depth = 0``.
+    """
+    i = wp.tid()
+    key = depth_keys[i]
+    if key == EMPTY_KEY:
+        face_id[i] = -1
+        bary[i] = wp.vec3(0.0)
+        depth[i] = 0.0
+        return
+    f = int(key & wp.int64(0xFFFFFFFF))
+    tri = faces[f]
+    p0 = vertices_px[tri[0]]
+    p1 = vertices_px[tri[1]]
+    p2 = vertices_px[tri[2]]
+    px = float(i % width)
+    py = float((i // width) % height)
+    inv_area = 1.0 / edge_function(p0, p1, p2[0], p2[1])
+    l0 = edge_function(p1, p2, px, py) * inv_area
+    l1 = edge_function(p2, p0, px, py) * inv_area
+    l2 = 1.0 - l0 - l1
+    q0 = l0 / p0[2]
+    q1 = l1 / p1[2]
+    q2 = l2 / p2[2]
+    inv_sum = 1.0 / (q0 + q1 + q2)
+    w = wp.vec3(q0 * inv_sum, q1 * inv_sum, q2 * inv_sum)
+    face_id[i] = f
+    bary[i] = w
+    depth[i] = w[0] * p0[2] + w[1] * p1[2] + w[2] * p2[2]

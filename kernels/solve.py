@@ -1,0 +1,179 @@
+"""Batched damped 6x6 solve (Jacobi-scaled Cholesky), step control and pose update, one thread per object.
+
+Per object ``b``, with ``H``, ``g`` from :mod:`.normal_eqs` and ``D = diag(H)``::
+
+    (H + lambda_b D) xi = g          (Marquardt damping, solved as the Jacobi-scaled system
+                                      (D^-1/2 H D^-1/2 + lambda_b I) D^1/2 xi = D^-1/2 g)
+
+Step control (a trust region on the increment): if ``|omega| > max_rotation`` (radians) or
+``|tau| > max_translation * t_z`` (a fraction of the object's current depth), the whole step is scaled down
+uniformly to fit, so that poorly constrained directions (depth, first of all) cannot overshoot.
+
+Update (left-multiplicative): ``R <- exp([omega]_x) R``, ``t <- t + tau``.
+
+Status codes per object (``status[b]``): ``STEP_OK`` (0) taken; ``STEP_EMPTY`` (1) fewer than ``min_pixels``
+selected pixels (object off screen, behind the camera, empty mask): pose unchanged; ``STEP_SINGULAR`` (2) the
+system is singular or not finite: pose unchanged; ``STEP_CLIPPED`` (3) taken, shortened by the trust region.
+"""
+
+import warp as wp
+
+from .normal_eqs import vec29
+
+STEP_OK = wp.constant(0)
+STEP_EMPTY = wp.constant(1)
+STEP_SINGULAR = wp.constant(2)
+STEP_CLIPPED = wp.constant(3)
+PIVOT_MIN = wp.constant(1.0e-6)  # on the Jacobi-scaled system, whose diagonal is 1 + lambda
+
+
+@wp.func
+def unpack_hessian(n: vec29):
+    H = wp.spatial_matrix()
+    for r in range(6):
+        for q in range(6):
+            if q >= r:
+                h = n[r * (11 - r) // 2 + q]
+                H[r, q] = h
+                H[q, r] = h
+    return H
+
+
+@wp.func
+def cholesky_solve6(A: wp.spatial_matrix, rhs: wp.spatial_vector):
+    """Solve ``A x = rhs`` for symmetric positive definite 6x6 ``A``; returns ``(x, ok)``."""
+    L = wp.spatial_matrix()
+    ok = int(1)
+    for j in range(6):
+        s = A[j, j]
+        for k in range(6):
+            if k < j:
+                s -= L[j, k] * L[j, k]
+        if not (s > PIVOT_MIN):
+            ok = 0
+            s = 1.0
+        ljj = wp.sqrt(s)
+        L[j, j] = ljj
+        for i in range(6):
+            if i > j:
+                v = A[i, j]
+                for k in range(6):
+                    if k < j:
+                        v -= L[i, k] * L[j, k]
+                L[i, j] = v / ljj
+    y = wp.spatial_vector()
+    for i in range(6):
+        v = rhs[i]
+        for k in range(6):
+            if k < i:
+                v -= L[i, k] * y[k]
+        y[i] = v / L[i, i]
+    x = wp.spatial_vector()
+    for ii in range(6):
+        i = 5 - ii
+        v = y[i]
+        for k in range(6):
+            if k > i:
+                v -= L[k, i] * x[k]
+        x[i] = v / L[i, i]
+    return x, ok
+
+
+@wp.func
+def so3_exp(omega: wp.vec3):
+    """Rodrigues' formula, with its series near zero."""
+    theta2 = wp.dot(omega, omega)
+    W = wp.skew(omega)
+    a = 1.0
+    c = 0.5
+    if theta2 > 1.0e-8:
+        theta = wp.sqrt(theta2)
+        a = wp.sin(theta) / theta
+        c = (1.0 - wp.cos(theta)) / theta2
+    else:
+        a = 1.0 - theta2 / 6.0
+        c = 0.5 - theta2 / 24.0
+    return wp.identity(n=3, dtype=float) + a * W + c * (W * W)
+
+
+@wp.func
+def apply_increment(T: wp.mat44, omega: wp.vec3, tau: wp.vec3):
+    dR = so3_exp(omega)
+    R = wp.mat33(T[0, 0], T[0, 1], T[0, 2], T[1, 0], T[1, 1], T[1, 2], T[2, 0], T[2, 1], T[2, 2])
+    Rn = dR * R
+    return wp.mat44(
+        Rn[0, 0], Rn[0, 1], Rn[0, 2], T[0, 3] + tau[0],
+        Rn[1, 0], Rn[1, 1], Rn[1, 2], T[1, 3] + tau[1],
+        Rn[2, 0], Rn[2, 1], Rn[2, 2], T[2, 3] + tau[2],
+        0.0, 0.0, 0.0, 1.0,
+    )  # fmt: skip
+
+
+@wp.kernel
+def solve_and_update(
+    normal_eqs: wp.array(dtype=vec29),
+    damping: wp.array(dtype=float),
+    min_pixels: float,
+    max_rotation: float,
+    max_translation: float,
+    poses_in: wp.array(dtype=wp.mat44),
+    poses_out: wp.array(dtype=wp.mat44),
+    steps: wp.array(dtype=wp.spatial_vector),
+    status: wp.array(dtype=wp.int32),
+):
+    """One damped Gauss-Newton step per object; see the module docstring for the rules."""
+    b = wp.tid()
+    n = normal_eqs[b]
+    T = poses_in[b]
+    poses_out[b] = T
+    steps[b] = wp.spatial_vector()
+    if n[28] < min_pixels:
+        status[b] = STEP_EMPTY
+        return
+    H = unpack_hessian(n)
+    lam = wp.max(damping[b], 0.0)
+    A = wp.spatial_matrix()
+    g = wp.spatial_vector()
+    scale = wp.spatial_vector()
+    singular = int(0)
+    for r in range(6):
+        if H[r, r] > 0.0 and wp.isfinite(H[r, r]):
+            scale[r] = 1.0 / wp.sqrt(H[r, r])
+        else:
+            singular = 1
+            scale[r] = 0.0
+    if singular != 0:
+        status[b] = STEP_SINGULAR
+        return
+    for r in range(6):
+        g[r] = n[21 + r] * scale[r]
+        for q in range(6):
+            A[r, q] = H[r, q] * scale[r] * scale[q]
+        A[r, r] = 1.0 + lam
+    xs, ok = cholesky_solve6(A, g)
+    xi = wp.spatial_vector()
+    for r in range(6):
+        xi[r] = xs[r] * scale[r]
+        if not wp.isfinite(xi[r]):
+            ok = 0
+    if ok == 0:
+        status[b] = STEP_SINGULAR
+        return
+    omega = wp.vec3(xi[0], xi[1], xi[2])
+    tau = wp.vec3(xi[3], xi[4], xi[5])
+    shrink = float(1.0)
+    rot = wp.length(omega)
+    trans = wp.length(tau)
+    trans_limit = max_translation * wp.abs(T[2, 3])
+    if rot > max_rotation:
+        shrink = max_rotation / rot
+    if trans > trans_limit:
+        shrink = wp.min(shrink, trans_limit / trans)
+    code = STEP_OK
+    if shrink < 1.0:
+        code = STEP_CLIPPED
+        omega = omega * shrink
+        tau = tau * shrink
+    poses_out[b] = apply_increment(T, omega, tau)
+    steps[b] = wp.spatial_vector(omega[0], omega[1], omega[2], tau[0], tau[1], tau[2])
+    status[b] = code

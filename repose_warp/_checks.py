@@ -1,0 +1,109 @@
+"""Argument validation shared by the public functions: every error names the argument."""
+
+from __future__ import annotations
+
+import torch
+
+from .mesh import Mesh
+
+
+def as_mesh_list(meshes, batch: int | None, arg: str = "meshes") -> list[Mesh]:
+    if isinstance(meshes, Mesh):
+        meshes = [meshes] * (batch or 1)
+    elif isinstance(meshes, (list, tuple)):
+        meshes = list(meshes)
+        if not meshes:
+            raise ValueError(f"{arg}: empty list")
+        for k, m in enumerate(meshes):
+            if not isinstance(m, Mesh):
+                raise ValueError(f"{arg}[{k}]: expected a repose_warp.Mesh, got {type(m).__name__}")
+        if batch is not None and len(meshes) == 1 and batch > 1:
+            meshes = meshes * batch
+    else:
+        raise ValueError(f"{arg}: expected a Mesh or a list of Mesh, got {type(meshes).__name__}")
+    if batch is not None and len(meshes) != batch:
+        raise ValueError(f"{arg}: {len(meshes)} meshes for a batch of {batch} poses")
+    return meshes
+
+
+def check_tensor(x, arg: str, ndim: int | tuple[int, ...], dtype=None, device=None, finite: bool = True) -> torch.Tensor:
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{arg}: expected a torch.Tensor, got {type(x).__name__}")
+    ndims = (ndim,) if isinstance(ndim, int) else ndim
+    if x.ndim not in ndims:
+        raise ValueError(f"{arg}: expected {' or '.join(map(str, ndims))} dimensions, got shape {tuple(x.shape)}")
+    if dtype is not None and x.dtype != dtype:
+        raise ValueError(f"{arg}: expected dtype {dtype}, got {x.dtype}")
+    if dtype is None and not x.is_floating_point():
+        raise ValueError(f"{arg}: expected a floating-point tensor, got {x.dtype}")
+    if device is not None and x.device != device:
+        raise ValueError(f"{arg}: is on {x.device}, expected {device} (all tensors must share one device)")
+    if finite and x.is_floating_point() and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{arg}: contains NaN or infinite values")
+    return x
+
+
+def check_poses(poses, device=None, arg: str = "poses") -> torch.Tensor:
+    check_tensor(poses, arg, 3, device=device)
+    if tuple(poses.shape[1:]) != (4, 4) or poses.shape[0] == 0:
+        raise ValueError(f"{arg}: expected shape (B, 4, 4) with B >= 1, got {tuple(poses.shape)}")
+    p = poses.detach().double()
+    R = p[:, :3, :3]
+    eye = torch.eye(3, dtype=p.dtype, device=p.device)
+    ortho = (R @ R.transpose(1, 2) - eye).abs().amax(dim=(1, 2))
+    det = torch.linalg.det(R)
+    bottom = (p[:, 3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=p.dtype, device=p.device)).abs().amax(1)
+    bad = (ortho > 1e-3) | ((det - 1).abs() > 1e-3) | (bottom > 1e-6)
+    if bool(bad.any()):
+        k = int(torch.nonzero(bad)[0])
+        raise ValueError(f"{arg}[{k}]: not a rigid transform [R | t; 0 0 0 1] with R a rotation")
+    return poses
+
+
+def check_intrinsics(K, batch: int, device=None, arg: str = "K") -> torch.Tensor:
+    check_tensor(K, arg, (2, 3), device=device)
+    if K.ndim == 2:
+        K = K.unsqueeze(0).expand(batch, 3, 3)
+    if tuple(K.shape) != (batch, 3, 3):
+        raise ValueError(f"{arg}: expected shape (3, 3) or ({batch}, 3, 3), got {tuple(K.shape)}")
+    k = K.detach()
+    if bool(((k[:, 0, 0] <= 0) | (k[:, 1, 1] <= 0)).any()) or bool(
+        ((k[:, 1, 0] != 0) | (k[:, 2, 0] != 0) | (k[:, 2, 1] != 0) | (k[:, 2, 2] != 1)).any()
+    ):
+        raise ValueError(f"{arg}: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+    return K
+
+
+def check_image_size(image_size, arg: str = "image_size") -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in image_size)
+    except Exception:
+        raise ValueError(f"{arg}: expected (H, W), got {image_size!r}") from None
+    if h <= 0 or w <= 0 or (h, w) != tuple(image_size):
+        raise ValueError(f"{arg}: expected positive integers (H, W), got {image_size!r}")
+    return h, w
+
+
+def as_feature_list(vertex_features, meshes: list[Mesh], device, arg: str = "vertex_features") -> list[torch.Tensor]:
+    """(N, d) tensor shared by all meshes, or a list of B (N_b, d) tensors; returns a list of B tensors."""
+    if isinstance(vertex_features, torch.Tensor):
+        feats = [vertex_features] * len(meshes)
+    elif isinstance(vertex_features, (list, tuple)):
+        feats = list(vertex_features)
+        if len(feats) == 1 and len(meshes) > 1:
+            feats = feats * len(meshes)
+        if len(feats) != len(meshes):
+            raise ValueError(f"{arg}: {len(feats)} feature tensors for {len(meshes)} meshes")
+    else:
+        raise ValueError(f"{arg}: expected a tensor or a list of tensors, got {type(vertex_features).__name__}")
+    d = None
+    for k, (f, m) in enumerate(zip(feats, meshes)):
+        name = f"{arg}[{k}]" if len(feats) > 1 else arg
+        check_tensor(f, name, 2, dtype=torch.float32, device=device)
+        if f.shape[0] != m.num_vertices:
+            raise ValueError(f"{name}: {f.shape[0]} rows for mesh {m.name!r} with {m.num_vertices} vertices")
+        if d is None:
+            d = f.shape[1]
+        if f.shape[1] != d or d == 0:
+            raise ValueError(f"{name}: feature width {f.shape[1]} differs from {d} (all objects share one width d >= 1)")
+    return feats

@@ -1,0 +1,210 @@
+"""Triangle meshes: loading (trimesh, USD), validation, units.
+
+Units: vertices are metres after ``scale``; BOP/LineMOD meshes are in millimetres, load them with
+``scale=0.001``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["Mesh", "load_mesh", "load_usd_mesh", "make_mesh"]
+
+
+@dataclass(eq=False)
+class Mesh:
+    """A triangle mesh in its object frame.
+
+    Attributes:
+        vertices: (N, 3) float32, metres, object frame.
+        faces: (F, 3) int32 vertex indices, every face non-degenerate.
+        colors: (N, 3) float32 RGB in [0, 1], or ``None`` when the source has no per-vertex colours.
+        name: a label for logs and errors.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray | None = None
+    name: str = "mesh"
+    _device_cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def num_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    @property
+    def diameter(self) -> float:
+        """Largest distance between two vertices (metres), the LineMOD threshold's reference length."""
+        if "diameter" not in self._device_cache:
+            v = self.vertices.astype(np.float64)
+            try:
+                import trimesh
+
+                hull = trimesh.points.PointCloud(v).convex_hull.vertices
+            except Exception:  # degenerate hull (flat mesh): fall back to all vertices
+                hull = v
+            d = np.sqrt(((hull[:, None, :] - hull[None, :, :]) ** 2).sum(-1)).max()
+            self._device_cache["diameter"] = float(d)
+        return self._device_cache["diameter"]
+
+    def normalized_coordinates(self) -> np.ndarray:
+        """(N, 3) float32 vertex coordinates mapped into [0, 1] by the bounding box: a smooth texture."""
+        lo = self.vertices.min(0)
+        extent = np.maximum(self.vertices.max(0) - lo, 1e-12)
+        return ((self.vertices - lo) / extent).astype(np.float32)
+
+
+def make_mesh(vertices, faces, colors=None, name: str = "mesh", scale: float = 1.0) -> Mesh:
+    """Validate arrays and build a :class:`Mesh`.
+
+    Args:
+        vertices: (N, 3) real array (any float dtype), multiplied by ``scale`` to give metres.
+        faces: (F, 3) integer array of vertex indices (triangles only).
+        colors: optional (N, 3) or (N, 4) per-vertex colours, uint8 in [0, 255] or float in [0, 1].
+        name: label used in errors and logs.
+        scale: factor to metres (0.001 for millimetre meshes).
+
+    Raises:
+        ValueError: empty mesh, non-triangle faces, non-finite vertices, indices out of range, or no face
+        left after dropping degenerate ones. Degenerate faces (repeated index or zero area) are dropped with a
+        warning.
+    """
+    if not np.isfinite(scale) or scale <= 0:
+        raise ValueError(f"{name}: scale must be a positive finite number, got {scale!r}")
+    vertices = np.asarray(vertices)
+    faces = np.asarray(faces)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or vertices.shape[0] == 0:
+        raise ValueError(f"{name}: vertices must be a non-empty (N, 3) array, got shape {vertices.shape}")
+    if not np.issubdtype(vertices.dtype, np.number):
+        raise ValueError(f"{name}: vertices must be numeric, got dtype {vertices.dtype}")
+    if faces.size == 0:
+        raise ValueError(f"{name}: the mesh has no faces")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"{name}: faces must be triangles, an (F, 3) array; got shape {faces.shape}")
+    if not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"{name}: faces must be integer vertex indices, got dtype {faces.dtype}")
+    vertices = vertices.astype(np.float64) * scale
+    if not np.isfinite(vertices).all():
+        bad = int((~np.isfinite(vertices)).any(1).sum())
+        raise ValueError(f"{name}: {bad} vertices are NaN or infinite")
+    if faces.min() < 0 or faces.max() >= vertices.shape[0]:
+        raise ValueError(
+            f"{name}: face indices must lie in [0, {vertices.shape[0] - 1}], found [{faces.min()}, {faces.max()}]"
+        )
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    extent = float(np.ptp(vertices, axis=0).max()) or 1.0
+    repeated = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
+    degenerate = repeated | (area2 <= 1e-12 * extent * extent)
+    if degenerate.any():
+        logger.warning("%s: dropping %d degenerate face(s) of %d", name, int(degenerate.sum()), faces.shape[0])
+        faces = faces[~degenerate]
+        if faces.shape[0] == 0:
+            raise ValueError(f"{name}: every face is degenerate")
+    if colors is not None:
+        colors = np.asarray(colors)
+        if colors.ndim != 2 or colors.shape[0] != vertices.shape[0] or colors.shape[1] not in (3, 4):
+            raise ValueError(f"{name}: colors must be (N, 3) or (N, 4) with N = {vertices.shape[0]}, got {colors.shape}")
+        colors = colors[:, :3]
+        colors = colors.astype(np.float32) / 255.0 if np.issubdtype(colors.dtype, np.integer) else colors.astype(np.float32)
+    return Mesh(
+        vertices=np.ascontiguousarray(vertices, dtype=np.float32),
+        faces=np.ascontiguousarray(faces, dtype=np.int32),
+        colors=None if colors is None else np.ascontiguousarray(colors, dtype=np.float32),
+        name=name,
+    )
+
+
+def load_mesh(path: str | os.PathLike, scale: float = 1.0) -> Mesh:
+    """Load a triangle mesh with trimesh (PLY, OBJ, STL, GLB, ...).
+
+    Args:
+        path: mesh file. Polygons are triangulated; a scene is flattened into one mesh.
+        scale: factor from file units to metres (``0.001`` for BOP/LineMOD millimetre models).
+
+    Returns:
+        :class:`Mesh` with float32 vertices in metres, int32 faces and per-vertex colours when the file has
+        them (BOP PLYs do).
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: unreadable file or invalid geometry (see :func:`make_mesh`).
+    """
+    import trimesh
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"mesh file not found: {path}")
+    name = os.path.basename(path)
+    try:
+        loaded = trimesh.load(path, process=False, force="mesh")
+    except Exception as exc:  # trimesh raises many types for bad files
+        raise ValueError(f"{name}: could not read mesh: {exc}") from exc
+    if not isinstance(loaded, trimesh.Trimesh):
+        raise ValueError(f"{name}: file holds no triangle mesh (got {type(loaded).__name__})")
+    colors = None
+    visual = getattr(loaded, "visual", None)
+    if visual is not None and getattr(visual, "kind", None) == "vertex":
+        vc = np.asarray(visual.vertex_colors)
+        if vc.shape[0] == len(loaded.vertices):
+            colors = vc
+    return make_mesh(np.asarray(loaded.vertices), np.asarray(loaded.faces), colors, name=name, scale=scale)
+
+
+def load_usd_mesh(path: str | os.PathLike, prim_path: str | None = None, scale: float | None = None) -> Mesh:
+    """Load one ``UsdGeom.Mesh`` prim (its local points, not its transform) as a triangle mesh.
+
+    Args:
+        path: USD layer (.usd, .usda, .usdc).
+        prim_path: the mesh prim; by default the first ``Mesh`` prim found in the stage.
+        scale: factor to metres; by default the stage's ``metersPerUnit``.
+
+    Polygons with more than three vertices are fan-triangulated.
+
+    Raises:
+        FileNotFoundError, ValueError: missing file, missing or non-mesh prim, invalid geometry.
+    """
+    from pxr import Usd, UsdGeom
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"USD file not found: {path}")
+    stage = Usd.Stage.Open(path)
+    if stage is None:
+        raise ValueError(f"could not open USD stage {path}")
+    if prim_path is None:
+        prim = next((p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)), None)
+        if prim is None:
+            raise ValueError(f"{path}: no UsdGeom.Mesh prim in the stage")
+    else:
+        prim = stage.GetPrimAtPath(prim_path)
+        if not prim.IsValid():
+            raise ValueError(f"{path}: no prim at {prim_path}")
+        if not prim.IsA(UsdGeom.Mesh):
+            raise ValueError(f"{path}: prim {prim_path} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh")
+    mesh = UsdGeom.Mesh(prim)
+    points = np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64)
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
+    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(), dtype=np.int64)
+    if points.size == 0 or counts.size == 0:
+        raise ValueError(f"{path}: mesh {prim.GetPath()} has no points or faces")
+    if counts.sum() != indices.size or counts.min() < 3:
+        raise ValueError(f"{path}: mesh {prim.GetPath()} has inconsistent faceVertexCounts/faceVertexIndices")
+    if (counts == 3).all():
+        faces = indices.reshape(-1, 3)
+    else:  # fan-triangulate polygons: (i0, i1, i2), (i0, i2, i3), ...
+        starts = np.repeat(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts - 2)
+        corner = np.arange(starts.size) - np.repeat(np.cumsum(counts - 2) - (counts - 2), counts - 2)
+        faces = np.stack([indices[starts], indices[starts + corner + 1], indices[starts + corner + 2]], 1)
+    if scale is None:
+        scale = float(UsdGeom.GetStageMetersPerUnit(stage))
+    return make_mesh(points, faces, name=f"{os.path.basename(path)}:{prim.GetPath()}", scale=scale)

@@ -1,0 +1,161 @@
+"""``refine``: batched Levenberg-Marquardt pose refinement against a feature map."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import torch
+
+from . import _checks
+from ._pipeline import REGIONS, get_refiner, pack_meshes, wp_device
+from .kernels.solve import STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR  # noqa: F401 (re-exported)
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["RefineResult", "refine", "STEP_OK", "STEP_EMPTY", "STEP_SINGULAR", "STEP_CLIPPED"]
+
+
+@dataclass
+class RefineResult:
+    """Outputs of :func:`refine` (tensors on the inputs' device).
+
+    Attributes:
+        poses: (B, 4, 4) refined object-to-camera poses.
+        history: (iterations + 1, B, 4, 4) the pose before each iteration, then the final pose.
+        residuals: (iterations, B) mean squared feature residual ``|F_inp - F_rend|^2`` (summed over
+            channels) over the selected pixels, at the pose each iteration started from.
+        pixels: (iterations, B) int number of selected pixels per iteration.
+        status: (iterations, B) int step status: ``STEP_OK`` 0, ``STEP_EMPTY`` 1 (too few pixels, pose kept),
+            ``STEP_SINGULAR`` 2 (singular system, pose kept), ``STEP_CLIPPED`` 3 (step shortened).
+        steps: (iterations, B, 6) the increments taken, ``(omega [rad], tau [m])``.
+    """
+
+    poses: torch.Tensor
+    history: torch.Tensor
+    residuals: torch.Tensor
+    pixels: torch.Tensor
+    status: torch.Tensor
+    steps: torch.Tensor
+
+    @property
+    def failed(self) -> torch.Tensor:
+        """(B,) bool: objects whose every step was empty or singular (pose left unchanged)."""
+        return ((self.status == STEP_EMPTY) | (self.status == STEP_SINGULAR)).all(0)
+
+
+def refine(
+    feature_map,
+    meshes,
+    vertex_features,
+    poses_init,
+    K,
+    iterations: int = 5,
+    damping=1e-3,
+    region: str = "interior",
+    target_mask=None,
+    max_rotation: float = 0.2,
+    max_translation: float = 0.03,
+    min_pixels: int = 16,
+    near: float = 0.01,
+    use_graph: bool | None = None,
+) -> RefineResult:
+    """Refine B object poses so that their rendered features match ``feature_map`` (RePOSE's LM loop).
+
+    Each iteration renders the vertex features at the current pose, takes central-difference image
+    gradients, reduces the per-object normal equations over the pixels chosen by ``region`` and solves
+    ``(H + damping * diag(H)) xi = g`` for the left-multiplicative increment ``xi = (omega, tau)``:
+    ``R <- exp([omega]_x) R``, ``t <- t + tau``. See :mod:`repose_warp.kernels.normal_eqs` and
+    :mod:`repose_warp.kernels.solve` for the exact rules.
+
+    Args:
+        feature_map: (B, H, W, d) float32 channels-last input features ``F_inp`` (one image per object: a crop
+            or the full frame, with ``K`` to match).
+        meshes: one :class:`~repose_warp.Mesh` or a list of B.
+        vertex_features: (N, d) float32 tensor or a list of B (N_b, d) tensors (the deep texture).
+        poses_init: (B, 4, 4) float32 initial object-to-camera poses (metres).
+        K: (3, 3) or (B, 3, 3) float32 intrinsics of the feature map's pixels.
+        iterations: number of LM iterations (>= 1).
+        damping: Marquardt factor ``lambda >= 0``: a float or a (B,) tensor.
+        region: which pixels enter the normal equations: ``"interior"`` (default; the 5-point stencil inside
+            the rendered mask), ``"mask"`` (rendered mask) or ``"mask_ring"`` (mask plus 1-px ring, as in the
+            published code).
+        target_mask: optional (B, H, W) bool mask of the object in ``feature_map``; selected pixels must lie
+            inside it too (e.g. a segmentation, or the mask of a rendered target).
+        max_rotation: trust region on each step's rotation, radians.
+        max_translation: trust region on each step's translation, as a fraction of the object's depth ``t_z``.
+        min_pixels: objects with fewer selected pixels keep their pose (status ``STEP_EMPTY``).
+        near: near plane of the renderer, metres.
+        use_graph: capture the iterations as a CUDA graph and replay it (default: True on CUDA).
+
+    Returns:
+        :class:`RefineResult`. Objects off screen, behind the camera or with an empty mask keep their pose
+        and are reported in ``status`` (and logged).
+
+    Raises:
+        ValueError: wrong shapes, dtypes, devices, non-finite values, mismatched ``d`` or bad options.
+    """
+    _checks.check_tensor(feature_map, "feature_map", 4, dtype=torch.float32)
+    device = feature_map.device
+    wp_device(device)
+    B, H, W, d = feature_map.shape
+    if B == 0 or d == 0:
+        raise ValueError(f"feature_map: expected (B, H, W, d) with B, d >= 1, got {tuple(feature_map.shape)}")
+    _checks.check_poses(poses_init, device=device, arg="poses_init")
+    if poses_init.shape[0] != B:
+        raise ValueError(f"poses_init: {poses_init.shape[0]} poses for a feature_map batch of {B}")
+    meshes = _checks.as_mesh_list(meshes, B)
+    feats = _checks.as_feature_list(vertex_features, meshes, device)
+    if feats[0].shape[1] != d:
+        raise ValueError(f"vertex_features: width {feats[0].shape[1]} does not match feature_map's d = {d}")
+    K = _checks.check_intrinsics(K, B, device=device)
+    if not isinstance(iterations, int) or iterations < 1:
+        raise ValueError(f"iterations: expected an int >= 1, got {iterations!r}")
+    if region not in REGIONS:
+        raise ValueError(f"region: expected one of {sorted(REGIONS)}, got {region!r}")
+    if isinstance(damping, torch.Tensor):
+        _checks.check_tensor(damping, "damping", (0, 1), device=device)
+        damping_t = damping.detach().to(torch.float32).expand(B) if damping.ndim == 0 else damping.detach()
+        if damping_t.shape != (B,):
+            raise ValueError(f"damping: expected a scalar or shape ({B},), got {tuple(damping.shape)}")
+    else:
+        damping_t = torch.full((B,), float(damping), dtype=torch.float32, device=device)
+    if not bool(torch.isfinite(damping_t).all()) or bool((damping_t < 0).any()):
+        raise ValueError("damping: must be finite and >= 0")
+    for name, value in (("max_rotation", max_rotation), ("max_translation", max_translation), ("near", near)):
+        if not (float(value) > 0) or value != value:
+            raise ValueError(f"{name}: must be a positive number, got {value!r}")
+    if target_mask is not None:
+        _checks.check_tensor(target_mask, "target_mask", 3, dtype=torch.bool, device=device)
+        if tuple(target_mask.shape) != (B, H, W):
+            raise ValueError(f"target_mask: expected shape {(B, H, W)}, got {tuple(target_mask.shape)}")
+
+    packed = pack_meshes(meshes, device)
+    refiner = get_refiner(packed, H, W, d, iterations, region, target_mask is not None)
+    with torch.no_grad():
+        refiner.target_in.copy_(feature_map.reshape(B * H * W, d))
+        if target_mask is not None:
+            refiner.target_mask_in.copy_(target_mask.reshape(-1))
+        refiner.vertex_features_in.copy_(torch.cat([f.detach() for f in feats]))
+        refiner.intrinsics_in.copy_(K)
+        refiner.damping_in.copy_(damping_t)
+        refiner.history[0].copy_(poses_init)
+    settings = dict(near=float(near), min_pixels=float(min_pixels), max_rotation=float(max_rotation),
+                    max_translation=float(max_translation))
+    refiner.run(settings, use_graph=device.type == "cuda" if use_graph is None else bool(use_graph))
+    neq = refiner.normal_eqs
+    count = neq[..., 28]
+    result = RefineResult(
+        poses=refiner.history[-1].clone(),
+        history=refiner.history.clone(),
+        residuals=(neq[..., 27] / count.clamp(min=1)).clone(),
+        pixels=count.round().to(torch.int64),
+        status=refiner.status.clone().to(torch.int64),
+        steps=refiner.steps.clone(),
+    )
+    if logger.isEnabledFor(logging.INFO):
+        failed = result.failed
+        if bool(failed.any()):
+            logger.info("refine: objects %s kept their initial pose (empty or singular system)",
+                        torch.nonzero(failed).flatten().tolist())
+    return result
