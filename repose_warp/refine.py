@@ -13,7 +13,7 @@ from .kernels.solve import STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR  # n
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["RefineResult", "refine", "STEP_OK", "STEP_EMPTY", "STEP_SINGULAR", "STEP_CLIPPED"]
+__all__ = ["RefineResult", "refine", "Linearization", "linearize", "STEP_OK", "STEP_EMPTY", "STEP_SINGULAR", "STEP_CLIPPED"]
 
 
 @dataclass
@@ -159,3 +159,75 @@ def refine(
             logger.info("refine: objects %s kept their initial pose (empty or singular system)",
                         torch.nonzero(failed).flatten().tolist())
     return result
+
+
+@dataclass
+class Linearization:
+    """The LM system at one pose, for inspection and tests (see :func:`linearize`).
+
+    Attributes:
+        H: (B, 6, 6) ``sum J^T J`` over the selected pixels, increment order ``(omega, tau)``.
+        g: (B, 6) ``sum J^T e``.
+        cost: (B,) ``sum |e|^2``; pixels: (B,) number of selected pixels.
+        jacobian: (B, H, W, d, 6) per-pixel ``J = dF_rend / dxi`` (zeros where not selected).
+        residual: (B, H, W, d) ``e = F_inp - F_rend`` (zeros where not selected).
+        selected: (B, H, W) bool, the pixels the region rule selected.
+    """
+
+    H: torch.Tensor
+    g: torch.Tensor
+    cost: torch.Tensor
+    pixels: torch.Tensor
+    jacobian: torch.Tensor
+    residual: torch.Tensor
+    selected: torch.Tensor
+
+
+def linearize(feature_map, meshes, vertex_features, poses, K, region: str = "interior", target_mask=None,
+              near: float = 0.01) -> Linearization:
+    """Render at ``poses`` and return the Gauss-Newton system of the first LM iteration, pixel by pixel too.
+
+    Same arguments and checks as :func:`refine`. Runs the production reduction kernel for ``H`` and ``g`` and
+    its per-pixel twin for ``jacobian`` and ``residual``.
+    """
+    import warp as wp
+
+    from ._pipeline import torch_stream, wp_view
+    from .kernels import normal_eqs
+
+    res = refine(feature_map, meshes, vertex_features, poses, K, iterations=1, region=region,
+                 target_mask=target_mask, near=near, use_graph=False)
+    del res
+    B, Hh, Ww, d = feature_map.shape
+    packed = pack_meshes(_checks.as_mesh_list(meshes, B), feature_map.device)
+    refiner = get_refiner(packed, Hh, Ww, d, 1, region, target_mask is not None)
+    r = refiner.render
+    n = r.num_pixels
+    dev = feature_map.device
+    jac = torch.zeros(n, d, 6, dtype=torch.float32, device=dev)
+    resid = torch.zeros(n, d, dtype=torch.float32, device=dev)
+    sel = torch.zeros(n, dtype=torch.int32, device=dev)
+    ctx = wp.ScopedStream(torch_stream(dev)) if dev.type == "cuda" else _nullcontext()
+    with ctx:
+        wp.launch(normal_eqs.pixel_jacobians, dim=(n, d), device=wp_device(dev),
+                  inputs=[r.w["face_id"], refiner.w["target_mask"], int(target_mask is not None), REGIONS[region],
+                          r.w["points"], r.w["features"], refiner.w["target"], refiner.w["grad_u"],
+                          refiner.w["grad_v"], refiner.w["history"][0], refiner.w["intrinsics"], Hh, Ww],
+                  outputs=[wp_view(jac), wp_view(resid), wp_view(sel)])
+    neq = refiner.normal_eqs[0].double()
+    iu = torch.triu_indices(6, 6)
+    Hm = torch.zeros(B, 6, 6, dtype=torch.float64, device=dev)
+    Hm[:, iu[0], iu[1]] = neq[:, :21]
+    Hm = Hm + torch.triu(Hm, 1).transpose(1, 2)
+    return Linearization(
+        H=Hm, g=neq[:, 21:27], cost=neq[:, 27], pixels=neq[:, 28].round().long(),
+        jacobian=jac.view(B, Hh, Ww, d, 6), residual=resid.view(B, Hh, Ww, d), selected=sel.view(B, Hh, Ww) > 0,
+    )
+
+
+class _nullcontext:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False

@@ -1,0 +1,71 @@
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import repose_warp as rw
+from repose_warp import geometry as G
+
+DATA = Path(os.environ.get("REPOSE_WARP_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+LINEMOD = DATA / "linemod" / "models"
+
+
+def linemod_path(obj_id: int) -> Path:
+    path = LINEMOD / f"obj_{obj_id:06d}.ply"
+    if not path.is_file():
+        pytest.skip(f"real LineMOD data not found at {path} (set REPOSE_WARP_DATA to the shared data folder)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def duck():
+    return rw.load_mesh(linemod_path(9), scale=0.001)
+
+
+@pytest.fixture(scope="session")
+def ape():
+    return rw.load_mesh(linemod_path(1), scale=0.001)
+
+
+def ellipsoid_mesh(radii=(0.05, 0.035, 0.025), rings=24, segments=32) -> rw.Mesh:
+    """A smooth closed blob (UV sphere scaled per axis), a synthetic mesh with no data needed."""
+    th = np.linspace(0, np.pi, rings + 1)[1:-1]
+    ph = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    t, p = np.meshgrid(th, ph, indexing="ij")
+    v = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1).reshape(-1, 3)
+    v = np.concatenate([[[0, 0, 1]], v, [[0, 0, -1]]]) * np.asarray(radii)
+    faces = []
+    n = segments
+    for j in range(n):
+        faces.append([0, 1 + j, 1 + (j + 1) % n])
+    for i in range(rings - 2):
+        for j in range(n):
+            a, b = 1 + i * n + j, 1 + i * n + (j + 1) % n
+            faces += [[a, a + n, b], [b, a + n, b + n]]
+    last = 1 + (rings - 2) * n
+    for j in range(n):
+        faces.append([last + j, len(v) - 1, last + (j + 1) % n])
+    return rw.make_mesh(v, np.asarray(faces), name="ellipsoid")
+
+
+@pytest.fixture(scope="session")
+def blob():
+    return ellipsoid_mesh()
+
+
+def random_poses(n, generator, dist=(0.5, 1.0)):
+    poses = []
+    for _ in range(n):
+        d = dist[0] + (dist[1] - dist[0]) * torch.rand(1, generator=generator).item()
+        eye = torch.nn.functional.normalize(torch.randn(3, generator=generator, dtype=torch.float64), dim=0) * d
+        up = torch.nn.functional.normalize(torch.randn(3, generator=generator, dtype=torch.float64), dim=0)
+        poses.append(G.look_at_pose(eye.tolist(), up=up.tolist(), dtype=torch.float64))
+    return torch.stack(poses)
+
+
+@pytest.fixture(autouse=True)
+def _quiet_logs(caplog):
+    caplog.set_level(logging.WARNING)

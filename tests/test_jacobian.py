@@ -1,0 +1,134 @@
+"""Camera Jacobian, per-pixel feature Jacobians and the assembled (H, g) against float64 finite differences."""
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+import repose_warp as rw
+from repose_warp import geometry as G
+from repose_warp.kernels import normal_eqs
+
+from conftest import ellipsoid_mesh, random_poses
+
+
+@wp.kernel
+def _projection_jacobian_kernel(points: wp.array(dtype=wp.vec3), t: wp.vec3, K: wp.mat33,
+                                ju: wp.array(dtype=normal_eqs.vec6), jv: wp.array(dtype=normal_eqs.vec6)):
+    i = wp.tid()
+    a, b = normal_eqs.projection_pose_jacobian(points[i], t, K)
+    ju[i] = a
+    jv[i] = b
+
+
+def perturbed(pose: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
+    """Left-multiplicative increment xi = (omega, tau), float64: R <- exp(omega) R, t <- t + tau."""
+    out = pose.double().clone()
+    out[:3, :3] = G.so3_exp(xi[:3].double()) @ out[:3, :3]
+    out[:3, 3] += xi[3:].double()
+    return out
+
+
+def test_projection_jacobian_matches_finite_differences():
+    gen = torch.Generator().manual_seed(0)
+    pose = random_poses(1, gen)[0]
+    K = torch.tensor([[572.4, 0.3, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    X = (torch.rand(64, 3, generator=gen, dtype=torch.float64) - 0.5) * 0.1
+    xc = X @ pose[:3, :3].T + pose[:3, 3]
+    ju = wp.zeros(64, dtype=normal_eqs.vec6, device="cpu")
+    jv = wp.zeros(64, dtype=normal_eqs.vec6, device="cpu")
+    wp.launch(_projection_jacobian_kernel, dim=64, device="cpu",
+              inputs=[wp.array(xc.float().numpy(), dtype=wp.vec3, device="cpu"), wp.vec3(*pose[:3, 3].tolist()),
+                      wp.mat33(*K.flatten().tolist()), ju, jv])
+    analytic = np.stack([ju.numpy(), jv.numpy()], 1)  # (N, 2, 6)
+    eps = 1e-6
+    fd = np.zeros_like(analytic, dtype=np.float64)
+    for k in range(6):
+        d = torch.zeros(6, dtype=torch.float64)
+        d[k] = eps
+        up = G.project_points(X[None], perturbed(pose, d)[None], K)[0]
+        dn = G.project_points(X[None], perturbed(pose, -d)[None], K)[0]
+        fd[:, :, k] = ((up - dn) / (2 * eps)).numpy()
+    err = np.abs(analytic - fd).max() / np.abs(fd).max()
+    assert err < 1e-5, f"projection Jacobian off by {err:.2e} (relative)"
+
+
+def render_np(mesh, feats, pose, K, size):
+    return rw.render(mesh, feats, pose[None].float(), K.float(), size).features[0].double().numpy()
+
+
+def make_problem(mesh, seed=5):
+    """Texture = normalised object coordinates; target rendered at a nearby true pose."""
+    gen = torch.Generator().manual_seed(seed)
+    pose_gt = random_poses(1, gen, dist=(0.55, 0.6))[0]
+    pose = perturbed(pose_gt, torch.tensor([0.01, -0.02, 0.015, 0.002, -0.001, 0.003]))
+    size = (72, 96)
+    K = G.intrinsics_from_fov(*size, 560.0).double()
+    feats = torch.from_numpy(mesh.normalized_coordinates())
+    target = rw.render(mesh, feats, pose_gt[None].float(), K.float(), size)
+    lin = rw.linearize(target.features, mesh, feats, pose[None].float(), K.float(), region="interior",
+                       target_mask=target.mask)
+    return dict(mesh=mesh, feats=feats, pose=pose, K=K, size=size, target=target, lin=lin)
+
+
+@pytest.fixture(scope="module")
+def duck_problem(duck):
+    return make_problem(duck)
+
+
+@pytest.fixture(scope="module")
+def smooth_problem():
+    # finely tessellated smooth blob: the central-difference image gradient approximates the true derivative
+    # of the rendered image (on a scanned mesh, bumpy at the sub-pixel scale, it does not, pixel by pixel)
+    return make_problem(ellipsoid_mesh(rings=48, segments=64))
+
+
+def finite_difference_jacobian(p, eps_rot=1e-3, eps_trans=1e-3 * 0.6):
+    """(H, W, d, 6) central differences of re-rendered features w.r.t. the pose increment, float64."""
+    cols = []
+    for k in range(6):
+        d = torch.zeros(6, dtype=torch.float64)
+        eps = eps_rot if k < 3 else eps_trans
+        d[k] = eps
+        up = render_np(p["mesh"], p["feats"], perturbed(p["pose"], d), p["K"], p["size"])
+        dn = render_np(p["mesh"], p["feats"], perturbed(p["pose"], -d), p["K"], p["size"])
+        cols.append((up - dn) / (2 * eps))
+    return np.stack(cols, -1)
+
+
+def test_reduction_equals_sum_of_pixel_terms(duck_problem):
+    lin = duck_problem["lin"]
+    sel = lin.selected[0].numpy()
+    J = lin.jacobian[0].double().numpy()[sel]  # (P, d, 6)
+    e = lin.residual[0].double().numpy()[sel]  # (P, d)
+    assert sel.sum() > 500 and int(lin.pixels[0]) == sel.sum()
+    H_ref = np.einsum("pci,pcj->ij", J, J)
+    g_ref = np.einsum("pci,pc->i", J, e)
+    assert np.abs(lin.H[0].numpy() - H_ref).max() <= 1e-4 * np.abs(H_ref).max()
+    assert np.abs(lin.g[0].numpy() - g_ref).max() <= 1e-4 * np.abs(g_ref).max()
+    assert abs(float(lin.cost[0]) - (e**2).sum()) <= 1e-4 * (e**2).sum()
+
+
+def test_pixel_jacobian_and_normal_equations_match_finite_differences(smooth_problem):
+    p, lin = smooth_problem, smooth_problem["lin"]
+    J_fd = finite_difference_jacobian(p)
+    # on the selected (interior) pixels, where the rendered image is smooth under the perturbation
+    sel = lin.selected[0].numpy()
+    J = lin.jacobian[0].double().numpy()
+    e = lin.residual[0].double().numpy()
+    Jk, Jf, ek = J[sel], J_fd[sel], e[sel]
+    # Jacobi scaling makes rotation (rad) and translation (m) columns comparable
+    scale = 1.0 / np.sqrt(np.einsum("pci,pci->i", Jf, Jf))
+    H_k = np.einsum("pci,pcj->ij", Jk, Jk) * np.outer(scale, scale)
+    H_f = np.einsum("pci,pcj->ij", Jf, Jf) * np.outer(scale, scale)
+    g_k = np.einsum("pci,pc->i", Jk, ek) * scale
+    g_f = np.einsum("pci,pc->i", Jf, ek) * scale
+    h_err = np.linalg.norm(H_k - H_f) / np.linalg.norm(H_f)
+    g_err = np.linalg.norm(g_k - g_f) / np.linalg.norm(g_f)
+    j_err = np.linalg.norm((Jk - Jf) * scale) / np.linalg.norm(Jf * scale)
+    cos = (Jk * Jf * scale**2).sum() / (np.linalg.norm(Jk * scale) * np.linalg.norm(Jf * scale))
+    # measured on this case: J 0.05, cos 0.999, H 0.03, g 0.01 (the 1-px central difference is an
+    # approximation of the true image derivative); a wrong sign gives errors near 2, a missing term near 1
+    assert j_err < 0.1 and cos > 0.99, (j_err, cos)
+    assert h_err < 0.06, h_err
+    assert g_err < 0.05, g_err

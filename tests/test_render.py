@@ -1,0 +1,107 @@
+"""The rasteriser against a brute-force float64 ray-triangle reference."""
+
+import numpy as np
+import pytest
+import torch
+
+import repose_warp as rw
+from repose_warp import geometry as G
+
+from conftest import ellipsoid_mesh, random_poses
+from reference import raycast
+
+
+def compare_with_reference(mesh, pose, K, height, width):
+    noc = torch.from_numpy(mesh.normalized_coordinates())
+    r = rw.render(mesh, noc, pose[None].float(), K.float(), (height, width))
+    ref_face, ref_bary, ref_depth = raycast(mesh.vertices, mesh.faces, pose.double().numpy(), K.double().numpy(),
+                                            height, width)
+    face = r.face_id[0].numpy()
+    covered = (face >= 0) | (ref_face >= 0)
+    assert covered.sum() > 200, "test pose renders too few pixels to be meaningful"
+    agree = (face == ref_face)[covered].mean()
+    same = (face == ref_face) & (face >= 0)
+    bary_err = np.abs(r.bary[0].numpy()[same] - ref_bary[same]).max(1)
+    depth_err = np.abs(r.depth[0].numpy()[same] - ref_depth[same]).max()
+    return r, agree, bary_err, depth_err, ref_face
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_rasterizer_matches_raycast_on_linemod(ape, seed):
+    gen = torch.Generator().manual_seed(seed)
+    pose = random_poses(1, gen, dist=(0.45, 0.6))[0]
+    K = G.intrinsics_from_fov(72, 88, 500.0)
+    r, agree, bary_err, depth_err, _ = compare_with_reference(ape, pose, K, 72, 88)
+    assert agree >= 0.995, f"face ids agree on only {agree:.4f} of covered pixels"
+    # float32 rounding of the projected vertices (~4e-6 px at these coordinates) is amplified by the
+    # sub-pixel height of a few sliver faces of the scanned mesh: one pixel in a few thousand exceeds 1e-4
+    assert np.quantile(bary_err, 0.999) < 1e-4
+    assert bary_err.max() < 1e-3
+    assert depth_err < 1e-5  # metres
+
+
+def test_rasterizer_matches_raycast_on_tiny_cases():
+    # a single triangle, a quad of two triangles and two overlapping triangles at different depths
+    tri = rw.make_mesh(np.array([[-0.05, -0.04, 0.0], [0.06, -0.03, 0.01], [0.0, 0.05, -0.01]]), np.array([[0, 1, 2]]))
+    quad = rw.make_mesh(np.array([[-0.05, -0.05, 0], [0.05, -0.05, 0], [0.05, 0.05, 0], [-0.05, 0.05, 0]]),
+                        np.array([[0, 1, 2], [0, 2, 3]]))
+    layered = rw.make_mesh(
+        np.array([[-0.05, -0.05, 0.0], [0.05, -0.05, 0.0], [0.0, 0.05, 0.0],
+                  [-0.04, -0.06, -0.02], [0.06, 0.0, -0.02], [-0.04, 0.06, 0.02]]),
+        np.array([[0, 1, 2], [3, 4, 5]]))
+    K = G.intrinsics_from_fov(40, 48, 300.0)
+    for mesh in (tri, quad, layered, ellipsoid_mesh()):
+        pose = torch.eye(4, dtype=torch.float64)
+        pose[:3, :3] = G.so3_exp(torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64))
+        pose[:3, 3] = torch.tensor([0.003, -0.002, 0.4])
+        _, agree, bary_err, depth_err, _ = compare_with_reference(mesh, pose, K, 40, 48)
+        assert agree >= 0.995, mesh.name
+        assert bary_err.max() < 1e-4 and depth_err < 1e-5
+
+
+def test_points_reproject_to_pixel_centres(duck):
+    gen = torch.Generator().manual_seed(3)
+    poses = random_poses(3, gen)
+    K = G.intrinsics_from_fov(64, 80, 560.0).double()
+    noc = torch.from_numpy(duck.normalized_coordinates())
+    r = rw.render(duck, noc, poses.float(), K.float(), (64, 80))
+    for b in range(3):
+        ys, xs = torch.nonzero(r.mask[b], as_tuple=True)
+        assert ys.numel() > 100
+        uv = G.project_points(r.points[b][ys, xs].double()[None], poses[b : b + 1], K.double())[0]
+        err = (uv - torch.stack([xs, ys], 1).double()).abs().max()
+        assert err < 2e-3, f"surface points reproject {err:.2e} px off their pixel centres"
+        # depth is the camera z of the surface point, features interpolate the vertex features
+        xc = r.points[b][ys, xs].double() @ poses[b, :3, :3].T + poses[b, :3, 3]
+        assert (xc[:, 2] - r.depth[b][ys, xs].double()).abs().max() < 1e-5
+        assert not r.mask[b].all()
+        assert (r.features[b][~r.mask[b]] == 0).all() and (r.face_id[b][~r.mask[b]] == -1).all()
+
+
+def test_batched_render_equals_single_renders(duck, ape):
+    gen = torch.Generator().manual_seed(4)
+    poses = random_poses(3, gen).float()
+    K = torch.stack([G.intrinsics_from_fov(48, 64, 400.0 + 50 * k) for k in range(3)])
+    meshes = [duck, ape, duck]
+    feats = [torch.from_numpy(m.normalized_coordinates()) for m in meshes]
+    batched = rw.render(meshes, feats, poses, K, (48, 64))
+    for b in range(3):
+        single = rw.render(meshes[b], feats[b], poses[b : b + 1], K[b], (48, 64))
+        assert torch.equal(single.face_id[0], batched.face_id[b])
+        assert torch.allclose(single.features[0], batched.features[b])
+
+
+def test_behind_camera_and_near_plane():
+    mesh = ellipsoid_mesh()
+    K = G.intrinsics_from_fov(32, 32, 200.0)
+    noc = torch.from_numpy(mesh.normalized_coordinates())
+    behind = torch.eye(4)
+    behind[2, 3] = -0.5
+    crossing = torch.eye(4)
+    crossing[2, 3] = 0.02  # the blob spans z in [-0.005, 0.045]: triangles cross the near plane (0.01)
+    off_screen = torch.eye(4)
+    off_screen[:3, 3] = torch.tensor([5.0, 0.0, 0.5])
+    r = rw.render(mesh, noc, torch.stack([behind, crossing, off_screen]), K, (32, 32))
+    assert not r.mask[0].any() and not r.mask[2].any()
+    assert torch.isfinite(r.features).all() and torch.isfinite(r.depth).all()
+    assert (r.depth[1][r.mask[1]] >= 0.01).all()  # nothing nearer than the near plane survives
