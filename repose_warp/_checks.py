@@ -62,7 +62,7 @@ def check_poses(poses, device=None, arg: str = "poses") -> torch.Tensor:
 
 def check_intrinsics(K, batch: int, device=None, arg: str = "K") -> torch.Tensor:
     check_tensor(K, arg, (2, 3), device=device)
-    if K.ndim == 2:
+    if K.ndim == 2 and tuple(K.shape) == (3, 3):
         K = K.unsqueeze(0).expand(batch, 3, 3)
     if tuple(K.shape) != (batch, 3, 3):
         raise ValueError(f"{arg}: expected shape (3, 3) or ({batch}, 3, 3), got {tuple(K.shape)}")
