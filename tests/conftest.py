@@ -69,3 +69,31 @@ def random_poses(n, generator, dist=(0.5, 1.0)):
 @pytest.fixture(autouse=True)
 def _quiet_logs(caplog):
     caplog.set_level(logging.WARNING)
+
+
+# REPOSE_WARP_TEST_DEVICE=cuda runs the whole suite's render/refine/linearize calls on that device: inputs are
+# moved there and results brought back, so every assertion checks the CUDA kernels.
+TEST_DEVICE = os.environ.get("REPOSE_WARP_TEST_DEVICE", "cpu")
+
+
+def _to(x, device):
+    if isinstance(x, torch.Tensor):
+        return x.to(device)
+    if isinstance(x, (list, tuple)):
+        return type(x)(_to(v, device) for v in x)
+    return x
+
+
+def _on_test_device(fn):
+    import dataclasses
+
+    def wrapper(*args, **kwargs):
+        out = fn(*_to(args, TEST_DEVICE), **{k: _to(v, TEST_DEVICE) for k, v in kwargs.items()})
+        return dataclasses.replace(out, **{f.name: _to(getattr(out, f.name), "cpu") for f in dataclasses.fields(out)})
+
+    return wrapper
+
+
+if TEST_DEVICE != "cpu":
+    for _name in ("render", "refine", "linearize"):
+        setattr(rw, _name, _on_test_device(getattr(rw, _name)))

@@ -6,7 +6,7 @@ import torch
 import repose_warp as rw
 from repose_warp import geometry as G
 
-from conftest import ellipsoid_mesh
+from conftest import TEST_DEVICE, ellipsoid_mesh
 
 SIZE = (24, 32)
 K = G.intrinsics_from_fov(*SIZE, 150.0)
@@ -77,7 +77,7 @@ def test_render_rejects_bad_input(case):
         rw.render(mesh, feats, pose, K, SIZE, near=0.0)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA to mix devices")
+@pytest.mark.skipif(not torch.cuda.is_available() or TEST_DEVICE != "cpu", reason="needs CUDA, inputs on the CPU")
 def test_mixed_devices_rejected(case):
     with pytest.raises(ValueError, match="is on"):
         call(case, K=K.cuda())

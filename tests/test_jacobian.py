@@ -9,7 +9,7 @@ import repose_warp as rw
 from repose_warp import geometry as G
 from repose_warp.kernels import normal_eqs
 
-from conftest import ellipsoid_mesh, random_poses
+from conftest import TEST_DEVICE, ellipsoid_mesh, random_poses
 
 
 @wp.kernel
@@ -35,10 +35,11 @@ def test_projection_jacobian_matches_finite_differences():
     K = torch.tensor([[572.4, 0.3, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     X = (torch.rand(64, 3, generator=gen, dtype=torch.float64) - 0.5) * 0.1
     xc = X @ pose[:3, :3].T + pose[:3, 3]
-    ju = wp.zeros(64, dtype=normal_eqs.vec6, device="cpu")
-    jv = wp.zeros(64, dtype=normal_eqs.vec6, device="cpu")
-    wp.launch(_projection_jacobian_kernel, dim=64, device="cpu",
-              inputs=[wp.array(xc.float().numpy(), dtype=wp.vec3, device="cpu"), wp.vec3(*pose[:3, 3].tolist()),
+    dev = TEST_DEVICE
+    ju = wp.zeros(64, dtype=normal_eqs.vec6, device=dev)
+    jv = wp.zeros(64, dtype=normal_eqs.vec6, device=dev)
+    wp.launch(_projection_jacobian_kernel, dim=64, device=dev,
+              inputs=[wp.array(xc.float().numpy(), dtype=wp.vec3, device=dev), wp.vec3(*pose[:3, 3].tolist()),
                       wp.mat33(*K.flatten().tolist()), ju, jv])
     analytic = np.stack([ju.numpy(), jv.numpy()], 1)  # (N, 2, 6)
     eps = 1e-6
