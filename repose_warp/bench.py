@@ -1,0 +1,206 @@
+"""Benchmark: render, one LM iteration and the whole refinement on LineMOD meshes.
+
+Times on CUDA with CUDA events after warm-up (median of ``--repeats``), on CPU with the host clock; with and
+without CUDA-graph capture. Prints a table and writes JSON. Run ``python -m repose_warp.bench --help``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import statistics
+import sys
+import time
+from datetime import date
+
+import torch
+
+logger = logging.getLogger("repose_warp.bench")
+
+# ape, can, cat, driller, duck: the five LineMOD objects cycled through the batch
+DEFAULT_OBJECTS = (1, 5, 6, 8, 9)
+LINEMOD_K = torch.tensor([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+
+
+def default_data_dir() -> str:
+    env = os.environ.get("REPOSE_WARP_DATA")
+    if env:
+        return os.path.join(env, "linemod", "models")
+    return os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "linemod", "models")
+
+
+def make_case(meshes, batch: int, size: tuple[int, int], seed: int = 0):
+    """B objects at 0.5-1.0 m with features rendered at the true pose and perturbed initial poses.
+
+    ``size == (256, 256)``: a crop centred on each object's projection (K shifted, no zoom);
+    otherwise full 640x480 frames with the LineMOD intrinsics.
+    """
+    import repose_warp as rw
+    from repose_warp import geometry as G
+
+    gen = torch.Generator().manual_seed(seed)
+    objs = [meshes[k % len(meshes)] for k in range(batch)]
+    poses = []
+    for k in range(batch):
+        z = 0.5 + 0.5 * torch.rand(1, generator=gen).item()
+        eye = torch.nn.functional.normalize(torch.randn(3, generator=gen, dtype=torch.float64), dim=0) * z
+        T = G.look_at_pose(eye.tolist(), dtype=torch.float64)
+        T[:2, 3] += (torch.rand(2, generator=gen, dtype=torch.float64) - 0.5) * 0.2 * z  # off the optical axis
+        poses.append(T)
+    poses = torch.stack(poses).float()
+    K = LINEMOD_K.expand(batch, 3, 3).clone()
+    if tuple(size) == (256, 256):
+        centre = G.project_points(torch.zeros(1, 3), poses, LINEMOD_K)[:, 0]
+        K = G.crop_intrinsics(K, (centre - 128).round())
+    feats = [torch.from_numpy(m.normalized_coordinates()) for m in objs]
+    target = rw.render(objs, feats, poses, K, size)
+    init = G.perturb_poses(poses, 5.0, 0.01, generator=gen)
+    return objs, feats, poses, K, target, init
+
+
+class Timer:
+    def __init__(self, device: torch.device):
+        self.device = device
+
+    def __call__(self, fn, warmup: int, repeats: int) -> float:
+        """Median milliseconds of ``fn()``."""
+        for _ in range(warmup):
+            fn()
+        times = []
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+            for _ in range(repeats):
+                start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+                start.record()
+                fn()
+                end.record()
+                end.synchronize()
+                times.append(start.elapsed_time(end))
+        else:
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                fn()
+                times.append((time.perf_counter() - t0) * 1e3)
+        return statistics.median(times)
+
+
+def bench_case(meshes, batch, size, iterations, device, warmup, repeats):
+    import warp as wp
+
+    import repose_warp as rw
+    from repose_warp import _pipeline as P
+    from repose_warp import geometry as G
+
+    objs, feats, poses, K, target, init = make_case(meshes, batch, size)
+    dev = device
+    fmap, mask = target.features.to(dev), target.mask.to(dev)
+    feats_d = [f.to(dev) for f in feats]
+    init_d, K_d = init.to(dev), K.to(dev)
+    timer = Timer(dev)
+    row = {"batch": batch, "height": size[0], "width": size[1], "iterations": iterations,
+           "pixels_per_object": int(target.mask.sum() / batch)}
+
+    # render only: the kernel sequence on persistent buffers (no allocation, no validation)
+    packed = P.pack_meshes(objs, dev)
+    buf = P.RenderBuffers(packed, size[0], size[1], 3)
+    poses_w = P.wp_view(init_d.contiguous(), wp.mat44)
+    K_w = P.wp_view(K_d.contiguous(), wp.mat33)
+    vf = torch.cat(feats_d).contiguous()
+    vf_w = P.wp_view(vf)
+
+    def render_launch():
+        with wp.ScopedStream(P.torch_stream(dev)) if dev.type == "cuda" else _Null():
+            buf.launch(poses_w, K_w, vf_w, 0.01, 0.0)
+
+    row["render_ms"] = timer(render_launch, warmup, repeats)
+
+    for graph in ([False, True] if dev.type == "cuda" else [False]):
+        tag = "graph" if graph else "nograph"
+
+        def refine_call(n=iterations):
+            return rw.refine(fmap, objs, feats_d, init_d, K_d, iterations=n, target_mask=mask, use_graph=graph)
+
+        refine_call()
+        refiner = P.get_refiner(packed, size[0], size[1], 3, iterations, "interior", True)
+        settings = dict(near=0.01, min_pixels=16.0, max_rotation=0.2, max_translation=0.03)
+        row[f"loop_{tag}_ms"] = timer(lambda: refiner.run(settings, use_graph=graph), warmup, repeats)
+        refine_call(1)
+        one = P.get_refiner(packed, size[0], size[1], 3, 1, "interior", True)
+        row[f"iteration_{tag}_ms"] = timer(lambda: one.run(settings, use_graph=graph), warmup, repeats)
+        row[f"refine_call_{tag}_ms"] = timer(refine_call, warmup, repeats)
+    res = rw.refine(fmap, objs, feats_d, init_d, K_d, iterations=iterations, target_mask=mask)
+    rot = G.rotation_error_deg(res.poses.cpu()[:, :3, :3], poses[:, :3, :3])
+    rot0 = G.rotation_error_deg(init[:, :3, :3], poses[:, :3, :3])
+    row["rot_err_init_deg"] = float(rot0.median())
+    row["rot_err_final_deg"] = float(rot.median())
+    return row
+
+
+class _Null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="repose-warp bench",
+        description="Time rendering, one LM iteration and the whole refinement (5 LineMOD objects cycled over "
+                    "the batch) at 256x256 crops and 640x480 frames. CUDA timings use CUDA events after warm-up; "
+                    "the table reports medians in milliseconds.")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cuda or cpu")
+    ap.add_argument("--data", default=default_data_dir(), help="folder with LineMOD obj_0000NN.ply (mm)")
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 5, 10], help="objects per batch")
+    ap.add_argument("--sizes", nargs="+", default=["256x256", "480x640"], help="image sizes HxW")
+    ap.add_argument("--iterations", type=int, default=5, help="LM iterations of the whole refinement")
+    ap.add_argument("--warmup", type=int, default=10)
+    ap.add_argument("--repeats", type=int, default=100)
+    ap.add_argument("--quick", action="store_true", help="smoke run: batch 1 and 5 at 256x256, 3 repeats")
+    ap.add_argument("--json", default="bench_results.json", help="where to write the JSON results")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+
+    import repose_warp as rw
+
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        ap.error("--device cuda: no CUDA device available (use --device cpu)")
+    if args.quick:
+        args.batches, args.sizes, args.warmup, args.repeats = [1, 5], ["256x256"], 1, 3
+    paths = [os.path.join(args.data, f"obj_{k:06d}.ply") for k in DEFAULT_OBJECTS]
+    missing = [p for p in paths if not os.path.isfile(p)]
+    if missing:
+        ap.error(f"LineMOD meshes not found: {missing[0]} (pass --data or set REPOSE_WARP_DATA)")
+    meshes = [rw.load_mesh(p, scale=0.001) for p in paths]
+    sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes]
+    rows = []
+    for size in sizes:
+        for batch in args.batches:
+            logger.info("timing batch %d at %dx%d ...", batch, size[1], size[0])
+            rows.append(bench_case(meshes, batch, size, args.iterations, device, args.warmup, args.repeats))
+    card = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
+    meta = {"date": date.today().isoformat(), "device": card, "torch": torch.__version__,
+            "warp": __import__("warp").__version__, "command": " ".join(["python -m repose_warp.bench"] + (argv or sys.argv[1:]))}
+    with open(args.json, "w") as f:
+        json.dump({"meta": meta, "rows": rows}, f, indent=1)
+    cols = ["batch", "height", "width", "pixels_per_object", "render_ms", "iteration_nograph_ms", "loop_nograph_ms",
+            "refine_call_nograph_ms"]
+    if device.type == "cuda":
+        cols += ["iteration_graph_ms", "loop_graph_ms", "refine_call_graph_ms"]
+    cols += ["rot_err_init_deg", "rot_err_final_deg"]
+    print(f"# {card}, {meta['date']}, torch {meta['torch']}, warp {meta['warp']}, {args.iterations} iterations")
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
+    for r in rows:
+        print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in cols) + " |")
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,33 @@
+"""The geometric demo and the benchmark's CPU smoke run work end to end."""
+
+import json
+
+import numpy as np
+
+from conftest import TEST_DEVICE, linemod_path
+from repose_warp import bench, demo
+
+
+def test_demo_converges_and_writes_overlay(tmp_path):
+    out = tmp_path / "overlay.png"
+    assert demo.main(["--batch", "3", "--iterations", "8", "--out", str(out), "--device", TEST_DEVICE]) == 0
+    data = out.read_bytes()
+    assert data.startswith(b"\x89PNG") and len(data) > 1000
+    result = demo.run(batch=3, iterations=8, device=TEST_DEVICE)
+    first, last = result["rows"][0], result["rows"][-1]
+    assert last[1] < 0.5 * first[1] and last[3] < 0.5 * first[3]
+    assert result["image"].dtype == np.uint8
+    # an existing output is never overwritten without --overwrite
+    import pytest
+
+    with pytest.raises(SystemExit):
+        demo.main(["--out", str(out), "--device", TEST_DEVICE])
+
+
+def test_bench_quick_cpu(tmp_path):
+    linemod_path(1)
+    path = tmp_path / "b.json"
+    assert bench.main(["--device", TEST_DEVICE, "--quick", "--batches", "1", "--json", str(path),
+                       "--data", str(linemod_path(1).parent)]) == 0
+    rows = json.loads(path.read_text())["rows"]
+    assert rows[0]["render_ms"] > 0 and rows[0]["rot_err_final_deg"] < rows[0]["rot_err_init_deg"]
