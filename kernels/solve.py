@@ -109,6 +109,40 @@ def apply_increment(T: wp.mat44, omega: wp.vec3, tau: wp.vec3):
     )  # fmt: skip
 
 
+@wp.func
+def damped_step(n: vec29, lam: float, min_pixels: float):
+    """``(xi, status)``: the Marquardt step of one object's normal equations (zero unless ``STEP_OK``)."""
+    xi = wp.spatial_vector()
+    code = STEP_OK
+    if n[28] < min_pixels:
+        code = STEP_EMPTY
+    else:
+        H = unpack_hessian(n)
+        A = wp.spatial_matrix()
+        g = wp.spatial_vector()
+        scale = wp.spatial_vector()
+        for r in range(6):
+            if H[r, r] > 0.0 and wp.isfinite(H[r, r]):
+                scale[r] = 1.0 / wp.sqrt(H[r, r])
+            else:
+                code = STEP_SINGULAR
+        if code == STEP_OK:
+            for r in range(6):
+                g[r] = n[21 + r] * scale[r]
+                for q in range(6):
+                    A[r, q] = H[r, q] * scale[r] * scale[q]
+                A[r, r] = 1.0 + lam
+            xs, ok = cholesky_solve6(A, g)
+            for r in range(6):
+                xi[r] = xs[r] * scale[r]
+                if not wp.isfinite(xi[r]):
+                    ok = 0
+            if ok == 0:
+                code = STEP_SINGULAR
+                xi = wp.spatial_vector()
+    return xi, code
+
+
 @wp.kernel
 def solve_and_update(
     normal_eqs: wp.array(dtype=vec29),
@@ -121,44 +155,13 @@ def solve_and_update(
     steps: wp.array(dtype=wp.spatial_vector),
     status: wp.array(dtype=wp.int32),
 ):
-    """One damped Gauss-Newton step per object; see the module docstring for the rules."""
+    """One damped Gauss-Newton step per object; see the module docstring for the rules.
+
+    Every output is written exactly once (Warp's adjoints of array writes require it).
+    """
     b = wp.tid()
-    n = normal_eqs[b]
     T = poses_in[b]
-    poses_out[b] = T
-    steps[b] = wp.spatial_vector()
-    if n[28] < min_pixels:
-        status[b] = STEP_EMPTY
-        return
-    H = unpack_hessian(n)
-    lam = wp.max(damping[b], 0.0)
-    A = wp.spatial_matrix()
-    g = wp.spatial_vector()
-    scale = wp.spatial_vector()
-    singular = int(0)
-    for r in range(6):
-        if H[r, r] > 0.0 and wp.isfinite(H[r, r]):
-            scale[r] = 1.0 / wp.sqrt(H[r, r])
-        else:
-            singular = 1
-            scale[r] = 0.0
-    if singular != 0:
-        status[b] = STEP_SINGULAR
-        return
-    for r in range(6):
-        g[r] = n[21 + r] * scale[r]
-        for q in range(6):
-            A[r, q] = H[r, q] * scale[r] * scale[q]
-        A[r, r] = 1.0 + lam
-    xs, ok = cholesky_solve6(A, g)
-    xi = wp.spatial_vector()
-    for r in range(6):
-        xi[r] = xs[r] * scale[r]
-        if not wp.isfinite(xi[r]):
-            ok = 0
-    if ok == 0:
-        status[b] = STEP_SINGULAR
-        return
+    xi, code = damped_step(normal_eqs[b], wp.max(damping[b], 0.0), min_pixels)
     omega = wp.vec3(xi[0], xi[1], xi[2])
     tau = wp.vec3(xi[3], xi[4], xi[5])
     shrink = float(1.0)
@@ -169,11 +172,13 @@ def solve_and_update(
         shrink = max_rotation / rot
     if trans > trans_limit:
         shrink = wp.min(shrink, trans_limit / trans)
-    code = STEP_OK
-    if shrink < 1.0:
+    if shrink < 1.0 and code == STEP_OK:
         code = STEP_CLIPPED
-        omega = omega * shrink
-        tau = tau * shrink
-    poses_out[b] = apply_increment(T, omega, tau)
+    omega = omega * shrink
+    tau = tau * shrink
+    T_new = T
+    if code == STEP_OK or code == STEP_CLIPPED:
+        T_new = apply_increment(T, omega, tau)
+    poses_out[b] = T_new
     steps[b] = wp.spatial_vector(omega[0], omega[1], omega[2], tau[0], tau[1], tau[2])
     status[b] = code

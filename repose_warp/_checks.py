@@ -7,6 +7,30 @@ import torch
 from .mesh import Mesh
 
 
+class Pending:
+    """Value checks collected as device booleans and decided with one host synchronisation."""
+
+    def __init__(self):
+        self.items: list[tuple[torch.Tensor, str]] = []
+        self._seen: set[int] = set()
+
+    def add(self, ok: torch.Tensor, message: str, key=None):
+        if key is not None:
+            if key in self._seen:
+                return
+            self._seen.add(key)
+        self.items.append((ok.reshape(()), message))
+
+    def flush(self):
+        if not self.items:
+            return
+        items, self.items, self._seen = self.items, [], set()
+        flags = torch.stack([ok for ok, _ in items]).cpu()
+        if not bool(flags.all()):
+            message = items[int((~flags).nonzero()[0])][1]
+            raise ValueError(message() if callable(message) else message)
+
+
 def as_mesh_list(meshes, batch: int | None, arg: str = "meshes") -> list[Mesh]:
     if isinstance(meshes, Mesh):
         meshes = [meshes] * (batch or 1)
@@ -26,7 +50,8 @@ def as_mesh_list(meshes, batch: int | None, arg: str = "meshes") -> list[Mesh]:
     return meshes
 
 
-def check_tensor(x, arg: str, ndim: int | tuple[int, ...], dtype=None, device=None, finite: bool = True) -> torch.Tensor:
+def check_tensor(x, arg: str, ndim: int | tuple[int, ...], dtype=None, device=None, finite: bool = True,
+                 pending: Pending | None = None) -> torch.Tensor:
     if not isinstance(x, torch.Tensor):
         raise ValueError(f"{arg}: expected a torch.Tensor, got {type(x).__name__}")
     ndims = (ndim,) if isinstance(ndim, int) else ndim
@@ -38,13 +63,19 @@ def check_tensor(x, arg: str, ndim: int | tuple[int, ...], dtype=None, device=No
         raise ValueError(f"{arg}: expected a floating-point tensor, got {x.dtype}")
     if device is not None and x.device != device:
         raise ValueError(f"{arg}: is on {x.device}, expected {device} (all tensors must share one device)")
-    if finite and x.is_floating_point() and not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{arg}: contains NaN or infinite values")
+    if finite and x.is_floating_point():
+        ok = torch.isfinite(x).all()
+        if pending is not None:
+            pending.add(ok, f"{arg}: contains NaN or infinite values", key=(id(x), x.data_ptr()))
+        elif not bool(ok):
+            raise ValueError(f"{arg}: contains NaN or infinite values")
     return x
 
 
-def check_poses(poses, device=None, arg: str = "poses") -> torch.Tensor:
-    check_tensor(poses, arg, 3, device=device)
+def check_poses(poses, device=None, arg: str = "poses", pending: Pending | None = None) -> torch.Tensor:
+    own = pending is None
+    pending = Pending() if own else pending
+    check_tensor(poses, arg, 3, device=device, pending=pending)
     if tuple(poses.shape[1:]) != (4, 4) or poses.shape[0] == 0:
         raise ValueError(f"{arg}: expected shape (B, 4, 4) with B >= 1, got {tuple(poses.shape)}")
     p = poses.detach().double()
@@ -54,23 +85,28 @@ def check_poses(poses, device=None, arg: str = "poses") -> torch.Tensor:
     det = torch.linalg.det(R)
     bottom = (p[:, 3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=p.dtype, device=p.device)).abs().amax(1)
     bad = (ortho > 1e-3) | ((det - 1).abs() > 1e-3) | (bottom > 1e-6)
-    if bool(bad.any()):
-        k = int(torch.nonzero(bad)[0])
-        raise ValueError(f"{arg}[{k}]: not a rigid transform [R | t; 0 0 0 1] with R a rotation")
+    def message():
+        return f"{arg}[{int(torch.nonzero(bad)[0])}]: not a rigid transform [R | t; 0 0 0 1] with R a rotation"
+
+    pending.add(~bad.any() | ~torch.isfinite(p).all(), message)
+    if own:
+        pending.flush()
     return poses
 
 
-def check_intrinsics(K, batch: int, device=None, arg: str = "K") -> torch.Tensor:
-    check_tensor(K, arg, (2, 3), device=device)
+def check_intrinsics(K, batch: int, device=None, arg: str = "K", pending: Pending | None = None) -> torch.Tensor:
+    own = pending is None
+    pending = Pending() if own else pending
+    check_tensor(K, arg, (2, 3), device=device, pending=pending)
     if K.ndim == 2 and tuple(K.shape) == (3, 3):
         K = K.unsqueeze(0).expand(batch, 3, 3)
     if tuple(K.shape) != (batch, 3, 3):
         raise ValueError(f"{arg}: expected shape (3, 3) or ({batch}, 3, 3), got {tuple(K.shape)}")
     k = K.detach()
-    if bool(((k[:, 0, 0] <= 0) | (k[:, 1, 1] <= 0)).any()) or bool(
-        ((k[:, 1, 0] != 0) | (k[:, 2, 0] != 0) | (k[:, 2, 1] != 0) | (k[:, 2, 2] != 1)).any()
-    ):
-        raise ValueError(f"{arg}: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+    bad = (k[:, 0, 0] <= 0) | (k[:, 1, 1] <= 0) | (k[:, 1, 0] != 0) | (k[:, 2, 0] != 0) | (k[:, 2, 1] != 0) | (k[:, 2, 2] != 1)
+    pending.add(~bad.any(), f"{arg}: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+    if own:
+        pending.flush()
     return K
 
 
@@ -84,7 +120,8 @@ def check_image_size(image_size, arg: str = "image_size") -> tuple[int, int]:
     return h, w
 
 
-def as_feature_list(vertex_features, meshes: list[Mesh], device, arg: str = "vertex_features") -> list[torch.Tensor]:
+def as_feature_list(vertex_features, meshes: list[Mesh], device, arg: str = "vertex_features",
+                    pending: Pending | None = None) -> list[torch.Tensor]:
     """(N, d) tensor shared by all meshes, or a list of B (N_b, d) tensors; returns a list of B tensors."""
     if isinstance(vertex_features, torch.Tensor):
         feats = [vertex_features] * len(meshes)
@@ -99,7 +136,7 @@ def as_feature_list(vertex_features, meshes: list[Mesh], device, arg: str = "ver
     d = None
     for k, (f, m) in enumerate(zip(feats, meshes)):
         name = f"{arg}[{k}]" if len(feats) > 1 else arg
-        check_tensor(f, name, 2, dtype=torch.float32, device=device)
+        check_tensor(f, name, 2, dtype=torch.float32, device=device, pending=pending)
         if f.shape[0] != m.num_vertices:
             raise ValueError(f"{name}: {f.shape[0]} rows for mesh {m.name!r} with {m.num_vertices} vertices")
         if d is None:

@@ -95,33 +95,35 @@ def refine(
     Raises:
         ValueError: wrong shapes, dtypes, devices, non-finite values, mismatched ``d`` or bad options.
     """
-    _checks.check_tensor(feature_map, "feature_map", 4, dtype=torch.float32)
+    pending = _checks.Pending()  # value checks, decided with one host synchronisation
+    _checks.check_tensor(feature_map, "feature_map", 4, dtype=torch.float32, pending=pending)
     device = feature_map.device
     wp_device(device)
     B, H, W, d = feature_map.shape
     if B == 0 or d == 0:
         raise ValueError(f"feature_map: expected (B, H, W, d) with B, d >= 1, got {tuple(feature_map.shape)}")
-    _checks.check_poses(poses_init, device=device, arg="poses_init")
+    _checks.check_poses(poses_init, device=device, arg="poses_init", pending=pending)
     if poses_init.shape[0] != B:
         raise ValueError(f"poses_init: {poses_init.shape[0]} poses for a feature_map batch of {B}")
     meshes = _checks.as_mesh_list(meshes, B)
-    feats = _checks.as_feature_list(vertex_features, meshes, device)
+    feats = _checks.as_feature_list(vertex_features, meshes, device, pending=pending)
     if feats[0].shape[1] != d:
         raise ValueError(f"vertex_features: width {feats[0].shape[1]} does not match feature_map's d = {d}")
-    K = _checks.check_intrinsics(K, B, device=device)
+    K = _checks.check_intrinsics(K, B, device=device, pending=pending)
     if not isinstance(iterations, int) or iterations < 1:
         raise ValueError(f"iterations: expected an int >= 1, got {iterations!r}")
     if region not in REGIONS:
         raise ValueError(f"region: expected one of {sorted(REGIONS)}, got {region!r}")
     if isinstance(damping, torch.Tensor):
-        _checks.check_tensor(damping, "damping", (0, 1), device=device)
+        _checks.check_tensor(damping, "damping", (0, 1), device=device, pending=pending)
         damping_t = damping.detach().to(torch.float32).expand(B) if damping.ndim == 0 else damping.detach()
         if damping_t.shape != (B,):
             raise ValueError(f"damping: expected a scalar or shape ({B},), got {tuple(damping.shape)}")
+        pending.add((damping_t >= 0).all(), "damping: must be >= 0")
     else:
+        if not (float(damping) >= 0) or float(damping) == float("inf"):
+            raise ValueError(f"damping: must be finite and >= 0, got {damping!r}")
         damping_t = torch.full((B,), float(damping), dtype=torch.float32, device=device)
-    if not bool(torch.isfinite(damping_t).all()) or bool((damping_t < 0).any()):
-        raise ValueError("damping: must be finite and >= 0")
     for name, value in (("max_rotation", max_rotation), ("max_translation", max_translation), ("near", near)):
         if not (float(value) > 0) or value != value:
             raise ValueError(f"{name}: must be a positive number, got {value!r}")
@@ -129,6 +131,7 @@ def refine(
         _checks.check_tensor(target_mask, "target_mask", 3, dtype=torch.bool, device=device)
         if tuple(target_mask.shape) != (B, H, W):
             raise ValueError(f"target_mask: expected shape {(B, H, W)}, got {tuple(target_mask.shape)}")
+    pending.flush()
 
     packed = pack_meshes(meshes, device)
     refiner = get_refiner(packed, H, W, d, iterations, region, target_mask is not None)
