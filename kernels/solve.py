@@ -35,7 +35,8 @@ def unpack_hessian(n: vec29):
             if q >= r:
                 h = n[r * (11 - r) // 2 + q]
                 H[r, q] = h
-                H[q, r] = h
+                if q > r:  # write each element once: a second write would double its adjoint
+                    H[q, r] = h
     return H
 
 

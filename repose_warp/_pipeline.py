@@ -39,10 +39,28 @@ def torch_stream(device: torch.device):
     return wp.stream_from_torch(device) if device.type == "cuda" else None
 
 
-def wp_view(t: torch.Tensor, dtype=None):
-    """Zero-copy Warp view of a contiguous torch tensor."""
+def wp_view(t: torch.Tensor, dtype=None, grad: torch.Tensor | None = None):
+    """Zero-copy Warp view of a contiguous torch tensor (and of its gradient buffer, for Warp's tape)."""
     assert t.is_contiguous()
-    return wp.from_torch(t, dtype=dtype) if dtype is not None else wp.from_torch(t)
+    kwargs = {} if grad is None else {"grad": grad, "requires_grad": True}
+    return wp.from_torch(t, dtype=dtype, **kwargs) if dtype is not None else wp.from_torch(t, **kwargs)
+
+
+class Buffers:
+    """torch tensors with Warp views; with ``differentiable=True`` each float tensor gets a zeroed gradient
+    buffer that the Warp views share, so that ``wp.Tape.backward`` accumulates into torch memory."""
+
+    def __init__(self, device: torch.device, differentiable: bool):
+        self.device, self.differentiable = device, differentiable
+        self.t, self.grad, self.w = {}, {}, {}
+
+    def add(self, name: str, shape, dtype=torch.float32, wp_dtype=None, fill=None):
+        t = torch.empty(shape, dtype=dtype, device=self.device) if fill is None else torch.full(
+            shape, fill, dtype=dtype, device=self.device)
+        g = torch.zeros_like(t) if self.differentiable and dtype == torch.float32 else None
+        self.t[name], self.grad[name] = t, g
+        self.w[name] = wp_view(t, wp_dtype, g)
+        return t
 
 
 class PackedBatch:
@@ -103,38 +121,31 @@ def pack_meshes(meshes: list[Mesh], device: torch.device) -> PackedBatch:
 class RenderBuffers:
     """Outputs of one render of a batch: B images of H x W, flat pixel index b*H*W + y*W + x."""
 
-    def __init__(self, packed: PackedBatch, height: int, width: int, channels: int):
-        dev = packed.device
+    def __init__(self, packed: PackedBatch, height: int, width: int, channels: int, differentiable: bool = False):
         self.packed, self.height, self.width, self.channels = packed, height, width, channels
         n = packed.batch * height * width
+        V = packed.num_vertices
         self.num_pixels = n
-        f32 = dict(dtype=torch.float32, device=dev)
-        self.vertices_cam = torch.empty(packed.num_vertices, 3, **f32)
-        self.vertices_px = torch.empty(packed.num_vertices, 3, **f32)
-        self.depth_keys = torch.empty(n, dtype=torch.int64, device=dev)
-        self.face_id = torch.empty(n, dtype=torch.int32, device=dev)
-        self.bary = torch.empty(n, 3, **f32)
-        self.depth = torch.empty(n, **f32)
-        self.features = torch.empty(n, channels, **f32)
-        self.points = torch.empty(n, 3, **f32)
-        self.w = {
-            "vertices_cam": wp_view(self.vertices_cam, wp.vec3),
-            "vertices_px": wp_view(self.vertices_px, wp.vec3),
-            "depth_keys": wp_view(self.depth_keys),
-            "face_id": wp_view(self.face_id),
-            "bary": wp_view(self.bary, wp.vec3),
-            "depth": wp_view(self.depth),
-            "features": wp_view(self.features),
-            "points": wp_view(self.points),
-        }
+        self.buffers = b = Buffers(packed.device, differentiable)
+        self.vertices_cam = b.add("vertices_cam", (V, 3), wp_dtype=wp.vec3)
+        self.vertices_px = b.add("vertices_px", (V, 3), wp_dtype=wp.vec3)
+        self.depth_keys = b.add("depth_keys", (n,), dtype=torch.int64)
+        self.face_id = b.add("face_id", (n,), dtype=torch.int32)
+        self.bary = b.add("bary", (n, 3), wp_dtype=wp.vec3)
+        self.depth = b.add("depth", (n,))
+        self.features = b.add("features", (n, channels))
+        self.points = b.add("points", (n, 3))
+        self.w = b.w
 
     def launch(self, poses: wp.array, intrinsics: wp.array, vertex_features: wp.array, near: float, background: float):
         """Transform, rasterise, resolve and interpolate (features and object-frame points)."""
         p, w, dev = self.packed, self.w, wp_device(self.packed.device)
         wp.launch(project.transform_and_project, dim=p.num_vertices, device=dev,
                   inputs=[p.wp_vertices, p.wp_vertex_object, poses, intrinsics, w["vertices_cam"], w["vertices_px"]])
-        wp.launch(rasterize.clear_depth_keys, dim=self.num_pixels, device=dev, inputs=[w["depth_keys"]])
-        wp.launch(rasterize.rasterize_faces, dim=p.num_faces, device=dev,
+        # z-buffer keys are integers (no gradient): keep these two launches off the tape
+        wp.launch(rasterize.clear_depth_keys, dim=self.num_pixels, device=dev, inputs=[w["depth_keys"]],
+                  record_tape=False)
+        wp.launch(rasterize.rasterize_faces, dim=p.num_faces, device=dev, record_tape=False,
                   inputs=[p.wp_faces, p.wp_face_object, w["vertices_px"], near, self.height, self.width, w["depth_keys"]])
         wp.launch(rasterize.resolve_pixels, dim=self.num_pixels, device=dev,
                   inputs=[w["depth_keys"], p.wp_faces, w["vertices_px"], self.height, self.width,
@@ -150,55 +161,72 @@ class Refiner:
 
     Inputs are copied into the ``*_in`` tensors before each run so that a captured CUDA graph (fixed
     pointers) can be replayed; on CPU, or with ``use_graph=False``, the sequence is launched directly.
+
+    ``differentiable=True`` (training): every iteration gets its own render, gradient and normal-equation
+    buffers, each with a gradient buffer, so that Warp's tape replays the adjoints against the values that
+    iteration really used; :meth:`run_recorded` returns the tape.
     """
 
     def __init__(self, packed: PackedBatch, height: int, width: int, channels: int, iterations: int,
-                 region: str, use_target_mask: bool):
+                 region: str, use_target_mask: bool, differentiable: bool = False):
         dev = packed.device
         B = packed.batch
         self.packed, self.height, self.width, self.channels = packed, height, width, channels
         self.iterations, self.region, self.use_target_mask = iterations, REGIONS[region], use_target_mask
-        self.render = RenderBuffers(packed, height, width, channels)
+        self.differentiable = differentiable
+        per_iteration = iterations if differentiable else 1
+        self.renders = [RenderBuffers(packed, height, width, channels, differentiable) for _ in range(per_iteration)]
+        self.render = self.renders[0]
         n = self.render.num_pixels
-        f32 = dict(dtype=torch.float32, device=dev)
-        self.target_in = torch.empty(n, channels, **f32)
-        self.target_mask_in = torch.ones(n if use_target_mask else 1, dtype=torch.uint8, device=dev)
-        self.vertex_features_in = torch.empty(packed.num_vertices, channels, **f32)
-        self.intrinsics_in = torch.empty(B, 3, 3, **f32)
-        self.damping_in = torch.empty(B, **f32)
-        self.history = torch.empty(iterations + 1, B, 4, 4, **f32)
-        self.grad_u = torch.empty(n, channels, **f32)
-        self.grad_v = torch.empty(n, channels, **f32)
-        self.normal_eqs = torch.zeros(iterations, B, normal_eqs.NORMAL_EQ_SIZE, **f32)
-        self.steps = torch.zeros(iterations, B, 6, **f32)
+        self.buffers = b = Buffers(dev, differentiable)
+        self.target_in = b.add("target", (n, channels))
+        self.target_mask_in = b.add("target_mask", (n if use_target_mask else 1,), dtype=torch.uint8, fill=1)
+        self.vertex_features_in = b.add("vertex_features", (packed.num_vertices, channels))
+        self.intrinsics_in = b.add("intrinsics", (B, 3, 3), wp_dtype=wp.mat33)
+        self.damping_in = b.add("damping", (B,))
+        self.history = torch.empty(iterations + 1, B, 4, 4, dtype=torch.float32, device=dev)
+        self.history_grad = torch.zeros_like(self.history) if differentiable else None
+        self.grad_u = [b.add(f"grad_u{i}", (n, channels)) for i in range(per_iteration)]
+        self.grad_v = [b.add(f"grad_v{i}", (n, channels)) for i in range(per_iteration)]
+        self.normal_eqs = torch.zeros(iterations, B, normal_eqs.NORMAL_EQ_SIZE, dtype=torch.float32, device=dev)
+        self.normal_eqs_grad = torch.zeros_like(self.normal_eqs) if differentiable else None
+        self.steps = torch.zeros(iterations, B, 6, dtype=torch.float32, device=dev)
         self.status = torch.zeros(iterations, B, dtype=torch.int32, device=dev)
         self.pixels_padded = int(math.ceil(height * width / BLOCK_DIM) * BLOCK_DIM)
         self.accumulate = normal_eqs.make_normal_equations_kernel(channels)
         self.graph = None
-        self.w = {
-            "target": wp_view(self.target_in),
-            "target_mask": wp_view(self.target_mask_in),
-            "vertex_features": wp_view(self.vertex_features_in),
-            "intrinsics": wp_view(self.intrinsics_in, wp.mat33),
-            "damping": wp_view(self.damping_in),
-            "history": [wp_view(self.history[i], wp.mat44) for i in range(iterations + 1)],
-            "grad_u": wp_view(self.grad_u),
-            "grad_v": wp_view(self.grad_v),
-            "normal_eqs": [wp_view(self.normal_eqs[i], normal_eqs.vec29) for i in range(iterations)],
-            "steps": [wp_view(self.steps[i], wp.spatial_vector) for i in range(iterations)],
-            "status": [wp_view(self.status[i]) for i in range(iterations)],
-        }
+
+        def grad_of(g, i):
+            return None if g is None else g[i]
+
+        self.w = dict(b.w)
+        self.w["history"] = [wp_view(self.history[i], wp.mat44, grad_of(self.history_grad, i))
+                             for i in range(iterations + 1)]
+        self.w["normal_eqs"] = [wp_view(self.normal_eqs[i], normal_eqs.vec29, grad_of(self.normal_eqs_grad, i))
+                                for i in range(iterations)]
+        self.w["steps"] = [wp_view(self.steps[i], wp.spatial_vector) for i in range(iterations)]
+        self.w["status"] = [wp_view(self.status[i]) for i in range(iterations)]
+
+    def zero_grads(self):
+        for buffers in [self.buffers] + [r.buffers for r in self.renders]:
+            for g in buffers.grad.values():
+                if g is not None:
+                    g.zero_()
+        self.history_grad.zero_()
+        self.normal_eqs_grad.zero_()
 
     def launch_iteration(self, i: int, settings: dict):
-        w, r, dev = self.w, self.render, wp_device(self.packed.device)
+        k = i if self.differentiable else 0  # buffer set of this iteration
+        w, r, dev = self.w, self.renders[k], wp_device(self.packed.device)
         pose = w["history"][i]
         r.launch(pose, w["intrinsics"], w["vertex_features"], settings["near"], 0.0)
+        grad_u, grad_v = w[f"grad_u{k}"], w[f"grad_v{k}"]
         wp.launch(gradient.central_differences, dim=(r.num_pixels, self.channels), device=dev,
-                  inputs=[r.w["features"], self.height, self.width, w["grad_u"], w["grad_v"]])
+                  inputs=[r.w["features"], self.height, self.width, grad_u, grad_v])
         w["normal_eqs"][i].zero_()
         wp.launch(self.accumulate, dim=self.packed.batch * self.pixels_padded, block_dim=BLOCK_DIM, device=dev,
                   inputs=[r.w["face_id"], w["target_mask"], int(self.use_target_mask), self.region, r.w["points"],
-                          r.w["features"], w["target"], w["grad_u"], w["grad_v"], pose, w["intrinsics"],
+                          r.w["features"], w["target"], grad_u, grad_v, pose, w["intrinsics"],
                           self.height, self.width, self.pixels_padded, w["normal_eqs"][i]])
         wp.launch(solve.solve_and_update, dim=self.packed.batch, device=dev,
                   inputs=[w["normal_eqs"][i], w["damping"], settings["min_pixels"], settings["max_rotation"],
@@ -207,6 +235,23 @@ class Refiner:
     def launch_all(self, settings: dict):
         for i in range(self.iterations):
             self.launch_iteration(i, settings)
+
+    def run_recorded(self, settings: dict) -> wp.Tape:
+        """Launch all iterations under a Warp tape (differentiable buffers only), on torch's stream."""
+        assert self.differentiable
+        tape = wp.Tape()
+        device = self.packed.device
+        ctx = wp.ScopedStream(torch_stream(device)) if device.type == "cuda" else _NullContext()
+        with ctx, tape:
+            self.launch_all(settings)
+        return tape
+
+    def backward(self, tape: wp.Tape):
+        """Replay the adjoints; gradients land in the ``grad`` tensors (history_grad must be set first)."""
+        device = self.packed.device
+        ctx = wp.ScopedStream(torch_stream(device)) if device.type == "cuda" else _NullContext()
+        with ctx:
+            tape.backward()
 
     def run(self, settings: dict, use_graph: bool):
         device = self.packed.device
@@ -247,3 +292,11 @@ def get_refiner(packed: PackedBatch, height: int, width: int, channels: int, ite
     while len(_refiner_cache) > 8:
         _refiner_cache.popitem(last=False)
     return refiner
+
+
+class _NullContext:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False

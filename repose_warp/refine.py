@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import torch
 
 from . import _checks
-from ._pipeline import REGIONS, get_refiner, pack_meshes, wp_device
+from ._pipeline import REGIONS, Refiner, get_refiner, pack_meshes, wp_device
 from .kernels.solve import STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR  # noqa: F401 (re-exported)
 
 logger = logging.getLogger(__name__)
@@ -109,14 +109,14 @@ def refine(
     feats = _checks.as_feature_list(vertex_features, meshes, device, pending=pending)
     if feats[0].shape[1] != d:
         raise ValueError(f"vertex_features: width {feats[0].shape[1]} does not match feature_map's d = {d}")
-    K = _checks.check_intrinsics(K, B, device=device, pending=pending)
+    K = _checks.check_intrinsics(K, B, device=device, pending=pending).detach()
     if not isinstance(iterations, int) or iterations < 1:
         raise ValueError(f"iterations: expected an int >= 1, got {iterations!r}")
     if region not in REGIONS:
         raise ValueError(f"region: expected one of {sorted(REGIONS)}, got {region!r}")
     if isinstance(damping, torch.Tensor):
         _checks.check_tensor(damping, "damping", (0, 1), device=device, pending=pending)
-        damping_t = damping.detach().to(torch.float32).expand(B) if damping.ndim == 0 else damping.detach()
+        damping_t = damping.to(torch.float32).expand(B) if damping.ndim == 0 else damping.to(torch.float32)
         if damping_t.shape != (B,):
             raise ValueError(f"damping: expected a scalar or shape ({B},), got {tuple(damping.shape)}")
         pending.add((damping_t >= 0).all(), "damping: must be >= 0")
@@ -134,23 +134,26 @@ def refine(
     pending.flush()
 
     packed = pack_meshes(meshes, device)
-    refiner = get_refiner(packed, H, W, d, iterations, region, target_mask is not None)
-    with torch.no_grad():
-        refiner.target_in.copy_(feature_map.reshape(B * H * W, d))
-        if target_mask is not None:
-            refiner.target_mask_in.copy_(target_mask.reshape(-1))
-        refiner.vertex_features_in.copy_(torch.cat([f.detach() for f in feats]))
-        refiner.intrinsics_in.copy_(K)
-        refiner.damping_in.copy_(damping_t)
-        refiner.history[0].copy_(poses_init)
     settings = dict(near=float(near), min_pixels=float(min_pixels), max_rotation=float(max_rotation),
                     max_translation=float(max_translation))
-    refiner.run(settings, use_graph=device.type == "cuda" if use_graph is None else bool(use_graph))
-    neq = refiner.normal_eqs
+    vertex_features_cat = torch.cat(list(feats)) if len(feats) > 1 else feats[0]
+    differentiable = torch.is_grad_enabled() and any(
+        t.requires_grad for t in (feature_map, vertex_features_cat, damping_t, poses_init))
+    if differentiable:
+        # fresh buffers per call: two refinements in one graph, or a later backward, never share memory
+        refiner = Refiner(packed, H, W, d, iterations, region, target_mask is not None, differentiable=True)
+        history = _RefineFunction.apply(feature_map, vertex_features_cat, damping_t, poses_init, target_mask, K,
+                                        refiner, settings)
+    else:
+        refiner = get_refiner(packed, H, W, d, iterations, region, target_mask is not None)
+        _copy_inputs(refiner, feature_map, vertex_features_cat, damping_t, poses_init, target_mask, K)
+        refiner.run(settings, use_graph=device.type == "cuda" if use_graph is None else bool(use_graph))
+        history = refiner.history.clone()
+    neq = refiner.normal_eqs.detach()
     count = neq[..., 28]
     result = RefineResult(
-        poses=refiner.history[-1].clone(),
-        history=refiner.history.clone(),
+        poses=history[-1],
+        history=history,
         residuals=(neq[..., 27] / count.clamp(min=1)).clone(),
         pixels=count.round().to(torch.int64),
         status=refiner.status.clone().to(torch.int64),
@@ -162,6 +165,45 @@ def refine(
             logger.info("refine: objects %s kept their initial pose (empty or singular system)",
                         torch.nonzero(failed).flatten().tolist())
     return result
+
+
+def _copy_inputs(refiner, feature_map, vertex_features, damping, poses_init, target_mask, K):
+    B, H, W, d = feature_map.shape
+    with torch.no_grad():
+        refiner.target_in.copy_(feature_map.reshape(B * H * W, d))
+        if target_mask is not None:
+            refiner.target_mask_in.copy_(target_mask.reshape(-1))
+        refiner.vertex_features_in.copy_(vertex_features)
+        refiner.intrinsics_in.copy_(K)
+        refiner.damping_in.copy_(damping)
+        refiner.history[0].copy_(poses_init)
+
+
+class _RefineFunction(torch.autograd.Function):
+    """The unrolled refinement as a torch op: forward records Warp's tape, backward replays its adjoints.
+
+    Inputs: feature_map (B,H,W,d), vertex_features (V,d) (all objects concatenated), damping (B,),
+    poses_init (B,4,4); output: the pose history (iterations+1, B, 4, 4). Gradients flow to all four.
+    """
+
+    @staticmethod
+    def forward(ctx, feature_map, vertex_features, damping, poses_init, target_mask, K, refiner, settings):
+        _copy_inputs(refiner, feature_map, vertex_features, damping, poses_init, target_mask, K)
+        refiner.zero_grads()
+        ctx.tape = refiner.run_recorded(settings)
+        ctx.refiner = refiner
+        ctx.shape = feature_map.shape
+        return refiner.history.clone()
+
+    @staticmethod
+    def backward(ctx, grad_history):
+        r = ctx.refiner
+        r.zero_grads()
+        r.history_grad.copy_(grad_history)
+        r.backward(ctx.tape)
+        g = r.buffers.grad
+        return (g["target"].view(ctx.shape).clone(), g["vertex_features"].clone(), g["damping"].clone(),
+                r.history_grad[0].clone(), None, None, None, None)
 
 
 @dataclass
@@ -214,8 +256,8 @@ def linearize(feature_map, meshes, vertex_features, poses, K, region: str = "int
     with ctx:
         wp.launch(normal_eqs.pixel_jacobians, dim=(n, d), device=wp_device(dev),
                   inputs=[r.w["face_id"], refiner.w["target_mask"], int(target_mask is not None), REGIONS[region],
-                          r.w["points"], r.w["features"], refiner.w["target"], refiner.w["grad_u"],
-                          refiner.w["grad_v"], refiner.w["history"][0], refiner.w["intrinsics"], Hh, Ww],
+                          r.w["points"], r.w["features"], refiner.w["target"], refiner.w["grad_u0"],
+                          refiner.w["grad_v0"], refiner.w["history"][0], refiner.w["intrinsics"], Hh, Ww],
                   outputs=[wp_view(jac), wp_view(resid), wp_view(sel)])
     neq = refiner.normal_eqs[0].double()
     iu = torch.triu_indices(6, 6)

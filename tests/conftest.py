@@ -97,3 +97,19 @@ def _on_test_device(fn):
 if TEST_DEVICE != "cpu":
     for _name in ("render", "refine", "linearize"):
         setattr(rw, _name, _on_test_device(getattr(rw, _name)))
+
+
+def plane_mesh(size=(0.1, 0.08), cells=(8, 6), tilt=(0.0, 0.0)) -> rw.Mesh:
+    """A flat grid of triangles in the z = 0 plane of the object frame, centred at the origin.
+
+    With a texture linear in the object coordinates, its rendered image is smooth everywhere inside the
+    silhouette (no kinks across faces), which finite-difference tests of derivatives need.
+    """
+    xs = np.linspace(-size[0] / 2, size[0] / 2, cells[0] + 1)
+    ys = np.linspace(-size[1] / 2, size[1] / 2, cells[1] + 1)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    v = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], 1)
+    idx = np.arange(gx.size).reshape(gx.shape)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return rw.make_mesh(v, faces, name="plane")

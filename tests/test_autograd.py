@@ -1,0 +1,154 @@
+"""Gradients of the refined pose through the unrolled LM iterations, against finite differences.
+
+With the default region rule the refined pose is a smooth function of the inputs plus small jumps: the
+pixel selection follows the rendered silhouette, so a pixel entering or leaving it steps the result (seen
+here: local slopes between -0.01 and -0.22 around a true -0.05). These tests therefore fix the selection:
+region ``"mask"`` intersected with a target mask eroded by 5 pixels, which stays inside the rendered
+silhouette at every pose the refinement visits, so every pixel term is a smooth function of the inputs
+(face ids still change inside the object; the interpolated features are continuous across faces, but on
+a curved mesh their slope kinks there, which costs finite differences on the blob about 1%; on the plane,
+whose linear texture renders to a smooth image, agreement is 1e-5 to 1e-3). The finite-difference
+derivative is the slope of a quadratic least-squares fit over 11 points in [-h, h] (float64 arithmetic on
+the float32 results). A wrong sign gives a relative error near 2 and a dropped term (the texture's effect on
+the image gradient, the dependence of later iterations on earlier poses) errors of tens of percent; the
+tolerance, 2e-2, separates the two.
+"""
+
+import numpy as np
+
+import pytest
+import torch
+
+import repose_warp as rw
+from repose_warp import geometry as G
+
+from conftest import ellipsoid_mesh, plane_mesh
+
+SIZE = (56, 64)
+K = G.intrinsics_from_fov(*SIZE, 250.0)
+
+
+@pytest.fixture(scope="module", params=[("plane", 0), ("plane", 1), ("blob", 2)], ids=lambda p: f"{p[0]}-{p[1]}")
+def problem(request):
+    name, seed = request.param
+    mesh = plane_mesh() if name == "plane" else ellipsoid_mesh(rings=12, segments=16)
+    gen = torch.Generator().manual_seed(seed)
+    # viewed from within about 35 degrees of the object's +z axis, so that the plane faces the camera
+    eyes = torch.nn.functional.normalize(torch.cat([(torch.rand(2, 2, generator=gen) - 0.5) * 1.4,
+                                                    torch.ones(2, 1)], 1), dim=1) * 0.5
+    gt = torch.stack([G.look_at_pose(e.tolist(), up=(0.0, 1.0, 0.0)) for e in eyes])
+    feats = torch.from_numpy(mesh.normalized_coordinates())
+    target = rw.render(mesh, feats, gt, K, SIZE)
+    init = G.perturb_poses(gt, 2.0, 0.003, generator=gen)
+    weights = torch.randn(2, 4, 4, generator=gen)
+    outside = (~target.mask).float()[:, None]
+    eroded = torch.nn.functional.max_pool2d(outside, 11, stride=1, padding=5)[:, 0] == 0  # 5-px erosion
+    assert (eroded.sum((1, 2)) > 100).all()
+    return dict(mesh=mesh, feats=feats, target=target, init=init, weights=weights, gen=gen, selection=eroded)
+
+
+def loss(p, fmap, feats, iterations, damping=1e-3):
+    r = rw.refine(fmap, p["mesh"], feats, p["init"], K, iterations=iterations, damping=damping, region="mask",
+                  target_mask=p["selection"])
+    assert (r.pixels == p["selection"].sum((1, 2))).all(), "the selection must stay fixed for a smooth loss"
+    return (r.poses * p["weights"]).sum()
+
+
+def directional_check(p, which, iterations, eps):
+    fmap = p["target"].features.clone().requires_grad_(True)
+    feats = p["feats"].clone().requires_grad_(True)
+    loss(p, fmap, feats, iterations).backward()
+    x, grad = (fmap, fmap.grad) if which == "feature_map" else (feats, feats.grad)
+    direction = torch.randn(x.shape, generator=p["gen"])
+    if which == "feature_map":
+        direction = direction * p["target"].mask[..., None]
+    analytic = float((grad * direction).sum())
+    with torch.no_grad():
+        def at(s):
+            args = (fmap + s * direction, feats) if which == "feature_map" else (fmap, feats + s * direction)
+            return float(loss(p, *args, iterations))
+
+        steps = np.linspace(-eps, eps, 11)
+        fd = np.polyfit(steps, [at(float(s)) for s in steps], 2)[1]
+    return analytic, fd
+
+
+@pytest.mark.parametrize("which", ["feature_map", "vertex_features"])
+@pytest.mark.parametrize("iterations, eps, tol", [(1, 3e-3, 2e-2), (3, 3e-3, 2e-2)])
+def test_refined_pose_gradient_matches_finite_differences(problem, which, iterations, eps, tol):
+    analytic, fd = directional_check(problem, which, iterations, eps)
+    assert abs(fd) > 1e-3, "the direction should change the refined pose"
+    assert abs(analytic - fd) <= tol * abs(fd), f"{which}: analytic {analytic:.6f} vs finite differences {fd:.6f}"
+
+
+def test_damping_gradient_matches_finite_differences(problem):
+    damping = torch.tensor([0.3, 0.1], requires_grad=True)
+    fmap = problem["target"].features
+    loss(problem, fmap, problem["feats"], 2, damping).backward()
+    with torch.no_grad():
+        steps = np.linspace(-0.05, 0.05, 11)
+        values = [float(loss(problem, fmap, problem["feats"], 2, damping + torch.tensor([float(s), 0.0])))
+                  for s in steps]
+        fd = np.polyfit(steps, values, 2)[1]
+    assert abs(fd) > 1e-4
+    assert abs(float(damping.grad[0]) - fd) <= 2e-2 * abs(fd), (float(damping.grad[0]), fd)
+
+
+def test_two_refinements_in_one_graph_and_a_second_backward(problem):
+    fmap = problem["target"].features.clone().requires_grad_(True)
+    feats = torch.nn.Parameter(problem["feats"].clone())
+    opt = torch.optim.SGD([feats], lr=1e-3)
+    # reference gradients of each refinement on its own
+    g_single = []
+    for it in (1, 2):
+        f = feats.detach().clone().requires_grad_(True)
+        loss(problem, fmap.detach(), f, it).backward()
+        g_single.append(f.grad.clone())
+    total = loss(problem, fmap, feats, 1) + loss(problem, fmap, feats, 2)
+    total.backward()
+    assert torch.allclose(feats.grad, g_single[0] + g_single[1], rtol=1e-4, atol=1e-6)
+    # optimiser step, then a fresh forward/backward sees the new values
+    opt.step()
+    opt.zero_grad()
+    loss(problem, fmap, feats, 2).backward()
+    f = feats.detach().clone().requires_grad_(True)
+    loss(problem, fmap.detach(), f, 2).backward()
+    assert torch.allclose(feats.grad, f.grad, rtol=1e-4, atol=1e-6)
+    assert not torch.allclose(f.grad, g_single[1])
+
+
+def test_no_tape_without_grad(problem):
+    fmap = problem["target"].features.clone().requires_grad_(True)
+    with torch.no_grad():
+        r = rw.refine(fmap, problem["mesh"], problem["feats"], problem["init"], K, iterations=2)
+    assert not r.poses.requires_grad
+    r = rw.refine(fmap, problem["mesh"], problem["feats"], problem["init"], K, iterations=2)
+    assert r.poses.requires_grad and r.history.requires_grad
+
+
+def test_initial_pose_gradient_matches_finite_differences(problem):
+    """Exercises the pose -> render -> normal equations path of every iteration (the plane has no kinks)."""
+    p = problem
+    if p["mesh"].name != "plane":
+        pytest.skip("kinks of the curved mesh's interpolated texture blur this finite difference")
+
+    def pose_loss(xi):
+        init = p["init"].double()
+        R0 = G.so3_exp(xi[:3]) @ init[0, :3, :3]
+        T0 = torch.cat([torch.cat([R0, (init[0, :3, 3] + xi[3:])[:, None]], 1), init[0, 3:]], 0)
+        poses = torch.cat([T0[None], init[1:]]).float()
+        r = rw.refine(p["target"].features, p["mesh"], p["feats"], poses, K, iterations=2, damping=2.0, region="mask",
+                      target_mask=p["selection"])
+        return (r.poses * p["weights"]).sum()
+
+    xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    pose_loss(xi).backward()
+    steps = np.linspace(-1e-3, 1e-3, 11)
+    fd = np.zeros(6)
+    for k in range(6):
+        with torch.no_grad():
+            values = [float(pose_loss(torch.eye(6, dtype=torch.float64)[k] * s)) for s in steps]
+        fd[k] = np.polyfit(steps, values, 2)[1]
+    analytic = xi.grad.numpy()
+    assert np.abs(fd).max() > 1e-2, "with heavy damping the initial pose still matters after two iterations"
+    assert np.abs(analytic - fd).max() <= 2e-2 * np.abs(fd).max(), (analytic, fd)
