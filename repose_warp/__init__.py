@@ -38,12 +38,12 @@ from .mesh import Mesh, load_mesh, load_usd_mesh, make_mesh  # noqa: E402
 from .refine import (  # noqa: E402
     STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR, Linearization, RefineResult, linearize, refine,
 )
-from .render import RenderResult, render  # noqa: E402
+from .render import RenderResult, interpolate_features, render  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Mesh", "load_mesh", "load_usd_mesh", "make_mesh", "render", "RenderResult", "refine", "RefineResult",
-    "linearize", "Linearization",
+    "linearize", "Linearization", "interpolate_features",
     "STEP_OK", "STEP_EMPTY", "STEP_SINGULAR", "STEP_CLIPPED", "geometry",
 ]

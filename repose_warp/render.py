@@ -9,7 +9,7 @@ import torch
 from . import _checks
 from ._pipeline import RenderBuffers, pack_meshes, torch_stream, wp_device, wp_view
 
-__all__ = ["RenderResult", "render"]
+__all__ = ["RenderResult", "render", "interpolate_features"]
 
 
 @dataclass
@@ -92,3 +92,30 @@ class _null:
 
     def __exit__(self, *a):
         return False
+
+
+def interpolate_features(result: RenderResult, meshes, vertex_features) -> torch.Tensor:
+    """Differentiable (torch) re-interpolation of vertex features on a finished render.
+
+    Face ids and barycentrics of ``result`` are taken as constants (they are piecewise constant in the
+    features), so the output is ``sum_k bary_k * C[face_k]`` with gradients to ``vertex_features``; used for
+    losses such as RePOSE's ``L_diff`` at the ground-truth pose.
+
+    Args:
+        result: a :class:`RenderResult` of B objects.
+        meshes: the Mesh or the B meshes it was rendered with; vertex_features: (N, d) or list of B (N_b, d).
+
+    Returns:
+        (B, H, W, d) float32, ``0`` outside the mask.
+    """
+    B = result.face_id.shape[0]
+    meshes = _checks.as_mesh_list(meshes, B)
+    feats = _checks.as_feature_list(vertex_features, meshes, result.face_id.device)
+    out = []
+    for b in range(B):
+        faces = torch.from_numpy(meshes[b].faces).to(result.face_id.device).long()
+        fid = result.face_id[b].long().clamp(min=0)
+        corners = feats[b][faces[fid]]  # (H, W, 3, d)
+        f = (result.bary[b].unsqueeze(-1) * corners).sum(-2)
+        out.append(f * result.mask[b].unsqueeze(-1))
+    return torch.stack(out)

@@ -1,0 +1,70 @@
+"""The RePOSE module: image -> F_inp once, deep textures -> F_rend, unrolled LM refinement."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..mesh import Mesh
+from .damping import LearnedDamping
+from .texture import TextureNet
+from .unet import UNet
+
+
+@dataclass
+class RePOSEOutput:
+    """poses (B,4,4) refined; history (iterations+1,B,4,4); feature_map (B,H,W,d) F_inp;
+    vertex_features: list of B (N_b, d) textures used; damping (B,); refine: the RefineResult."""
+
+    poses: torch.Tensor
+    history: torch.Tensor
+    feature_map: torch.Tensor
+    vertex_features: list
+    damping: torch.Tensor
+    refine: object
+
+
+class RePOSE(nn.Module):
+    """RePOSE refiner for a fixed set of objects.
+
+    Args:
+        meshes: ``{name: Mesh}`` of the objects this model refines (one TextureNet each).
+        channels: feature width d. iterations: LM iterations unrolled in ``forward``.
+        refine_options: keyword arguments passed to :func:`repose_warp.refine` (region, trust region, ...).
+    """
+
+    def __init__(self, meshes: dict[str, Mesh], channels: int = 3, iterations: int = 5, width: int = 64,
+                 **refine_options):
+        super().__init__()
+        if not meshes:
+            raise ValueError("meshes: at least one object is needed")
+        self.meshes = dict(meshes)
+        self.channels, self.iterations = channels, iterations
+        self.unet = UNet(channels, width=width)
+        self.textures = nn.ModuleDict({name: TextureNet(m.num_vertices, channels) for name, m in self.meshes.items()})
+        self.damping = LearnedDamping()
+        self.refine_options = refine_options
+
+    def vertex_features(self, names: list[str]) -> list[torch.Tensor]:
+        cache = {n: self.textures[n]() for n in set(names)}
+        return [cache[n] for n in names]
+
+    def forward(self, images: torch.Tensor, names: list[str], poses_init: torch.Tensor, K: torch.Tensor,
+                iterations: int | None = None, target_mask: torch.Tensor | None = None) -> RePOSEOutput:
+        """images (B,3,H,W) in [0,1]; names: B object names; poses_init (B,4,4); K (B,3,3) of the images."""
+        from ..refine import refine
+
+        unknown = [n for n in names if n not in self.textures]
+        if unknown:
+            raise ValueError(f"names: unknown object(s) {unknown}; this model knows {sorted(self.textures)}")
+        if len(names) != images.shape[0]:
+            raise ValueError(f"names: {len(names)} names for {images.shape[0]} images")
+        fmap = self.unet(images)
+        feats = self.vertex_features(names)
+        damping = self.damping(images.shape[0])
+        res = refine(fmap, [self.meshes[n] for n in names], feats, poses_init, K,
+                     iterations=iterations or self.iterations, damping=damping, target_mask=target_mask,
+                     **self.refine_options)
+        return RePOSEOutput(res.poses, res.history, fmap, feats, damping, res)

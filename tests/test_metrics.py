@@ -1,0 +1,59 @@
+"""Metrics against brute-force numpy."""
+
+import numpy as np
+import torch
+
+from repose_warp import geometry as G
+from repose_warp import metrics as M
+
+
+def case(seed=0, B=6, N=50):
+    gen = torch.Generator().manual_seed(seed)
+    pts = torch.rand(N, 3, generator=gen, dtype=torch.float64) * 0.1 - 0.05
+    gt = torch.eye(4, dtype=torch.float64).repeat(B, 1, 1)
+    gt[:, :3, :3] = G.so3_exp(torch.randn(B, 3, generator=gen, dtype=torch.float64))
+    gt[:, :3, 3] = torch.tensor([0.0, 0.0, 0.7]) + 0.05 * torch.randn(B, 3, generator=gen, dtype=torch.float64)
+    pred = G.perturb_poses(gt, 10.0, 0.02, generator=gen)
+    return pts, gt, pred
+
+
+def np_transform(T, p):
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def test_add_and_add_s_brute_force():
+    pts, gt, pred = case()
+    P, Tg, Tp = pts.numpy(), gt.numpy(), pred.numpy()
+    add_ref = [np.mean([np.linalg.norm(np_transform(Tp[b], x) - np_transform(Tg[b], x)) for x in P]) for b in range(6)]
+    adds_ref = []
+    for b in range(6):
+        a, g = np_transform(Tp[b], P), np_transform(Tg[b], P)
+        adds_ref.append(np.mean([min(np.linalg.norm(ai - gj) for gj in g) for ai in a]))
+    assert np.allclose(M.add(pred, gt, pts).numpy(), add_ref, rtol=1e-10)
+    assert np.allclose(M.add_s(pred, gt, pts, chunk=7).numpy(), adds_ref, rtol=1e-10)
+    assert (M.add_s(pred, gt, pts) <= M.add(pred, gt, pts) + 1e-12).all()
+    mixed = M.add_or_add_s(pred, gt, pts, torch.tensor([True, False] * 3))
+    assert np.allclose(mixed.numpy(), [adds_ref[b] if b % 2 == 0 else add_ref[b] for b in range(6)])
+
+
+def test_accuracy_auc_projection_and_cm_deg():
+    errors = torch.tensor([0.001, 0.004, 0.02, 0.2], dtype=torch.float64)
+    assert float(M.accuracy(errors, 0.05)) == 0.5  # thresholds 5 mm: two below
+    # AUC over 0-10 cm: integral of the step curve = sum of (0.1 - e) for e < 0.1, / (0.1 * count)
+    ref = sum(max(0.1 - e, 0) for e in errors.tolist()) / (0.1 * 4)
+    assert abs(float(M.auc(errors, 0.1, steps=100000)) - ref) < 1e-4
+    pts, gt, pred = case(1)
+    K = torch.tensor([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]], dtype=torch.float64)
+    ref_px = []
+    for b in range(6):
+        def proj(T):
+            x = np_transform(T, pts.numpy()) @ K.numpy().T
+            return x[:, :2] / x[:, 2:]
+        ref_px.append(np.linalg.norm(proj(pred[b].numpy()) - proj(gt[b].numpy()), axis=1).mean())
+    assert np.allclose(M.projection_error(pred, gt, pts, K).numpy(), ref_px)
+    rot = G.rotation_error_deg(pred[:, :3, :3], gt[:, :3, :3]).numpy()
+    trans = np.linalg.norm(pred[:, :3, 3].numpy() - gt[:, :3, 3].numpy(), axis=1)
+    assert (M.cm_deg(pred, gt).numpy() == ((trans < 0.05) & (rot < 5))).all()
+    # rotation error against the angle of the relative rotation computed by hand
+    Rrel = gt[0, :3, :3].numpy().T @ pred[0, :3, :3].numpy()
+    assert abs(rot[0] - np.degrees(np.arccos((np.trace(Rrel) - 1) / 2))) < 1e-8
