@@ -8,6 +8,7 @@ import sys
 COMMANDS = {
     "demo": ("repose_warp.demo", "refine perturbed poses against rendered features, write an overlay PNG"),
     "bench": ("repose_warp.bench", "time render / LM iteration / refinement on LineMOD meshes"),
+    "train": ("repose_warp.train", "train the U-Net, deep textures and damping on synthetic LineMOD data"),
 }
 
 

@@ -74,3 +74,55 @@ def draw_polyline(img: np.ndarray, xs: np.ndarray, ys: np.ndarray, color) -> Non
         py = np.round(np.linspace(y0, y1, n)).astype(int)
         ok = (px >= 0) & (px < w) & (py >= 0) & (py < h)
         img[py[ok], px[ok]] = color
+
+
+def read_png(path: str | os.PathLike) -> np.ndarray:
+    """Read an 8-bit grey, RGB or RGBA PNG (non-interlaced) as an (H, W, 3) uint8 array."""
+    data = open(path, "rb").read()
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        raise ValueError(f"{path}: not a PNG file")
+    pos, idat, header = 8, [], None
+    while pos < len(data):
+        (length,) = struct.unpack(">I", data[pos : pos + 4])
+        tag = data[pos + 4 : pos + 8]
+        body = data[pos + 8 : pos + 8 + length]
+        if tag == b"IHDR":
+            header = struct.unpack(">IIBBBBB", body)
+        elif tag == b"IDAT":
+            idat.append(body)
+        pos += 12 + length
+    if header is None:
+        raise ValueError(f"{path}: PNG without IHDR")
+    w, h, depth, ctype, _, _, interlace = header
+    channels = {0: 1, 2: 3, 6: 4, 4: 2}.get(ctype)
+    if depth != 8 or channels is None or interlace:
+        raise ValueError(f"{path}: only 8-bit non-interlaced grey/RGB/RGBA PNGs are supported")
+    raw = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8).reshape(h, 1 + w * channels)
+    out = np.zeros((h, w * channels), np.int32)
+    bpp = channels
+    prev = np.zeros(w * channels, np.int32)
+    for y in range(h):
+        f, row = raw[y, 0], raw[y, 1:].astype(np.int32)
+        if f == 0:
+            cur = row
+        elif f == 2:
+            cur = (row + prev) & 255
+        else:
+            cur = row.copy()
+            for x in range(len(cur)):
+                a = cur[x - bpp] if x >= bpp else 0
+                if f == 1:
+                    cur[x] = (cur[x] + a) & 255
+                elif f == 3:
+                    cur[x] = (cur[x] + ((a + prev[x]) >> 1)) & 255
+                else:
+                    b, c = prev[x], prev[x - bpp] if x >= bpp else 0
+                    p = a + b - c
+                    pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
+                    cur[x] = (cur[x] + (a if pa <= pb and pa <= pc else b if pb <= pc else c)) & 255
+        out[y] = cur
+        prev = cur
+    img = out.reshape(h, w, channels).astype(np.uint8)
+    if channels in (1, 2):
+        img = np.repeat(img[..., :1], 3, -1)
+    return img[..., :3]

@@ -43,8 +43,12 @@ class RePOSE(nn.Module):
         self.meshes = dict(meshes)
         self.channels, self.iterations = channels, iterations
         self.unet = UNet(channels, width=width)
-        self.textures = nn.ModuleDict({name: TextureNet(m.num_vertices, channels) for name, m in self.meshes.items()})
-        self.damping = LearnedDamping()
+        # latents start as the normalised object coordinates: a smooth texture on which LM already converges
+        # geometrically (random latents work too, but train slower)
+        self.textures = nn.ModuleDict({
+            name: TextureNet(m.num_vertices, channels, init=torch.from_numpy(m.normalized_coordinates()) - 0.5)
+            for name, m in self.meshes.items()})
+        self.damping = LearnedDamping(initial=1.0)  # heavy at first: untrained features must not move poses far
         self.refine_options = refine_options
 
     def vertex_features(self, names: list[str]) -> list[torch.Tensor]:

@@ -1,0 +1,285 @@
+"""Synthetic RePOSE training data rendered on the fly from real meshes, deterministic by seed.
+
+Each sample: a mesh with per-vertex colours (the LineMOD PLYs) at a ground-truth pose 0.6-1.2 m away, seen
+from the upper view hemisphere with in-plane rotation, shaded (ambient + Lambertian, random light) over a
+random background (procedural textures or crops of a real frame), with random occluders, noise, blur and
+colour jitter; an initial pose drawn from an error preset; and a 256 x 256 crop (full resolution, no zoom)
+centred on the initial pose's projection, with the shifted K.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .. import geometry as G
+from ..mesh import Mesh
+
+LINEMOD_K = torch.tensor([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class PerturbationPreset:
+    """Initial-pose error model: a log-normal core plus a fraction of gross errors.
+
+    Core: rotation angle ``rot_median_deg * exp(sigma N)`` about a uniform axis; translation magnitude
+    ``trans_median * diameter * exp(sigma N)`` along a direction whose depth component is ``depth_factor``
+    times larger (monocular estimators err most in depth). Gross errors (probability ``outliers``): rotation
+    uniform in ``outlier_rot_deg``, translation uniform in ``outlier_trans`` diameters.
+    """
+
+    rot_median_deg: float
+    trans_median: float
+    sigma: float
+    outliers: float = 0.0
+    outlier_rot_deg: tuple = (8.0, 40.0)
+    outlier_trans: tuple = (0.25, 0.8)
+    depth_factor: float = 2.0
+    occlusion: tuple = (0.0, 0.3)  # occluded fraction of the object's box, uniform range
+
+
+# Calibrated (Monte Carlo over LineMOD meshes) so that the initial ADD(-S)@0.1d is PVNet's published figure:
+# lm ~86% (median 1.3 deg, 0.05 d); lmo ~41% (median about 5 deg; translation median 0.12-0.13 d: with
+# these error shapes 0.18 d and 41% cannot both hold, and the accuracy is what we match).
+PRESETS = {
+    "lm": PerturbationPreset(rot_median_deg=1.3, trans_median=0.05, sigma=0.63, occlusion=(0.0, 0.2)),
+    "lmo": PerturbationPreset(rot_median_deg=2.6, trans_median=0.07, sigma=0.6, outliers=0.44,
+                              occlusion=(0.2, 0.6)),
+}
+
+
+def perturb_with_preset(poses: torch.Tensor, diameters, preset: PerturbationPreset | str,
+                        generator: torch.Generator) -> torch.Tensor:
+    """(B, 4, 4) poses -> perturbed initial poses (float64 internally)."""
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
+        preset = PRESETS[preset]
+    B = poses.shape[0]
+    kw = dict(generator=generator, dtype=torch.float64)
+    d = torch.as_tensor(diameters, dtype=torch.float64).expand(B)
+    out = torch.rand(B, **kw) < preset.outliers
+    theta = torch.where(out, torch.deg2rad(preset.outlier_rot_deg[0] + (preset.outlier_rot_deg[1] - preset.outlier_rot_deg[0]) * torch.rand(B, **kw)),
+                        math.radians(preset.rot_median_deg) * torch.exp(preset.sigma * torch.randn(B, **kw)))
+    theta = theta.clamp(max=math.pi / 2)
+    mag = torch.where(out, preset.outlier_trans[0] + (preset.outlier_trans[1] - preset.outlier_trans[0]) * torch.rand(B, **kw),
+                      preset.trans_median * torch.exp(preset.sigma * torch.randn(B, **kw))) * d
+    axis = torch.nn.functional.normalize(torch.randn(B, 3, **kw), dim=1)
+    dirn = torch.nn.functional.normalize(torch.randn(B, 3, **kw) * torch.tensor([1.0, 1.0, preset.depth_factor], dtype=torch.float64), dim=1)
+    p = poses.detach().double().cpu().clone()
+    p[:, :3, :3] = G.so3_exp(axis * theta[:, None]) @ p[:, :3, :3]
+    p[:, :3, 3] += dirn * mag[:, None]
+    return p.to(poses.dtype)
+
+
+def vertex_normals(mesh: Mesh) -> np.ndarray:
+    """(N, 3) float32 area-weighted vertex normals (object frame)."""
+    v, f = mesh.vertices.astype(np.float64), mesh.faces
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return n.astype(np.float32)
+
+
+@dataclass
+class SyntheticBatch:
+    """images (B,3,S,S) float in [0,1]; names (B); poses_gt, poses_init (B,4,4); K (B,3,3) of the crops;
+    masks (B,S,S) visible object pixels; diameters (B,) metres; symmetric (B,) bool."""
+
+    images: torch.Tensor
+    names: list
+    poses_gt: torch.Tensor
+    poses_init: torch.Tensor
+    K: torch.Tensor
+    masks: torch.Tensor
+    diameters: torch.Tensor
+    symmetric: torch.Tensor
+
+
+class SyntheticGenerator:
+    """Deterministic generator: ``batch(index, size)`` always returns the same samples for the same seed.
+
+    Args:
+        meshes: ``{name: Mesh}`` with per-vertex colours (grey is used where a mesh has none).
+        preset: initial-pose error preset name or :class:`PerturbationPreset`.
+        backgrounds: list of (H, W, 3) uint8 images to crop backgrounds from (procedural textures otherwise).
+        symmetric: names scored with ADD-S.
+        crop: crop size in pixels; seed: base seed (training and held-out sets use different seeds).
+    """
+
+    def __init__(self, meshes: dict, preset="lm", backgrounds=(), symmetric=(), crop: int = 256, seed: int = 0,
+                 device: str | torch.device = "cpu"):
+        if not meshes:
+            raise ValueError("meshes: at least one mesh is needed")
+        self.names = sorted(meshes)
+        self.meshes = meshes
+        self.preset = PRESETS[preset] if isinstance(preset, str) else preset
+        if isinstance(preset, str) and preset not in PRESETS:
+            raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
+        self.backgrounds = [np.asarray(b) for b in backgrounds]
+        self.symmetric = set(symmetric)
+        self.crop, self.seed, self.device = crop, seed, torch.device(device)
+        self._attrs = {}
+        for n in self.names:
+            m = meshes[n]
+            colors = m.colors if m.colors is not None else np.full((m.num_vertices, 3), 0.6, np.float32)
+            self._attrs[n] = torch.from_numpy(np.concatenate([colors, vertex_normals(m)], 1)).to(self.device)
+
+    def batch(self, index: int, size: int) -> SyntheticBatch:
+        from ..render import render
+
+        gen = torch.Generator().manual_seed(self.seed * 1_000_003 + index)
+        names = [self.names[int(torch.randint(len(self.names), (1,), generator=gen))] for _ in range(size)]
+        meshes = [self.meshes[n] for n in names]
+        poses = []
+        for _ in range(size):
+            z = 0.6 + 0.6 * torch.rand(1, generator=gen).item()
+            az = 2 * math.pi * torch.rand(1, generator=gen).item()
+            el = math.radians(10 + 75 * torch.rand(1, generator=gen).item())
+            eye = [z * math.cos(el) * math.cos(az), z * math.cos(el) * math.sin(az), z * math.sin(el)]
+            T = G.look_at_pose(eye, up=(0.0, 0.0, 1.0), dtype=torch.float64)
+            roll = G.so3_exp(torch.tensor([0.0, 0.0, (torch.rand(1, generator=gen).item() - 0.5) * math.pi / 2],
+                                          dtype=torch.float64))
+            T[:3, :3] = roll @ T[:3, :3]
+            T[:3, 3] = roll @ T[:3, 3]
+            T[:2, 3] += (torch.rand(2, generator=gen, dtype=torch.float64) - 0.5) * 0.3 * z
+            poses.append(T)
+        poses_gt = torch.stack(poses)
+        diameters = torch.tensor([m.diameter for m in meshes], dtype=torch.float64)
+        poses_init = perturb_with_preset(poses_gt, diameters, self.preset, gen)
+        # crop centred on the initial pose's projected origin, full resolution
+        centre = G.project_points(torch.zeros(size, 1, 3, dtype=torch.float64), poses_init, LINEMOD_K.double())[:, 0]
+        offset = (centre - self.crop / 2).round()
+        K = G.crop_intrinsics(LINEMOD_K.double().expand(size, 3, 3), offset)
+        S = (self.crop, self.crop)
+        dev = self.device
+        feats = [self._attrs[n] for n in names]
+        r = render(meshes, feats, poses_gt.float().to(dev), K.float().to(dev), S)
+        albedo, normal = r.features[..., :3], torch.nn.functional.normalize(r.features[..., 3:], dim=-1)
+        n_cam = torch.einsum("bij,bhwj->bhwi", poses_gt[:, :3, :3].float().to(dev), normal)
+        light = torch.nn.functional.normalize(torch.randn(size, 3, generator=gen) * torch.tensor([1.0, 1.0, 0.3])
+                                              - torch.tensor([0.0, 0.0, 1.0]), dim=1).to(dev)
+        ambient = (0.3 + 0.4 * torch.rand(size, 1, 1, 1, generator=gen)).to(dev)
+        diffuse = (0.4 + 0.6 * torch.rand(size, 1, 1, 1, generator=gen)).to(dev)
+        lambert = (-(n_cam * light[:, None, None, :]).sum(-1, keepdim=True)).clamp(min=0)
+        obj = (albedo * (ambient + diffuse * lambert)).clamp(0, 1)
+        bg = self._backgrounds(size, gen).to(dev)
+        mask = r.mask
+        img = torch.where(mask[..., None], obj, bg)
+        img, mask = self._occlude(img, mask, gen)
+        img = self._jitter(img, gen)
+        return SyntheticBatch(
+            images=img.permute(0, 3, 1, 2).contiguous(), names=names, poses_gt=poses_gt.float().to(dev),
+            poses_init=poses_init.float().to(dev), K=K.float().to(dev), masks=mask,
+            diameters=diameters.float().to(dev),
+            symmetric=torch.tensor([n in self.symmetric for n in names], device=dev))
+
+    # --- image synthesis helpers (all driven by the batch's generator) ---
+    def _backgrounds(self, size, gen):
+        S = self.crop
+        out = []
+        for _ in range(size):
+            kind = int(torch.randint(3 if self.backgrounds else 2, (1,), generator=gen))
+            if kind == 2:
+                src = self.backgrounds[int(torch.randint(len(self.backgrounds), (1,), generator=gen))]
+                h, w = src.shape[:2]
+                y = int(torch.randint(max(h - S, 0) + 1, (1,), generator=gen))
+                x = int(torch.randint(max(w - S, 0) + 1, (1,), generator=gen))
+                crop = torch.from_numpy(np.ascontiguousarray(src[y : y + S, x : x + S])).float() / 255
+                out.append(torch.nn.functional.pad(crop.permute(2, 0, 1), (0, S - crop.shape[1], 0, S - crop.shape[0]),
+                                                   mode="replicate").permute(1, 2, 0))
+            elif kind == 1:  # smooth colour noise
+                low = torch.rand(1, 3, 8, 8, generator=gen)
+                out.append(torch.nn.functional.interpolate(low, size=(S, S), mode="bicubic", align_corners=False)[0]
+                           .permute(1, 2, 0).clamp(0, 1))
+            else:  # stripes / checker of two random colours
+                c0, c1 = torch.rand(3, generator=gen), torch.rand(3, generator=gen)
+                period = 4 + int(torch.randint(40, (1,), generator=gen))
+                yy, xx = torch.meshgrid(torch.arange(S), torch.arange(S), indexing="ij")
+                angle = torch.rand(1, generator=gen).item() * math.pi
+                u = (xx * math.cos(angle) + yy * math.sin(angle)) // period
+                pattern = (u % 2).float() if torch.rand(1, generator=gen).item() < 0.5 else (
+                    ((xx // period) + (yy // period)) % 2).float()
+                out.append(c0 * (1 - pattern[..., None]) + c1 * pattern[..., None])
+        return torch.stack(out)
+
+    def _occlude(self, img, mask, gen):
+        lo, hi = self.preset.occlusion
+        B, S = img.shape[0], self.crop
+        yy, xx = torch.meshgrid(torch.arange(S, device=img.device), torch.arange(S, device=img.device), indexing="ij")
+        img, mask = img.clone(), mask.clone()
+        for b in range(B):
+            frac = lo + (hi - lo) * torch.rand(1, generator=gen).item()
+            ys, xs = torch.nonzero(mask[b], as_tuple=True)
+            if frac <= 0 or ys.numel() == 0:
+                continue
+            y0, y1, x0, x1 = ys.min().item(), ys.max().item(), xs.min().item(), xs.max().item()
+            h, w = y1 - y0 + 1, x1 - x0 + 1
+            side = torch.randint(4, (1,), generator=gen).item()  # occluder enters from one side of the box
+            cut = frac * (h if side < 2 else w)
+            cy = y0 + (cut / 2 if side == 0 else h - cut / 2 if side == 1 else h * torch.rand(1, generator=gen).item())
+            cx = x0 + (cut / 2 if side == 2 else w - cut / 2 if side == 3 else w * torch.rand(1, generator=gen).item())
+            ry = max(cut / 2, 2) if side < 2 else h * (0.3 + 0.5 * torch.rand(1, generator=gen).item())
+            rx = max(cut / 2, 2) if side >= 2 else w * (0.3 + 0.5 * torch.rand(1, generator=gen).item())
+            occ = ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1
+            colour = torch.rand(3, generator=gen).to(img.device)
+            img[b][occ] = colour
+            mask[b] &= ~occ
+        return img, mask
+
+    def _jitter(self, img, gen):
+        B = img.shape[0]
+        dev = img.device
+        bright = (1 + 0.4 * (torch.rand(B, 1, 1, 1, generator=gen) - 0.5)).to(dev)
+        contrast = (1 + 0.4 * (torch.rand(B, 1, 1, 1, generator=gen) - 0.5)).to(dev)
+        sat = (1 + 0.4 * (torch.rand(B, 1, 1, 1, generator=gen) - 0.5)).to(dev)
+        grey = img.mean(-1, keepdim=True)
+        img = grey + (img - grey) * sat
+        img = (img - 0.5) * contrast + 0.5
+        img = img * bright
+        x = img.permute(0, 3, 1, 2)
+        sigma = torch.rand(B, generator=gen) * 1.2
+        out = []
+        for b in range(B):
+            s = float(sigma[b])
+            if s > 0.3:
+                k = torch.arange(-3, 4, dtype=torch.float32, device=dev)
+                w = torch.exp(-k**2 / (2 * s * s))
+                w = (w / w.sum())
+                xb = torch.nn.functional.conv2d(x[b : b + 1].transpose(0, 1), w.view(1, 1, 1, 7), padding=(0, 3))
+                xb = torch.nn.functional.conv2d(xb, w.view(1, 1, 7, 1), padding=(3, 0)).transpose(0, 1)
+                out.append(xb)
+            else:
+                out.append(x[b : b + 1])
+        x = torch.cat(out)
+        noise = (torch.randn(x.shape, generator=gen) * (0.03 * torch.rand(B, 1, 1, 1, generator=gen))).to(dev)
+        return (x + noise).clamp(0, 1).permute(0, 2, 3, 1)
+
+
+def linemod_meshes(data_dir: str | os.PathLike, names=None) -> tuple[dict, set]:
+    """Load LineMOD meshes (metres) from a BOP ``models`` folder with ``../objects.json`` beside it.
+
+    Returns ``({name: Mesh}, symmetric names)``; ``names`` selects objects by name (default: all).
+    """
+    import json
+
+    from ..mesh import load_mesh
+
+    data_dir = os.fspath(data_dir)
+    info = os.path.join(os.path.dirname(os.path.abspath(data_dir)), "objects.json")
+    if not os.path.isfile(info):
+        raise FileNotFoundError(f"LineMOD objects.json not found next to {data_dir}")
+    objects = json.load(open(info))["objects"]
+    by_name = {v["name"]: (int(k), v.get("symmetric", False)) for k, v in objects.items()}
+    names = list(names) if names else sorted(by_name)
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise ValueError(f"unknown LineMOD object(s) {unknown}; known: {sorted(by_name)}")
+    meshes = {n: load_mesh(os.path.join(data_dir, f"obj_{by_name[n][0]:06d}.ply"), scale=0.001) for n in names}
+    return meshes, {n for n in names if by_name[n][1]}

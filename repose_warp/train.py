@@ -1,0 +1,290 @@
+"""Training RePOSE end to end on synthetic renders of real meshes (the published code has no training).
+
+``L = L_ADD(-S)(P_t, P_gt) + alpha * L_diff`` with ``L_diff`` the squared difference of ``F_inp`` and the
+texture rendered at the ground-truth pose over the visible object mask, divided by the mask area; Adam,
+learning rate halved on a schedule; 5 unrolled LM iterations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import io
+import json
+import logging
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+logger = logging.getLogger("repose_warp.train")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on (saved with every checkpoint)."""
+
+    objects: list = field(default_factory=lambda: ["ape"])
+    data: str = ""  # LineMOD models folder; default: ../shared/data/linemod/models or $REPOSE_WARP_DATA
+    background: str = ""  # a real frame for background crops (YCB-Video 000001); optional
+    preset: str = "lm"
+    steps: int = 2000
+    batch_size: int = 4
+    lr: float = 1e-3
+    lr_halve_every: int = 500
+    alpha: float = 0.1
+    iterations: int = 5
+    crop: int = 256
+    width: int = 64
+    channels: int = 3
+    region: str = "interior"  # pixel rule of the LM normal equations (see repose_warp.refine)
+    seed: int = 0
+    eval_seed: int = 1000
+    eval_samples: int = 100
+    checkpoint_every: int = 250
+    device: str = "cuda" if torch.cuda.is_available() else "cpu"
+    out: str = "runs/repose"
+
+    def validate(self):
+        from .data.synthetic import PRESETS
+
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {self.preset!r}")
+        for name in ("steps", "batch_size", "iterations", "crop", "width", "channels", "lr_halve_every",
+                     "checkpoint_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if self.crop % 8:
+            raise ValueError(f"crop: must be a multiple of 8, got {self.crop}")
+        if not (self.lr > 0) or not (self.alpha >= 0):
+            raise ValueError("lr must be > 0 and alpha >= 0")
+        if not self.objects:
+            raise ValueError("objects: name at least one LineMOD object")
+        if self.region not in ("interior", "mask", "mask_ring"):
+            raise ValueError(f"region: expected interior, mask or mask_ring, got {self.region!r}")
+        return self
+
+
+def default_data() -> str:
+    from .bench import default_data_dir
+
+    return default_data_dir()
+
+
+def atomic_torch_save(obj, path: str):
+    from .imageio import atomic_write_bytes
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write_bytes(path, buf.getvalue(), overwrite=True)
+
+
+def plot_curve(values, path: str, overwrite: bool = True, size=(240, 480)):
+    """Loss curve PNG (log scale, white background, moving average in red)."""
+    from .imageio import draw_polyline, write_png
+
+    h, w = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    v = np.log10(np.maximum(np.asarray(values, np.float64), 1e-12))
+    if len(v) < 2:
+        return write_png(path, img, overwrite=overwrite)
+    k = max(1, len(v) // 50)
+    smooth = np.convolve(v, np.ones(k) / k, mode="valid")
+    lo, hi = float(v.min()), float(v.max()) if v.max() > v.min() else float(v.min()) + 1
+    def xy(series, start):
+        xs = 10 + (np.arange(len(series)) + start) / (len(v) - 1) * (w - 20)
+        ys = h - 10 - (series - lo) / (hi - lo) * (h - 20)
+        return xs, ys
+    img[h - 10, 10 : w - 10] = 0
+    img[10 : h - 10, 10] = 0
+    draw_polyline(img, *xy(v, 0), (150, 150, 220))
+    draw_polyline(img, *xy(smooth, (k - 1) / 2), (220, 30, 30))
+    return write_png(path, img, overwrite=overwrite)
+
+
+class Progress:
+    """A plain progress bar on stderr (no dependency), with running statistics."""
+
+    def __init__(self, total: int, start: int = 0, stream=sys.stderr):
+        self.total, self.n, self.stream, self.t0 = total, start, stream, time.time()
+        self.start = start
+
+    def update(self, **stats):
+        self.n += 1
+        frac = self.n / self.total
+        rate = (self.n - self.start) / max(time.time() - self.t0, 1e-9)
+        eta = (self.total - self.n) / max(rate, 1e-9)
+        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+        text = " ".join(f"{k} {v:.4g}" for k, v in stats.items())
+        self.stream.write(f"\r[{bar}] {self.n}/{self.total} {text} ({rate:.2f} it/s, eta {eta:.0f}s) ")
+        self.stream.flush()
+
+    def close(self):
+        self.stream.write("\n")
+
+
+def compute_loss(model, batch, alpha: float, iterations: int):
+    """Training loss of one synthetic batch; returns (loss, stats dict, model output)."""
+    from . import metrics as M
+    from .render import interpolate_features, render
+
+    out = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=iterations)
+    points = [torch.from_numpy(model.meshes[n].vertices).to(batch.images.device) for n in batch.names]
+    add = torch.stack([
+        M.add_or_add_s(out.poses[b : b + 1], batch.poses_gt[b : b + 1], points[b], batch.symmetric[b])[0]
+        for b in range(len(batch.names))])
+    meshes = [model.meshes[n] for n in batch.names]
+    with torch.no_grad():
+        at_gt = render(meshes, [f.detach() for f in out.vertex_features], batch.poses_gt, batch.K,
+                       out.feature_map.shape[1:3])
+    f_gt = interpolate_features(at_gt, meshes, out.vertex_features)
+    mask = (batch.masks & at_gt.mask).unsqueeze(-1).float()
+    area = mask.sum((1, 2, 3)).clamp(min=1)
+    l_diff = (((out.feature_map - f_gt) ** 2) * mask).sum((1, 2, 3)) / area
+    # non-finite refinements (diverged poses) must not poison the optimiser: they are skipped
+    ok = torch.isfinite(add)
+    l_add = add[ok].mean() if bool(ok.any()) else add.new_zeros(())
+    loss = l_add + alpha * l_diff.mean()
+    with torch.no_grad():
+        add0 = torch.stack([
+            M.add_or_add_s(batch.poses_init[b : b + 1], batch.poses_gt[b : b + 1], points[b], batch.symmetric[b])[0]
+            for b in range(len(batch.names))])
+    stats = {"loss": float(loss.detach()), "add_mm": float(add.detach().mean()) * 1e3, "add0_mm": float(add0.mean()) * 1e3,
+             "diff": float(l_diff.detach().mean())}
+    return loss, stats, out
+
+
+@torch.no_grad()
+def evaluate(model, generator, samples: int, batch_size: int, iterations: int):
+    """ADD(-S) of the initial and refined poses on ``samples`` held-out synthetic samples."""
+    from . import metrics as M
+
+    model.eval()
+    rows = {"add0": [], "add": [], "diam": []}
+    done, index = 0, 0
+    while done < samples:
+        n = min(batch_size, samples - done)
+        batch = generator.batch(index, n)
+        index += 1
+        out = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=iterations)
+        for b, name in enumerate(batch.names):
+            pts = torch.from_numpy(model.meshes[name].vertices).to(batch.images.device)
+            for key, poses in (("add0", batch.poses_init), ("add", out.poses)):
+                rows[key].append(float(M.add_or_add_s(poses[b : b + 1], batch.poses_gt[b : b + 1], pts,
+                                                      batch.symmetric[b])[0]))
+            rows["diam"].append(float(batch.diameters[b]))
+        done += n
+    model.train()
+    e0, e1, d = (torch.tensor(rows[k]) for k in ("add0", "add", "diam"))
+    e1 = torch.where(torch.isfinite(e1), e1, torch.full_like(e1, float("inf")))
+    return {"samples": samples, "acc_init": float(M.accuracy(e0, d)), "acc_refined": float(M.accuracy(e1, d)),
+            "mean_add_init_mm": float(e0.mean()) * 1e3, "mean_add_refined_mm": float(e1.clamp(max=1.0).mean()) * 1e3,
+            "median_add_init_mm": float(e0.median()) * 1e3, "median_add_refined_mm": float(e1.median()) * 1e3}
+
+
+def build(config: TrainConfig):
+    from .data.synthetic import SyntheticGenerator, linemod_meshes
+    from .imageio import read_png
+    from .models import RePOSE
+
+    config.validate()
+    data = config.data or default_data()
+    meshes, symmetric = linemod_meshes(data, config.objects)
+    backgrounds = [read_png(config.background)] if config.background else []
+    model = RePOSE(meshes, channels=config.channels, iterations=config.iterations, width=config.width,
+                   region=config.region).to(config.device)
+    train_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.seed, config.device)
+    eval_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.eval_seed,
+                                  config.device)
+    return model, train_gen, eval_gen
+
+
+def train(config: TrainConfig, resume: str | None = None, progress: bool = True) -> dict:
+    """Train and return a summary (losses, evaluation). Writes checkpoints, ``config.json`` and
+    ``loss_curve.png`` into ``config.out``; ``resume`` continues from a checkpoint of the same config."""
+    torch.manual_seed(config.seed)
+    model, train_gen, eval_gen = build(config)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=config.lr_halve_every, gamma=0.5)
+    step, losses = 0, []
+    if resume:
+        state = torch.load(resume, map_location=config.device, weights_only=False)
+        if state["config"]["objects"] != list(config.objects):
+            raise ValueError(f"resume: checkpoint trained on {state['config']['objects']}, not {config.objects}")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        step, losses = state["step"], state["losses"]
+        logger.info("resumed from %s at step %d", resume, step)
+    os.makedirs(config.out, exist_ok=True)
+    from .imageio import atomic_write_bytes
+
+    atomic_write_bytes(os.path.join(config.out, "config.json"),
+                       json.dumps(dataclasses.asdict(config), indent=1).encode(), overwrite=True)
+
+    def save(tag):
+        atomic_torch_save({"model": model.state_dict(), "optimizer": opt.state_dict(),
+                           "scheduler": sched.state_dict(), "step": step, "losses": losses,
+                           "config": dataclasses.asdict(config)}, os.path.join(config.out, f"{tag}.pt"))
+        plot_curve(losses, os.path.join(config.out, "loss_curve.png"))
+
+    bar = Progress(config.steps, step) if progress else None
+    model.train()
+    while step < config.steps:
+        batch = train_gen.batch(step, config.batch_size)
+        loss, stats, _ = compute_loss(model, batch, config.alpha, config.iterations)
+        opt.zero_grad(set_to_none=True)
+        if torch.isfinite(loss) and loss.requires_grad:
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+        sched.step()
+        step += 1
+        losses.append(stats["loss"])
+        if bar:
+            bar.update(loss=stats["loss"], add_mm=stats["add_mm"], init_mm=stats["add0_mm"])
+        if step % config.checkpoint_every == 0 or step == config.steps:
+            save("last")
+    if bar:
+        bar.close()
+    summary = {"steps": step, "losses": losses}
+    if config.eval_samples > 0:
+        summary["eval"] = evaluate(model, eval_gen, config.eval_samples, config.batch_size, config.iterations)
+        atomic_write_bytes(os.path.join(config.out, "eval.json"), json.dumps(summary["eval"], indent=1).encode(),
+                           overwrite=True)
+        logger.info("held-out: %s", json.dumps(summary["eval"]))
+    summary["model"] = model
+    return summary
+
+
+def main(argv=None) -> int:
+    defaults = TrainConfig()
+    ap = argparse.ArgumentParser(prog="repose-warp train",
+                                 description="Train RePOSE (U-Net decoder, deep textures, damping) end to end on "
+                                             "synthetic renders of LineMOD meshes; writes checkpoints, a loss "
+                                             "curve and a held-out evaluation into --out.")
+    for f in dataclasses.fields(TrainConfig):
+        value = getattr(defaults, f.name)
+        if f.name == "objects":
+            ap.add_argument("--objects", nargs="+", default=value, help="LineMOD object names (e.g. ape cat)")
+        else:
+            ap.add_argument(f"--{f.name.replace('_', '-')}", type=type(value), default=value,
+                            help=f"(default: {value!r})")
+    ap.add_argument("--resume", help="checkpoint to continue from")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    config = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
+    try:
+        config.validate()
+    except ValueError as exc:
+        ap.error(str(exc))
+    train(config, resume=args.resume)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,42 @@
+"""Synthetic data: determinism, crops, and the calibration of the initial-pose presets."""
+
+import torch
+
+from repose_warp import geometry as G
+from repose_warp import metrics as M
+from repose_warp.data.synthetic import PRESETS, SyntheticGenerator, linemod_meshes, perturb_with_preset
+
+from conftest import LINEMOD, linemod_path
+
+
+def test_presets_match_pvnet_initial_accuracy():
+    linemod_path(1)
+    meshes, _ = linemod_meshes(LINEMOD, ["ape", "cat", "duck"])
+    gen = torch.Generator().manual_seed(123)  # held-out draws, not the training seed
+    for preset, target in (("lm", 0.863), ("lmo", 0.408)):
+        accs = []
+        for m in meshes.values():
+            pts = torch.from_numpy(m.vertices).double()
+            gt = torch.eye(4, dtype=torch.float64).repeat(1500, 1, 1)
+            gt[:, 2, 3] = 0.9
+            init = perturb_with_preset(gt, m.diameter, preset, gen)
+            accs.append(float(M.accuracy(M.add(init, gt, pts), m.diameter)))
+        acc = sum(accs) / len(accs)
+        assert abs(acc - target) < 0.04, f"{preset}: initial ADD@0.1d {acc:.3f}, PVNet {target}"
+    rot = G.rotation_error_deg(init[:, :3, :3], gt[:, :3, :3])
+    assert 3.0 < float(rot.median()) < 7.0  # lmo rotation errors are several degrees
+
+
+def test_generator_is_deterministic_and_crops_follow_the_initial_pose():
+    linemod_path(1)
+    meshes, sym = linemod_meshes(LINEMOD, ["ape", "eggbox"])
+    gen = SyntheticGenerator(meshes, "lm", symmetric=sym, crop=128, seed=3)
+    a, b = gen.batch(5, 4), gen.batch(5, 4)
+    assert torch.equal(a.images, b.images) and a.names == b.names
+    assert not torch.equal(a.images, gen.batch(6, 4).images)
+    assert a.images.shape == (4, 3, 128, 128) and 0 <= float(a.images.min()) and float(a.images.max()) <= 1
+    centre = G.project_points(torch.zeros(4, 1, 3), a.poses_init, a.K)[:, 0]
+    assert (centre - 64).abs().max() <= 1.0  # crop centred on the initial pose's projection
+    assert (a.masks.sum((1, 2)) > 50).all()
+    assert a.symmetric.tolist() == [n == "eggbox" for n in a.names]
+    assert set(PRESETS) == {"lm", "lmo"}
