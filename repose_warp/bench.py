@@ -32,7 +32,7 @@ def default_data_dir() -> str:
     return os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "linemod", "models")
 
 
-def make_case(meshes, batch: int, size: tuple[int, int], seed: int = 0):
+def make_case(meshes, batch: int, size: tuple[int, int], seed: int = 0, device="cpu"):
     """B objects at 0.5-1.0 m with features rendered at the true pose and perturbed initial poses.
 
     ``size == (256, 256)``: a crop centred on each object's projection (K shifted, no zoom);
@@ -55,8 +55,8 @@ def make_case(meshes, batch: int, size: tuple[int, int], seed: int = 0):
     if tuple(size) == (256, 256):
         centre = G.project_points(torch.zeros(1, 3), poses, LINEMOD_K)[:, 0]
         K = G.crop_intrinsics(K, (centre - 128).round())
-    feats = [torch.from_numpy(m.normalized_coordinates()) for m in objs]
-    target = rw.render(objs, feats, poses, K, size)
+    feats = [torch.from_numpy(m.normalized_coordinates()).to(device) for m in objs]
+    target = rw.render(objs, feats, poses.to(device), K.to(device), size)
     init = G.perturb_poses(poses, 5.0, 0.01, generator=gen)
     return objs, feats, poses, K, target, init
 
@@ -94,14 +94,14 @@ def bench_case(meshes, batch, size, iterations, device, warmup, repeats):
     from repose_warp import _pipeline as P
     from repose_warp import geometry as G
 
-    objs, feats, poses, K, target, init = make_case(meshes, batch, size)
+    objs, feats, poses, K, target, init = make_case(meshes, batch, size, device=device)
     dev = device
     fmap, mask = target.features.to(dev), target.mask.to(dev)
     feats_d = [f.to(dev) for f in feats]
     init_d, K_d = init.to(dev), K.to(dev)
     timer = Timer(dev)
     row = {"batch": batch, "height": size[0], "width": size[1], "iterations": iterations,
-           "pixels_per_object": int(target.mask.sum() / batch)}
+           "pixels_per_object": int(target.mask.sum()) // batch}
 
     # render only: the kernel sequence on persistent buffers (no allocation, no validation)
     packed = P.pack_meshes(objs, dev)

@@ -46,6 +46,7 @@ class TrainConfig:
     eval_seed: int = 1000
     eval_samples: int = 100
     checkpoint_every: int = 250
+    max_minutes: float = 0.0  # stop (and checkpoint) after this much training time; 0 = no limit
     device: str = "cuda" if torch.cuda.is_available() else "cpu"
     out: str = "runs/repose"
 
@@ -234,7 +235,12 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
 
     bar = Progress(config.steps, step) if progress else None
     model.train()
+    started = time.time()
     while step < config.steps:
+        if config.max_minutes > 0 and time.time() - started > 60 * config.max_minutes:
+            logger.info("stopping at step %d: --max-minutes %.1f reached", step, config.max_minutes)
+            save("last")
+            break
         batch = train_gen.batch(step, config.batch_size)
         loss, stats, _ = compute_loss(model, batch, config.alpha, config.iterations)
         opt.zero_grad(set_to_none=True)

@@ -106,14 +106,15 @@ def test_two_refinements_in_one_graph_and_a_second_backward(problem):
         g_single.append(f.grad.clone())
     total = loss(problem, fmap, feats, 1) + loss(problem, fmap, feats, 2)
     total.backward()
-    assert torch.allclose(feats.grad, g_single[0] + g_single[1], rtol=1e-4, atol=1e-6)
+    # CUDA atomics sum in any order: float32 rounding differs between runs
+    assert torch.allclose(feats.grad, g_single[0] + g_single[1], rtol=1e-3, atol=1e-4)
     # optimiser step, then a fresh forward/backward sees the new values
     opt.step()
     opt.zero_grad()
     loss(problem, fmap, feats, 2).backward()
     f = feats.detach().clone().requires_grad_(True)
     loss(problem, fmap.detach(), f, 2).backward()
-    assert torch.allclose(feats.grad, f.grad, rtol=1e-4, atol=1e-6)
+    assert torch.allclose(feats.grad, f.grad, rtol=1e-3, atol=1e-4)
     assert not torch.allclose(f.grad, g_single[1])
 
 

@@ -23,8 +23,8 @@ def test_non_editable_install_imports_kernels_from_another_folder(tmp_path):
         pytest.fail(f"pip install failed:\n{build.stdout}\n{build.stderr}")
     assert (target / "repose_warp" / "kernels" / "rasterize.py").is_file()
     env = dict(os.environ, PYTHONPATH=str(target))
-    code = ("import repose_warp, repose_warp.kernels.solve as s; "
-            "print(repose_warp.__file__); print(s.__file__)")
+    code = ("import repose_warp, repose_warp.kernels.solve as s, repose_warp.models as m, repose_warp.data as d; "
+            "print(repose_warp.__file__); print(s.__file__); print(m.__file__); print(d.__file__)")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     lines = out.stdout.split()

@@ -6,7 +6,7 @@ from repose_warp import geometry as G
 from repose_warp import metrics as M
 from repose_warp.data.synthetic import PRESETS, SyntheticGenerator, linemod_meshes, perturb_with_preset
 
-from conftest import LINEMOD, linemod_path
+from conftest import LINEMOD, TEST_DEVICE, linemod_path
 
 
 def test_presets_match_pvnet_initial_accuracy():
@@ -28,13 +28,14 @@ def test_presets_match_pvnet_initial_accuracy():
 
 
 def test_generator_is_deterministic_and_crops_follow_the_initial_pose():
-    linemod_path(1)
+    linemod_path(1), linemod_path(10)
     meshes, sym = linemod_meshes(LINEMOD, ["ape", "eggbox"])
-    gen = SyntheticGenerator(meshes, "lm", symmetric=sym, crop=128, seed=3)
+    gen = SyntheticGenerator(meshes, "lm", symmetric=sym, crop=128, seed=3, device=TEST_DEVICE)
     a, b = gen.batch(5, 4), gen.batch(5, 4)
     assert torch.equal(a.images, b.images) and a.names == b.names
     assert not torch.equal(a.images, gen.batch(6, 4).images)
     assert a.images.shape == (4, 3, 128, 128) and 0 <= float(a.images.min()) and float(a.images.max()) <= 1
+    a = type(a)(**{k: (v.cpu() if isinstance(v, torch.Tensor) else v) for k, v in a.__dict__.items()})
     centre = G.project_points(torch.zeros(4, 1, 3), a.poses_init, a.K)[:, 0]
     assert (centre - 64).abs().max() <= 1.0  # crop centred on the initial pose's projection
     assert (a.masks.sum((1, 2)) > 50).all()
