@@ -82,7 +82,7 @@ def check_poses(poses, device=None, arg: str = "poses", pending: Pending | None 
     R = p[:, :3, :3]
     eye = torch.eye(3, dtype=p.dtype, device=p.device)
     ortho = (R @ R.transpose(1, 2) - eye).abs().amax(dim=(1, 2))
-    det = torch.linalg.det(R)
+    det = (torch.linalg.cross(R[:, 0], R[:, 1]) * R[:, 2]).sum(-1)  # triple product: no batched LU launch
     bottom = (p[:, 3] - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=p.dtype, device=p.device)).abs().amax(1)
     bad = (ortho > 1e-3) | ((det - 1).abs() > 1e-3) | (bottom > 1e-6)
     def message():
