@@ -88,7 +88,7 @@ def main(argv=None) -> int:
     ap.add_argument("--region", default="interior", choices=["interior", "mask", "mask_ring"])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="repose_demo.png", help="overlay PNG (red: initial, green: refined)")
+    ap.add_argument("--out", default="out/repose_demo.png", help="overlay PNG (red: initial, green: refined)")
     ap.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
