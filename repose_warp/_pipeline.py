@@ -7,6 +7,7 @@ torch tensors own the memory; Warp sees them zero-copy through ``wp.from_torch``
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections import OrderedDict
 
@@ -37,6 +38,11 @@ def wp_device(device: torch.device) -> str:
 
 def torch_stream(device: torch.device):
     return wp.stream_from_torch(device) if device.type == "cuda" else None
+
+
+def on_torch_stream(device: torch.device):
+    """Context that makes Warp launch on torch's current stream (a no-op on the CPU)."""
+    return wp.ScopedStream(torch_stream(device)) if device.type == "cuda" else contextlib.nullcontext()
 
 
 def wp_view(t: torch.Tensor, dtype=None, grad: torch.Tensor | None = None):
@@ -241,16 +247,14 @@ class Refiner:
         assert self.differentiable
         tape = wp.Tape()
         device = self.packed.device
-        ctx = wp.ScopedStream(torch_stream(device)) if device.type == "cuda" else _NullContext()
-        with ctx, tape:
+        with on_torch_stream(device), tape:
             self.launch_all(settings)
         return tape
 
     def backward(self, tape: wp.Tape):
         """Replay the adjoints; gradients land in the ``grad`` tensors (history_grad must be set first)."""
         device = self.packed.device
-        ctx = wp.ScopedStream(torch_stream(device)) if device.type == "cuda" else _NullContext()
-        with ctx:
+        with on_torch_stream(device):
             tape.backward()
 
     def run(self, settings: dict, use_graph: bool):
@@ -260,7 +264,7 @@ class Refiner:
             return
         caller = torch_stream(device)
         if not use_graph:
-            with wp.ScopedStream(caller):
+            with on_torch_stream(device):
                 self.launch_all(settings)
             return
         key = tuple(sorted(settings.items()))
@@ -292,11 +296,3 @@ def get_refiner(packed: PackedBatch, height: int, width: int, channels: int, ite
     while len(_refiner_cache) > 8:
         _refiner_cache.popitem(last=False)
     return refiner
-
-
-class _NullContext:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False

@@ -112,7 +112,7 @@ def bench_case(meshes, batch, size, iterations, device, warmup, repeats):
     vf_w = P.wp_view(vf)
 
     def render_launch():
-        with wp.ScopedStream(P.torch_stream(dev)) if dev.type == "cuda" else _Null():
+        with P.on_torch_stream(dev):
             buf.launch(poses_w, K_w, vf_w, 0.01, 0.0)
 
     row["render_ms"] = timer(render_launch, warmup, repeats)
@@ -137,14 +137,6 @@ def bench_case(meshes, batch, size, iterations, device, warmup, repeats):
     row["rot_err_init_deg"] = float(rot0.median())
     row["rot_err_final_deg"] = float(rot.median())
     return row
-
-
-class _Null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
 
 
 def main(argv=None) -> int:

@@ -237,7 +237,7 @@ def linearize(feature_map, meshes, vertex_features, poses, K, region: str = "int
     """
     import warp as wp
 
-    from ._pipeline import torch_stream, wp_view
+    from ._pipeline import on_torch_stream, wp_view
     from .kernels import normal_eqs
 
     res = refine(feature_map, meshes, vertex_features, poses, K, iterations=1, region=region,
@@ -252,8 +252,7 @@ def linearize(feature_map, meshes, vertex_features, poses, K, region: str = "int
     jac = torch.zeros(n, d, 6, dtype=torch.float32, device=dev)
     resid = torch.zeros(n, d, dtype=torch.float32, device=dev)
     sel = torch.zeros(n, dtype=torch.int32, device=dev)
-    ctx = wp.ScopedStream(torch_stream(dev)) if dev.type == "cuda" else _nullcontext()
-    with ctx:
+    with on_torch_stream(dev):
         wp.launch(normal_eqs.pixel_jacobians, dim=(n, d), device=wp_device(dev),
                   inputs=[r.w["face_id"], refiner.w["target_mask"], int(target_mask is not None), REGIONS[region],
                           r.w["points"], r.w["features"], refiner.w["target"], refiner.w["grad_u0"],
@@ -268,11 +267,3 @@ def linearize(feature_map, meshes, vertex_features, poses, K, region: str = "int
         H=Hm, g=neq[:, 21:27], cost=neq[:, 27], pixels=neq[:, 28].round().long(),
         jacobian=jac.view(B, Hh, Ww, d, 6), residual=resid.view(B, Hh, Ww, d), selected=sel.view(B, Hh, Ww) > 0,
     )
-
-
-class _nullcontext:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False

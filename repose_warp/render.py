@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 
 from . import _checks
-from ._pipeline import RenderBuffers, pack_meshes, torch_stream, wp_device, wp_view
+from ._pipeline import RenderBuffers, on_torch_stream, pack_meshes, wp_device, wp_view
 
 __all__ = ["RenderResult", "render", "interpolate_features"]
 
@@ -69,7 +69,7 @@ def render(meshes, vertex_features, poses, K, image_size, near: float = 0.01, ba
     K_c = K.detach().to(torch.float32).contiguous()
     import warp as wp
 
-    with wp.ScopedStream(torch_stream(device)) if device.type == "cuda" else _null():
+    with on_torch_stream(device):
         buffers.launch(wp_view(poses_c, wp.mat44), wp_view(K_c, wp.mat33), wp_view(vf), float(near), float(background))
     face_id = buffers.face_id.view(B, H, W)
     # face ids are global across the batch; report them per object
@@ -84,14 +84,6 @@ def render(meshes, vertex_features, poses, K, image_size, near: float = 0.01, ba
         bary=buffers.bary.view(B, H, W, 3),
         points=buffers.points.view(B, H, W, 3),
     )
-
-
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
 
 
 def interpolate_features(result: RenderResult, meshes, vertex_features) -> torch.Tensor:
