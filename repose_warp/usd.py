@@ -1,0 +1,206 @@
+"""USD scenes in and out: meshes, a camera and object poses -> OpenCV K and object-to-camera T, and back.
+
+Conventions converted here:
+
+* USD cameras look down -Z with +Y up; OpenCV cameras look down +Z with +Y down:
+  ``X_cv = diag(1, -1, -1) X_usd_camera``.
+* Intrinsics from ``focalLength`` and the apertures (the same units; USD's convention is tenths of a scene
+  unit, but only their ratios matter): ``fx = focalLength / horizontalAperture * W``,
+  ``fy = focalLength / verticalAperture * H``, principal point at the image centre moved by the aperture
+  offsets, with the centre of the top-left pixel at (0, 0). ``H`` defaults to ``W * vAp / hAp`` (square pixels).
+* Stage units: ``metersPerUnit`` scales points and translations to metres.
+* Gf matrices act on row vectors (``p' = p M``): a column-vector pose ``T`` is ``M = T^T``.
+
+Outputs are written to a new file through a temporary file and a rename; the input stage is never modified.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .mesh import Mesh, make_mesh
+
+__all__ = ["UsdScene", "load_scene", "write_refined_poses", "camera_intrinsics"]
+
+_FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+@dataclass
+class UsdScene:
+    """A camera view of mesh objects read from a USD stage.
+
+    Attributes:
+        path: the stage file. camera: the camera prim path. time: the time code read.
+        objects: mesh prim paths, in batch order. meshes: their meshes (local frame, metres).
+        poses: (B, 4, 4) float64 object-to-camera (OpenCV) poses, metres.
+        K: (3, 3) float64 intrinsics for ``image_size``; image_size: (H, W).
+        meters_per_unit: the stage's unit.
+    """
+
+    path: str
+    camera: str
+    time: float | None
+    objects: list
+    meshes: list
+    poses: torch.Tensor
+    K: torch.Tensor
+    image_size: tuple
+    meters_per_unit: float
+    camera_to_world: np.ndarray = field(repr=False, default=None)  # 4x4, column-vector, stage units
+
+
+def _time_code(time):
+    from pxr import Usd
+
+    return Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
+
+
+def _column(m) -> np.ndarray:
+    return np.array(m, dtype=np.float64).T  # Gf row-vector matrix -> column-vector matrix
+
+
+def camera_intrinsics(gf_camera, width: int, height: int | None = None) -> tuple[np.ndarray, tuple[int, int]]:
+    """(K, (H, W)) of a ``Gf.Camera`` for an image ``width`` pixels wide (OpenCV pixel convention)."""
+    from pxr import Gf
+
+    if gf_camera.projection != Gf.Camera.Perspective:
+        raise ValueError("camera: only perspective cameras are supported")
+    h_ap, v_ap = gf_camera.horizontalAperture, gf_camera.verticalAperture
+    if not (h_ap > 0 and v_ap > 0 and gf_camera.focalLength > 0):
+        raise ValueError("camera: focalLength and apertures must be positive")
+    W = int(width)
+    H = int(round(W * v_ap / h_ap)) if height is None else int(height)
+    fx = gf_camera.focalLength / h_ap * W
+    fy = gf_camera.focalLength / v_ap * H
+    cx = W / 2 - 0.5 - gf_camera.horizontalApertureOffset / h_ap * W
+    cy = H / 2 - 0.5 + gf_camera.verticalApertureOffset / v_ap * H
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), (H, W)
+
+
+def load_scene(path: str | os.PathLike, camera: str | None = None, objects: list | None = None,
+               width: int = 640, height: int | None = None, time: float | None = None) -> UsdScene:
+    """Read meshes, a camera and the object poses relative to it.
+
+    Args:
+        path: USD stage. camera: camera prim path (default: the first Camera). objects: mesh prim paths
+        (default: every Mesh prim). width/height: image size in pixels. time: time code (default: default time).
+
+    Raises:
+        FileNotFoundError / ValueError: missing file, no camera, missing or non-mesh prims, invalid meshes.
+    """
+    from pxr import Usd, UsdGeom
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"USD stage not found: {path}")
+    stage = Usd.Stage.Open(path)
+    if stage is None:
+        raise ValueError(f"could not open USD stage {path}")
+    tc = _time_code(time)
+    if camera is None:
+        cam_prim = next((p for p in stage.Traverse() if p.IsA(UsdGeom.Camera)), None)
+        if cam_prim is None:
+            raise ValueError(f"{path}: no Camera prim in the stage (pass camera=...)")
+    else:
+        cam_prim = stage.GetPrimAtPath(camera)
+        if not cam_prim.IsValid() or not cam_prim.IsA(UsdGeom.Camera):
+            raise ValueError(f"{path}: {camera} is not a Camera prim")
+    mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
+    gf_cam = UsdGeom.Camera(cam_prim).GetCamera(tc)
+    K, size = camera_intrinsics(gf_cam, width, height)
+    cam_to_world = _column(gf_cam.transform)
+    world_to_cv = _FLIP @ np.linalg.inv(cam_to_world)
+    if objects is None:
+        prims = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+        if not prims:
+            raise ValueError(f"{path}: no Mesh prims in the stage")
+    else:
+        prims = []
+        for o in objects:
+            p = stage.GetPrimAtPath(o)
+            if not p.IsValid():
+                raise ValueError(f"{path}: no prim at {o}")
+            if not p.IsA(UsdGeom.Mesh):
+                raise ValueError(f"{path}: {o} is a {p.GetTypeName() or 'typeless prim'}, not a Mesh")
+            prims.append(p)
+    from .mesh import load_usd_mesh
+
+    meshes, poses = [], []
+    for p in prims:
+        local = load_usd_mesh(path, str(p.GetPath()), scale=mpu)
+        obj_to_world = _column(UsdGeom.Xformable(p).ComputeLocalToWorldTransform(tc))
+        T = world_to_cv @ obj_to_world  # stage units; the mesh's points were scaled to metres
+        R, t = T[:3, :3], T[:3, 3] * mpu
+        scale = np.cbrt(abs(np.linalg.det(R)))
+        if not np.isfinite(scale) or scale <= 0:
+            raise ValueError(f"{path}: {p.GetPath()} has a degenerate transform")
+        # scaled xforms: bake the scale into the mesh, keep a rigid pose
+        if abs(scale - 1) > 1e-6:
+            local = make_mesh(local.vertices.astype(np.float64) * scale, local.faces, local.colors, local.name)
+        Rn = R / scale
+        if np.abs(Rn @ Rn.T - np.eye(3)).max() > 1e-4:
+            raise ValueError(f"{path}: {p.GetPath()} has a sheared or non-uniformly scaled transform")
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = Rn, t
+        meshes.append(local)
+        poses.append(pose)
+    return UsdScene(path=path, camera=str(cam_prim.GetPath()), time=time, objects=[str(p.GetPath()) for p in prims],
+                    meshes=meshes, poses=torch.tensor(np.stack(poses)), K=torch.tensor(K), image_size=size,
+                    meters_per_unit=mpu, camera_to_world=cam_to_world)
+
+
+def write_refined_poses(scene: UsdScene, poses: torch.Tensor, out_path: str | os.PathLike,
+                        overwrite: bool = False) -> str:
+    """Write a copy of ``scene.path`` with each object's transform set from refined object-to-camera poses.
+
+    The stage is flattened into one new layer at ``out_path`` (the input is never touched); each object gets a
+    single ``xformOp:transform`` at the scene's time (default time if None) that places it at
+    ``camera_to_world * diag(1,-1,-1) * T_refined`` (keeping its scale). Atomic: temporary file + rename.
+    """
+    from pxr import Gf, Usd, UsdGeom
+
+    out_path = os.fspath(out_path)
+    if os.path.abspath(out_path) == os.path.abspath(scene.path):
+        raise ValueError("out_path: refusing to overwrite the input stage")
+    if os.path.exists(out_path) and not overwrite:
+        raise FileExistsError(f"{out_path} exists; choose another output path (nothing was overwritten)")
+    poses = torch.as_tensor(poses, dtype=torch.float64).detach().cpu().numpy()
+    if poses.shape != (len(scene.objects), 4, 4) or not np.isfinite(poses).all():
+        raise ValueError(f"poses: expected finite ({len(scene.objects)}, 4, 4), got {poses.shape}")
+    stage = Usd.Stage.Open(scene.path)
+    tc = _time_code(scene.time)
+    flat = Usd.Stage.Open(stage.Flatten())
+    for prim_path, pose, mesh in zip(scene.objects, poses, scene.meshes):
+        prim = flat.GetPrimAtPath(prim_path)
+        xf = UsdGeom.Xformable(prim)
+        old = _column(xf.ComputeLocalToWorldTransform(tc))
+        scale = np.cbrt(abs(np.linalg.det(old[:3, :3])))
+        T = pose.copy()
+        T[:3, 3] = T[:3, 3] / scene.meters_per_unit
+        T[:3, :3] = T[:3, :3] * scale
+        world = scene.camera_to_world @ _FLIP @ T
+        parent = _column(UsdGeom.Xformable(prim.GetParent()).ComputeLocalToWorldTransform(tc)) \
+            if prim.GetParent() and prim.GetParent().IsA(UsdGeom.Xformable) else np.eye(4)
+        local = np.linalg.inv(parent) @ world
+        xf.ClearXformOpOrder()
+        for attr in prim.GetAttributes():
+            if attr.GetName().startswith("xformOp:"):
+                prim.RemoveProperty(attr.GetName())
+        xf.AddTransformOp().Set(Gf.Matrix4d(local.T.tolist()), tc if scene.time is not None else Usd.TimeCode.Default())
+    folder = os.path.dirname(os.path.abspath(out_path))
+    os.makedirs(folder, exist_ok=True)
+    suffix = os.path.splitext(out_path)[1] or ".usda"
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=suffix)
+    os.close(fd)
+    try:
+        flat.GetRootLayer().Export(tmp)
+        os.replace(tmp, out_path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out_path
