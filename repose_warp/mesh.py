@@ -160,6 +160,42 @@ def load_mesh(path: str | os.PathLike, scale: float = 1.0) -> Mesh:
     return make_mesh(np.asarray(loaded.vertices), np.asarray(loaded.faces), colors, name=name, scale=scale)
 
 
+def open_usd_stage(path: str | os.PathLike):
+    """Open a USD stage with clear errors (FileNotFoundError, ValueError)."""
+    from pxr import Usd
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"USD file not found: {path}")
+    stage = Usd.Stage.Open(path)
+    if stage is None:
+        raise ValueError(f"could not open USD stage {path}")
+    return stage
+
+
+def mesh_from_usd_prim(prim, scale: float, time=None) -> Mesh:
+    """A ``UsdGeom.Mesh`` prim's local points and faces as a :class:`Mesh` (polygons fan-triangulated)."""
+    from pxr import Usd, UsdGeom
+
+    tc = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
+    mesh = UsdGeom.Mesh(prim)
+    where = f"{prim.GetStage().GetRootLayer().identifier}:{prim.GetPath()}"
+    points = np.asarray(mesh.GetPointsAttr().Get(tc) or [], dtype=np.float64)
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(tc) or [], dtype=np.int64)
+    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(tc) or [], dtype=np.int64)
+    if points.size == 0 or counts.size == 0:
+        raise ValueError(f"{where}: mesh has no points or faces")
+    if counts.sum() != indices.size or counts.min() < 3:
+        raise ValueError(f"{where}: inconsistent faceVertexCounts/faceVertexIndices")
+    if (counts == 3).all():
+        faces = indices.reshape(-1, 3)
+    else:  # fan-triangulate polygons: (i0, i1, i2), (i0, i2, i3), ...
+        starts = np.repeat(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts - 2)
+        corner = np.arange(starts.size) - np.repeat(np.cumsum(counts - 2) - (counts - 2), counts - 2)
+        faces = np.stack([indices[starts], indices[starts + corner + 1], indices[starts + corner + 2]], 1)
+    return make_mesh(points, faces, name=str(prim.GetPath()), scale=scale)
+
+
 def load_usd_mesh(path: str | os.PathLike, prim_path: str | None = None, scale: float | None = None) -> Mesh:
     """Load one ``UsdGeom.Mesh`` prim (its local points, not its transform) as a triangle mesh.
 
@@ -173,14 +209,10 @@ def load_usd_mesh(path: str | os.PathLike, prim_path: str | None = None, scale: 
     Raises:
         FileNotFoundError, ValueError: missing file, missing or non-mesh prim, invalid geometry.
     """
-    from pxr import Usd, UsdGeom
+    from pxr import UsdGeom
 
+    stage = open_usd_stage(path)
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"USD file not found: {path}")
-    stage = Usd.Stage.Open(path)
-    if stage is None:
-        raise ValueError(f"could not open USD stage {path}")
     if prim_path is None:
         prim = next((p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)), None)
         if prim is None:
@@ -191,20 +223,6 @@ def load_usd_mesh(path: str | os.PathLike, prim_path: str | None = None, scale: 
             raise ValueError(f"{path}: no prim at {prim_path}")
         if not prim.IsA(UsdGeom.Mesh):
             raise ValueError(f"{path}: prim {prim_path} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh")
-    mesh = UsdGeom.Mesh(prim)
-    points = np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64)
-    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
-    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(), dtype=np.int64)
-    if points.size == 0 or counts.size == 0:
-        raise ValueError(f"{path}: mesh {prim.GetPath()} has no points or faces")
-    if counts.sum() != indices.size or counts.min() < 3:
-        raise ValueError(f"{path}: mesh {prim.GetPath()} has inconsistent faceVertexCounts/faceVertexIndices")
-    if (counts == 3).all():
-        faces = indices.reshape(-1, 3)
-    else:  # fan-triangulate polygons: (i0, i1, i2), (i0, i2, i3), ...
-        starts = np.repeat(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts - 2)
-        corner = np.arange(starts.size) - np.repeat(np.cumsum(counts - 2) - (counts - 2), counts - 2)
-        faces = np.stack([indices[starts], indices[starts + corner + 1], indices[starts + corner + 2]], 1)
     if scale is None:
         scale = float(UsdGeom.GetStageMetersPerUnit(stage))
-    return make_mesh(points, faces, name=f"{os.path.basename(path)}:{prim.GetPath()}", scale=scale)
+    return mesh_from_usd_prim(prim, scale)

@@ -39,6 +39,7 @@ class TrainConfig:
     alpha: float = 0.1
     iterations: int = 5
     crop: int = 256
+    image_scale: float = 1.0  # scale of the LineMOD camera (0.5: objects half as large, for CPU runs)
     width: int = 64
     channels: int = 3
     region: str = "interior"  # pixel rule of the LM normal equations (see repose_warp.refine)
@@ -198,9 +199,10 @@ def build(config: TrainConfig):
     backgrounds = [read_png(config.background)] if config.background else []
     model = RePOSE(meshes, channels=config.channels, iterations=config.iterations, width=config.width,
                    region=config.region).to(config.device)
-    train_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.seed, config.device)
+    train_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.seed,
+                                   config.device, config.image_scale)
     eval_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.eval_seed,
-                                  config.device)
+                                  config.device, config.image_scale)
     return model, train_gen, eval_gen
 
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .mesh import Mesh, make_mesh
+from .mesh import make_mesh, mesh_from_usd_prim, open_usd_stage
 
 __all__ = ["UsdScene", "load_scene", "write_refined_poses", "camera_intrinsics"]
 
@@ -93,14 +93,10 @@ def load_scene(path: str | os.PathLike, camera: str | None = None, objects: list
     Raises:
         FileNotFoundError / ValueError: missing file, no camera, missing or non-mesh prims, invalid meshes.
     """
-    from pxr import Usd, UsdGeom
+    from pxr import UsdGeom
 
+    stage = open_usd_stage(path)
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"USD stage not found: {path}")
-    stage = Usd.Stage.Open(path)
-    if stage is None:
-        raise ValueError(f"could not open USD stage {path}")
     tc = _time_code(time)
     if camera is None:
         cam_prim = next((p for p in stage.Traverse() if p.IsA(UsdGeom.Camera)), None)
@@ -128,11 +124,9 @@ def load_scene(path: str | os.PathLike, camera: str | None = None, objects: list
             if not p.IsA(UsdGeom.Mesh):
                 raise ValueError(f"{path}: {o} is a {p.GetTypeName() or 'typeless prim'}, not a Mesh")
             prims.append(p)
-    from .mesh import load_usd_mesh
-
     meshes, poses = [], []
     for p in prims:
-        local = load_usd_mesh(path, str(p.GetPath()), scale=mpu)
+        local = mesh_from_usd_prim(p, mpu, time)
         obj_to_world = _column(UsdGeom.Xformable(p).ComputeLocalToWorldTransform(tc))
         T = world_to_cv @ obj_to_world  # stage units; the mesh's points were scaled to metres
         R, t = T[:3, :3], T[:3, 3] * mpu

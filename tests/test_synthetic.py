@@ -41,3 +41,13 @@ def test_generator_is_deterministic_and_crops_follow_the_initial_pose():
     assert (a.masks.sum((1, 2)) > 50).all()
     assert a.symmetric.tolist() == [n == "eggbox" for n in a.names]
     assert set(PRESETS) == {"lm", "lmo"}
+
+
+def test_image_scale_shrinks_the_camera():
+    linemod_path(1)
+    meshes, _ = linemod_meshes(LINEMOD, ["ape"])
+    full = SyntheticGenerator(meshes, "lm", crop=128, seed=4, device=TEST_DEVICE).batch(0, 3)
+    half = SyntheticGenerator(meshes, "lm", crop=128, seed=4, device=TEST_DEVICE, image_scale=0.5).batch(0, 3)
+    assert torch.allclose(half.K[:, 0, 0].cpu(), 0.5 * full.K[:, 0, 0].cpu())
+    ratio = float(half.masks.sum()) / float(full.masks.sum())
+    assert 0.15 < ratio < 0.35  # areas scale with the square of the focal length (occluders aside)

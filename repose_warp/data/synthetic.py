@@ -111,10 +111,16 @@ class SyntheticGenerator:
         backgrounds: list of (H, W, 3) uint8 images to crop backgrounds from (procedural textures otherwise).
         symmetric: names scored with ADD-S.
         crop: crop size in pixels; seed: base seed (training and held-out sets use different seeds).
+        image_scale: scales the LineMOD camera's focal length and principal point (0.5: a 320x240 camera,
+            objects half as large in pixels; for small CPU configurations).
     """
 
     def __init__(self, meshes: dict, preset="lm", backgrounds=(), symmetric=(), crop: int = 256, seed: int = 0,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", image_scale: float = 1.0):
+        if not image_scale > 0:
+            raise ValueError(f"image_scale: must be positive, got {image_scale}")
+        self.camera = LINEMOD_K.double().clone()
+        self.camera[:2] *= image_scale
         if not meshes:
             raise ValueError("meshes: at least one mesh is needed")
         self.names = sorted(meshes)
@@ -154,9 +160,9 @@ class SyntheticGenerator:
         diameters = torch.tensor([m.diameter for m in meshes], dtype=torch.float64)
         poses_init = perturb_with_preset(poses_gt, diameters, self.preset, gen)
         # crop centred on the initial pose's projected origin, full resolution
-        centre = G.project_points(torch.zeros(size, 1, 3, dtype=torch.float64), poses_init, LINEMOD_K.double())[:, 0]
+        centre = G.project_points(torch.zeros(size, 1, 3, dtype=torch.float64), poses_init, self.camera)[:, 0]
         offset = (centre - self.crop / 2).round()
-        K = G.crop_intrinsics(LINEMOD_K.double().expand(size, 3, 3), offset)
+        K = G.crop_intrinsics(self.camera.expand(size, 3, 3), offset)
         S = (self.crop, self.crop)
         dev = self.device
         feats = [self._attrs[n] for n in names]
