@@ -36,7 +36,7 @@ def main(argv=None):
     feats = torch.from_numpy(mesh.normalized_coordinates()).to(dev)
     target = rw.render(mesh, feats, gt, K, size)
     init = G.perturb_poses(gt, 8.0, 0.015, generator=gen)
-    print(f"| region | target_mask | rot median / max (deg) | trans median / max (mm) | diverged |")
+    print("| region | target_mask | rot median / max (deg) | trans median / max (mm) | diverged |")
     print("|---|---|---|---|---|")
     r0 = G.rotation_error_deg(init[:, :3, :3].cpu(), gt[:, :3, :3].cpu())
     t0 = G.translation_error(init.cpu(), gt.cpu())

@@ -44,7 +44,7 @@ def make_case(meshes, batch: int, size: tuple[int, int], seed: int = 0, device="
     gen = torch.Generator().manual_seed(seed)
     objs = [meshes[k % len(meshes)] for k in range(batch)]
     poses = []
-    for k in range(batch):
+    for _ in range(batch):
         z = 0.5 + 0.5 * torch.rand(1, generator=gen).item()
         eye = torch.nn.functional.normalize(torch.randn(3, generator=gen, dtype=torch.float64), dim=0) * z
         T = G.look_at_pose(eye.tolist(), dtype=torch.float64)

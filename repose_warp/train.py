@@ -12,7 +12,6 @@ import dataclasses
 import io
 import json
 import logging
-import math
 import os
 import sys
 import time

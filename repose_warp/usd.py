@@ -169,7 +169,7 @@ def write_refined_poses(scene: UsdScene, poses: torch.Tensor, out_path: str | os
     stage = Usd.Stage.Open(scene.path)
     tc = _time_code(scene.time)
     flat = Usd.Stage.Open(stage.Flatten())
-    for prim_path, pose, mesh in zip(scene.objects, poses, scene.meshes):
+    for prim_path, pose in zip(scene.objects, poses):
         prim = flat.GetPrimAtPath(prim_path)
         xf = UsdGeom.Xformable(prim)
         old = _column(xf.ComputeLocalToWorldTransform(tc))

@@ -1,6 +1,5 @@
 """LM refinement: convergence on the geometric case, batching, failure reporting."""
 
-import numpy as np
 import pytest
 import torch
 
