@@ -32,19 +32,27 @@ def test_bad_configs_give_clear_errors(tmp_path):
         T.build(tiny(tmp_path, data=str(tmp_path / "nowhere" / "models")))
 
 
-def test_tiny_training_loss_falls_and_resumes(tmp_path):
-    cfg = tiny(tmp_path)
+def test_tiny_training_loss_falls_refinement_helps_and_resumes(tmp_path):
+    """About 2 minutes on 2 CPU cores: the LineMOD cat, 64 px crops of a half-size camera, a width-8 U-Net,
+    800 steps. Measured on this configuration: held-out mean ADD 10.25 mm initial -> 9.92 mm refined, median
+    7.67 -> 7.20 mm (64 samples): a small gain, but it needs features that really carry pose information."""
+    cfg = tiny(tmp_path, objects=["cat"], steps=800, batch_size=4, crop=64, image_scale=0.5, region="mask_ring",
+               alpha=1.0, lr=3e-3, lr_halve_every=300, eval_samples=64, checkpoint_every=400, iterations=5)
     summary = T.train(cfg, progress=False)
     losses = np.asarray(summary["losses"])
-    assert len(losses) == 120 and np.isfinite(losses).all()
-    assert losses[-30:].mean() < 0.8 * losses[:30].mean(), (losses[:30].mean(), losses[-30:].mean())
+    assert len(losses) == 800 and np.isfinite(losses).all()
+    assert losses[-100:].mean() < 0.5 * losses[:100].mean(), (losses[:100].mean(), losses[-100:].mean())
+    ev = summary["eval"]
+    assert ev["samples"] == 64
+    assert ev["mean_add_refined_mm"] < ev["mean_add_init_mm"], ev
+    assert ev["median_add_refined_mm"] < ev["median_add_init_mm"], ev
     run = tmp_path / "run"
     assert (run / "last.pt").is_file() and (run / "loss_curve.png").read_bytes().startswith(b"\x89PNG")
-    assert json.loads((run / "config.json").read_text())["objects"] == ["ape"]
-    ev = json.loads((run / "eval.json").read_text())
-    assert ev["samples"] == 8 and 0 <= ev["acc_refined"] <= 1
+    assert json.loads((run / "config.json").read_text())["objects"] == ["cat"]
+    assert json.loads((run / "eval.json").read_text()) == ev
     # resume: continues at the saved step with the saved optimiser state
     state = torch.load(run / "last.pt", weights_only=False)
-    assert state["step"] == 120
-    more = T.train(tiny(tmp_path, steps=130, eval_samples=0), resume=str(run / "last.pt"), progress=False)
-    assert more["steps"] == 130 and len(more["losses"]) == 130 and more["losses"][:120] == summary["losses"]
+    assert state["step"] == 800
+    cfg.steps, cfg.eval_samples = 805, 0
+    more = T.train(cfg, resume=str(run / "last.pt"), progress=False)
+    assert more["steps"] == 805 and len(more["losses"]) == 805 and more["losses"][:800] == summary["losses"]
