@@ -46,15 +46,7 @@ class Mesh:
     def diameter(self) -> float:
         """Largest distance between two vertices (metres), the LineMOD threshold's reference length."""
         if "diameter" not in self._device_cache:
-            v = self.vertices.astype(np.float64)
-            try:
-                import trimesh
-
-                hull = trimesh.points.PointCloud(v).convex_hull.vertices
-            except Exception:  # degenerate hull (flat mesh): fall back to all vertices
-                hull = v
-            d = np.sqrt(((hull[:, None, :] - hull[None, :, :]) ** 2).sum(-1)).max()
-            self._device_cache["diameter"] = float(d)
+            self._device_cache["diameter"] = _max_pairwise_distance(self.vertices)
         return self._device_cache["diameter"]
 
     def normalized_coordinates(self) -> np.ndarray:
@@ -62,6 +54,29 @@ class Mesh:
         lo = self.vertices.min(0)
         extent = np.maximum(self.vertices.max(0) - lo, 1e-12)
         return ((self.vertices - lo) / extent).astype(np.float32)
+
+
+def _max_pairwise_distance(points: np.ndarray, chunk: int = 2048) -> float:
+    """Exact diameter of a point set, max |p_i - p_j| (float64).
+
+    A lower bound ``D`` from the extreme points along 256 directions prunes the set: a pair longer than ``D``
+    needs both points farther than ``D - R`` from the centroid (``R``: the largest such distance); the rest is
+    an exact blocked Gram-matrix search.
+    """
+    p = points.astype(np.float64)
+    p = p - p.mean(0)
+    dirs = np.random.default_rng(0).standard_normal((256, 3))
+    proj = p @ dirs.T
+    cand = p[np.unique(np.concatenate([proj.argmax(0), proj.argmin(0)]))]
+    lower = float(np.sqrt(((cand[:, None] - cand[None]) ** 2).sum(-1).max()))
+    radius = np.linalg.norm(p, axis=1)
+    keep = np.unique(p[radius >= lower - radius.max() - 1e-12], axis=0)
+    sq = (keep * keep).sum(1)
+    best = lower * lower
+    for s in range(0, len(keep), chunk):
+        block = sq[s : s + chunk, None] + sq[None, :] - 2.0 * (keep[s : s + chunk] @ keep.T)
+        best = max(best, float(block.max()))
+    return float(np.sqrt(max(best, 0.0)))
 
 
 def make_mesh(vertices, faces, colors=None, name: str = "mesh", scale: float = 1.0) -> Mesh:

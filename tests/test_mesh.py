@@ -83,3 +83,13 @@ def test_degenerate_faces_dropped_with_warning(caplog):
     assert "dropping 2 degenerate" in caplog.text
     with pytest.raises(ValueError, match="every face is degenerate"):
         rw.make_mesh(v, faces[1:])
+
+
+def test_diameter_is_the_exact_max_pairwise_distance():
+    from repose_warp.mesh import _max_pairwise_distance
+
+    rng = np.random.default_rng(0)
+    for n, shape in ((4, (1, 1, 1)), (300, (1.0, 0.3, 0.1)), (2000, (0.2, 1.0, 0.5))):
+        x = rng.standard_normal((n, 3)) * shape
+        ref = np.sqrt(((x[:, None] - x[None]) ** 2).sum(-1).max())
+        assert abs(_max_pairwise_distance(x, chunk=97) - ref) < 1e-12
