@@ -188,6 +188,25 @@ def open_usd_stage(path: str | os.PathLike):
     return stage
 
 
+def find_usd_prim(stage, prim_path: str | None, kind: str):
+    """The prim at ``prim_path`` (checked to be a ``UsdGeom.<kind>``), or the first such prim when None."""
+    from pxr import UsdGeom
+
+    schema = getattr(UsdGeom, kind)
+    where = stage.GetRootLayer().identifier
+    if prim_path is None:
+        prim = next((p for p in stage.Traverse() if p.IsA(schema)), None)
+        if prim is None:
+            raise ValueError(f"{where}: no UsdGeom.{kind} prim in the stage: no {kind} to use (pass its path)")
+        return prim
+    prim = stage.GetPrimAtPath(prim_path)
+    if not prim.IsValid():
+        raise ValueError(f"{where}: no prim at {prim_path}")
+    if not prim.IsA(schema):
+        raise ValueError(f"{where}: prim {prim_path} is a {prim.GetTypeName() or 'typeless prim'}, not a {kind}")
+    return prim
+
+
 def mesh_from_usd_prim(prim, scale: float, time=None) -> Mesh:
     """A ``UsdGeom.Mesh`` prim's local points and faces as a :class:`Mesh` (polygons fan-triangulated)."""
     from pxr import Usd, UsdGeom
@@ -227,17 +246,7 @@ def load_usd_mesh(path: str | os.PathLike, prim_path: str | None = None, scale: 
     from pxr import UsdGeom
 
     stage = open_usd_stage(path)
-    path = os.fspath(path)
-    if prim_path is None:
-        prim = next((p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)), None)
-        if prim is None:
-            raise ValueError(f"{path}: no UsdGeom.Mesh prim in the stage")
-    else:
-        prim = stage.GetPrimAtPath(prim_path)
-        if not prim.IsValid():
-            raise ValueError(f"{path}: no prim at {prim_path}")
-        if not prim.IsA(UsdGeom.Mesh):
-            raise ValueError(f"{path}: prim {prim_path} is a {prim.GetTypeName() or 'typeless prim'}, not a Mesh")
+    prim = find_usd_prim(stage, prim_path, "Mesh")
     if scale is None:
         scale = float(UsdGeom.GetStageMetersPerUnit(stage))
     return mesh_from_usd_prim(prim, scale)

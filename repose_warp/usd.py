@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .mesh import make_mesh, mesh_from_usd_prim, open_usd_stage
+from .mesh import find_usd_prim, make_mesh, mesh_from_usd_prim, open_usd_stage
 
 __all__ = ["UsdScene", "load_scene", "write_refined_poses", "camera_intrinsics"]
 
@@ -98,14 +98,7 @@ def load_scene(path: str | os.PathLike, camera: str | None = None, objects: list
     stage = open_usd_stage(path)
     path = os.fspath(path)
     tc = _time_code(time)
-    if camera is None:
-        cam_prim = next((p for p in stage.Traverse() if p.IsA(UsdGeom.Camera)), None)
-        if cam_prim is None:
-            raise ValueError(f"{path}: no Camera prim in the stage (pass camera=...)")
-    else:
-        cam_prim = stage.GetPrimAtPath(camera)
-        if not cam_prim.IsValid() or not cam_prim.IsA(UsdGeom.Camera):
-            raise ValueError(f"{path}: {camera} is not a Camera prim")
+    cam_prim = find_usd_prim(stage, camera, "Camera")
     mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
     gf_cam = UsdGeom.Camera(cam_prim).GetCamera(tc)
     K, size = camera_intrinsics(gf_cam, width, height)
@@ -116,14 +109,7 @@ def load_scene(path: str | os.PathLike, camera: str | None = None, objects: list
         if not prims:
             raise ValueError(f"{path}: no Mesh prims in the stage")
     else:
-        prims = []
-        for o in objects:
-            p = stage.GetPrimAtPath(o)
-            if not p.IsValid():
-                raise ValueError(f"{path}: no prim at {o}")
-            if not p.IsA(UsdGeom.Mesh):
-                raise ValueError(f"{path}: {o} is a {p.GetTypeName() or 'typeless prim'}, not a Mesh")
-            prims.append(p)
+        prims = [find_usd_prim(stage, o, "Mesh") for o in objects]
     meshes, poses = [], []
     for p in prims:
         local = mesh_from_usd_prim(p, mpu, time)
