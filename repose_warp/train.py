@@ -113,6 +113,8 @@ class Progress:
     def __init__(self, total: int, start: int = 0, stream=sys.stderr):
         self.total, self.n, self.stream, self.t0 = total, start, stream, time.time()
         self.start = start
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self.every = max(1, (total - start) // 50)
 
     def update(self, **stats):
         self.n += 1
@@ -121,11 +123,16 @@ class Progress:
         eta = (self.total - self.n) / max(rate, 1e-9)
         bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
         text = " ".join(f"{k} {v:.4g}" for k, v in stats.items())
-        self.stream.write(f"\r[{bar}] {self.n}/{self.total} {text} ({rate:.2f} it/s, eta {eta:.0f}s) ")
+        line = f"[{bar}] {self.n}/{self.total} {text} ({rate:.2f} it/s, eta {eta:.0f}s)"
+        if self.tty:
+            self.stream.write(f"\r{line} ")
+        elif self.n % self.every == 0 or self.n == self.total:
+            self.stream.write(line + "\n")  # a log file or pipe gets whole lines, about 50 of them
         self.stream.flush()
 
     def close(self):
-        self.stream.write("\n")
+        if self.tty:
+            self.stream.write("\n")
 
 
 def compute_loss(model, batch, alpha: float, iterations: int):
@@ -185,6 +192,33 @@ def evaluate(model, generator, samples: int, batch_size: int, iterations: int):
     return {"samples": samples, "acc_init": float(M.accuracy(e0, d)), "acc_refined": float(M.accuracy(e1, d)),
             "mean_add_init_mm": float(e0.mean()) * 1e3, "mean_add_refined_mm": float(e1.clamp(max=1.0).mean()) * 1e3,
             "median_add_init_mm": float(e0.median()) * 1e3, "median_add_refined_mm": float(e1.median()) * 1e3}
+
+
+@torch.no_grad()
+def save_overlays(model, generator, path: str, count: int = 6, iterations: int = 5, index: int = 0) -> str:
+    """A PNG of ``count`` held-out samples (batch ``index`` of ``generator``): the image with the silhouette
+    contours of the ground truth (blue), the initial pose (red) and the refined pose (green)."""
+    from .imageio import contour, write_png
+    from .render import render
+
+    was_training = model.training
+    model.eval()
+    batch = generator.batch(index, count)
+    out = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=iterations)
+    model.train(was_training)
+    meshes = [model.meshes[n] for n in batch.names]
+    size = batch.images.shape[2:]
+    ones = [torch.ones(m.num_vertices, 1, device=batch.images.device) for m in meshes]
+    masks = [render(meshes, ones, p.float(), batch.K, size).mask.cpu().numpy()
+             for p in (batch.poses_gt, batch.poses_init, out.poses.detach())]
+    images = (batch.images.permute(0, 2, 3, 1).clamp(0, 1).cpu().numpy() * 255).astype(np.uint8)
+    panels = []
+    for b in range(count):
+        img = images[b].copy()
+        for m, color in zip(masks, ((60, 120, 255), (255, 40, 40), (40, 255, 40))):
+            img[contour(m[b])] = color
+        panels.append(np.pad(img, ((2, 2), (2, 2), (0, 0)), constant_values=255))
+    return write_png(path, np.concatenate(panels, 1), overwrite=True)
 
 
 def build(config: TrainConfig):
@@ -264,6 +298,8 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
         atomic_write_bytes(os.path.join(config.out, "eval.json"), json.dumps(summary["eval"], indent=1).encode(),
                            overwrite=True)
         logger.info("held-out: %s", json.dumps(summary["eval"]))
+        save_overlays(model, eval_gen, os.path.join(config.out, "eval_overlays.png"), min(6, config.eval_samples),
+                      config.iterations)
     summary["model"] = model
     return summary
 

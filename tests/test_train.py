@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from repose_warp import train as T
+from repose_warp.imageio import read_png
 
 from conftest import LINEMOD, TEST_DEVICE, linemod_path
 
@@ -50,9 +51,26 @@ def test_tiny_training_loss_falls_refinement_helps_and_resumes(tmp_path):
     assert (run / "last.pt").is_file() and (run / "loss_curve.png").read_bytes().startswith(b"\x89PNG")
     assert json.loads((run / "config.json").read_text())["objects"] == ["cat"]
     assert json.loads((run / "eval.json").read_text()) == ev
+    overlays = read_png(run / "eval_overlays.png")  # 6 panels of 64 px crops with a 2 px frame
+    assert overlays.shape == (68, 6 * 68, 3)
+    for color in ((60, 120, 255), (255, 40, 40), (40, 255, 40)):  # gt, initial, refined contours drawn
+        assert (overlays == color).all(-1).sum() > 20, color
     # resume: continues at the saved step with the saved optimiser state
     state = torch.load(run / "last.pt", weights_only=False)
     assert state["step"] == 800
     cfg.steps, cfg.eval_samples = 805, 0
     more = T.train(cfg, resume=str(run / "last.pt"), progress=False)
     assert more["steps"] == 805 and len(more["losses"]) == 805 and more["losses"][:800] == summary["losses"]
+
+
+def test_progress_writes_whole_lines_to_a_log():
+    import io
+
+    log = io.StringIO()
+    bar = T.Progress(200, stream=log)
+    for _ in range(200):
+        bar.update(loss=0.5)
+    bar.close()
+    lines = log.getvalue().splitlines()
+    assert "\r" not in log.getvalue() and len(lines) == 50
+    assert lines[-1].startswith("[" + "#" * 30 + "] 200/200 loss 0.5")

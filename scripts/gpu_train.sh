@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# On the GPU machine (after the Warp bundle is staged, see DEVELOPERS.md): install the project and train one
+# run within a time budget; config.json, eval.json, loss_curve.png, eval_overlays.png and the log go to $OUT.
+# Usage: TRAIN_SECONDS=480 bash scripts/gpu_train.sh DATA_DIR RUN_DIR [repose-warp train args...]
+#   DATA_DIR holds linemod/models (and optionally 000001-color.png, used for background crops).
+#   A short probe run (same args) measures it/s; the run then gets --steps = rate x TRAIN_SECONDS and its
+#   learning rate is halved every quarter of them (unless the args set --steps / --lr-halve-every).
+set -uo pipefail
+REPO="$(cd "$(dirname "$0")/.." && pwd)"
+DATA="$1"; RUN="$2"; shift 2
+OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
+source /tmp/rw_site/env.sh
+if [ ! -d /tmp/rw_proj/repose_warp ]; then
+  pip install -q --no-deps --no-build-isolation --no-index --target /tmp/rw_proj "$REPO" 2>&1 | grep -v "root' user" || true
+fi
+export PYTHONPATH=/tmp/rw_proj${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/card.txt"
+BG=(); [ -f "$DATA/000001-color.png" ] && BG=(--background "$DATA/000001-color.png")
+ARGS=(--data "$DATA/linemod/models" "${BG[@]}" --device "${DEVICE:-cuda}" "$@")
+cd /tmp
+train() { python -m repose_warp.train "${ARGS[@]}" "$@" 2>&1 | grep -v "^Module\|^Warp\|^   "; }
+train --steps 5 --eval-samples 0 --out /tmp/rw_probe > /dev/null   # compiles the kernels
+P0=$(date +%s.%N); train --steps 100 --eval-samples 0 --out /tmp/rw_probe > "$OUT/probe.log"; P1=$(date +%s.%N)
+RATE=$(python -c "print(100 / ($P1 - $P0))")
+STEPS=$(python -c "print(max(100, int($RATE * ${TRAIN_SECONDS:-480})))")
+echo "probe: $RATE it/s (with start-up) -> --steps $STEPS" | tee "$OUT/probe.txt"
+train --steps "$STEPS" --lr-halve-every $((STEPS / 4 + 1)) --out "$RUN" "$@" | tee "$OUT/train.log" | tail -4
+for f in config.json eval.json loss_curve.png eval_overlays.png; do [ -f "$RUN/$f" ] && cp "$RUN/$f" "$OUT/"; done
+ls "$OUT"
