@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# On the GPU machine (after the Warp bundle is staged, see DEVELOPERS.md): install the project, run the test
+# On the GPU machine (after the Warp bundle is staged into /tmp/rw_site): install the project, run the test
 # suite on CUDA, the CPU/CUDA agreement check, the benchmark and the demo. Logs and results go to $OUT.
 # Usage: bash scripts/gpu_check.sh DATA_DIR [CPU_REFERENCE.pt] [BENCH_ARGS...]
 set -uo pipefail

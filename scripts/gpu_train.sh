@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# On the GPU machine (after the Warp bundle is staged, see DEVELOPERS.md): install the project and train one
+# On the GPU machine (after the Warp bundle is staged into /tmp/rw_site): install the project and train one
 # run within a time budget; config.json, eval.json, loss_curve.png, eval_overlays.png and the log go to $OUT.
 # Usage: TRAIN_SECONDS=480 bash scripts/gpu_train.sh DATA_DIR RUN_DIR [repose-warp train args...]
 #   DATA_DIR holds linemod/models (and optionally 000001-color.png, used for background crops).
