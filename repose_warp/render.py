@@ -103,11 +103,17 @@ def interpolate_features(result: RenderResult, meshes, vertex_features) -> torch
     B = result.face_id.shape[0]
     meshes = _checks.as_mesh_list(meshes, B)
     feats = _checks.as_feature_list(vertex_features, meshes, result.face_id.device)
-    out = []
+    H, W = result.face_id.shape[1:]
+    d = feats[0].shape[1]
+    rows = []
     for b in range(B):
+        # only covered pixels are gathered, with index_select (its backward is an atomic index_add; a
+        # gather over the whole crop sends every background pixel's zero gradient to one face, and torch's
+        # sort-based index backward then serialises on those duplicates)
+        pixels = torch.nonzero(result.mask[b].reshape(-1)).squeeze(1)
         faces = torch.from_numpy(meshes[b].faces).to(result.face_id.device).long()
-        fid = result.face_id[b].long().clamp(min=0)
-        corners = feats[b][faces[fid]]  # (H, W, 3, d)
-        f = (result.bary[b].unsqueeze(-1) * corners).sum(-2)
-        out.append(f * result.mask[b].unsqueeze(-1))
-    return torch.stack(out)
+        corner_ids = faces.index_select(0, result.face_id[b].reshape(-1).index_select(0, pixels).long())  # (P, 3)
+        corners = feats[b].index_select(0, corner_ids.reshape(-1)).view(-1, 3, d)
+        bary = result.bary[b].reshape(H * W, 3).index_select(0, pixels)
+        rows.append(feats[b].new_zeros(H * W, d).index_copy(0, pixels, (bary.unsqueeze(-1) * corners).sum(1)))
+    return torch.stack(rows).view(B, H, W, d)

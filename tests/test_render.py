@@ -105,3 +105,27 @@ def test_behind_camera_and_near_plane():
     assert not r.mask[0].any() and not r.mask[2].any()
     assert torch.isfinite(r.features).all() and torch.isfinite(r.depth).all()
     assert (r.depth[1][r.mask[1]] >= 0.01).all()  # nothing nearer than the near plane survives
+
+
+def test_interpolate_features_values_and_gradient_match_numpy(duck, ape):
+    """The torch re-interpolation equals the kernel's features, and its gradient to the vertex features is
+    the brute-force accumulation sum over pixels of bary_k * upstream onto the face's k-th vertex."""
+    gen = torch.Generator().manual_seed(7)
+    poses = random_poses(2, gen).float()
+    K = G.intrinsics_from_fov(40, 56, 300.0)
+    meshes = [duck, ape]
+    feats = [torch.rand(m.num_vertices, 4, generator=gen, requires_grad=True) for m in meshes]
+    r = rw.render(meshes, [f.detach() for f in feats], poses, K, (40, 56))
+    out = rw.interpolate_features(r, meshes, feats)
+    assert out.shape == (2, 40, 56, 4)
+    assert torch.allclose(out, r.features, atol=1e-5)
+    upstream = torch.randn(out.shape, generator=gen)
+    (out * upstream).sum().backward()
+    for b, m in enumerate(meshes):
+        face, bary, up = r.face_id[b].numpy(), r.bary[b].numpy().astype(np.float64), upstream[b].numpy()
+        expected = np.zeros((m.num_vertices, 4))
+        for y, x in zip(*np.nonzero(face >= 0)):
+            for k in range(3):
+                expected[m.faces[face[y, x], k]] += bary[y, x, k] * up[y, x]
+        assert (face >= 0).sum() > 100
+        np.testing.assert_allclose(feats[b].grad.numpy(), expected, atol=1e-5)
