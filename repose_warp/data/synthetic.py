@@ -131,7 +131,7 @@ class SyntheticGenerator:
         self.backgrounds = [np.asarray(b) for b in backgrounds]
         self.symmetric = set(symmetric)
         self.crop, self.seed, self.device = crop, seed, torch.device(device)
-        self._attrs = {}
+        self._attrs, self._background_tensors = {}, []
         for n in self.names:
             m = meshes[n]
             colors = m.colors if m.colors is not None else np.full((m.num_vertices, 3), 0.6, np.float32)
@@ -175,39 +175,49 @@ class SyntheticGenerator:
         diffuse = (0.4 + 0.6 * torch.rand(size, 1, 1, 1, generator=gen)).to(dev)
         lambert = (-(n_cam * light[:, None, None, :]).sum(-1, keepdim=True)).clamp(min=0)
         obj = (albedo * (ambient + diffuse * lambert)).clamp(0, 1)
-        bg = self._backgrounds(size, gen).to(dev)
+        bg = self._backgrounds(size, gen)
         mask = r.mask
         img = torch.where(mask[..., None], obj, bg)
         img, mask = self._occlude(img, mask, gen)
-        img = self._jitter(img, gen)
+        img = self._jitter(img, gen, self._device_generator(index))
         return SyntheticBatch(
             images=img.permute(0, 3, 1, 2).contiguous(), names=names, poses_gt=poses_gt.float().to(dev),
             poses_init=poses_init.float().to(dev), K=K.float().to(dev), masks=mask,
             diameters=diameters.float().to(dev),
             symmetric=torch.tensor([n in self.symmetric for n in names], device=dev))
 
-    # --- image synthesis helpers (all driven by the batch's generator) ---
+    def _device_generator(self, index: int) -> torch.Generator:
+        """The generator for full-image random tensors: the batch's own (CPU) generator on the CPU; on
+        another device one of that device, seeded from the batch, so that per-pixel noise is drawn where the
+        images are instead of being drawn on the host and copied (deterministic per device type)."""
+        if self.device.type == "cpu":
+            return None
+        return torch.Generator(device=self.device).manual_seed(self.seed * 1_000_003 + index + 7_777_777)
+
+    # --- image synthesis helpers (all driven by the batch's generator; images built on self.device) ---
     def _backgrounds(self, size, gen):
-        S = self.crop
+        S, dev = self.crop, self.device
+        if len(self._background_tensors) != len(self.backgrounds):
+            self._background_tensors = [torch.from_numpy(np.ascontiguousarray(b)).to(dev) for b in self.backgrounds]
         out = []
         for _ in range(size):
             kind = int(torch.randint(3 if self.backgrounds else 2, (1,), generator=gen))
             if kind == 2:
-                src = self.backgrounds[int(torch.randint(len(self.backgrounds), (1,), generator=gen))]
+                src = self._background_tensors[int(torch.randint(len(self.backgrounds), (1,), generator=gen))]
                 h, w = src.shape[:2]
                 y = int(torch.randint(max(h - S, 0) + 1, (1,), generator=gen))
                 x = int(torch.randint(max(w - S, 0) + 1, (1,), generator=gen))
-                crop = torch.from_numpy(np.ascontiguousarray(src[y : y + S, x : x + S])).float() / 255
+                crop = src[y : y + S, x : x + S].float() / 255
                 out.append(torch.nn.functional.pad(crop.permute(2, 0, 1), (0, S - crop.shape[1], 0, S - crop.shape[0]),
                                                    mode="replicate").permute(1, 2, 0))
             elif kind == 1:  # smooth colour noise
-                low = torch.rand(1, 3, 8, 8, generator=gen)
+                low = torch.rand(1, 3, 8, 8, generator=gen).to(dev)
                 out.append(torch.nn.functional.interpolate(low, size=(S, S), mode="bicubic", align_corners=False)[0]
                            .permute(1, 2, 0).clamp(0, 1))
             else:  # stripes / checker of two random colours
-                c0, c1 = torch.rand(3, generator=gen), torch.rand(3, generator=gen)
+                c0, c1 = torch.rand(3, generator=gen).to(dev), torch.rand(3, generator=gen).to(dev)
                 period = 4 + int(torch.randint(40, (1,), generator=gen))
-                yy, xx = torch.meshgrid(torch.arange(S), torch.arange(S), indexing="ij")
+                yy, xx = torch.meshgrid(torch.arange(S, device=dev), torch.arange(S, device=dev), indexing="ij")
                 angle = torch.rand(1, generator=gen).item() * math.pi
                 u = (xx * math.cos(angle) + yy * math.sin(angle)) // period
                 pattern = (u % 2).float() if torch.rand(1, generator=gen).item() < 0.5 else (
@@ -239,7 +249,7 @@ class SyntheticGenerator:
             mask[b] &= ~occ
         return img, mask
 
-    def _jitter(self, img, gen):
+    def _jitter(self, img, gen, device_gen=None):
         B = img.shape[0]
         dev = img.device
         bright = (1 + 0.4 * (torch.rand(B, 1, 1, 1, generator=gen) - 0.5)).to(dev)
@@ -264,7 +274,12 @@ class SyntheticGenerator:
             else:
                 out.append(x[b : b + 1])
         x = torch.cat(out)
-        noise = (torch.randn(x.shape, generator=gen) * (0.03 * torch.rand(B, 1, 1, 1, generator=gen))).to(dev)
+        if device_gen is None:  # the CPU stream: noise first, then its amplitude
+            noise = torch.randn(x.shape, generator=gen)
+            noise = (noise * (0.03 * torch.rand(B, 1, 1, 1, generator=gen))).to(dev)
+        else:
+            noise = torch.randn(x.shape, generator=device_gen, device=dev)
+            noise = noise * (0.03 * torch.rand(B, 1, 1, 1, generator=gen)).to(dev)
         return (x + noise).clamp(0, 1).permute(0, 2, 3, 1)
 
 
