@@ -42,6 +42,7 @@ class TrainConfig:
     width: int = 64
     channels: int = 3
     region: str = "interior"  # pixel rule of the LM normal equations (see repose_warp.refine)
+    diff_region: str = "object"  # pixels of L_diff: "object" (visible object, published) or "crop" (+ background)
     seed: int = 0
     eval_seed: int = 1000
     eval_samples: int = 100
@@ -67,6 +68,8 @@ class TrainConfig:
             raise ValueError("objects: name at least one LineMOD object")
         if self.region not in ("interior", "mask", "mask_ring"):
             raise ValueError(f"region: expected interior, mask or mask_ring, got {self.region!r}")
+        if self.diff_region not in ("object", "crop"):
+            raise ValueError(f"diff_region: expected object or crop, got {self.diff_region!r}")
         return self
 
 
@@ -135,8 +138,24 @@ class Progress:
             self.stream.write("\n")
 
 
-def compute_loss(model, batch, alpha: float, iterations: int):
-    """Training loss of one synthetic batch; returns (loss, stats dict, model output)."""
+def diff_mask(visible: torch.Tensor, rendered_at_gt: torch.Tensor, diff_region: str = "object") -> torch.Tensor:
+    """(B, H, W) bool pixels of L_diff. ``visible``: the object's unoccluded pixels in the image;
+    ``rendered_at_gt``: the mask rendered at the ground truth. "object": visible object pixels (the published
+    loss); "crop": those and the background, where F_inp is pulled to the renderer's zero background; object
+    pixels hidden by an occluder are left out in both."""
+    if diff_region == "object":
+        return visible & rendered_at_gt
+    if diff_region == "crop":
+        return visible | ~rendered_at_gt
+    raise ValueError(f"diff_region: expected object or crop, got {diff_region!r}")
+
+
+def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str = "object"):
+    """Training loss of one synthetic batch; returns (loss, stats dict, model output).
+
+    ``L = mean ADD(-S)(refined, gt) [metres] + alpha * L_diff``; ``L_diff``: squared feature difference of
+    F_inp and the textures rendered at the ground truth, summed over channels, averaged over the pixels of
+    :func:`diff_mask`."""
     from . import metrics as M
     from .render import interpolate_features, render
 
@@ -150,7 +169,7 @@ def compute_loss(model, batch, alpha: float, iterations: int):
         at_gt = render(meshes, [f.detach() for f in out.vertex_features], batch.poses_gt, batch.K,
                        out.feature_map.shape[1:3])
     f_gt = interpolate_features(at_gt, meshes, out.vertex_features)
-    mask = (batch.masks & at_gt.mask).unsqueeze(-1).float()
+    mask = diff_mask(batch.masks, at_gt.mask, diff_region).unsqueeze(-1).float()
     area = mask.sum((1, 2, 3)).clamp(min=1)
     l_diff = (((out.feature_map - f_gt) ** 2) * mask).sum((1, 2, 3)) / area
     # non-finite refinements (diverged poses) must not poison the optimiser: they are skipped
@@ -277,7 +296,7 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
             save("last")
             break
         batch = train_gen.batch(step, config.batch_size)
-        loss, stats, _ = compute_loss(model, batch, config.alpha, config.iterations)
+        loss, stats, _ = compute_loss(model, batch, config.alpha, config.iterations, config.diff_region)
         opt.zero_grad(set_to_none=True)
         if torch.isfinite(loss) and loss.requires_grad:
             loss.backward()

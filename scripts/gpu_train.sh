@@ -20,10 +20,12 @@ ARGS=(--data "$DATA/linemod/models" "${BG[@]}" --device "${DEVICE:-cuda}" "$@")
 cd /tmp
 train() { python -m repose_warp.train "${ARGS[@]}" "$@" 2>&1 | grep -v "^Module\|^Warp\|^   "; }
 train --steps 5 --eval-samples 0 --out /tmp/rw_probe > /dev/null   # compiles the kernels
-P0=$(date +%s.%N); train --steps 100 --eval-samples 0 --out /tmp/rw_probe > "$OUT/probe.log"; P1=$(date +%s.%N)
-RATE=$(python -c "print(100 / ($P1 - $P0))")
+# two probe runs with the same start-up: their difference in wall time is 100 steps
+P0=$(date +%s.%N); train --steps 20 --eval-samples 0 --out /tmp/rw_probe_20 > /dev/null; P1=$(date +%s.%N)
+train --steps 120 --eval-samples 0 --out /tmp/rw_probe_120 > "$OUT/probe.log"; P2=$(date +%s.%N)
+RATE=$(python -c "print(100 / max(($P2 - $P1) - ($P1 - $P0), 1e-3))")
 STEPS=$(python -c "print(max(100, int($RATE * ${TRAIN_SECONDS:-480})))")
-echo "probe: $RATE it/s (with start-up) -> --steps $STEPS" | tee "$OUT/probe.txt"
+echo "probe: $RATE it/s -> --steps $STEPS" | tee "$OUT/probe.txt"
 train --steps "$STEPS" --lr-halve-every $((STEPS / 4 + 1)) --out "$RUN" "$@" | tee "$OUT/train.log" | tail -4
 for f in config.json eval.json loss_curve.png eval_overlays.png; do [ -f "$RUN/$f" ] && cp "$RUN/$f" "$OUT/"; done
 ls "$OUT"

@@ -27,6 +27,8 @@ def test_bad_configs_give_clear_errors(tmp_path):
         tiny(tmp_path, crop=100).validate()
     with pytest.raises(ValueError, match="steps"):
         tiny(tmp_path, steps=0).validate()
+    with pytest.raises(ValueError, match="diff_region"):
+        tiny(tmp_path, diff_region="everywhere").validate()
     with pytest.raises(ValueError, match="unknown LineMOD object"):
         T.build(tiny(tmp_path, objects=["teapot"]))
     with pytest.raises(FileNotFoundError):
@@ -79,3 +81,12 @@ def test_progress_writes_whole_lines_to_a_log():
     lines = log.getvalue().splitlines()
     assert "\r" not in log.getvalue() and len(lines) == 50
     assert lines[-1].startswith("[" + "#" * 30 + "] 200/200 loss 0.5")
+
+
+def test_diff_mask_regions():
+    visible = torch.tensor([[True, False, False, True]])  # object seen, hidden by an occluder, background, seen
+    at_gt = torch.tensor([[True, True, False, True]])
+    assert T.diff_mask(visible, at_gt, "object").tolist() == [[True, False, False, True]]
+    assert T.diff_mask(visible, at_gt, "crop").tolist() == [[True, False, True, True]]
+    with pytest.raises(ValueError, match="diff_region"):
+        T.diff_mask(visible, at_gt, "ring")
