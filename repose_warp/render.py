@@ -73,9 +73,8 @@ def render(meshes, vertex_features, poses, K, image_size, near: float = 0.01, ba
         buffers.launch(wp_view(poses_c, wp.mat44), wp_view(K_c, wp.mat33), wp_view(vf), float(near), float(background))
     face_id = buffers.face_id.view(B, H, W)
     # face ids are global across the batch; report them per object
-    offsets = torch.tensor([0] + [m.num_faces for m in meshes[:-1]], device=device).cumsum(0).to(torch.int32)
     mask = face_id >= 0
-    local = torch.where(mask, face_id - offsets.view(B, 1, 1), face_id)
+    local = torch.where(mask, face_id - packed.face_offsets.view(B, 1, 1), face_id)
     return RenderResult(
         features=buffers.features.view(B, H, W, d),
         mask=mask,
@@ -100,20 +99,18 @@ def interpolate_features(result: RenderResult, meshes, vertex_features) -> torch
     Returns:
         (B, H, W, d) float32, ``0`` outside the mask.
     """
-    B = result.face_id.shape[0]
+    B, H, W = result.face_id.shape
+    device = result.face_id.device
     meshes = _checks.as_mesh_list(meshes, B)
-    feats = _checks.as_feature_list(vertex_features, meshes, result.face_id.device)
-    H, W = result.face_id.shape[1:]
-    d = feats[0].shape[1]
-    rows = []
-    for b in range(B):
-        # only covered pixels are gathered, with index_select (its backward is an atomic index_add; a
-        # gather over the whole crop sends every background pixel's zero gradient to one face, and torch's
-        # sort-based index backward then serialises on those duplicates)
-        pixels = torch.nonzero(result.mask[b].reshape(-1)).squeeze(1)
-        faces = torch.from_numpy(meshes[b].faces).to(result.face_id.device).long()
-        corner_ids = faces.index_select(0, result.face_id[b].reshape(-1).index_select(0, pixels).long())  # (P, 3)
-        corners = feats[b].index_select(0, corner_ids.reshape(-1)).view(-1, 3, d)
-        bary = result.bary[b].reshape(H * W, 3).index_select(0, pixels)
-        rows.append(feats[b].new_zeros(H * W, d).index_copy(0, pixels, (bary.unsqueeze(-1) * corners).sum(1)))
-    return torch.stack(rows).view(B, H, W, d)
+    feats = _checks.as_feature_list(vertex_features, meshes, device)
+    packed = pack_meshes(meshes, device)
+    vf = torch.cat(feats)  # (V, d) in the packed vertex order, differentiable
+    # only covered pixels are gathered, with index_select (its backward is an atomic index_add; a gather over
+    # the whole crop sends every background pixel's zero gradient to one face, and torch's sort-based index
+    # backward then serialises on those duplicates)
+    pixels = torch.nonzero(result.mask.reshape(-1)).squeeze(1)
+    faces = (result.face_id + packed.face_offsets.view(B, 1, 1)).reshape(-1).index_select(0, pixels)
+    corners = vf.index_select(0, packed.faces.index_select(0, faces).reshape(-1).long()).view(-1, 3, vf.shape[1])
+    bary = result.bary.reshape(-1, 3).index_select(0, pixels)
+    out = vf.new_zeros(B * H * W, vf.shape[1]).index_copy(0, pixels, (bary.unsqueeze(-1) * corners).sum(1))
+    return out.view(B, H, W, -1)
