@@ -87,8 +87,8 @@ class PackedBatch:
             torch.arange(len(meshes), dtype=torch.int32), torch.tensor(counts)
         ).to(device)
         # (B,) int32 index of each object's first face in ``faces`` (global face id = local + offset)
-        self.face_offsets = torch.tensor([0] + [m.num_faces for m in meshes[:-1]]).cumsum(0).to(
-            device=device, dtype=torch.int32)
+        self.face_offsets_host = [0] + list(torch.tensor([m.num_faces for m in meshes[:-1]]).cumsum(0).tolist())
+        self.face_offsets = torch.tensor(self.face_offsets_host, dtype=torch.int32, device=device)
         self.face_object = torch.repeat_interleave(
             torch.arange(len(meshes), dtype=torch.int32), torch.tensor([m.num_faces for m in meshes])
         ).to(device)

@@ -104,13 +104,19 @@ def interpolate_features(result: RenderResult, meshes, vertex_features) -> torch
     meshes = _checks.as_mesh_list(meshes, B)
     feats = _checks.as_feature_list(vertex_features, meshes, device)
     packed = pack_meshes(meshes, device)
-    vf = torch.cat(feats)  # (V, d) in the packed vertex order, differentiable
-    # only covered pixels are gathered, with index_select (its backward is an atomic index_add; a gather over
-    # the whole crop sends every background pixel's zero gradient to one face, and torch's sort-based index
-    # backward then serialises on those duplicates)
-    pixels = torch.nonzero(result.mask.reshape(-1)).squeeze(1)
-    faces = (result.face_id + packed.face_offsets.view(B, 1, 1)).reshape(-1).index_select(0, pixels)
-    corners = vf.index_select(0, packed.faces.index_select(0, faces).reshape(-1).long()).view(-1, 3, vf.shape[1])
-    bary = result.bary.reshape(-1, 3).index_select(0, pixels)
-    out = vf.new_zeros(B * H * W, vf.shape[1]).index_copy(0, pixels, (bary.unsqueeze(-1) * corners).sum(1))
-    return out.view(B, H, W, -1)
+    faces_global = packed.faces.long()  # cached on the device; global vertex ids
+    rows = []
+    for b in range(B):
+        # per object, so that each object's gradient is accumulated on its own (the same rounding for a
+        # texture shared by several objects as for separate ones); only covered pixels are gathered, with
+        # index_select, whose backward is an atomic index_add (a gather over the whole crop sends every
+        # background pixel's zero gradient to one face, and torch's sort-based index backward then
+        # serialises on those duplicates)
+        pixels = torch.nonzero(result.mask[b].reshape(-1)).squeeze(1)
+        faces = result.face_id[b].reshape(-1).index_select(0, pixels).long() + int(packed.face_offsets_host[b])
+        corner_ids = faces_global.index_select(0, faces) - packed.vertex_offsets[b]  # (P, 3) local vertex ids
+        corners = feats[b].index_select(0, corner_ids.reshape(-1)).view(-1, 3, feats[b].shape[1])
+        bary = result.bary[b].reshape(H * W, 3).index_select(0, pixels)
+        values = (bary.unsqueeze(-1) * corners).sum(1)
+        rows.append(feats[b].new_zeros(H * W, values.shape[1]).index_copy(0, pixels, values))
+    return torch.stack(rows).view(B, H, W, -1)
