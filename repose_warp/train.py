@@ -22,6 +22,8 @@ import torch
 
 logger = logging.getLogger("repose_warp.train")
 
+DIFF_REGIONS = ("object", "crop")  # pixels of L_diff, see diff_mask
+
 
 @dataclass
 class TrainConfig:
@@ -66,10 +68,12 @@ class TrainConfig:
             raise ValueError("lr must be > 0 and alpha >= 0")
         if not self.objects:
             raise ValueError("objects: name at least one LineMOD object")
-        if self.region not in ("interior", "mask", "mask_ring"):
-            raise ValueError(f"region: expected interior, mask or mask_ring, got {self.region!r}")
-        if self.diff_region not in ("object", "crop"):
-            raise ValueError(f"diff_region: expected object or crop, got {self.diff_region!r}")
+        from ._pipeline import REGIONS
+
+        if self.region not in REGIONS:
+            raise ValueError(f"region: expected one of {sorted(REGIONS)}, got {self.region!r}")
+        if self.diff_region not in DIFF_REGIONS:
+            raise ValueError(f"diff_region: expected one of {DIFF_REGIONS}, got {self.diff_region!r}")
         return self
 
 
@@ -138,6 +142,27 @@ class Progress:
             self.stream.write("\n")
 
 
+def vertices_on(mesh, device) -> torch.Tensor:
+    """(N, 3) float32 vertices of ``mesh`` on ``device``, uploaded once (kept in the mesh's device cache)."""
+    key = ("vertices", str(device))
+    if key not in mesh._device_cache:
+        mesh._device_cache[key] = torch.from_numpy(mesh.vertices).to(device)
+    return mesh._device_cache[key]
+
+
+def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.Tensor, symmetric: torch.Tensor):
+    """(B,) ADD(-S) in metres of ``poses`` against ``poses_gt`` (B, 4, 4); ``names`` picks each sample's mesh
+    from ``meshes`` and ``symmetric`` (B,) bool the ADD-S samples. One metric call per object in the batch."""
+    from . import metrics as M
+
+    out = poses.new_zeros(len(names))
+    for name in dict.fromkeys(names):
+        idx = torch.tensor([b for b, n in enumerate(names) if n == name], device=poses.device)
+        err = M.add_or_add_s(poses[idx], poses_gt[idx], vertices_on(meshes[name], poses.device), symmetric[idx])
+        out = out.index_put((idx,), err)
+    return out
+
+
 def diff_mask(visible: torch.Tensor, rendered_at_gt: torch.Tensor, diff_region: str = "object") -> torch.Tensor:
     """(B, H, W) bool pixels of L_diff. ``visible``: the object's unoccluded pixels in the image;
     ``rendered_at_gt``: the mask rendered at the ground truth. "object": visible object pixels (the published
@@ -147,7 +172,7 @@ def diff_mask(visible: torch.Tensor, rendered_at_gt: torch.Tensor, diff_region: 
         return visible & rendered_at_gt
     if diff_region == "crop":
         return visible | ~rendered_at_gt
-    raise ValueError(f"diff_region: expected object or crop, got {diff_region!r}")
+    raise ValueError(f"diff_region: expected one of {DIFF_REGIONS}, got {diff_region!r}")
 
 
 def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str = "object"):
@@ -156,14 +181,10 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     ``L = mean ADD(-S)(refined, gt) [metres] + alpha * L_diff``; ``L_diff``: squared feature difference of
     F_inp and the textures rendered at the ground truth, summed over channels, averaged over the pixels of
     :func:`diff_mask`."""
-    from . import metrics as M
     from .render import interpolate_features, render
 
     out = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=iterations)
-    points = [torch.from_numpy(model.meshes[n].vertices).to(batch.images.device) for n in batch.names]
-    add = torch.stack([
-        M.add_or_add_s(out.poses[b : b + 1], batch.poses_gt[b : b + 1], points[b], batch.symmetric[b])[0]
-        for b in range(len(batch.names))])
+    add = add_errors(model.meshes, batch.names, out.poses, batch.poses_gt, batch.symmetric)
     meshes = [model.meshes[n] for n in batch.names]
     with torch.no_grad():
         at_gt = render(meshes, [f.detach() for f in out.vertex_features], batch.poses_gt, batch.K,
@@ -177,9 +198,7 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     l_add = add[ok].mean() if bool(ok.any()) else add.new_zeros(())
     loss = l_add + alpha * l_diff.mean()
     with torch.no_grad():
-        add0 = torch.stack([
-            M.add_or_add_s(batch.poses_init[b : b + 1], batch.poses_gt[b : b + 1], points[b], batch.symmetric[b])[0]
-            for b in range(len(batch.names))])
+        add0 = add_errors(model.meshes, batch.names, batch.poses_init, batch.poses_gt, batch.symmetric)
     stats = {"loss": float(loss.detach()), "add_mm": float(add.detach().mean()) * 1e3, "add0_mm": float(add0.mean()) * 1e3,
              "diff": float(l_diff.detach().mean())}
     return loss, stats, out
@@ -198,15 +217,12 @@ def evaluate(model, generator, samples: int, batch_size: int, iterations: int):
         batch = generator.batch(index, n)
         index += 1
         out = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=iterations)
-        for b, name in enumerate(batch.names):
-            pts = torch.from_numpy(model.meshes[name].vertices).to(batch.images.device)
-            for key, poses in (("add0", batch.poses_init), ("add", out.poses)):
-                rows[key].append(float(M.add_or_add_s(poses[b : b + 1], batch.poses_gt[b : b + 1], pts,
-                                                      batch.symmetric[b])[0]))
-            rows["diam"].append(float(batch.diameters[b]))
+        for key, poses in (("add0", batch.poses_init), ("add", out.poses)):
+            rows[key].append(add_errors(model.meshes, batch.names, poses, batch.poses_gt, batch.symmetric).cpu())
+        rows["diam"].append(batch.diameters.cpu())
         done += n
     model.train()
-    e0, e1, d = (torch.tensor(rows[k]) for k in ("add0", "add", "diam"))
+    e0, e1, d = (torch.cat(rows[k]) for k in ("add0", "add", "diam"))
     e1 = torch.where(torch.isfinite(e1), e1, torch.full_like(e1, float("inf")))
     return {"samples": samples, "acc_init": float(M.accuracy(e0, d)), "acc_refined": float(M.accuracy(e1, d)),
             "mean_add_init_mm": float(e0.mean()) * 1e3, "mean_add_refined_mm": float(e1.clamp(max=1.0).mean()) * 1e3,
