@@ -240,9 +240,9 @@ def linearize(feature_map, meshes, vertex_features, poses, K, region: str = "int
     from ._pipeline import on_torch_stream, wp_view
     from .kernels import normal_eqs
 
-    res = refine(feature_map, meshes, vertex_features, poses, K, iterations=1, region=region,
-                 target_mask=target_mask, near=near, use_graph=False)
-    del res
+    with torch.no_grad():  # the cached (non-differentiable) refiner holds the buffers read below
+        refine(feature_map, meshes, vertex_features, poses, K, iterations=1, region=region,
+               target_mask=target_mask, near=near, use_graph=False)
     B, Hh, Ww, d = feature_map.shape
     packed = pack_meshes(_checks.as_mesh_list(meshes, B), feature_map.device)
     refiner = get_refiner(packed, Hh, Ww, d, 1, region, target_mask is not None)
