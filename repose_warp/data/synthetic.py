@@ -131,7 +131,8 @@ class SyntheticGenerator:
         self.backgrounds = [np.asarray(b) for b in backgrounds]
         self.symmetric = set(symmetric)
         self.crop, self.seed, self.device = crop, seed, torch.device(device)
-        self._attrs, self._background_tensors = {}, []
+        self._background_tensors = [torch.from_numpy(np.ascontiguousarray(b)).to(self.device) for b in self.backgrounds]
+        self._attrs = {}
         for n in self.names:
             m = meshes[n]
             colors = m.colors if m.colors is not None else np.full((m.num_vertices, 3), 0.6, np.float32)
@@ -197,8 +198,6 @@ class SyntheticGenerator:
     # --- image synthesis helpers (all driven by the batch's generator; images built on self.device) ---
     def _backgrounds(self, size, gen):
         S, dev = self.crop, self.device
-        if len(self._background_tensors) != len(self.backgrounds):
-            self._background_tensors = [torch.from_numpy(np.ascontiguousarray(b)).to(dev) for b in self.backgrounds]
         out = []
         for _ in range(size):
             kind = int(torch.randint(3 if self.backgrounds else 2, (1,), generator=gen))
