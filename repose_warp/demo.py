@@ -31,15 +31,10 @@ def default_mesh():
 
 def overlay(target, masks_init, masks_final) -> np.ndarray:
     """Panels of the target features with the initial (red) and refined (green) silhouettes."""
-    from .imageio import contour
+    from .imageio import contour_panels
 
-    panels = []
-    for b in range(target.shape[0]):
-        img = (np.clip(target[b], 0, 1) * 200 + 30 * (target[b].sum(-1, keepdims=True) == 0)).astype(np.uint8)
-        img[contour(masks_init[b])] = (255, 40, 40)
-        img[contour(masks_final[b])] = (40, 255, 40)
-        panels.append(np.pad(img, ((2, 2), (2, 2), (0, 0)), constant_values=255))
-    return np.concatenate(panels, 1)
+    images = (np.clip(target, 0, 1) * 200 + 30 * (target.sum(-1, keepdims=True) == 0)).astype(np.uint8)
+    return contour_panels(images, ((masks_init, (255, 40, 40)), (masks_final, (40, 255, 40))))
 
 
 def run(mesh=None, batch: int = 5, iterations: int = 10, rotation_deg: float = 8.0, translation: float = 0.015,

@@ -65,6 +65,18 @@ def contour(mask: np.ndarray) -> np.ndarray:
     return mask & ~inner
 
 
+def contour_panels(images: np.ndarray, outlines) -> np.ndarray:
+    """Side-by-side panels of ``images`` (B, H, W, 3) uint8, each with 2 px of white around it and the contours
+    of ``outlines``, a sequence of ``(masks (B, H, W) bool, (r, g, b))`` drawn in order; (H+4, B*(W+4), 3)."""
+    outlines, panels = list(outlines), []
+    for b in range(images.shape[0]):
+        img = images[b].copy()
+        for masks, colour in outlines:
+            img[contour(masks[b])] = colour
+        panels.append(np.pad(img, ((2, 2), (2, 2), (0, 0)), constant_values=255))
+    return np.concatenate(panels, 1)
+
+
 def draw_polyline(img: np.ndarray, xs: np.ndarray, ys: np.ndarray, color) -> None:
     """Draw a polyline (float pixel coordinates) into an (H, W, 3) uint8 image in place."""
     h, w = img.shape[:2]

@@ -233,7 +233,7 @@ def evaluate(model, generator, samples: int, batch_size: int, iterations: int):
 def save_overlays(model, generator, path: str, count: int = 6, iterations: int = 5, index: int = 0) -> str:
     """A PNG of ``count`` held-out samples (batch ``index`` of ``generator``): the image with the silhouette
     contours of the ground truth (blue), the initial pose (red) and the refined pose (green)."""
-    from .imageio import contour, write_png
+    from .imageio import contour_panels, write_png
     from .render import render
 
     was_training = model.training
@@ -247,13 +247,8 @@ def save_overlays(model, generator, path: str, count: int = 6, iterations: int =
     masks = [render(meshes, ones, p.float(), batch.K, size).mask.cpu().numpy()
              for p in (batch.poses_gt, batch.poses_init, out.poses.detach())]
     images = (batch.images.permute(0, 2, 3, 1).clamp(0, 1).cpu().numpy() * 255).astype(np.uint8)
-    panels = []
-    for b in range(count):
-        img = images[b].copy()
-        for m, color in zip(masks, ((60, 120, 255), (255, 40, 40), (40, 255, 40))):
-            img[contour(m[b])] = color
-        panels.append(np.pad(img, ((2, 2), (2, 2), (0, 0)), constant_values=255))
-    return write_png(path, np.concatenate(panels, 1), overwrite=True)
+    panels = contour_panels(images, zip(masks, ((60, 120, 255), (255, 40, 40), (40, 255, 40))))
+    return write_png(path, panels, overwrite=True)
 
 
 def build(config: TrainConfig):
