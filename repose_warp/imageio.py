@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import struct
 import tempfile
@@ -12,8 +13,11 @@ import numpy as np
 __all__ = ["write_png", "atomic_write_bytes", "contour", "draw_polyline"]
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes, overwrite: bool = False) -> str:
-    """Write ``data`` to ``path`` through a temporary file and a rename (never a half-written file).
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike, overwrite: bool = False, suffix: str | None = None):
+    """Context yielding a temporary path beside ``path``; on success it is renamed to ``path`` (never a
+    half-written file; permissions as for a plain new file under the umask), on error it is removed.
+    ``suffix`` ends the temporary name (default: ``path``'s base name), for writers that go by extension.
 
     Raises FileExistsError if ``path`` exists and ``overwrite`` is False.
     """
@@ -22,16 +26,28 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, overwrite: bool = F
         raise FileExistsError(f"{path} exists; choose another output path (nothing was overwritten)")
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path) if suffix is None else suffix)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
+        yield tmp
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600
         os.replace(tmp, path)
-    except BaseException:
+    finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-        raise
-    return path
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, overwrite: bool = False) -> str:
+    """Write ``data`` to ``path`` through a temporary file and a rename (never a half-written file).
+
+    Raises FileExistsError if ``path`` exists and ``overwrite`` is False.
+    """
+    with atomic_output(path, overwrite) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+    return os.fspath(path)
 
 
 def encode_png(rgb: np.ndarray) -> bytes:

@@ -17,12 +17,12 @@ Outputs are written to a new file through a temporary file and a rename; the inp
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from .imageio import atomic_output
 from .mesh import find_usd_prim, make_mesh, mesh_from_usd_prim, open_usd_stage
 
 __all__ = ["UsdScene", "load_scene", "write_refined_poses", "camera_intrinsics"]
@@ -172,15 +172,7 @@ def write_refined_poses(scene: UsdScene, poses: torch.Tensor, out_path: str | os
             if attr.GetName().startswith("xformOp:"):
                 prim.RemoveProperty(attr.GetName())
         xf.AddTransformOp().Set(Gf.Matrix4d(local.T.tolist()), tc if scene.time is not None else Usd.TimeCode.Default())
-    folder = os.path.dirname(os.path.abspath(out_path))
-    os.makedirs(folder, exist_ok=True)
-    suffix = os.path.splitext(out_path)[1] or ".usda"
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=suffix)
-    os.close(fd)
-    try:
+    # the temporary's extension picks USD's file format
+    with atomic_output(out_path, overwrite, suffix=os.path.splitext(out_path)[1] or ".usda") as tmp:
         flat.GetRootLayer().Export(tmp)
-        os.replace(tmp, out_path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return out_path

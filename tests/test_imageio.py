@@ -1,0 +1,32 @@
+"""Atomic outputs and the PNG writer/reader."""
+
+import os
+
+import numpy as np
+import pytest
+
+from repose_warp.imageio import atomic_output, atomic_write_bytes, read_png, write_png
+
+
+def test_png_round_trip_and_plain_permissions(tmp_path):
+    img = np.random.default_rng(0).integers(0, 256, (7, 5, 3), dtype=np.uint8)
+    path = write_png(tmp_path / "a.png", img)
+    assert np.array_equal(read_png(path), img)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert os.stat(path).st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600
+    with pytest.raises(FileExistsError):
+        write_png(path, img)
+
+
+def test_failed_write_leaves_nothing_behind(tmp_path):
+    target = tmp_path / "out.bin"
+    with pytest.raises(RuntimeError):
+        with atomic_output(target) as tmp:
+            with open(tmp, "wb") as f:
+                f.write(b"half")
+            raise RuntimeError("writer failed")
+    assert os.listdir(tmp_path) == []
+    atomic_write_bytes(target, b"old")
+    atomic_write_bytes(target, b"new", overwrite=True)
+    assert target.read_bytes() == b"new" and os.listdir(tmp_path) == ["out.bin"]
