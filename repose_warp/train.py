@@ -334,19 +334,51 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
     return summary
 
 
+# --help text of every TrainConfig field (the CLI is generated from the dataclass)
+FIELD_HELP = {
+    "objects": "LineMOD object names to train on, e.g. ape cat (one texture network each)",
+    "data": "LineMOD models folder (obj_*.ply, models_info.yml); default: $REPOSE_WARP_DATA or "
+            "../shared/data/linemod/models",
+    "background": "a real RGB frame (PNG) whose random crops are used as backgrounds, besides procedural ones",
+    "preset": "initial-pose error model: 'lm' (PVNet on LineMOD, ~86%% ADD@0.1d) or 'lmo' (Occlusion-LineMOD, "
+              "~41%%, heavier occlusion)",
+    "steps": "optimiser steps (one synthetic batch each)",
+    "batch_size": "samples per step",
+    "lr": "Adam learning rate",
+    "lr_halve_every": "halve the learning rate every this many steps",
+    "alpha": "weight of L_diff (feature difference at the ground truth) in L = L_ADD(-S) + alpha * L_diff",
+    "iterations": "unrolled Levenberg-Marquardt iterations per refinement",
+    "crop": "side of the square crops (pixels) around the initial pose's projected box",
+    "image_scale": "scale of the LineMOD camera; 0.5 makes objects half as large (small CPU runs)",
+    "width": "channel width of the U-Net decoder's first level",
+    "channels": "feature channels d of F_inp and of the deep textures",
+    "region": "pixels of the LM normal equations: 'mask', 'mask_ring' or 'interior' (see repose_warp.refine)",
+    "diff_region": "pixels of L_diff: 'object' (visible object, as published) or 'crop' (also the background)",
+    "seed": "seed of the training stream (samples and initialisation)",
+    "eval_seed": "seed of the held-out stream used for evaluation",
+    "eval_samples": "held-out samples evaluated after training (0: skip)",
+    "checkpoint_every": "write last.pt every this many steps",
+    "max_minutes": "stop (and checkpoint) after this much training time; 0: no limit",
+    "device": "torch device: cpu or cuda[:N]",
+    "out": "run folder for checkpoints, config.json, loss_curve.png, eval.json and eval_overlays.png",
+}
+
+
 def main(argv=None) -> int:
     defaults = TrainConfig()
-    ap = argparse.ArgumentParser(prog="repose-warp train",
-                                 description="Train RePOSE (U-Net decoder, deep textures, damping) end to end on "
-                                             "synthetic renders of LineMOD meshes; writes checkpoints, a loss "
-                                             "curve and a held-out evaluation into --out.")
+    ap = argparse.ArgumentParser(
+        prog="repose-warp train",
+        description="Train RePOSE (U-Net decoder, deep textures, damping) end to end on synthetic renders of "
+                    "LineMOD meshes; writes checkpoints, a loss curve and a held-out evaluation into --out.",
+        epilog="example: repose-warp train --objects ape --device cuda --max-minutes 10 --eval-samples 500")
     for f in dataclasses.fields(TrainConfig):
         value = getattr(defaults, f.name)
+        shown = " ".join(value) if isinstance(value, list) else value
+        text = FIELD_HELP[f.name] + (f" (default: {shown})" if value != "" else "")
         if f.name == "objects":
-            ap.add_argument("--objects", nargs="+", default=value, help="LineMOD object names (e.g. ape cat)")
+            ap.add_argument("--objects", nargs="+", default=value, help=text)
         else:
-            ap.add_argument(f"--{f.name.replace('_', '-')}", type=type(value), default=value,
-                            help=f"(default: {value!r})")
+            ap.add_argument(f"--{f.name.replace('_', '-')}", type=type(value), default=value, help=text)
     ap.add_argument("--resume", help="checkpoint to continue from")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")

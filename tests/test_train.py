@@ -90,3 +90,17 @@ def test_diff_mask_regions():
     assert T.diff_mask(visible, at_gt, "crop").tolist() == [[True, False, True, True]]
     with pytest.raises(ValueError, match="diff_region"):
         T.diff_mask(visible, at_gt, "ring")
+
+
+def test_train_help_explains_every_option(capsys):
+    """Every TrainConfig field has its own --help text (a new field without one fails here)."""
+    import dataclasses
+
+    assert set(T.FIELD_HELP) == {f.name for f in dataclasses.fields(T.TrainConfig)}
+    with pytest.raises(SystemExit) as exit_info:
+        T.main(["--help"])
+    assert exit_info.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for name, help_text in T.FIELD_HELP.items():
+        assert f"--{name.replace('_', '-')}" in text
+        assert " ".join(help_text.replace("%%", "%").split()) in text, name
