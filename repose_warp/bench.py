@@ -140,18 +140,21 @@ def bench_case(meshes, batch, size, iterations, device, warmup, repeats):
 
 
 def main(argv=None) -> int:
+    from .cli import HelpFormatter
+
     ap = argparse.ArgumentParser(
         prog="repose-warp bench",
         description="Time rendering, one LM iteration and the whole refinement (5 LineMOD objects cycled over "
                     "the batch) at 256x256 crops and 640x480 frames. CUDA timings use CUDA events after warm-up; "
-                    "the table reports medians in milliseconds.")
+                    "the table reports medians in milliseconds.",
+        formatter_class=HelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cuda or cpu")
     ap.add_argument("--data", default=default_data_dir(), help="folder with LineMOD obj_0000NN.ply (mm)")
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 5, 10], help="objects per batch")
     ap.add_argument("--sizes", nargs="+", default=["256x256", "480x640"], help="image sizes HxW")
     ap.add_argument("--iterations", type=int, default=5, help="LM iterations of the whole refinement")
-    ap.add_argument("--warmup", type=int, default=10)
-    ap.add_argument("--repeats", type=int, default=100)
+    ap.add_argument("--warmup", type=int, default=10, help="untimed runs before timing")
+    ap.add_argument("--repeats", type=int, default=100, help="timed runs (the median is reported)")
     ap.add_argument("--quick", action="store_true", help="smoke run: batch 1 and 5 at 256x256, 3 repeats")
     ap.add_argument("--json", default="bench_results.json", help="where to write the JSON results")
     args = ap.parse_args(argv)

@@ -12,6 +12,15 @@ COMMANDS = {
 }
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends ``(default: X)`` to an option's help, except where the default says nothing (None, False, "")."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False or action.default == "" or not action.help:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(

@@ -70,19 +70,23 @@ def run(mesh=None, batch: int = 5, iterations: int = 10, rotation_deg: float = 8
 
 
 def main(argv=None) -> int:
+    from .cli import HelpFormatter
+
     ap = argparse.ArgumentParser(
         prog="repose-warp demo",
         description="Refine perturbed poses of a mesh against features rendered at the true pose (geometric "
-                    "RePOSE, no learning) and write a before/after overlay. Default: warp-lang's bunny.")
+                    "RePOSE, no learning) and write a before/after overlay. Default: warp-lang's bunny.",
+        formatter_class=HelpFormatter)
     ap.add_argument("--mesh", help="mesh file (PLY/OBJ/...); default: the bunny shipped with warp-lang")
     ap.add_argument("--scale", type=float, default=1.0, help="mesh units to metres (0.001 for LineMOD)")
     ap.add_argument("--batch", type=int, default=5, help="objects refined together")
-    ap.add_argument("--iterations", type=int, default=10)
+    ap.add_argument("--iterations", type=int, default=10, help="LM iterations")
     ap.add_argument("--rotation", type=float, default=8.0, help="max initial rotation error, degrees")
     ap.add_argument("--translation", type=float, default=0.015, help="max initial translation error, metres")
-    ap.add_argument("--region", default="interior", choices=["interior", "mask", "mask_ring"])
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--region", default="interior", choices=["interior", "mask", "mask_ring"],
+                    help="pixels of the LM normal equations (see repose_warp.refine)")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda[:N]")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the initial pose errors")
     ap.add_argument("--out", default="out/repose_demo.png", help="overlay PNG (red: initial, green: refined)")
     ap.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     args = ap.parse_args(argv)

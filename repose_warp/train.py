@@ -365,20 +365,22 @@ FIELD_HELP = {
 
 
 def main(argv=None) -> int:
+    from .cli import HelpFormatter
+
     defaults = TrainConfig()
     ap = argparse.ArgumentParser(
         prog="repose-warp train",
         description="Train RePOSE (U-Net decoder, deep textures, damping) end to end on synthetic renders of "
                     "LineMOD meshes; writes checkpoints, a loss curve and a held-out evaluation into --out.",
-        epilog="example: repose-warp train --objects ape --device cuda --max-minutes 10 --eval-samples 500")
+        epilog="example: repose-warp train --objects ape --device cuda --max-minutes 10 --eval-samples 500",
+        formatter_class=HelpFormatter)
     for f in dataclasses.fields(TrainConfig):
         value = getattr(defaults, f.name)
-        shown = " ".join(value) if isinstance(value, list) else value
-        text = FIELD_HELP[f.name] + (f" (default: {shown})" if value != "" else "")
         if f.name == "objects":
-            ap.add_argument("--objects", nargs="+", default=value, help=text)
+            ap.add_argument("--objects", nargs="+", default=value, help=FIELD_HELP[f.name])
         else:
-            ap.add_argument(f"--{f.name.replace('_', '-')}", type=type(value), default=value, help=text)
+            ap.add_argument(f"--{f.name.replace('_', '-')}", type=type(value), default=value,
+                            help=FIELD_HELP[f.name])
     ap.add_argument("--resume", help="checkpoint to continue from")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
