@@ -5,6 +5,9 @@
 #   DATA_DIR holds linemod/models (and optionally 000001-color.png, used for background crops).
 #   A short probe run (same args) measures it/s; the run then gets --steps = rate x TRAIN_SECONDS and its
 #   learning rate is halved every quarter of them (unless the args set --steps / --lr-halve-every).
+#   STEP_BENCH=1 first times a training step's parts (benchmarks/bench_train_step.py, batch 16) into
+#   $OUT/step.json. Staging that fits two calls: send .device/p0 with the data (copy it to /tmp, it stays
+#   there while the machine is warm), then .device/p1 and .device/p2 together with this script.
 set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 DATA="$1"; RUN="$2"; shift 2
@@ -17,6 +20,10 @@ export PYTHONPATH=/tmp/rw_proj${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/card.txt"
 BG=(); [ -f "$DATA/000001-color.png" ] && BG=(--background "$DATA/000001-color.png")
 ARGS=(--data "$DATA/linemod/models" "${BG[@]}" --device "${DEVICE:-cuda}" "$@")
+if [ "${STEP_BENCH:-0}" = 1 ]; then
+  (cd /tmp && python "$REPO/benchmarks/bench_train_step.py" --device "${DEVICE:-cuda}" --batch-size 16 \
+    --data "$DATA/linemod/models" "${BG[@]}" --json "$OUT/step.json" 2>&1 | grep -v "^Module\|^Warp\|^   " | tail -2)
+fi
 cd /tmp
 train() { python -m repose_warp.train "${ARGS[@]}" "$@" 2>&1 | grep -v "^Module\|^Warp\|^   "; }
 train --steps 5 --eval-samples 0 --out /tmp/rw_probe > /dev/null   # compiles the kernels
