@@ -49,6 +49,15 @@ class Mesh:
             self._device_cache["diameter"] = _max_pairwise_distance(self.vertices)
         return self._device_cache["diameter"]
 
+    def vertices_on(self, device) -> "torch.Tensor":
+        """(N, 3) float32 torch tensor of the vertices on ``device``, uploaded once and then cached."""
+        import torch
+
+        key = ("vertices", str(torch.device(device)))
+        if key not in self._device_cache:
+            self._device_cache[key] = torch.from_numpy(self.vertices).to(device)
+        return self._device_cache[key]
+
     def normalized_coordinates(self) -> np.ndarray:
         """(N, 3) float32 vertex coordinates mapped into [0, 1] by the bounding box: a smooth texture."""
         lo = self.vertices.min(0)

@@ -142,14 +142,6 @@ class Progress:
             self.stream.write("\n")
 
 
-def vertices_on(mesh, device) -> torch.Tensor:
-    """(N, 3) float32 vertices of ``mesh`` on ``device``, uploaded once (kept in the mesh's device cache)."""
-    key = ("vertices", str(device))
-    if key not in mesh._device_cache:
-        mesh._device_cache[key] = torch.from_numpy(mesh.vertices).to(device)
-    return mesh._device_cache[key]
-
-
 def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.Tensor, symmetric: torch.Tensor):
     """(B,) ADD(-S) in metres of ``poses`` against ``poses_gt`` (B, 4, 4); ``names`` picks each sample's mesh
     from ``meshes`` and ``symmetric`` (B,) bool the ADD-S samples. One metric call per object in the batch."""
@@ -158,7 +150,7 @@ def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.T
     out = poses.new_zeros(len(names))
     for name in dict.fromkeys(names):
         idx = torch.tensor([b for b, n in enumerate(names) if n == name], device=poses.device)
-        err = M.add_or_add_s(poses[idx], poses_gt[idx], vertices_on(meshes[name], poses.device), symmetric[idx])
+        err = M.add_or_add_s(poses[idx], poses_gt[idx], meshes[name].vertices_on(poses.device), symmetric[idx])
         out = out.index_put((idx,), err)
     return out
 
