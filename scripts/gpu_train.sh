@@ -5,6 +5,8 @@
 #   DATA_DIR holds linemod/models (and optionally 000001-color.png, used for background crops).
 #   A short probe run (same args) measures it/s; the run then gets --steps = rate x TRAIN_SECONDS and its
 #   learning rate is halved every quarter of them (unless the args set --steps / --lr-halve-every).
+#   DEADLINE=<epoch seconds> sets TRAIN_SECONDS to what is left of it after the probe, less EVAL_RESERVE
+#   (60 s) for start-up and evaluation, and caps the run with --max-minutes (a call's time limit, staging included).
 #   STEPS=N skips the probe; PROBE_ONLY=1 stops after it (probe in one call, the run in the next).
 #   STEP_BENCH=1 first times a training step's parts (benchmarks/bench_train_step.py, batch 16) into
 #   $OUT/step.json. Staging that fits two calls: send .device/p0 with the data (copy it to /tmp, it stays
@@ -26,6 +28,7 @@ if [ "${STEP_BENCH:-0}" = 1 ]; then
     --data "$DATA/linemod/models" "${BG[@]}" --json "$OUT/step.json" 2>&1 | grep -v "^Module\|^Warp\|^   " | tail -2)
 fi
 cd /tmp
+MAX_MIN=()
 train() { python -m repose_warp.train "${ARGS[@]}" "$@" 2>&1 | grep -v "^Module\|^Warp\|^   "; }
 if [ -z "${STEPS:-}" ]; then
   train --steps 5 --eval-samples 0 --out /tmp/rw_probe > /dev/null   # compiles the kernels
@@ -33,10 +36,14 @@ if [ -z "${STEPS:-}" ]; then
   P0=$(date +%s.%N); train --steps 20 --eval-samples 0 --out /tmp/rw_probe_20 > /dev/null; P1=$(date +%s.%N)
   train --steps 120 --eval-samples 0 --out /tmp/rw_probe_120 > "$OUT/probe.log"; P2=$(date +%s.%N)
   RATE=$(python -c "print(100 / max(($P2 - $P1) - ($P1 - $P0), 1e-3))")
+  if [ -n "${DEADLINE:-}" ]; then   # epoch seconds by which the run and its evaluation must be done
+    TRAIN_SECONDS=$(( DEADLINE - $(date +%s) - ${EVAL_RESERVE:-60} ))
+    MAX_MIN=(--max-minutes "$(python -c "print(round(${TRAIN_SECONDS} / 60, 2))")")
+  fi
   STEPS=$(python -c "print(max(100, int($RATE * ${TRAIN_SECONDS:-480})))")
   echo "probe: $RATE it/s -> --steps $STEPS" | tee "$OUT/probe.txt"
 fi
 [ "${PROBE_ONLY:-0}" = 1 ] && exit 0
-train --steps "$STEPS" --lr-halve-every $((STEPS / 4 + 1)) --out "$RUN" "$@" | tee "$OUT/train.log" | tail -4
+train --steps "$STEPS" --lr-halve-every $((STEPS / 4 + 1)) "${MAX_MIN[@]}" --out "$RUN" "$@" | tee "$OUT/train.log" | tail -4
 for f in config.json eval.json loss_curve.png eval_overlays.png; do [ -f "$RUN/$f" ] && cp "$RUN/$f" "$OUT/"; done
 ls "$OUT"
