@@ -23,6 +23,7 @@ import torch
 logger = logging.getLogger("repose_warp.train")
 
 DIFF_REGIONS = ("object", "crop")  # pixels of L_diff, see diff_mask
+ADD_LOSSES = ("final", "ramp")  # which iterates L_ADD(-S) scores, see add_loss_weights
 
 
 @dataclass
@@ -45,6 +46,7 @@ class TrainConfig:
     channels: int = 3
     region: str = "interior"  # pixel rule of the LM normal equations (see repose_warp.refine)
     diff_region: str = "object"  # pixels of L_diff: "object" (visible object, published) or "crop" (+ background)
+    add_loss: str = "final"  # L_ADD(-S) of the final pose (published) or "ramp": of every iterate, weighted k
     seed: int = 0
     eval_seed: int = 1000
     eval_samples: int = 100
@@ -74,6 +76,7 @@ class TrainConfig:
             raise ValueError(f"region: expected one of {sorted(REGIONS)}, got {self.region!r}")
         if self.diff_region not in DIFF_REGIONS:
             raise ValueError(f"diff_region: expected one of {DIFF_REGIONS}, got {self.diff_region!r}")
+        add_loss_weights(self.add_loss, self.iterations)
         return self
 
 
@@ -167,16 +170,33 @@ def diff_mask(visible: torch.Tensor, rendered_at_gt: torch.Tensor, diff_region: 
     raise ValueError(f"diff_region: expected one of {DIFF_REGIONS}, got {diff_region!r}")
 
 
-def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str = "object"):
+def add_loss_weights(add_loss: str, iterations: int) -> list:
+    """Weights of the iterates 1..iterations in L_ADD(-S). "final": only the refined pose (the published
+    loss); "ramp": every iterate, iterate k weighted k / sum(1..iterations), so that early iterations are
+    pushed towards the truth too while the final pose still counts most."""
+    if add_loss == "final":
+        return [0.0] * (iterations - 1) + [1.0]
+    if add_loss == "ramp":
+        total = iterations * (iterations + 1) / 2
+        return [k / total for k in range(1, iterations + 1)]
+    raise ValueError(f"add_loss: expected one of {ADD_LOSSES}, got {add_loss!r}")
+
+
+def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str = "object", add_loss: str = "final"):
     """Training loss of one synthetic batch; returns (loss, stats dict, model output).
 
-    ``L = mean ADD(-S)(refined, gt) [metres] + alpha * L_diff``; ``L_diff``: squared feature difference of
-    F_inp and the textures rendered at the ground truth, summed over channels, averaged over the pixels of
-    :func:`diff_mask`."""
+    ``L = L_ADD(-S) [metres] + alpha * L_diff``; ``L_ADD(-S)``: mean ADD(-S) of the refined poses against the
+    ground truth, or a weighted sum over the iterates (:func:`add_loss_weights`); ``L_diff``: squared feature
+    difference of F_inp and the textures rendered at the ground truth, summed over channels, averaged over the
+    pixels of :func:`diff_mask`."""
     from .render import interpolate_features, render
 
+    weights = add_loss_weights(add_loss, iterations)
     out = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=iterations)
     add = add_errors(model.meshes, batch.names, out.poses, batch.poses_gt, batch.symmetric)
+    scored = [(w, add if k == iterations else
+               add_errors(model.meshes, batch.names, out.history[k], batch.poses_gt, batch.symmetric))
+              for k, w in enumerate(weights, start=1) if w > 0]
     meshes = [model.meshes[n] for n in batch.names]
     with torch.no_grad():
         at_gt = render(meshes, [f.detach() for f in out.vertex_features], batch.poses_gt, batch.K,
@@ -186,8 +206,8 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     area = mask.sum((1, 2, 3)).clamp(min=1)
     l_diff = (((out.feature_map - f_gt) ** 2) * mask).sum((1, 2, 3)) / area
     # non-finite refinements (diverged poses) must not poison the optimiser: they are skipped
-    ok = torch.isfinite(add)
-    l_add = add[ok].mean() if bool(ok.any()) else add.new_zeros(())
+    ok = torch.stack([torch.isfinite(a) for _, a in scored]).all(0)
+    l_add = sum(w * a[ok].mean() for w, a in scored) if bool(ok.any()) else add.new_zeros(())
     loss = l_add + alpha * l_diff.mean()
     with torch.no_grad():
         add0 = add_errors(model.meshes, batch.names, batch.poses_init, batch.poses_gt, batch.symmetric)
@@ -299,7 +319,8 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
             save("last")
             break
         batch = train_gen.batch(step, config.batch_size)
-        loss, stats, _ = compute_loss(model, batch, config.alpha, config.iterations, config.diff_region)
+        loss, stats, _ = compute_loss(model, batch, config.alpha, config.iterations, config.diff_region,
+                                      config.add_loss)
         opt.zero_grad(set_to_none=True)
         if torch.isfinite(loss) and loss.requires_grad:
             loss.backward()
@@ -346,6 +367,8 @@ FIELD_HELP = {
     "channels": "feature channels d of F_inp and of the deep textures",
     "region": "pixels of the LM normal equations: 'mask', 'mask_ring' or 'interior' (see repose_warp.refine)",
     "diff_region": "pixels of L_diff: 'object' (visible object, as published) or 'crop' (also the background)",
+    "add_loss": "which poses L_ADD(-S) scores: 'final' (the refined pose, as published) or 'ramp' (every "
+                "iterate k, weighted k)",
     "seed": "seed of the training stream (samples and initialisation)",
     "eval_seed": "seed of the held-out stream used for evaluation",
     "eval_samples": "held-out samples evaluated after training (0: skip)",

@@ -29,6 +29,8 @@ def test_bad_configs_give_clear_errors(tmp_path):
         tiny(tmp_path, steps=0).validate()
     with pytest.raises(ValueError, match="diff_region"):
         tiny(tmp_path, diff_region="everywhere").validate()
+    with pytest.raises(ValueError, match="add_loss"):
+        tiny(tmp_path, add_loss="all").validate()
     with pytest.raises(ValueError, match="unknown LineMOD object"):
         T.build(tiny(tmp_path, objects=["teapot"]))
     with pytest.raises(FileNotFoundError):
@@ -90,6 +92,28 @@ def test_diff_mask_regions():
     assert T.diff_mask(visible, at_gt, "crop").tolist() == [[True, False, True, True]]
     with pytest.raises(ValueError, match="diff_region"):
         T.diff_mask(visible, at_gt, "ring")
+
+
+def test_ramp_add_loss_scores_every_iterate(tmp_path):
+    """"ramp": L_ADD is sum_k k/15 * mean ADD(iterate k) over 5 iterations, recomputed here from the history;
+    "final" is the mean ADD of the refined pose. Both with alpha 0, so the loss is L_ADD alone."""
+    assert T.add_loss_weights("final", 3) == [0.0, 0.0, 1.0]
+    assert np.allclose(T.add_loss_weights("ramp", 5), np.arange(1, 6) / 15)
+    cfg = tiny(tmp_path, iterations=5, crop=64, image_scale=0.5)
+    model, gen, _ = T.build(cfg)
+    batch = gen.batch(0, 3)
+    torch.manual_seed(0)
+    final, _, out = T.compute_loss(model, batch, 0.0, 5, add_loss="final")
+    ramp, _, out2 = T.compute_loss(model, batch, 0.0, 5, add_loss="ramp")
+    assert torch.equal(out.history, out2.history)  # same model, same batch: the same refinement
+    per_iter = [T.add_errors(model.meshes, batch.names, h, batch.poses_gt, batch.symmetric).mean()
+                for h in out.history.detach()]
+    assert float(final.detach()) == pytest.approx(float(per_iter[-1]), rel=1e-5)
+    expected = sum(k / 15 * per_iter[k] for k in range(1, 6))
+    assert float(ramp.detach()) == pytest.approx(float(expected), rel=1e-5)
+    assert abs(float(ramp.detach()) - float(final.detach())) > 1e-7  # the iterates differ, so the two losses do too
+    ramp.backward()
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
 
 
 def test_train_help_explains_every_option(capsys):
