@@ -3,7 +3,7 @@
 # run within a time budget; config.json, eval.json, loss_curve.png, eval_overlays.png and the log go to $OUT.
 # Usage: TRAIN_SECONDS=480 bash scripts/gpu_train.sh DATA_DIR RUN_DIR [repose-warp train args...]
 #   DATA_DIR holds linemod/models (and optionally 000001-color.png, used for background crops).
-#   A short probe run (same args) measures it/s; the run then gets --steps = rate x TRAIN_SECONDS and its
+#   A short probe run (same args, 120 steps) measures it/s; the run then gets --steps = rate x TRAIN_SECONDS and its
 #   learning rate is halved every quarter of them (unless the args set --steps / --lr-halve-every).
 #   DEADLINE=<epoch seconds> sets TRAIN_SECONDS to what is left of it after the probe, less EVAL_RESERVE
 #   (60 s) for start-up and evaluation, and caps the run with --max-minutes (a call's time limit, staging included).
@@ -32,10 +32,11 @@ MAX_MIN=()
 train() { python -m repose_warp.train "${ARGS[@]}" "$@" 2>&1 | grep -v "^Module\|^Warp\|^   "; }
 if [ -z "${STEPS:-}" ]; then
   train --steps 5 --eval-samples 0 --out /tmp/rw_probe > /dev/null   # compiles the kernels
-  # two probe runs with the same start-up: their difference in wall time is 100 steps
-  P0=$(date +%s.%N); train --steps 20 --eval-samples 0 --out /tmp/rw_probe_20 > /dev/null; P1=$(date +%s.%N)
-  train --steps 120 --eval-samples 0 --out /tmp/rw_probe_120 > "$OUT/probe.log"; P2=$(date +%s.%N)
-  RATE=$(python -c "print(100 / max(($P2 - $P1) - ($P1 - $P0), 1e-3))")
+  # the probe's rate is its progress bar's (steps over loop time; start-up excluded). The wall-time
+  # difference of a 20- and a 120-step run, used before, read 23 it/s on an H200 that then trained at 12.4
+  train --steps 120 --eval-samples 0 --out /tmp/rw_probe_120 > "$OUT/probe.log"
+  RATE=$(grep -o '([0-9.]* it/s' "$OUT/probe.log" | tail -1 | tr -d '(' | cut -d' ' -f1)
+  RATE=${RATE:-1}
   if [ -n "${DEADLINE:-}" ]; then   # epoch seconds by which the run and its evaluation must be done
     TRAIN_SECONDS=$(( DEADLINE - $(date +%s) - ${EVAL_RESERVE:-60} ))
     MAX_MIN=(--max-minutes "$(python -c "print(round(${TRAIN_SECONDS} / 60, 2))")")
