@@ -39,6 +39,7 @@ if [ -z "${STEPS:-}" ]; then
   RATE=${RATE:-1}
   if [ -n "${DEADLINE:-}" ]; then   # epoch seconds by which the run and its evaluation must be done
     TRAIN_SECONDS=$(( DEADLINE - $(date +%s) - ${EVAL_RESERVE:-60} ))
+    TRAIN_SECONDS=$(( TRAIN_SECONDS < 30 ? 30 : TRAIN_SECONDS ))  # --max-minutes 0 or less would mean no limit
     MAX_MIN=(--max-minutes "$(python -c "print(round(${TRAIN_SECONDS} / 60, 2))")")
   fi
   STEPS=$(python -c "print(max(100, int($RATE * ${TRAIN_SECONDS:-480})))")
