@@ -14,7 +14,7 @@ import time
 
 import torch
 
-from repose_warp import train as T
+from repose_warp import training as T
 
 
 def sync(device):

@@ -25,14 +25,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
     mesh = rw.load_mesh(args.mesh, scale=args.scale)
     size, dev = (96, 128), torch.device(args.device)
-    K = G.intrinsics_from_fov(*size, 560.0).to(dev)
+    K = G.pinhole_intrinsics(*size, 560.0).to(dev)
     gen = torch.Generator().manual_seed(0)
-    poses = []
-    for _ in range(args.poses):
-        d = 0.5 + 0.5 * torch.rand(1, generator=gen).item()
-        eye = torch.nn.functional.normalize(torch.randn(3, generator=gen), dim=0) * d
-        poses.append(G.look_at_pose(eye.tolist()))
-    gt = torch.stack(poses).to(dev)
+    gt = G.sample_look_at_poses(args.poses, gen).to(dev)
     feats = torch.from_numpy(mesh.normalized_coordinates()).to(dev)
     target = rw.render(mesh, feats, gt, K, size)
     init = G.perturb_poses(gt, 8.0, 0.015, generator=gen)
@@ -41,7 +36,7 @@ def main(argv=None):
     r0 = G.rotation_error_deg(init[:, :3, :3].cpu(), gt[:, :3, :3].cpu())
     t0 = G.translation_error(init.cpu(), gt.cpu())
     print(f"| initial | | {r0.median():.3f} / {r0.max():.3f} | {t0.median() * 1e3:.2f} / {t0.max() * 1e3:.2f} | |")
-    for region in ("interior", "mask_ring", "mask"):
+    for region in rw.REGIONS:
         for use_mask in (True, False):
             res = rw.refine(target.features, mesh, feats, init, K, iterations=args.iterations, region=region,
                             target_mask=target.mask if use_mask else None)

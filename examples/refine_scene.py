@@ -23,6 +23,7 @@ import torch
 import repose_warp as rw
 from repose_warp import geometry as G
 from repose_warp import usd
+from repose_warp.cli import HelpFormatter
 
 logger = logging.getLogger("refine_scene")
 
@@ -56,19 +57,26 @@ def build_bunny_stage(path: str, count: int = 3, seed: int = 0) -> str:
     return path
 
 
+class _Help(HelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Option defaults in --help, the module docstring kept as written."""
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=_Help)
     ap.add_argument("--stage", help="USD stage with meshes and a camera (default: a bunny scene built now)")
     ap.add_argument("--camera", help="camera prim path (default: the first camera)")
     ap.add_argument("--objects", nargs="+", help="mesh prim paths (default: every mesh)")
     ap.add_argument("--width", type=int, default=640, help="image width in pixels")
     ap.add_argument("--rotation", type=float, default=6.0, help="max initial rotation error, degrees")
     ap.add_argument("--translation", type=float, default=0.01, help="max initial translation error, metres")
-    ap.add_argument("--iterations", type=int, default=10)
-    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--iterations", type=int, default=10, help="LM iterations")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda[:N]")
     ap.add_argument("--out", default="out/scene", help="folder for the initial/refined stages and the overlay")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    from repose_warp.cli import check_device_arg
+
+    check_device_arg(ap, args.device)
     os.makedirs(args.out, exist_ok=True)
     paths = {k: os.path.join(args.out, f"scene_{k}.usda") for k in ("true", "initial", "refined")}
     for k in ("initial", "refined") + (() if args.stage else ("true",)):
@@ -98,14 +106,13 @@ def main(argv=None) -> int:
         t0 = G.translation_error(scene.poses[b], truth.poses[b]) * 1e3
         t1 = G.translation_error(result.poses[b].cpu(), truth.poses[b]) * 1e3
         logger.info("%-18s rotation %6.3f -> %6.3f deg   translation %6.2f -> %6.2f mm", name, r0, r1, t0, t1)
-    from repose_warp.imageio import contour, write_png
+    from repose_warp.images import OVERLAY_COLORS, overlay_panels, write_png
 
     img = (observed.features.sum(0).clamp(0, 1).cpu().numpy() * 200 + 30).astype(np.uint8)
-    for poses, colour in ((scene.poses.float().to(dev), (255, 40, 40)), (result.poses, (40, 255, 40))):
-        masks = rw.render(scene.meshes, feats, poses, K, (H, W)).mask.cpu().numpy()
-        for m in masks:
-            img[contour(m)] = colour
-    write_png(os.path.join(args.out, "overlay.png"), img)
+    outlines = [(label, rw.render(scene.meshes, feats, poses, K, (H, W)).mask.any(0, keepdim=True).cpu().numpy(),
+                 OVERLAY_COLORS[label]) for label, poses in (("initial", scene.poses.float().to(dev)),
+                                                             ("refined", result.poses))]
+    write_png(os.path.join(args.out, "overlay.png"), overlay_panels(img[None], outlines))
     logger.info("wrote %s, %s and overlay.png in %s", paths["initial"], paths["refined"], args.out)
     return 0
 

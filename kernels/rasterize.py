@@ -9,7 +9,9 @@ Two passes:
    perspective-correct barycentrics and depth in float32 from the projected vertices.
 
 Near plane: a triangle with any vertex at ``z < near`` is discarded whole (not clipped). Objects behind the
-camera therefore render empty instead of wrapping around.
+camera therefore render empty instead of wrapping around. A triangle's pixel bounding box is clamped to the image
+in floating point before it becomes an integer, so triangles far larger than the image (or than 2^31 pixels)
+cannot overflow it.
 """
 
 import warp as wp
@@ -24,6 +26,15 @@ INSIDE_EPS = wp.constant(1.0e-6)  # tolerance on normalised edge functions, keep
 def edge_function(a: wp.vec3, b: wp.vec3, px: float, py: float):
     """Twice the signed area of (a, b, p) in the image plane."""
     return (b[0] - a[0]) * (py - a[1]) - (b[1] - a[1]) * (px - a[0])
+
+
+@wp.func
+def screen_weights(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, px: float, py: float, inv_area: float):
+    """Screen-space barycentric weights ``(l0, l1, l2)`` of the pixel centre ``(px, py)`` (sum 1), with
+    ``inv_area = 1 / edge_function(p0, p1, p2)``; used by both passes so that they agree on coverage."""
+    l0 = edge_function(p1, p2, px, py) * inv_area
+    l1 = edge_function(p2, p0, px, py) * inv_area
+    return wp.vec3(l0, l1, 1.0 - l0 - l1)
 
 
 @wp.kernel
@@ -53,23 +64,25 @@ def rasterize_faces(
     area = edge_function(p0, p1, p2[0], p2[1])
     if wp.abs(area) < 1.0e-12:
         return
-    x_min = wp.max(int(wp.ceil(wp.min(wp.min(p0[0], p1[0]), p2[0]))), 0)
-    x_max = wp.min(int(wp.floor(wp.max(wp.max(p0[0], p1[0]), p2[0]))), width - 1)
-    y_min = wp.max(int(wp.ceil(wp.min(wp.min(p0[1], p1[1]), p2[1]))), 0)
-    y_max = wp.min(int(wp.floor(wp.max(wp.max(p0[1], p1[1]), p2[1]))), height - 1)
-    if x_min > x_max or y_min > y_max:
+    # clamp in floating point first: int() of a coordinate beyond 2^31 would overflow
+    x_lo = wp.max(wp.min(wp.min(p0[0], p1[0]), p2[0]), 0.0)
+    x_hi = wp.min(wp.max(wp.max(p0[0], p1[0]), p2[0]), float(width - 1))
+    y_lo = wp.max(wp.min(wp.min(p0[1], p1[1]), p2[1]), 0.0)
+    y_hi = wp.min(wp.max(wp.max(p0[1], p1[1]), p2[1]), float(height - 1))
+    if not (x_lo <= x_hi and y_lo <= y_hi):  # also false for NaN coordinates
         return
+    x_min = int(wp.ceil(x_lo))
+    x_max = int(wp.floor(x_hi))
+    y_min = int(wp.ceil(y_lo))
+    y_max = int(wp.floor(y_hi))
     inv_area = 1.0 / area
     base = face_object[f] * height * width
     for y in range(y_min, y_max + 1):
         py = float(y)
         for x in range(x_min, x_max + 1):
-            px = float(x)
-            l0 = edge_function(p1, p2, px, py) * inv_area
-            l1 = edge_function(p2, p0, px, py) * inv_area
-            l2 = 1.0 - l0 - l1
-            if l0 >= -INSIDE_EPS and l1 >= -INSIDE_EPS and l2 >= -INSIDE_EPS:
-                inv_z = l0 / p0[2] + l1 / p1[2] + l2 / p2[2]
+            l = screen_weights(p0, p1, p2, float(x), py, inv_area)
+            if l[0] >= -INSIDE_EPS and l[1] >= -INSIDE_EPS and l[2] >= -INSIDE_EPS:
+                inv_z = l[0] / p0[2] + l[1] / p1[2] + l[2] / p2[2]
                 z = wp.min(1.0 / inv_z, MAX_KEY_DEPTH)
                 key = (wp.int64(z * DEPTH_QUANTUM) << wp.int64(32)) | wp.int64(f)
                 wp.atomic_min(depth_keys, base + y * width + x, key)
@@ -105,13 +118,10 @@ def resolve_pixels(
     p2 = vertices_px[tri[2]]
     px = float(i % width)
     py = float((i // width) % height)
-    inv_area = 1.0 / edge_function(p0, p1, p2[0], p2[1])
-    l0 = edge_function(p1, p2, px, py) * inv_area
-    l1 = edge_function(p2, p0, px, py) * inv_area
-    l2 = 1.0 - l0 - l1
-    q0 = l0 / p0[2]
-    q1 = l1 / p1[2]
-    q2 = l2 / p2[2]
+    l = screen_weights(p0, p1, p2, px, py, 1.0 / edge_function(p0, p1, p2[0], p2[1]))
+    q0 = l[0] / p0[2]
+    q1 = l[1] / p1[2]
+    q2 = l[2] / p2[2]
     inv_sum = 1.0 / (q0 + q1 + q2)
     w = wp.vec3(q0 * inv_sum, q1 * inv_sum, q2 * inv_sum)
     face_id[i] = f

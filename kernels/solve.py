@@ -18,7 +18,7 @@ system is singular or not finite: pose unchanged; ``STEP_CLIPPED`` (3) taken, sh
 
 import warp as wp
 
-from .normal_eqs import vec29
+from .normal_eqs import COUNT_INDEX, GRADIENT_OFFSET, hessian_slot, vec29
 
 STEP_OK = wp.constant(0)
 STEP_EMPTY = wp.constant(1)
@@ -33,7 +33,7 @@ def unpack_hessian(n: vec29):
     for r in range(6):
         for q in range(6):
             if q >= r:
-                h = n[r * (11 - r) // 2 + q]
+                h = n[hessian_slot(r, q)]
                 H[r, q] = h
                 if q > r:  # write each element once: a second write would double its adjoint
                     H[q, r] = h
@@ -115,7 +115,7 @@ def damped_step(n: vec29, lam: float, min_pixels: float):
     """``(xi, status)``: the Marquardt step of one object's normal equations (zero unless ``STEP_OK``)."""
     xi = wp.spatial_vector()
     code = STEP_OK
-    if n[28] < min_pixels:
+    if n[COUNT_INDEX] < min_pixels:
         code = STEP_EMPTY
     else:
         H = unpack_hessian(n)
@@ -129,7 +129,7 @@ def damped_step(n: vec29, lam: float, min_pixels: float):
                 code = STEP_SINGULAR
         if code == STEP_OK:
             for r in range(6):
-                g[r] = n[21 + r] * scale[r]
+                g[r] = n[GRADIENT_OFFSET + r] * scale[r]
                 for q in range(6):
                     A[r, q] = H[r, q] * scale[r] * scale[q]
                 A[r, r] = 1.0 + lam

@@ -3,47 +3,37 @@
 Conventions (metres; OpenCV camera x right, y down, z forward; pixel centre of the top-left pixel at (0, 0);
 poses are 4x4 object-to-camera transforms ``X_cam = R X_obj + t``; images row-major, channels last).
 
-Public surface: :func:`load_mesh`, :func:`load_usd_mesh`, :func:`make_mesh`, :class:`Mesh`,
-:func:`render`, :func:`refine`, and the helpers in :mod:`repose_warp.geometry`.
+Public surface, in pipeline order:
+
+* meshes: :func:`load_mesh`, :func:`make_mesh`, :class:`Mesh`, :func:`load_usd_mesh`; :class:`MeshBatch` packs B
+  meshes on a device;
+* rendering: :func:`render` -> :class:`RenderResult`, :func:`interpolate_features`;
+* refinement: :class:`LMOptions`, :data:`REGIONS`, :class:`Refiner` (persistent buffers, CUDA graph),
+  :func:`refine` (one-call wrapper) -> :class:`RefineResult`, :func:`linearize` -> :class:`Linearization`;
+* helpers: :mod:`repose_warp.geometry` (SE(3), cameras, crops, pose sampling), :mod:`repose_warp.metrics`,
+  :mod:`repose_warp.usd` (scenes in and out); learned parts in :mod:`repose_warp.models`, training in
+  :mod:`repose_warp.training`.
+
+Warp's own messages are hidden during repose-warp's calls unless :func:`set_verbose` or ``REPOSE_WARP_VERBOSE=1``.
 """
 
-import importlib.util as _ilu
-import os as _os
-import sys as _sys
-
-
-def _map_source_kernels():
-    """Make ``repose_warp.kernels`` importable from a source checkout.
-
-    Installed (editable or not), setuptools maps the top-level ``kernels/`` folder to ``repose_warp.kernels``.
-    When this package is imported straight from the repository root (tests, examples), the source folder
-    shadows the installed one and the mapping is not seen, so the sibling folder is registered by hand.
-    """
-    if _ilu.find_spec(__name__ + ".kernels") is not None:
-        return
-    folder = _os.path.join(_os.path.dirname(_os.path.dirname(_os.path.abspath(__file__))), "kernels")
-    init = _os.path.join(folder, "__init__.py")
-    if not _os.path.isfile(init):
-        raise ImportError("repose_warp.kernels not found: reinstall repose-warp")
-    spec = _ilu.spec_from_file_location(__name__ + ".kernels", init, submodule_search_locations=[folder])
-    module = _ilu.module_from_spec(spec)
-    _sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-
-
-_map_source_kernels()
-
-from . import geometry  # noqa: E402
-from .mesh import Mesh, load_mesh, load_usd_mesh, make_mesh  # noqa: E402
-from .refine import (  # noqa: E402
-    STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR, Linearization, RefineResult, linearize, refine,
+from . import geometry
+from ._warp import set_verbose
+from .batch import MeshBatch
+from .lm import REGIONS, LMOptions
+from .mesh import Mesh, load_mesh, make_mesh
+from .refine import linearize, refine
+from .refiner import (
+    STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR, Linearization, Refiner, RefineResult,
 )
-from .render import RenderResult, interpolate_features, render  # noqa: E402
+from .render import RenderResult, interpolate_features, render
+from .usd import load_usd_mesh  # pxr is imported on first use
 
-__version__ = "0.1.0"
+
+__version__ = "0.2.0"
 
 __all__ = [
-    "Mesh", "load_mesh", "load_usd_mesh", "make_mesh", "render", "RenderResult", "refine", "RefineResult",
-    "linearize", "Linearization", "interpolate_features",
-    "STEP_OK", "STEP_EMPTY", "STEP_SINGULAR", "STEP_CLIPPED", "geometry",
+    "Mesh", "load_mesh", "load_usd_mesh", "make_mesh", "MeshBatch", "render", "RenderResult",
+    "interpolate_features", "LMOptions", "REGIONS", "Refiner", "refine", "RefineResult", "linearize",
+    "Linearization", "STEP_OK", "STEP_EMPTY", "STEP_SINGULAR", "STEP_CLIPPED", "geometry", "set_verbose",
 ]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .mesh import Mesh
@@ -54,6 +56,7 @@ def check_tensor(x, arg: str, ndim: int | tuple[int, ...], dtype=None, device=No
                  pending: Pending | None = None) -> torch.Tensor:
     if not isinstance(x, torch.Tensor):
         raise ValueError(f"{arg}: expected a torch.Tensor, got {type(x).__name__}")
+    check_device(x.device, arg)
     ndims = (ndim,) if isinstance(ndim, int) else ndim
     if x.ndim not in ndims:
         raise ValueError(f"{arg}: expected {' or '.join(map(str, ndims))} dimensions, got shape {tuple(x.shape)}")
@@ -144,3 +147,55 @@ def as_feature_list(vertex_features, meshes: list[Mesh], device, arg: str = "ver
         if f.shape[1] != d or d == 0:
             raise ValueError(f"{name}: feature width {f.shape[1]} differs from {d} (all objects share one width d >= 1)")
     return feats
+
+
+def check_device(device: torch.device, arg: str) -> torch.device:
+    """Warp runs on the CPU and on CUDA; anything else (meta tensors, MPS, ...) is refused by name."""
+    if device.type == "meta":
+        raise ValueError(f"{arg}: is a meta tensor (shape only, no data); pass a tensor on 'cpu' or 'cuda'")
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"{arg}: is on {device}; repose-warp runs on 'cpu' and 'cuda'")
+    return device
+
+
+def _real(value, arg: str) -> float:
+    if isinstance(value, torch.Tensor) and value.numel() == 1:
+        value = value.item()
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{arg}: expected a number, got {type(value).__name__} {value!r}")
+    return float(value)
+
+
+def positive_number(value, arg: str) -> float:
+    """A finite number > 0 (TypeError / ValueError naming ``arg`` otherwise)."""
+    v = _real(value, arg)
+    if not (0 < v < math.inf):
+        raise ValueError(f"{arg}: must be a positive finite number, got {value!r}")
+    return v
+
+
+def finite_number(value, arg: str) -> float:
+    """A finite number (TypeError / ValueError naming ``arg`` otherwise)."""
+    v = _real(value, arg)
+    if not math.isfinite(v):
+        raise ValueError(f"{arg}: must be finite, got {value!r}")
+    return v
+
+
+def check_damping(damping, batch: int, device, pending: Pending | None = None) -> torch.Tensor:
+    """A float or a scalar / (B,) tensor of Marquardt factors ``>= 0`` -> (B,) float32 on ``device``."""
+    if isinstance(damping, torch.Tensor):
+        check_tensor(damping, "damping", (0, 1), device=device, pending=pending)
+        damping_t = damping.to(torch.float32).expand(batch) if damping.ndim == 0 else damping.to(torch.float32)
+        if damping_t.shape != (batch,):
+            raise ValueError(f"damping: expected a scalar or shape ({batch},), got {tuple(damping.shape)}")
+        ok = (damping_t >= 0).all()
+        if pending is not None:
+            pending.add(ok, "damping: must be >= 0")
+        elif not bool(ok):
+            raise ValueError("damping: must be >= 0")
+        return damping_t
+    value = _real(damping, "damping")
+    if not (0 <= value < math.inf):
+        raise ValueError(f"damping: must be finite and >= 0, got {damping!r}")
+    return torch.full((batch,), value, dtype=torch.float32, device=device)

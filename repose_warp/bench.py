@@ -18,18 +18,12 @@ from datetime import date
 
 import torch
 
+from .data.linemod import LINEMOD_K, default_models_dir
+
 logger = logging.getLogger("repose_warp.bench")
 
 # ape, can, cat, driller, duck: the five LineMOD objects cycled through the batch
 DEFAULT_OBJECTS = (1, 5, 6, 8, 9)
-LINEMOD_K = torch.tensor([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
-
-
-def default_data_dir() -> str:
-    env = os.environ.get("REPOSE_WARP_DATA")
-    if env:
-        return os.path.join(env, "linemod", "models")
-    return os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "linemod", "models")
 
 
 def make_case(meshes, batch: int, size: tuple[int, int], seed: int = 0, device="cpu"):
@@ -43,14 +37,7 @@ def make_case(meshes, batch: int, size: tuple[int, int], seed: int = 0, device="
 
     gen = torch.Generator().manual_seed(seed)
     objs = [meshes[k % len(meshes)] for k in range(batch)]
-    poses = []
-    for _ in range(batch):
-        z = 0.5 + 0.5 * torch.rand(1, generator=gen).item()
-        eye = torch.nn.functional.normalize(torch.randn(3, generator=gen, dtype=torch.float64), dim=0) * z
-        T = G.look_at_pose(eye.tolist(), dtype=torch.float64)
-        T[:2, 3] += (torch.rand(2, generator=gen, dtype=torch.float64) - 0.5) * 0.2 * z  # off the optical axis
-        poses.append(T)
-    poses = torch.stack(poses).float()
+    poses = G.sample_look_at_poses(batch, gen, lateral=0.2)  # off the optical axis by up to 10% of the distance
     K = LINEMOD_K.expand(batch, 3, 3).clone()
     if tuple(size) == (256, 256):
         centre = G.project_points(torch.zeros(1, 3), poses, LINEMOD_K)[:, 0]
@@ -91,8 +78,9 @@ def bench_case(meshes, batch, size, iterations, device, warmup, repeats):
     import warp as wp
 
     import repose_warp as rw
-    from repose_warp import _pipeline as P
     from repose_warp import geometry as G
+    from repose_warp._warp import on_stream, warp_session, wp_view
+    from repose_warp.render import RenderBuffers
 
     objs, feats, poses, K, target, init = make_case(meshes, batch, size, device=device)
     dev = device
@@ -102,36 +90,32 @@ def bench_case(meshes, batch, size, iterations, device, warmup, repeats):
     timer = Timer(dev)
     row = {"batch": batch, "height": size[0], "width": size[1], "iterations": iterations,
            "pixels_per_object": int(target.mask.sum()) // batch}
+    mesh_batch = rw.MeshBatch(objs, dev)
 
     # render only: the kernel sequence on persistent buffers (no allocation, no validation)
-    packed = P.pack_meshes(objs, dev)
-    buf = P.RenderBuffers(packed, size[0], size[1], 3)
-    poses_w = P.wp_view(init_d.contiguous(), wp.mat44)
-    K_w = P.wp_view(K_d.contiguous(), wp.mat33)
-    vf = torch.cat(feats_d).contiguous()
-    vf_w = P.wp_view(vf)
+    buf = RenderBuffers(mesh_batch, size[0], size[1], 3)
+    poses_w = wp_view(init_d.contiguous(), wp.mat44)
+    K_w = wp_view(K_d.contiguous(), wp.mat33)
+    vf_w = wp_view(torch.cat(feats_d).contiguous())
 
     def render_launch():
-        with P.on_torch_stream(dev):
-            buf.launch(poses_w, K_w, vf_w, 0.01, 0.0)
+        with warp_session(), on_stream(dev):
+            buf.launch(poses_w, K_w, vf_w, rw.LMOptions.near, 0.0)
 
     row["render_ms"] = timer(render_launch, warmup, repeats)
-
+    options = rw.LMOptions(iterations=iterations)  # the defaults of refine()
     for graph in ([False, True] if dev.type == "cuda" else [False]):
         tag = "graph" if graph else "nograph"
+        for name, opts in (("loop", options), ("iteration", options.replace(iterations=1))):
+            refiner = rw.Refiner(mesh_batch, size, 3, opts, use_graph=graph)
+            refiner(fmap, feats_d, init_d, K_d, target_mask=mask)  # inputs in place (and the graph captured)
+            row[f"{name}_{tag}_ms"] = timer(lambda r=refiner: r.run(use_mask=True), warmup, repeats)
 
-        def refine_call(n=iterations):
-            return rw.refine(fmap, objs, feats_d, init_d, K_d, iterations=n, target_mask=mask, use_graph=graph)
+        def refine_call():
+            return rw.refine(fmap, objs, feats_d, init_d, K_d, options=options, target_mask=mask, use_graph=graph)
 
-        refine_call()
-        refiner = P.get_refiner(packed, size[0], size[1], 3, iterations, "interior", True)
-        settings = dict(near=0.01, min_pixels=16.0, max_rotation=0.2, max_translation=0.03)
-        row[f"loop_{tag}_ms"] = timer(lambda: refiner.run(settings, use_graph=graph), warmup, repeats)
-        refine_call(1)
-        one = P.get_refiner(packed, size[0], size[1], 3, 1, "interior", True)
-        row[f"iteration_{tag}_ms"] = timer(lambda: one.run(settings, use_graph=graph), warmup, repeats)
         row[f"refine_call_{tag}_ms"] = timer(refine_call, warmup, repeats)
-    res = rw.refine(fmap, objs, feats_d, init_d, K_d, iterations=iterations, target_mask=mask)
+    res = rw.refine(fmap, objs, feats_d, init_d, K_d, options=options, target_mask=mask)
     rot = G.rotation_error_deg(res.poses.cpu()[:, :3, :3], poses[:, :3, :3])
     rot0 = G.rotation_error_deg(init[:, :3, :3], poses[:, :3, :3])
     row["rot_err_init_deg"] = float(rot0.median())
@@ -149,22 +133,24 @@ def main(argv=None) -> int:
                     "the table reports medians in milliseconds.",
         formatter_class=HelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cuda or cpu")
-    ap.add_argument("--data", default=default_data_dir(), help="folder with LineMOD obj_0000NN.ply (mm)")
+    ap.add_argument("--data", default=default_models_dir(), help="folder with LineMOD obj_0000NN.ply (mm)")
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 5, 10], help="objects per batch")
     ap.add_argument("--sizes", nargs="+", default=["256x256", "480x640"], help="image sizes HxW")
     ap.add_argument("--iterations", type=int, default=5, help="LM iterations of the whole refinement")
     ap.add_argument("--warmup", type=int, default=10, help="untimed runs before timing")
     ap.add_argument("--repeats", type=int, default=100, help="timed runs (the median is reported)")
     ap.add_argument("--quick", action="store_true", help="smoke run: batch 1 and 5 at 256x256, 3 repeats")
-    ap.add_argument("--json", default="bench_results.json", help="where to write the JSON results")
+    ap.add_argument("--json", default="bench_results.json", help="where to write the JSON results (replaced if it "
+                    "exists, atomically)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
 
     import repose_warp as rw
 
+    from .cli import check_device_arg
+
+    check_device_arg(ap, args.device)
     device = torch.device(args.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        ap.error("--device cuda: no CUDA device available (use --device cpu)")
     if args.quick:
         args.batches, args.sizes, args.warmup, args.repeats = [1, 5], ["256x256"], 1, 3
     paths = [os.path.join(args.data, f"obj_{k:06d}.ply") for k in DEFAULT_OBJECTS]
@@ -180,9 +166,11 @@ def main(argv=None) -> int:
             rows.append(bench_case(meshes, batch, size, args.iterations, device, args.warmup, args.repeats))
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
     meta = {"date": date.today().isoformat(), "device": card, "torch": torch.__version__,
-            "warp": __import__("warp").__version__, "command": " ".join(["python -m repose_warp.bench"] + (argv or sys.argv[1:]))}
-    with open(args.json, "w") as f:
-        json.dump({"meta": meta, "rows": rows}, f, indent=1)
+            "warp": __import__("warp").__version__, "command": " ".join(["repose-warp bench"] + (argv or sys.argv[1:]))}
+    from .files import atomic_write_bytes
+
+    replaced = os.path.exists(args.json)
+    atomic_write_bytes(args.json, json.dumps({"meta": meta, "rows": rows}, indent=1).encode(), overwrite=True)
     cols = ["batch", "height", "width", "pixels_per_object", "render_ms", "iteration_nograph_ms", "loop_nograph_ms",
             "refine_call_nograph_ms"]
     if device.type == "cuda":
@@ -193,7 +181,7 @@ def main(argv=None) -> int:
     print("|" + "---|" * len(cols))
     for r in rows:
         print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in cols) + " |")
-    print(f"wrote {args.json}")
+    print(f"wrote {args.json}{' (replaced)' if replaced else ''}")
     return 0
 
 

@@ -14,6 +14,8 @@ import sys
 import numpy as np
 import torch
 
+from .lm import REGIONS, region_help
+
 logger = logging.getLogger("repose_warp.demo")
 
 
@@ -30,11 +32,12 @@ def default_mesh():
 
 
 def overlay(target, masks_init, masks_final) -> np.ndarray:
-    """Panels of the target features with the initial (red) and refined (green) silhouettes."""
-    from .imageio import contour_panels
+    """Panels of the target features with the initial and refined silhouettes, and a legend."""
+    from .images import OVERLAY_COLORS, overlay_panels
 
     images = (np.clip(target, 0, 1) * 200 + 30 * (target.sum(-1, keepdims=True) == 0)).astype(np.uint8)
-    return contour_panels(images, ((masks_init, (255, 40, 40)), (masks_final, (40, 255, 40))))
+    return overlay_panels(images, (("initial", masks_init, OVERLAY_COLORS["initial"]),
+                                   ("refined", masks_final, OVERLAY_COLORS["refined"])))
 
 
 def run(mesh=None, batch: int = 5, iterations: int = 10, rotation_deg: float = 8.0, translation: float = 0.015,
@@ -46,13 +49,8 @@ def run(mesh=None, batch: int = 5, iterations: int = 10, rotation_deg: float = 8
     mesh = mesh or default_mesh()
     dev = torch.device(device)
     gen = torch.Generator().manual_seed(seed)
-    poses = []
-    for _ in range(batch):
-        z = 0.5 + 0.5 * torch.rand(1, generator=gen).item()
-        eye = torch.nn.functional.normalize(torch.randn(3, generator=gen, dtype=torch.float64), dim=0) * z
-        poses.append(G.look_at_pose(eye.tolist(), up=(0.0, 1.0, 0.0)))
-    poses_gt = torch.stack(poses).to(dev)
-    K = G.intrinsics_from_fov(*size, 500.0).to(dev)
+    poses_gt = G.sample_look_at_poses(batch, gen, up=(0.0, 1.0, 0.0)).to(dev)
+    K = G.pinhole_intrinsics(*size, 500.0).to(dev)
     feats = torch.from_numpy(mesh.normalized_coordinates()).to(dev)
     target = rw.render(mesh, feats, poses_gt, K, size)
     init = G.perturb_poses(poses_gt, rotation_deg, translation, generator=gen)
@@ -83,28 +81,30 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=10, help="LM iterations")
     ap.add_argument("--rotation", type=float, default=8.0, help="max initial rotation error, degrees")
     ap.add_argument("--translation", type=float, default=0.015, help="max initial translation error, metres")
-    ap.add_argument("--region", default="interior", choices=["interior", "mask", "mask_ring"],
-                    help="pixels of the LM normal equations (see repose_warp.refine)")
+    ap.add_argument("--region", default="interior", choices=list(REGIONS),
+                    help="pixels of the LM normal equations: " + region_help())
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda[:N]")
     ap.add_argument("--seed", type=int, default=0, help="seed of the initial pose errors")
-    ap.add_argument("--out", default="out/repose_demo.png", help="overlay PNG (red: initial, green: refined)")
-    ap.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    ap.add_argument("--out", default="out/repose_demo.png",
+                    help="overlay PNG (red: initial, green: refined); a rerun replaces it")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     import repose_warp as rw
 
-    if os.path.exists(args.out) and not args.overwrite:
-        ap.error(f"--out {args.out} exists; pass --overwrite or another path")
+    from .cli import check_device_arg
+
+    check_device_arg(ap, args.device)
     mesh = rw.load_mesh(args.mesh, scale=args.scale) if args.mesh else None
     out = run(mesh, args.batch, args.iterations, args.rotation, args.translation, device=args.device,
               seed=args.seed, region=args.region)
     logger.info("iteration | rotation error median / max (deg) | translation error median / max (mm)")
     for i, rmed, rmax, tmed, tmax in out["rows"]:
         logger.info("%9d | %8.3f / %7.3f | %8.3f / %7.3f", i, rmed, rmax, tmed, tmax)
-    from .imageio import write_png
+    from .images import write_png
 
-    write_png(args.out, out["image"], overwrite=args.overwrite)
-    logger.info("wrote %s (red: initial silhouette, green: refined)", args.out)
+    replaced = os.path.exists(args.out)
+    write_png(args.out, out["image"], overwrite=True)  # the demo's own output: a rerun replaces it
+    logger.info("wrote %s%s (red: initial silhouette, green: refined)", args.out, " (replaced)" if replaced else "")
     return 0
 
 

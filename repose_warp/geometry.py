@@ -8,7 +8,7 @@ import torch
 
 __all__ = [
     "so3_exp", "so3_log", "rotation_error_deg", "translation_error", "perturb_poses", "look_at_pose",
-    "crop_intrinsics", "project_points", "intrinsics_from_fov",
+    "crop_intrinsics", "project_points", "pinhole_intrinsics", "sample_look_at_poses",
 ]
 
 
@@ -91,9 +91,44 @@ def look_at_pose(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), dtype=torch.fl
     return T.to(dtype)
 
 
+def pinhole_intrinsics(height: int, width: int, focal_px: float) -> torch.Tensor:
+    """(3, 3) float32 pinhole K with focal length ``focal_px`` (pixels, both axes) and the principal point at
+    the centre of an ``height x width`` image (pixel centres at integers: ``((W - 1) / 2, (H - 1) / 2)``)."""
+    return torch.tensor([[focal_px, 0.0, (width - 1) / 2], [0.0, focal_px, (height - 1) / 2], [0.0, 0.0, 1.0]])
+
+
 def intrinsics_from_fov(height: int, width: int, focal: float) -> torch.Tensor:
-    """(3, 3) pinhole K with focal length ``focal`` px and the principal point at the image centre."""
-    return torch.tensor([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    """Deprecated name of :func:`pinhole_intrinsics` (it takes a focal length in pixels, not a field of view)."""
+    import warnings
+
+    warnings.warn("intrinsics_from_fov is renamed pinhole_intrinsics (it takes a focal length in pixels)",
+                  DeprecationWarning, stacklevel=2)
+    return pinhole_intrinsics(height, width, focal)
+
+
+def sample_look_at_poses(count: int, generator: torch.Generator, distance=(0.5, 1.0), up=(0.0, 0.0, 1.0),
+                         lateral: float = 0.0, dtype=torch.float32) -> torch.Tensor:
+    """(count, 4, 4) random object-to-camera poses of cameras looking at the object's origin.
+
+    Per pose, drawn from ``generator`` in this order: the distance uniform in ``distance`` (metres), a
+    direction uniform on the sphere (the camera's position in the object frame), the camera's up vector when
+    ``up="random"`` (else ``up``), and with ``lateral > 0`` an offset of the object off the optical axis,
+    uniform in ``+-lateral / 2`` times the distance in x and y.
+    """
+    poses = []
+    for _ in range(count):
+        d = distance[0] + (distance[1] - distance[0]) * torch.rand(1, generator=generator).item()
+        eye = torch.nn.functional.normalize(torch.randn(3, generator=generator, dtype=torch.float64), dim=0) * d
+        up_vec = up
+        if isinstance(up, str):
+            if up != "random":
+                raise ValueError(f"up: expected a 3-vector or 'random', got {up!r}")
+            up_vec = torch.nn.functional.normalize(torch.randn(3, generator=generator, dtype=torch.float64), dim=0).tolist()
+        T = look_at_pose(eye.tolist(), up=up_vec, dtype=torch.float64)
+        if lateral > 0:
+            T[:2, 3] += (torch.rand(2, generator=generator, dtype=torch.float64) - 0.5) * lateral * d
+        poses.append(T)
+    return torch.stack(poses).to(dtype)
 
 
 def crop_intrinsics(K: torch.Tensor, offset_xy) -> torch.Tensor:

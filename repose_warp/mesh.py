@@ -1,7 +1,8 @@
-"""Triangle meshes: loading (trimesh, USD), validation, units.
+"""Triangle meshes: loading (trimesh), validation, units. USD meshes: :func:`repose_warp.usd.load_usd_mesh`.
 
 Units: vertices are metres after ``scale``; BOP/LineMOD meshes are in millimetres, load them with
-``scale=0.001``.
+``scale=0.001``. A :class:`Mesh` is immutable (frozen, read-only arrays): what a batch packed or a refiner
+rendered stays what the mesh says; build a new mesh for new geometry.
 """
 
 from __future__ import annotations
@@ -14,16 +15,16 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["Mesh", "load_mesh", "load_usd_mesh", "make_mesh"]
+__all__ = ["Mesh", "load_mesh", "make_mesh"]
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, frozen=True)
 class Mesh:
-    """A triangle mesh in its object frame.
+    """A triangle mesh in its object frame (immutable: build one with :func:`make_mesh` or :func:`load_mesh`).
 
     Attributes:
-        vertices: (N, 3) float32, metres, object frame.
-        faces: (F, 3) int32 vertex indices, every face non-degenerate.
+        vertices: (N, 3) float32, metres, object frame (read-only).
+        faces: (F, 3) int32 vertex indices, every face non-degenerate (read-only).
         colors: (N, 3) float32 RGB in [0, 1], or ``None`` when the source has no per-vertex colours.
         name: a label for logs and errors.
     """
@@ -32,7 +33,16 @@ class Mesh:
     faces: np.ndarray
     colors: np.ndarray | None = None
     name: str = "mesh"
-    _device_cache: dict = field(default_factory=dict, repr=False)
+    _device_cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self):
+        # private read-only copies: an in-place write raises instead of silently diverging from packed copies
+        for attr, dtype in (("vertices", np.float32), ("faces", np.int32), ("colors", np.float32)):
+            value = getattr(self, attr)
+            if value is not None:
+                value = np.array(value, dtype=dtype, order="C", copy=True)
+                value.flags.writeable = False
+                object.__setattr__(self, attr, value)
 
     @property
     def num_vertices(self) -> int:
@@ -55,7 +65,7 @@ class Mesh:
 
         key = ("vertices", str(torch.device(device)))
         if key not in self._device_cache:
-            self._device_cache[key] = torch.from_numpy(self.vertices).to(device)
+            self._device_cache[key] = torch.tensor(self.vertices, device=device)
         return self._device_cache[key]
 
     def normalized_coordinates(self) -> np.ndarray:
@@ -103,8 +113,10 @@ def make_mesh(vertices, faces, colors=None, name: str = "mesh", scale: float = 1
         left after dropping degenerate ones. Degenerate faces (repeated index or zero area) are dropped with a
         warning.
     """
+    if isinstance(scale, bool) or not isinstance(scale, (int, float, np.integer, np.floating)):
+        raise TypeError(f"scale: expected a number (factor to metres), got {type(scale).__name__} {scale!r}")
     if not np.isfinite(scale) or scale <= 0:
-        raise ValueError(f"{name}: scale must be a positive finite number, got {scale!r}")
+        raise ValueError(f"scale: must be a positive finite number, got {scale!r} (mesh {name})")
     vertices = np.asarray(vertices)
     faces = np.asarray(faces)
     if vertices.ndim != 2 or vertices.shape[1] != 3 or vertices.shape[0] == 0:
@@ -121,6 +133,11 @@ def make_mesh(vertices, faces, colors=None, name: str = "mesh", scale: float = 1
     if not np.isfinite(vertices).all():
         bad = int((~np.isfinite(vertices)).any(1).sum())
         raise ValueError(f"{name}: {bad} vertices are NaN or infinite")
+    with np.errstate(over="ignore"):
+        too_large = ~np.isfinite(vertices.astype(np.float32))
+    if too_large.any():
+        raise ValueError(f"{name}: {int(too_large.any(1).sum())} vertices exceed float32's range (|x| > 3.4e38 "
+                         f"after scale {scale}): check the units")
     if faces.min() < 0 or faces.max() >= vertices.shape[0]:
         raise ValueError(
             f"{name}: face indices must lie in [0, {vertices.shape[0] - 1}], found [{faces.min()}, {faces.max()}]"
@@ -169,12 +186,18 @@ def load_mesh(path: str | os.PathLike, scale: float = 1.0) -> Mesh:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"mesh file not found: {path}")
     name = os.path.basename(path)
+    declared = _ply_element_counts(path) if path.lower().endswith(".ply") else {}
     try:
         loaded = trimesh.load(path, process=False, force="mesh")
     except Exception as exc:  # trimesh raises many types for bad files
         raise ValueError(f"{name}: could not read mesh: {exc}") from exc
     if not isinstance(loaded, trimesh.Trimesh):
         raise ValueError(f"{name}: file holds no triangle mesh (got {type(loaded).__name__})")
+    # a file cut short can load without an error but with fewer elements than its header declares
+    for element, got in (("vertex", len(loaded.vertices)), ("face", len(loaded.faces))):
+        if element in declared and got < declared[element]:
+            raise ValueError(f"{name}: the header declares {declared[element]} {element} elements but only {got} "
+                             f"were read: the file is truncated or malformed")
     colors = None
     visual = getattr(loaded, "visual", None)
     if visual is not None and getattr(visual, "kind", None) == "vertex":
@@ -184,78 +207,17 @@ def load_mesh(path: str | os.PathLike, scale: float = 1.0) -> Mesh:
     return make_mesh(np.asarray(loaded.vertices), np.asarray(loaded.faces), colors, name=name, scale=scale)
 
 
-def open_usd_stage(path: str | os.PathLike):
-    """Open a USD stage with clear errors (FileNotFoundError, ValueError)."""
-    from pxr import Usd
-
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"USD file not found: {path}")
-    stage = Usd.Stage.Open(path)
-    if stage is None:
-        raise ValueError(f"could not open USD stage {path}")
-    return stage
-
-
-def find_usd_prim(stage, prim_path: str | None, kind: str):
-    """The prim at ``prim_path`` (checked to be a ``UsdGeom.<kind>``), or the first such prim when None."""
-    from pxr import UsdGeom
-
-    schema = getattr(UsdGeom, kind)
-    where = stage.GetRootLayer().identifier
-    if prim_path is None:
-        prim = next((p for p in stage.Traverse() if p.IsA(schema)), None)
-        if prim is None:
-            raise ValueError(f"{where}: no UsdGeom.{kind} prim in the stage: no {kind} to use (pass its path)")
-        return prim
-    prim = stage.GetPrimAtPath(prim_path)
-    if not prim.IsValid():
-        raise ValueError(f"{where}: no prim at {prim_path}")
-    if not prim.IsA(schema):
-        raise ValueError(f"{where}: prim {prim_path} is a {prim.GetTypeName() or 'typeless prim'}, not a {kind}")
-    return prim
-
-
-def mesh_from_usd_prim(prim, scale: float, time=None) -> Mesh:
-    """A ``UsdGeom.Mesh`` prim's local points and faces as a :class:`Mesh` (polygons fan-triangulated)."""
-    from pxr import Usd, UsdGeom
-
-    tc = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
-    mesh = UsdGeom.Mesh(prim)
-    where = f"{prim.GetStage().GetRootLayer().identifier}:{prim.GetPath()}"
-    points = np.asarray(mesh.GetPointsAttr().Get(tc) or [], dtype=np.float64)
-    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(tc) or [], dtype=np.int64)
-    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(tc) or [], dtype=np.int64)
-    if points.size == 0 or counts.size == 0:
-        raise ValueError(f"{where}: mesh has no points or faces")
-    if counts.sum() != indices.size or counts.min() < 3:
-        raise ValueError(f"{where}: inconsistent faceVertexCounts/faceVertexIndices")
-    if (counts == 3).all():
-        faces = indices.reshape(-1, 3)
-    else:  # fan-triangulate polygons: (i0, i1, i2), (i0, i2, i3), ...
-        starts = np.repeat(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts - 2)
-        corner = np.arange(starts.size) - np.repeat(np.cumsum(counts - 2) - (counts - 2), counts - 2)
-        faces = np.stack([indices[starts], indices[starts + corner + 1], indices[starts + corner + 2]], 1)
-    return make_mesh(points, faces, name=str(prim.GetPath()), scale=scale)
-
-
-def load_usd_mesh(path: str | os.PathLike, prim_path: str | None = None, scale: float | None = None) -> Mesh:
-    """Load one ``UsdGeom.Mesh`` prim (its local points, not its transform) as a triangle mesh.
-
-    Args:
-        path: USD layer (.usd, .usda, .usdc).
-        prim_path: the mesh prim; by default the first ``Mesh`` prim found in the stage.
-        scale: factor to metres; by default the stage's ``metersPerUnit``.
-
-    Polygons with more than three vertices are fan-triangulated.
-
-    Raises:
-        FileNotFoundError, ValueError: missing file, missing or non-mesh prim, invalid geometry.
-    """
-    from pxr import UsdGeom
-
-    stage = open_usd_stage(path)
-    prim = find_usd_prim(stage, prim_path, "Mesh")
-    if scale is None:
-        scale = float(UsdGeom.GetStageMetersPerUnit(stage))
-    return mesh_from_usd_prim(prim, scale)
+def _ply_element_counts(path: str) -> dict:
+    """``{element: count}`` from a PLY header (empty if the file is not a PLY; the loader reports that)."""
+    counts = {}
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            return {}
+        for _ in range(1000):
+            line = f.readline()
+            if not line or line.strip() == b"end_header":
+                break
+            parts = line.split()
+            if len(parts) == 3 and parts[0] == b"element" and parts[2].isdigit():
+                counts[parts[1].decode("ascii", "replace")] = int(parts[2])
+    return counts

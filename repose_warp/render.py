@@ -1,15 +1,31 @@
-"""``render``: rasterise per-vertex feature textures of a batch of posed meshes."""
+"""``render``: rasterise per-vertex feature textures of a batch of posed meshes.
+
+:class:`RenderBuffers` holds one render's outputs on the device and launches the render stages (transform and
+project, z-buffer, resolve, interpolate); :func:`render` is the checked public call over it.
+"""
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import torch
+import warp as wp
 
 from . import _checks
-from ._pipeline import RenderBuffers, on_torch_stream, pack_meshes, wp_device, wp_view
+from ._warp import DeviceArray, on_stream, warp_session, wp_device, wp_view
+from .batch import MeshBatch, as_mesh_batch
+from .kernels import interpolate, project, rasterize
 
-__all__ = ["RenderResult", "render", "interpolate_features"]
+__all__ = ["RenderResult", "RenderBuffers", "render", "interpolate_features"]
+
+_local = threading.local()  # per-thread cache of MeshBatches built from mesh lists (keyed by the meshes)
+
+
+def _batch_cache() -> dict:
+    if not hasattr(_local, "batches"):
+        _local.batches = {}
+    return _local.batches
 
 
 @dataclass
@@ -33,56 +49,105 @@ class RenderResult:
     points: torch.Tensor
 
 
+class RenderBuffers:
+    """Outputs of one render of a :class:`MeshBatch`: B images of H x W, flat pixel index b*H*W + y*W + x.
+
+    Each output is a :class:`~repose_warp._warp.DeviceArray` (torch tensor + Warp view; with
+    ``differentiable=True`` float outputs carry gradient buffers for Warp's tape).
+    """
+
+    def __init__(self, batch: MeshBatch, height: int, width: int, channels: int, differentiable: bool = False):
+        self.batch, self.height, self.width, self.channels = batch, height, width, channels
+        self.num_pixels = n = batch.batch * height * width
+        V, dev = batch.num_vertices, batch.device
+
+        def array(shape, **kw):
+            return DeviceArray(shape, dev, differentiable=differentiable, **kw)
+
+        self.vertices_cam = array((V, 3), wp_dtype=wp.vec3)
+        self.vertices_px = array((V, 3), wp_dtype=wp.vec3)
+        self.depth_keys = array((n,), dtype=torch.int64)
+        self.face_id = array((n,), dtype=torch.int32)
+        self.bary = array((n, 3), wp_dtype=wp.vec3)
+        self.depth = array((n,))
+        self.features = array((n, channels))
+        self.points = array((n, 3))
+
+    def arrays(self) -> list[DeviceArray]:
+        return [self.vertices_cam, self.vertices_px, self.depth_keys, self.face_id, self.bary, self.depth,
+                self.features, self.points]
+
+    def launch(self, poses: wp.array, intrinsics: wp.array, vertex_features: wp.array, near: float,
+               background: float):
+        """Transform, rasterise, resolve and interpolate (features and object-frame points), on the current
+        stream of the device (call under :func:`~repose_warp._warp.warp_session`)."""
+        p, dev = self.batch, wp_device(self.batch.device)
+        wp.launch(project.transform_and_project, dim=p.num_vertices, device=dev,
+                  inputs=[p.wp_vertices, p.wp_vertex_object, poses, intrinsics, self.vertices_cam.w,
+                          self.vertices_px.w])
+        # z-buffer keys are integers (no gradient): keep these two launches off the tape
+        wp.launch(rasterize.clear_depth_keys, dim=self.num_pixels, device=dev, inputs=[self.depth_keys.w],
+                  record_tape=False)
+        wp.launch(rasterize.rasterize_faces, dim=p.num_faces, device=dev, record_tape=False,
+                  inputs=[p.wp_faces, p.wp_face_object, self.vertices_px.w, near, self.height, self.width,
+                          self.depth_keys.w])
+        wp.launch(rasterize.resolve_pixels, dim=self.num_pixels, device=dev,
+                  inputs=[self.depth_keys.w, p.wp_faces, self.vertices_px.w, self.height, self.width,
+                          self.face_id.w, self.bary.w, self.depth.w])
+        wp.launch(interpolate.interpolate_attributes, dim=(self.num_pixels, self.channels), device=dev,
+                  inputs=[self.face_id.w, self.bary.w, p.wp_faces, vertex_features, background, self.features.w])
+        wp.launch(interpolate.interpolate_attributes, dim=(self.num_pixels, 3), device=dev,
+                  inputs=[self.face_id.w, self.bary.w, p.wp_faces, p.wp_vertices_2d, 0.0, self.points.w])
+
+    def result(self) -> RenderResult:
+        """The outputs as a :class:`RenderResult` (views of these buffers; face ids made per object)."""
+        B, H, W = self.batch.batch, self.height, self.width
+        face_id = self.face_id.t.view(B, H, W)
+        mask = face_id >= 0
+        local = torch.where(mask, face_id - self.batch.face_offsets.view(B, 1, 1), face_id)
+        return RenderResult(features=self.features.t.view(B, H, W, self.channels), mask=mask,
+                            depth=self.depth.t.view(B, H, W), face_id=local, bary=self.bary.t.view(B, H, W, 3),
+                            points=self.points.t.view(B, H, W, 3))
+
+
 def render(meshes, vertex_features, poses, K, image_size, near: float = 0.01, background: float = 0.0) -> RenderResult:
     """Render per-vertex features of B posed meshes (one launch per stage for the whole batch).
 
     Args:
-        meshes: one :class:`~repose_warp.Mesh` (used for every pose) or a list of B meshes.
+        meshes: one :class:`~repose_warp.Mesh` (used for every pose), a list of B meshes, or a
+            :class:`~repose_warp.MeshBatch` of B objects on the poses' device.
         vertex_features: (N, d) float32 tensor shared by all objects, or a list of B (N_b, d) tensors.
         poses: (B, 4, 4) float32 object-to-camera transforms, ``X_cam = R X_obj + t``, metres.
         K: (3, 3) or (B, 3, 3) float32 OpenCV intrinsics in pixels (pixel centre of the top-left pixel at 0, 0).
         image_size: (H, W) in pixels.
-        near: near plane in metres; triangles with a vertex closer than this are discarded.
-        background: feature value of uncovered pixels.
+        near: near plane in metres (finite, > 0); triangles with a vertex closer than this are discarded.
+        background: feature value of uncovered pixels (finite).
 
     Returns:
         :class:`RenderResult`. Not differentiable (see :func:`repose_warp.refine` for the optimisation).
 
     Raises:
-        ValueError: wrong shapes, dtypes, devices, non-finite values or mismatched feature widths.
+        ValueError / TypeError: wrong shapes, dtypes, devices, non-finite values or mismatched feature widths.
     """
     _checks.check_poses(poses)
     device = poses.device
-    wp_device(device)
     B = poses.shape[0]
-    meshes = _checks.as_mesh_list(meshes, B)
-    feats = _checks.as_feature_list(vertex_features, meshes, device)
+    batch = as_mesh_batch(meshes, B, device, _batch_cache())
+    feats = _checks.as_feature_list(vertex_features, list(batch.meshes), device)
     K = _checks.check_intrinsics(K, B, device=device)
     H, W = _checks.check_image_size(image_size)
-    if not (near > 0):
-        raise ValueError(f"near: must be positive, got {near}")
-    packed = pack_meshes(meshes, device)
+    near = _checks.positive_number(near, "near")
+    background = _checks.finite_number(background, "background")
     d = feats[0].shape[1]
-    buffers = RenderBuffers(packed, H, W, d)
     vf = torch.cat([f.detach() for f in feats]).contiguous()
     poses_c = poses.detach().to(torch.float32).contiguous()
     K_c = K.detach().to(torch.float32).contiguous()
-    import warp as wp
-
-    with on_torch_stream(device):
-        buffers.launch(wp_view(poses_c, wp.mat44), wp_view(K_c, wp.mat33), wp_view(vf), float(near), float(background))
-    face_id = buffers.face_id.view(B, H, W)
-    # face ids are global across the batch; report them per object
-    mask = face_id >= 0
-    local = torch.where(mask, face_id - packed.face_offsets.view(B, 1, 1), face_id)
-    return RenderResult(
-        features=buffers.features.view(B, H, W, d),
-        mask=mask,
-        depth=buffers.depth.view(B, H, W),
-        face_id=local,
-        bary=buffers.bary.view(B, H, W, 3),
-        points=buffers.points.view(B, H, W, 3),
-    )
+    with warp_session():
+        wp_device(device)
+        buffers = RenderBuffers(batch, H, W, d)
+        with on_stream(device):
+            buffers.launch(wp_view(poses_c, wp.mat44), wp_view(K_c, wp.mat33), wp_view(vf), near, background)
+    return buffers.result()
 
 
 def interpolate_features(result: RenderResult, meshes, vertex_features) -> torch.Tensor:
@@ -94,17 +159,17 @@ def interpolate_features(result: RenderResult, meshes, vertex_features) -> torch
 
     Args:
         result: a :class:`RenderResult` of B objects.
-        meshes: the Mesh or the B meshes it was rendered with; vertex_features: (N, d) or list of B (N_b, d).
+        meshes: the Mesh, the B meshes or the MeshBatch it was rendered with.
+        vertex_features: (N, d) or list of B (N_b, d).
 
     Returns:
         (B, H, W, d) float32, ``0`` outside the mask.
     """
     B, H, W = result.face_id.shape
     device = result.face_id.device
-    meshes = _checks.as_mesh_list(meshes, B)
-    feats = _checks.as_feature_list(vertex_features, meshes, device)
-    packed = pack_meshes(meshes, device)
-    faces_global = packed.faces.long()  # cached on the device; global vertex ids
+    batch = as_mesh_batch(meshes, B, device, _batch_cache())
+    feats = _checks.as_feature_list(vertex_features, list(batch.meshes), device)
+    faces_global = batch.faces.long()  # global vertex ids
     rows = []
     for b in range(B):
         # per object, so that each object's gradient is accumulated on its own (the same rounding for a
@@ -113,8 +178,8 @@ def interpolate_features(result: RenderResult, meshes, vertex_features) -> torch
         # background pixel's zero gradient to one face, and torch's sort-based index backward then
         # serialises on those duplicates)
         pixels = torch.nonzero(result.mask[b].reshape(-1)).squeeze(1)
-        faces = result.face_id[b].reshape(-1).index_select(0, pixels).long() + int(packed.face_offsets_host[b])
-        corner_ids = faces_global.index_select(0, faces) - packed.vertex_offsets[b]  # (P, 3) local vertex ids
+        faces = result.face_id[b].reshape(-1).index_select(0, pixels).long() + int(batch.face_offsets_host[b])
+        corner_ids = faces_global.index_select(0, faces) - batch.vertex_offsets[b]  # (P, 3) local vertex ids
         corners = feats[b].index_select(0, corner_ids.reshape(-1)).view(-1, 3, feats[b].shape[1])
         bary = result.bary[b].reshape(H * W, 3).index_select(0, pixels)
         values = (bary.unsqueeze(-1) * corners).sum(1)

@@ -22,12 +22,99 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .imageio import atomic_output
-from .mesh import find_usd_prim, make_mesh, mesh_from_usd_prim, open_usd_stage
+from .files import atomic_output
+from .mesh import Mesh, make_mesh
 
-__all__ = ["UsdScene", "load_scene", "write_refined_poses", "camera_intrinsics"]
+__all__ = ["UsdScene", "load_scene", "write_refined_poses", "camera_intrinsics", "load_usd_mesh", "open_usd_stage",
+           "find_usd_prim"]
 
 _FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def open_usd_stage(path: str | os.PathLike):
+    """Open a USD stage with clear errors: FileNotFoundError for a missing file, ValueError naming the file for
+    an empty file, a file of another format or a syntax error (USD's own ``Tf.ErrorException`` is not leaked)."""
+    from pxr import Sdf, Tf, Usd
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"USD file not found: {path}")
+    if os.path.getsize(path) == 0:
+        raise ValueError(f"{path}: empty file, not a USD stage")
+    if Sdf.FileFormat.FindByExtension(os.path.splitext(path)[1].lstrip(".")) is None:
+        raise ValueError(f"{path}: not a USD file (expected .usd, .usda, .usdc or .usdz)")
+    try:
+        stage = Usd.Stage.Open(path)
+    except Tf.ErrorException as exc:
+        first = str(exc).strip().splitlines()
+        raise ValueError(f"{path}: could not read the USD stage: {first[-1] if first else exc}") from None
+    if stage is None:
+        raise ValueError(f"{path}: could not open the USD stage")
+    return stage
+
+
+def find_usd_prim(stage, prim_path: str | None, kind: str):
+    """The prim at ``prim_path`` (checked to be a ``UsdGeom.<kind>``), or the first such prim when None."""
+    from pxr import UsdGeom
+
+    schema = getattr(UsdGeom, kind)
+    where = stage.GetRootLayer().identifier
+    if prim_path is None:
+        prim = next((p for p in stage.Traverse() if p.IsA(schema)), None)
+        if prim is None:
+            raise ValueError(f"{where}: no UsdGeom.{kind} prim in the stage: no {kind} to use (pass its path)")
+        return prim
+    prim = stage.GetPrimAtPath(prim_path)
+    if not prim.IsValid():
+        raise ValueError(f"{where}: no prim at {prim_path}")
+    if not prim.IsA(schema):
+        raise ValueError(f"{where}: prim {prim_path} is a {prim.GetTypeName() or 'typeless prim'}, not a {kind}")
+    return prim
+
+
+def mesh_from_usd_prim(prim, scale: float, time=None) -> Mesh:
+    """A ``UsdGeom.Mesh`` prim's local points and faces as a :class:`Mesh` (polygons fan-triangulated)."""
+    from pxr import Usd, UsdGeom
+
+    tc = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
+    mesh = UsdGeom.Mesh(prim)
+    where = f"{prim.GetStage().GetRootLayer().identifier}:{prim.GetPath()}"
+    points = np.asarray(mesh.GetPointsAttr().Get(tc) or [], dtype=np.float64)
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(tc) or [], dtype=np.int64)
+    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(tc) or [], dtype=np.int64)
+    if points.size == 0 or counts.size == 0:
+        raise ValueError(f"{where}: mesh has no points or faces")
+    if counts.sum() != indices.size or counts.min() < 3:
+        raise ValueError(f"{where}: inconsistent faceVertexCounts/faceVertexIndices")
+    if (counts == 3).all():
+        faces = indices.reshape(-1, 3)
+    else:  # fan-triangulate polygons: (i0, i1, i2), (i0, i2, i3), ...
+        starts = np.repeat(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts - 2)
+        corner = np.arange(starts.size) - np.repeat(np.cumsum(counts - 2) - (counts - 2), counts - 2)
+        faces = np.stack([indices[starts], indices[starts + corner + 1], indices[starts + corner + 2]], 1)
+    return make_mesh(points, faces, name=str(prim.GetPath()), scale=scale)
+
+
+def load_usd_mesh(path: str | os.PathLike, prim_path: str | None = None, scale: float | None = None) -> Mesh:
+    """Load one ``UsdGeom.Mesh`` prim (its local points, not its transform) as a triangle mesh.
+
+    Args:
+        path: USD layer (.usd, .usda, .usdc).
+        prim_path: the mesh prim; by default the first ``Mesh`` prim found in the stage.
+        scale: factor to metres; by default the stage's ``metersPerUnit``.
+
+    Polygons with more than three vertices are fan-triangulated.
+
+    Raises:
+        FileNotFoundError, ValueError: missing file, missing or non-mesh prim, invalid geometry.
+    """
+    from pxr import UsdGeom
+
+    stage = open_usd_stage(path)
+    prim = find_usd_prim(stage, prim_path, "Mesh")
+    if scale is None:
+        scale = float(UsdGeom.GetStageMetersPerUnit(stage))
+    return mesh_from_usd_prim(prim, scale)
 
 
 @dataclass
@@ -82,27 +169,64 @@ def camera_intrinsics(gf_camera, width: int, height: int | None = None) -> tuple
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), (H, W)
 
 
+def _positive_int(value, arg: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+        raise ValueError(f"{arg}: expected a positive integer (pixels), got {value!r}")
+    return int(value)
+
+
 def load_scene(path: str | os.PathLike, camera: str | None = None, objects: list | None = None,
-               width: int = 640, height: int | None = None, time: float | None = None) -> UsdScene:
+               width: int = 640, height: int | None = None, time: float | None = None, K=None,
+               camera_to_world=None) -> UsdScene:
     """Read meshes, a camera and the object poses relative to it.
 
     Args:
-        path: USD stage. camera: camera prim path (default: the first Camera). objects: mesh prim paths
-        (default: every Mesh prim). width/height: image size in pixels. time: time code (default: default time).
+        path: USD stage.
+        camera: camera prim path (default: the first Camera prim).
+        objects: mesh prim paths (default: every Mesh prim).
+        width, height: image size in pixels (height default: from the camera's aperture ratio, or ``width``'s
+            image when ``K`` is given and no height: then it is required).
+        time: time code (default: the default time).
+        K: (3, 3) intrinsics in pixels, for a stage without a camera (or to override its intrinsics).
+        camera_to_world: 4x4 column-vector transform (stage units, USD camera axes: -Z forward, +Y up) of the
+            camera, for a stage without a camera; default identity (the camera at the world origin).
 
     Raises:
-        FileNotFoundError / ValueError: missing file, no camera, missing or non-mesh prims, invalid meshes.
+        FileNotFoundError / ValueError: missing or unreadable file, no camera (and no ``K``), bad sizes, missing or
+        non-mesh prims, invalid meshes, sheared transforms.
     """
     from pxr import UsdGeom
 
+    width = _positive_int(width, "width")
+    if height is not None:
+        height = _positive_int(height, "height")
     stage = open_usd_stage(path)
     path = os.fspath(path)
     tc = _time_code(time)
-    cam_prim = find_usd_prim(stage, camera, "Camera")
     mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
-    gf_cam = UsdGeom.Camera(cam_prim).GetCamera(tc)
-    K, size = camera_intrinsics(gf_cam, width, height)
-    cam_to_world = _column(gf_cam.transform)
+    has_camera = camera is not None or any(p.IsA(UsdGeom.Camera) for p in stage.Traverse())
+    if has_camera:
+        cam_prim = find_usd_prim(stage, camera, "Camera")
+        gf_cam = UsdGeom.Camera(cam_prim).GetCamera(tc)
+        K_cam, size = camera_intrinsics(gf_cam, width, height)
+        cam_to_world = _column(gf_cam.transform) if camera_to_world is None else np.asarray(camera_to_world, float)
+        camera_name = str(cam_prim.GetPath())
+    elif K is None:
+        raise ValueError(f"{path}: no Camera prim (UsdGeom.Camera) in the stage; pass K (3x3 pixels) and the image size "
+                         f"(and camera_to_world if the camera is not at the world origin)")
+    else:
+        if height is None:
+            raise ValueError("height: required with K for a stage without a camera")
+        size, K_cam, camera_name = (height, width), None, ""
+        cam_to_world = np.eye(4) if camera_to_world is None else np.asarray(camera_to_world, dtype=np.float64)
+    if cam_to_world.shape != (4, 4) or not np.isfinite(cam_to_world).all():
+        raise ValueError(f"camera_to_world: expected a finite 4x4 matrix, got shape {cam_to_world.shape}")
+    if K is not None:
+        from ._checks import check_intrinsics
+
+        K = check_intrinsics(torch.as_tensor(K, dtype=torch.float64), 1)[0].numpy()
+    else:
+        K = K_cam
     world_to_cv = _FLIP @ np.linalg.inv(cam_to_world)
     if objects is None:
         prims = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
@@ -129,7 +253,7 @@ def load_scene(path: str | os.PathLike, camera: str | None = None, objects: list
         pose[:3, :3], pose[:3, 3] = Rn, t
         meshes.append(local)
         poses.append(pose)
-    return UsdScene(path=path, camera=str(cam_prim.GetPath()), time=time, objects=[str(p.GetPath()) for p in prims],
+    return UsdScene(path=path, camera=camera_name, time=time, objects=[str(p.GetPath()) for p in prims],
                     meshes=meshes, poses=torch.tensor(np.stack(poses)), K=torch.tensor(K), image_size=size,
                     meters_per_unit=mpu, camera_to_world=cam_to_world)
 
@@ -149,10 +273,14 @@ def write_refined_poses(scene: UsdScene, poses: torch.Tensor, out_path: str | os
         raise ValueError("out_path: refusing to overwrite the input stage")
     if os.path.exists(out_path) and not overwrite:
         raise FileExistsError(f"{out_path} exists; choose another output path (nothing was overwritten)")
-    poses = torch.as_tensor(poses, dtype=torch.float64).detach().cpu().numpy()
-    if poses.shape != (len(scene.objects), 4, 4) or not np.isfinite(poses).all():
-        raise ValueError(f"poses: expected finite ({len(scene.objects)}, 4, 4), got {poses.shape}")
-    stage = Usd.Stage.Open(scene.path)
+    poses = torch.as_tensor(poses, dtype=torch.float64).detach().cpu()
+    if tuple(poses.shape) != (len(scene.objects), 4, 4):
+        raise ValueError(f"poses: expected shape ({len(scene.objects)}, 4, 4), got {tuple(poses.shape)}")
+    from ._checks import check_poses
+
+    check_poses(poses, arg="poses")  # finite and rigid: a scaled or sheared pose would corrupt the stage
+    poses = poses.numpy()
+    stage = open_usd_stage(scene.path)
     tc = _time_code(scene.time)
     flat = Usd.Stage.Open(stage.Flatten())
     for prim_path, pose in zip(scene.objects, poses):

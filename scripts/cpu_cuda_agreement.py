@@ -18,7 +18,7 @@ SIZE = (96, 128)
 
 
 def run(mesh, device):
-    K = G.intrinsics_from_fov(*SIZE, 560.0)
+    K = G.pinhole_intrinsics(*SIZE, 560.0)
     gen = torch.Generator().manual_seed(0)
     poses_gt = torch.stack([G.look_at_pose([0.3 * k - 0.4, 0.5, 0.45 + 0.05 * k], up=(0, 0, 1)) for k in range(4)])
     init = G.perturb_poses(poses_gt, 5.0, 0.01, generator=gen)

@@ -29,7 +29,7 @@ if [ "${STEP_BENCH:-0}" = 1 ]; then
 fi
 cd /tmp
 MAX_MIN=()
-train() { python -m repose_warp.train "${ARGS[@]}" "$@" 2>&1 | grep -v "^Module\|^Warp\|^   "; }
+train() { python -m repose_warp.cli train "${ARGS[@]}" "$@" 2>&1 | grep -v "^Module\|^Warp\|^   "; }
 if [ -z "${STEPS:-}" ]; then
   train --steps 5 --eval-samples 0 --out /tmp/rw_probe > /dev/null   # compiles the kernels
   # the probe's rate is its progress bar's (steps over loop time; start-up excluded). The wall-time

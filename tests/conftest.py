@@ -57,13 +57,8 @@ def blob():
 
 
 def random_poses(n, generator, dist=(0.5, 1.0)):
-    poses = []
-    for _ in range(n):
-        d = dist[0] + (dist[1] - dist[0]) * torch.rand(1, generator=generator).item()
-        eye = torch.nn.functional.normalize(torch.randn(3, generator=generator, dtype=torch.float64), dim=0) * d
-        up = torch.nn.functional.normalize(torch.randn(3, generator=generator, dtype=torch.float64), dim=0)
-        poses.append(G.look_at_pose(eye.tolist(), up=up.tolist(), dtype=torch.float64))
-    return torch.stack(poses)
+    """(n, 4, 4) float64 look-at poses with random up vectors, ``dist`` metres away."""
+    return G.sample_look_at_poses(n, generator, distance=dist, up="random", dtype=torch.float64)
 
 
 @pytest.fixture(autouse=True)
@@ -71,8 +66,9 @@ def _quiet_logs(caplog):
     caplog.set_level(logging.WARNING)
 
 
-# REPOSE_WARP_TEST_DEVICE=cuda runs the whole suite's render/refine/linearize calls on that device: inputs are
-# moved there and results brought back, so every assertion checks the CUDA kernels.
+# REPOSE_WARP_TEST_DEVICE=cuda runs the suite's render/refine/linearize calls on that device: tests call them
+# through the ``rwd`` fixture, which moves the inputs there and brings the results back, so every assertion
+# checks the kernels of the chosen device (the library itself is not patched).
 TEST_DEVICE = os.environ.get("REPOSE_WARP_TEST_DEVICE", "cpu")
 
 
@@ -84,19 +80,33 @@ def _to(x, device):
     return x
 
 
-def _on_test_device(fn):
-    import dataclasses
+class DeviceCalls:
+    """``render``, ``refine`` and ``linearize`` on ``device``: tensor arguments are moved there, the result's
+    tensors brought back to the CPU."""
 
-    def wrapper(*args, **kwargs):
-        out = fn(*_to(args, TEST_DEVICE), **{k: _to(v, TEST_DEVICE) for k, v in kwargs.items()})
+    def __init__(self, device: str):
+        self.device = torch.device(device)
+
+    def _call(self, fn, args, kwargs):
+        import dataclasses
+
+        out = fn(*_to(args, self.device), **{k: _to(v, self.device) for k, v in kwargs.items()})
         return dataclasses.replace(out, **{f.name: _to(getattr(out, f.name), "cpu") for f in dataclasses.fields(out)})
 
-    return wrapper
+    def render(self, *args, **kwargs):
+        return self._call(rw.render, args, kwargs)
+
+    def refine(self, *args, **kwargs):
+        return self._call(rw.refine, args, kwargs)
+
+    def linearize(self, *args, **kwargs):
+        return self._call(rw.linearize, args, kwargs)
 
 
-if TEST_DEVICE != "cpu":
-    for _name in ("render", "refine", "linearize"):
-        setattr(rw, _name, _on_test_device(getattr(rw, _name)))
+@pytest.fixture(scope="session")
+def rwd():
+    """The library's render/refine/linearize on the test device (REPOSE_WARP_TEST_DEVICE, default cpu)."""
+    return DeviceCalls(TEST_DEVICE)
 
 
 def plane_mesh(size=(0.1, 0.08), cells=(8, 6), tilt=(0.0, 0.0)) -> rw.Mesh:

@@ -25,11 +25,11 @@ from repose_warp import geometry as G
 from conftest import ellipsoid_mesh, plane_mesh
 
 SIZE = (56, 64)
-K = G.intrinsics_from_fov(*SIZE, 250.0)
+K = G.pinhole_intrinsics(*SIZE, 250.0)
 
 
 @pytest.fixture(scope="module", params=[("plane", 0), ("plane", 1), ("blob", 2)], ids=lambda p: f"{p[0]}-{p[1]}")
-def problem(request):
+def problem(rwd, request):
     name, seed = request.param
     mesh = plane_mesh() if name == "plane" else ellipsoid_mesh(rings=12, segments=16)
     gen = torch.Generator().manual_seed(seed)
@@ -38,7 +38,7 @@ def problem(request):
                                                     torch.ones(2, 1)], 1), dim=1) * 0.5
     gt = torch.stack([G.look_at_pose(e.tolist(), up=(0.0, 1.0, 0.0)) for e in eyes])
     feats = torch.from_numpy(mesh.normalized_coordinates())
-    target = rw.render(mesh, feats, gt, K, SIZE)
+    target = rwd.render(mesh, feats, gt, K, SIZE)
     init = G.perturb_poses(gt, 2.0, 0.003, generator=gen)
     weights = torch.randn(2, 4, 4, generator=gen)
     outside = (~target.mask).float()[:, None]
@@ -47,17 +47,17 @@ def problem(request):
     return dict(mesh=mesh, feats=feats, target=target, init=init, weights=weights, gen=gen, selection=eroded)
 
 
-def loss(p, fmap, feats, iterations, damping=1e-3):
-    r = rw.refine(fmap, p["mesh"], feats, p["init"], K, iterations=iterations, damping=damping, region="mask",
+def loss(rwd, p, fmap, feats, iterations, damping=1e-3):
+    r = rwd.refine(fmap, p["mesh"], feats, p["init"], K, iterations=iterations, damping=damping, region="mask",
                   target_mask=p["selection"])
     assert (r.pixels == p["selection"].sum((1, 2))).all(), "the selection must stay fixed for a smooth loss"
     return (r.poses * p["weights"]).sum()
 
 
-def directional_check(p, which, iterations, eps):
+def directional_check(rwd, p, which, iterations, eps):
     fmap = p["target"].features.clone().requires_grad_(True)
     feats = p["feats"].clone().requires_grad_(True)
-    loss(p, fmap, feats, iterations).backward()
+    loss(rwd, p, fmap, feats, iterations).backward()
     x, grad = (fmap, fmap.grad) if which == "feature_map" else (feats, feats.grad)
     direction = torch.randn(x.shape, generator=p["gen"])
     if which == "feature_map":
@@ -66,7 +66,7 @@ def directional_check(p, which, iterations, eps):
     with torch.no_grad():
         def at(s):
             args = (fmap + s * direction, feats) if which == "feature_map" else (fmap, feats + s * direction)
-            return float(loss(p, *args, iterations))
+            return float(loss(rwd, p, *args, iterations))
 
         steps = np.linspace(-eps, eps, 11)
         fd = np.polyfit(steps, [at(float(s)) for s in steps], 2)[1]
@@ -75,26 +75,26 @@ def directional_check(p, which, iterations, eps):
 
 @pytest.mark.parametrize("which", ["feature_map", "vertex_features"])
 @pytest.mark.parametrize("iterations, eps, tol", [(1, 3e-3, 2e-2), (3, 3e-3, 2e-2)])
-def test_refined_pose_gradient_matches_finite_differences(problem, which, iterations, eps, tol):
-    analytic, fd = directional_check(problem, which, iterations, eps)
+def test_refined_pose_gradient_matches_finite_differences(rwd, problem, which, iterations, eps, tol):
+    analytic, fd = directional_check(rwd, problem, which, iterations, eps)
     assert abs(fd) > 1e-3, "the direction should change the refined pose"
     assert abs(analytic - fd) <= tol * abs(fd), f"{which}: analytic {analytic:.6f} vs finite differences {fd:.6f}"
 
 
-def test_damping_gradient_matches_finite_differences(problem):
+def test_damping_gradient_matches_finite_differences(rwd, problem):
     damping = torch.tensor([0.3, 0.1], requires_grad=True)
     fmap = problem["target"].features
-    loss(problem, fmap, problem["feats"], 2, damping).backward()
+    loss(rwd, problem, fmap, problem["feats"], 2, damping).backward()
     with torch.no_grad():
         steps = np.linspace(-0.05, 0.05, 11)
-        values = [float(loss(problem, fmap, problem["feats"], 2, damping + torch.tensor([float(s), 0.0])))
+        values = [float(loss(rwd, problem, fmap, problem["feats"], 2, damping + torch.tensor([float(s), 0.0])))
                   for s in steps]
         fd = np.polyfit(steps, values, 2)[1]
     assert abs(fd) > 1e-4
     assert abs(float(damping.grad[0]) - fd) <= 2e-2 * abs(fd), (float(damping.grad[0]), fd)
 
 
-def test_two_refinements_in_one_graph_and_a_second_backward(problem):
+def test_two_refinements_in_one_graph_and_a_second_backward(rwd, problem):
     fmap = problem["target"].features.clone().requires_grad_(True)
     feats = torch.nn.Parameter(problem["feats"].clone())
     opt = torch.optim.SGD([feats], lr=1e-3)
@@ -102,32 +102,32 @@ def test_two_refinements_in_one_graph_and_a_second_backward(problem):
     g_single = []
     for it in (1, 2):
         f = feats.detach().clone().requires_grad_(True)
-        loss(problem, fmap.detach(), f, it).backward()
+        loss(rwd, problem, fmap.detach(), f, it).backward()
         g_single.append(f.grad.clone())
-    total = loss(problem, fmap, feats, 1) + loss(problem, fmap, feats, 2)
+    total = loss(rwd, problem, fmap, feats, 1) + loss(rwd, problem, fmap, feats, 2)
     total.backward()
     # CUDA atomics sum in any order: float32 rounding differs between runs
     assert torch.allclose(feats.grad, g_single[0] + g_single[1], rtol=1e-3, atol=1e-4)
     # optimiser step, then a fresh forward/backward sees the new values
     opt.step()
     opt.zero_grad()
-    loss(problem, fmap, feats, 2).backward()
+    loss(rwd, problem, fmap, feats, 2).backward()
     f = feats.detach().clone().requires_grad_(True)
-    loss(problem, fmap.detach(), f, 2).backward()
+    loss(rwd, problem, fmap.detach(), f, 2).backward()
     assert torch.allclose(feats.grad, f.grad, rtol=1e-3, atol=1e-4)
     assert not torch.allclose(f.grad, g_single[1])
 
 
-def test_no_tape_without_grad(problem):
+def test_no_tape_without_grad(rwd, problem):
     fmap = problem["target"].features.clone().requires_grad_(True)
     with torch.no_grad():
-        r = rw.refine(fmap, problem["mesh"], problem["feats"], problem["init"], K, iterations=2)
+        r = rwd.refine(fmap, problem["mesh"], problem["feats"], problem["init"], K, iterations=2)
     assert not r.poses.requires_grad
-    r = rw.refine(fmap, problem["mesh"], problem["feats"], problem["init"], K, iterations=2)
+    r = rwd.refine(fmap, problem["mesh"], problem["feats"], problem["init"], K, iterations=2)
     assert r.poses.requires_grad and r.history.requires_grad
 
 
-def test_initial_pose_gradient_matches_finite_differences(problem):
+def test_initial_pose_gradient_matches_finite_differences(rwd, problem):
     """Exercises the pose -> render -> normal equations path of every iteration (the plane has no kinks)."""
     p = problem
     if p["mesh"].name != "plane":
@@ -138,7 +138,7 @@ def test_initial_pose_gradient_matches_finite_differences(problem):
         R0 = G.so3_exp(xi[:3]) @ init[0, :3, :3]
         T0 = torch.cat([torch.cat([R0, (init[0, :3, 3] + xi[3:])[:, None]], 1), init[0, 3:]], 0)
         poses = torch.cat([T0[None], init[1:]]).float()
-        r = rw.refine(p["target"].features, p["mesh"], p["feats"], poses, K, iterations=2, damping=2.0, region="mask",
+        r = rwd.refine(p["target"].features, p["mesh"], p["feats"], poses, K, iterations=2, damping=2.0, region="mask",
                       target_mask=p["selection"])
         return (r.poses * p["weights"]).sum()
 

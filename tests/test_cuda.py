@@ -15,7 +15,7 @@ from conftest import random_poses
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
 
 SIZE = (96, 128)
-K = G.intrinsics_from_fov(*SIZE, 560.0)
+K = G.pinhole_intrinsics(*SIZE, 560.0)
 
 
 def test_graph_replay_equals_direct_launches(duck):

@@ -17,11 +17,11 @@ def test_demo_converges_and_writes_overlay(tmp_path):
     first, last = result["rows"][0], result["rows"][-1]
     assert last[1] < 0.5 * first[1] and last[3] < 0.5 * first[3]
     assert result["image"].dtype == np.uint8
-    # an existing output is never overwritten without --overwrite
-    import pytest
-
-    with pytest.raises(SystemExit):
-        demo.main(["--out", str(out), "--device", TEST_DEVICE])
+    # a rerun works: the demo replaces its own output (atomically), it does not refuse
+    before = out.stat().st_mtime_ns
+    assert demo.main(["--batch", "2", "--iterations", "2", "--out", str(out), "--device", TEST_DEVICE]) == 0
+    assert out.stat().st_mtime_ns >= before and out.read_bytes() != data
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["overlay.png"]  # no temporaries left behind
 
 
 def test_bench_quick_cpu(tmp_path):

@@ -9,24 +9,24 @@ from repose_warp import geometry as G
 from conftest import TEST_DEVICE, ellipsoid_mesh
 
 SIZE = (24, 32)
-K = G.intrinsics_from_fov(*SIZE, 150.0)
+K = G.pinhole_intrinsics(*SIZE, 150.0)
 
 
 @pytest.fixture(scope="module")
-def case():
+def case(rwd):
     mesh = ellipsoid_mesh(rings=8, segments=12)
     feats = torch.from_numpy(mesh.normalized_coordinates())
     pose = torch.eye(4)[None].clone()
     pose[0, 2, 3] = 0.5
-    fmap = rw.render(mesh, feats, pose, K, SIZE).features.clone()
+    fmap = rwd.render(mesh, feats, pose, K, SIZE).features.clone()
     return mesh, feats, pose, fmap
 
 
-def call(case, **over):
+def call(rwd, case, **over):
     mesh, feats, pose, fmap = case
     args = dict(feature_map=fmap, meshes=mesh, vertex_features=feats, poses_init=pose, K=K, iterations=1)
     args.update(over)
-    return rw.refine(**args)
+    return rwd.refine(**args)
 
 
 @pytest.mark.parametrize(
@@ -56,35 +56,35 @@ def call(case, **over):
         (dict(target_mask=torch.ones(1, 20, 32, dtype=torch.bool)), "target_mask: expected shape"),
     ],
 )
-def test_refine_rejects_bad_input(case, over, match):
+def test_refine_rejects_bad_input(rwd, case, over, match):
     with pytest.raises(ValueError, match=match):
-        call(case, **over)
+        call(rwd, case, **over)
 
 
-def test_render_rejects_bad_input(case):
+def test_render_rejects_bad_input(rwd, case):
     mesh, feats, pose, _ = case
     with pytest.raises(ValueError, match="image_size"):
-        rw.render(mesh, feats, pose, K, (0, 32))
+        rwd.render(mesh, feats, pose, K, (0, 32))
     with pytest.raises(ValueError, match="image_size"):
-        rw.render(mesh, feats, pose, K, "big")
+        rwd.render(mesh, feats, pose, K, "big")
     with pytest.raises(ValueError, match="poses"):
-        rw.render(mesh, feats, pose[0], K, SIZE)
+        rwd.render(mesh, feats, pose[0], K, SIZE)
     with pytest.raises(ValueError, match=r"vertex_features\[1\]: feature width"):
-        rw.render([mesh, mesh], [feats, feats[:, :2].contiguous()], pose.expand(2, 4, 4).clone(), K, SIZE)
+        rwd.render([mesh, mesh], [feats, feats[:, :2].contiguous()], pose.expand(2, 4, 4).clone(), K, SIZE)
     with pytest.raises(ValueError, match="meshes: 3 meshes for a batch of 1"):
-        rw.render([mesh] * 3, feats, pose, K, SIZE)
+        rwd.render([mesh] * 3, feats, pose, K, SIZE)
     with pytest.raises(ValueError, match="near"):
-        rw.render(mesh, feats, pose, K, SIZE, near=0.0)
+        rwd.render(mesh, feats, pose, K, SIZE, near=0.0)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available() or TEST_DEVICE != "cpu", reason="needs CUDA, inputs on the CPU")
-def test_mixed_devices_rejected(case):
+def test_mixed_devices_rejected(rwd, case):
     with pytest.raises(ValueError, match="is on"):
-        call(case, K=K.cuda())
+        call(rwd, case, K=K.cuda())
 
 
-def test_noncontiguous_and_broadcast_inputs_work(case):
+def test_noncontiguous_and_broadcast_inputs_work(rwd, case):
     mesh, feats, pose, fmap = case
     fm = fmap.permute(0, 2, 1, 3).contiguous().permute(0, 2, 1, 3)  # same values, non-contiguous
-    res = call(case, feature_map=fm, K=K[None])
+    res = call(rwd, case, feature_map=fm, K=K[None])
     assert torch.isfinite(res.poses).all()

@@ -54,45 +54,45 @@ def test_projection_jacobian_matches_finite_differences():
     assert err < 1e-5, f"projection Jacobian off by {err:.2e} (relative)"
 
 
-def render_np(mesh, feats, pose, K, size):
-    return rw.render(mesh, feats, pose[None].float(), K.float(), size).features[0].double().numpy()
+def render_np(rwd, mesh, feats, pose, K, size):
+    return rwd.render(mesh, feats, pose[None].float(), K.float(), size).features[0].double().numpy()
 
 
-def make_problem(mesh, seed=5):
+def make_problem(rwd, mesh, seed=5):
     """Texture = normalised object coordinates; target rendered at a nearby true pose."""
     gen = torch.Generator().manual_seed(seed)
     pose_gt = random_poses(1, gen, dist=(0.55, 0.6))[0]
     pose = perturbed(pose_gt, torch.tensor([0.01, -0.02, 0.015, 0.002, -0.001, 0.003]))
     size = (72, 96)
-    K = G.intrinsics_from_fov(*size, 560.0).double()
+    K = G.pinhole_intrinsics(*size, 560.0).double()
     feats = torch.from_numpy(mesh.normalized_coordinates())
-    target = rw.render(mesh, feats, pose_gt[None].float(), K.float(), size)
-    lin = rw.linearize(target.features, mesh, feats, pose[None].float(), K.float(), region="interior",
+    target = rwd.render(mesh, feats, pose_gt[None].float(), K.float(), size)
+    lin = rwd.linearize(target.features, mesh, feats, pose[None].float(), K.float(), region="interior",
                        target_mask=target.mask)
     return dict(mesh=mesh, feats=feats, pose=pose, K=K, size=size, target=target, lin=lin)
 
 
 @pytest.fixture(scope="module")
-def duck_problem(duck):
-    return make_problem(duck)
+def duck_problem(rwd, duck):
+    return make_problem(rwd, duck)
 
 
 @pytest.fixture(scope="module")
-def smooth_problem():
+def smooth_problem(rwd):
     # finely tessellated smooth blob: the central-difference image gradient approximates the true derivative
     # of the rendered image (on a scanned mesh, bumpy at the sub-pixel scale, it does not, pixel by pixel)
-    return make_problem(ellipsoid_mesh(rings=48, segments=64))
+    return make_problem(rwd, ellipsoid_mesh(rings=48, segments=64))
 
 
-def finite_difference_jacobian(p, eps_rot=1e-3, eps_trans=1e-3 * 0.6):
+def finite_difference_jacobian(rwd, p, eps_rot=1e-3, eps_trans=1e-3 * 0.6):
     """(H, W, d, 6) central differences of re-rendered features w.r.t. the pose increment, float64."""
     cols = []
     for k in range(6):
         d = torch.zeros(6, dtype=torch.float64)
         eps = eps_rot if k < 3 else eps_trans
         d[k] = eps
-        up = render_np(p["mesh"], p["feats"], perturbed(p["pose"], d), p["K"], p["size"])
-        dn = render_np(p["mesh"], p["feats"], perturbed(p["pose"], -d), p["K"], p["size"])
+        up = render_np(rwd, p["mesh"], p["feats"], perturbed(p["pose"], d), p["K"], p["size"])
+        dn = render_np(rwd, p["mesh"], p["feats"], perturbed(p["pose"], -d), p["K"], p["size"])
         cols.append((up - dn) / (2 * eps))
     return np.stack(cols, -1)
 
@@ -110,9 +110,9 @@ def test_reduction_equals_sum_of_pixel_terms(duck_problem):
     assert abs(float(lin.cost[0]) - (e**2).sum()) <= 1e-4 * (e**2).sum()
 
 
-def test_pixel_jacobian_and_normal_equations_match_finite_differences(smooth_problem):
+def test_pixel_jacobian_and_normal_equations_match_finite_differences(rwd, smooth_problem):
     p, lin = smooth_problem, smooth_problem["lin"]
-    J_fd = finite_difference_jacobian(p)
+    J_fd = finite_difference_jacobian(rwd, p)
     # on the selected (interior) pixels, where the rendered image is smooth under the perturbation
     sel = lin.selected[0].numpy()
     J = lin.jacobian[0].double().numpy()

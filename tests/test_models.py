@@ -24,18 +24,18 @@ def test_texture_net():
     assert t().shape == (7, 4)
 
 
-def test_repose_gradients_reach_every_learned_part():
+def test_repose_gradients_reach_every_learned_part(rwd):
     blob = ellipsoid_mesh(rings=8, segments=12)
     dev = torch.device(TEST_DEVICE)
     model = RePOSE({"blob": blob}, channels=3, iterations=2, width=8).to(dev)
     size = (32, 40)
-    K = G.intrinsics_from_fov(*size, 200.0).to(dev)
+    K = G.pinhole_intrinsics(*size, 200.0).to(dev)
     pose = torch.eye(4)[None].clone()
     pose[0, 2, 3] = 0.5
     init = G.perturb_poses(pose, 3.0, 0.003, generator=torch.Generator().manual_seed(0)).to(dev)
     pose = pose.to(dev)
     out = model(torch.rand(1, 3, *size, device=dev), ["blob"], init, K[None])
-    gt = rw.render(blob, out.vertex_features[0].detach(), pose, K, size)
+    gt = rwd.render(blob, out.vertex_features[0].detach(), pose, K, size)
     gt = type(gt)(**{k: getattr(gt, k).to(dev) for k in gt.__dataclass_fields__})
     f_rend = rw.interpolate_features(gt, blob, out.vertex_features[0])
     loss = (out.poses - pose).square().sum() + (out.feature_map - f_rend).square().mean()

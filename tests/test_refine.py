@@ -9,14 +9,14 @@ from repose_warp import geometry as G
 from conftest import ellipsoid_mesh, random_poses
 
 SIZE = (96, 128)
-K = G.intrinsics_from_fov(*SIZE, 560.0)
+K = G.pinhole_intrinsics(*SIZE, 560.0)
 
 
-def geometric_case(mesh, n, seed, rot_deg=8.0, trans=0.015):
+def geometric_case(rwd, mesh, n, seed, rot_deg=8.0, trans=0.015):
     gen = torch.Generator().manual_seed(seed)
     poses_gt = random_poses(n, gen).float()
     feats = torch.from_numpy(mesh.normalized_coordinates())
-    target = rw.render(mesh, feats, poses_gt, K, SIZE)
+    target = rwd.render(mesh, feats, poses_gt, K, SIZE)
     poses_init = G.perturb_poses(poses_gt, rot_deg, trans, generator=gen)
     return feats, target, poses_gt, poses_init
 
@@ -25,9 +25,9 @@ def errors(poses, poses_gt):
     return G.rotation_error_deg(poses[..., :3, :3], poses_gt[..., :3, :3]), G.translation_error(poses, poses_gt)
 
 
-def test_converges_on_linemod_geometric_case(duck):
-    feats, target, poses_gt, poses_init = geometric_case(duck, 20, seed=0)
-    res = rw.refine(target.features, duck, feats, poses_init, K, iterations=10, target_mask=target.mask)
+def test_converges_on_linemod_geometric_case(rwd, duck):
+    feats, target, poses_gt, poses_init = geometric_case(rwd, duck, 20, seed=0)
+    res = rwd.refine(target.features, duck, feats, poses_init, K, iterations=10, target_mask=target.mask)
     rot0, trans0 = errors(poses_init, poses_gt)
     rot, trans = errors(res.poses, poses_gt)
     assert rot0.max() > 4.0 and trans0.max() > 0.01, "the initial errors should span the tested range"
@@ -40,35 +40,35 @@ def test_converges_on_linemod_geometric_case(duck):
     assert (res.status != rw.STEP_EMPTY).all() and (res.status != rw.STEP_SINGULAR).all()
 
 
-def test_converges_quadratically_on_a_smooth_blob():
+def test_converges_quadratically_on_a_smooth_blob(rwd):
     blob = ellipsoid_mesh(rings=32, segments=48)
-    feats, target, poses_gt, poses_init = geometric_case(blob, 6, seed=1, rot_deg=6.0, trans=0.01)
-    res = rw.refine(target.features, blob, feats, poses_init, K, iterations=6, target_mask=target.mask)
+    feats, target, poses_gt, poses_init = geometric_case(rwd, blob, 6, seed=1, rot_deg=6.0, trans=0.01)
+    res = rwd.refine(target.features, blob, feats, poses_init, K, iterations=6, target_mask=target.mask)
     rot, trans = errors(res.poses, poses_gt)
     assert rot.max() < 0.05 and trans.max() < 2e-4, (rot, trans)
 
 
-def test_batched_call_equals_single_calls(duck, ape):
+def test_batched_call_equals_single_calls(rwd, duck, ape):
     meshes = [duck, ape, duck, ape, duck]
     gen = torch.Generator().manual_seed(2)
     poses_gt = random_poses(5, gen).float()
     feats = [torch.from_numpy(m.normalized_coordinates()) for m in meshes]
-    target = rw.render(meshes, feats, poses_gt, K, SIZE)
+    target = rwd.render(meshes, feats, poses_gt, K, SIZE)
     poses_init = G.perturb_poses(poses_gt, 5.0, 0.01, generator=gen)
-    batched = rw.refine(target.features, meshes, feats, poses_init, K, iterations=5, target_mask=target.mask)
+    batched = rwd.refine(target.features, meshes, feats, poses_init, K, iterations=5, target_mask=target.mask)
     for b in range(5):
-        single = rw.refine(target.features[b : b + 1], meshes[b], feats[b], poses_init[b : b + 1], K, iterations=5,
+        single = rwd.refine(target.features[b : b + 1], meshes[b], feats[b], poses_init[b : b + 1], K, iterations=5,
                            target_mask=target.mask[b : b + 1])
         assert torch.allclose(single.history[:, 0], batched.history[:, b], atol=1e-6), b
         assert torch.equal(single.status[:, 0], batched.status[:, b])
 
 
-def test_off_screen_and_behind_camera_objects_keep_their_pose(duck):
-    feats, target, poses_gt, poses_init = geometric_case(duck, 3, seed=3)
+def test_off_screen_and_behind_camera_objects_keep_their_pose(rwd, duck):
+    feats, target, poses_gt, poses_init = geometric_case(rwd, duck, 3, seed=3)
     poses_init = poses_init.clone()
     poses_init[1, :3, 3] = torch.tensor([3.0, 0.0, 0.6])  # far off screen
     poses_init[2, 2, 3] = -0.6  # behind the camera
-    res = rw.refine(target.features, duck, feats, poses_init, K, iterations=3, target_mask=target.mask)
+    res = rwd.refine(target.features, duck, feats, poses_init, K, iterations=3, target_mask=target.mask)
     assert (res.status[:, 1:] == rw.STEP_EMPTY).all()
     assert torch.equal(res.poses[1:], poses_init[1:])
     assert res.failed.tolist() == [False, True, True]
@@ -76,18 +76,18 @@ def test_off_screen_and_behind_camera_objects_keep_their_pose(duck):
     assert errors(res.poses[:1], poses_gt[:1])[0] < errors(poses_init[:1], poses_gt[:1])[0]
 
 
-def test_empty_target_mask_is_reported(duck):
-    feats, target, _, poses_init = geometric_case(duck, 2, seed=4)
+def test_empty_target_mask_is_reported(rwd, duck):
+    feats, target, _, poses_init = geometric_case(rwd, duck, 2, seed=4)
     mask = target.mask.clone()
     mask[0] = False
-    res = rw.refine(target.features, duck, feats, poses_init, K, iterations=2, target_mask=mask)
+    res = rwd.refine(target.features, duck, feats, poses_init, K, iterations=2, target_mask=mask)
     assert (res.status[:, 0] == rw.STEP_EMPTY).all() and torch.equal(res.poses[0], poses_init[0])
     assert (res.status[:, 1] != rw.STEP_EMPTY).all()
 
 
-def test_trust_region_limits_each_step(duck):
-    feats, target, _, poses_init = geometric_case(duck, 4, seed=5, rot_deg=8.0, trans=0.015)
-    res = rw.refine(target.features, duck, feats, poses_init, K, iterations=3, target_mask=target.mask,
+def test_trust_region_limits_each_step(rwd, duck):
+    feats, target, _, poses_init = geometric_case(rwd, duck, 4, seed=5, rot_deg=8.0, trans=0.015)
+    res = rwd.refine(target.features, duck, feats, poses_init, K, iterations=3, target_mask=target.mask,
                     max_rotation=0.01, max_translation=0.002)
     rot_step = res.steps[..., :3].norm(dim=-1)
     trans_step = res.steps[..., 3:].norm(dim=-1)
@@ -103,12 +103,12 @@ def test_trust_region_limits_each_step(duck):
 
 
 @pytest.mark.parametrize("region", ["mask", "mask_ring", "interior"])
-def test_every_region_rule_runs(duck, region):
-    feats, target, _, poses_init = geometric_case(duck, 2, seed=6, rot_deg=2.0, trans=0.003)
-    res = rw.refine(target.features, duck, feats, poses_init, K, iterations=2, region=region)
+def test_every_region_rule_runs(rwd, duck, region):
+    feats, target, _, poses_init = geometric_case(rwd, duck, 2, seed=6, rot_deg=2.0, trans=0.003)
+    res = rwd.refine(target.features, duck, feats, poses_init, K, iterations=2, region=region)
     assert torch.isfinite(res.poses).all() and (res.pixels > 0).all()
-    lin = rw.linearize(target.features, duck, feats, poses_init, K, region=region)
-    mask = rw.render(duck, feats, poses_init, K, SIZE).mask
+    lin = rwd.linearize(target.features, duck, feats, poses_init, K, region=region)
+    mask = rwd.render(duck, feats, poses_init, K, SIZE).mask
     if region == "mask":
         assert torch.equal(lin.selected, mask)
     elif region == "interior":

@@ -11,9 +11,9 @@ from conftest import ellipsoid_mesh, random_poses
 from reference import raycast
 
 
-def compare_with_reference(mesh, pose, K, height, width):
+def compare_with_reference(rwd, mesh, pose, K, height, width):
     noc = torch.from_numpy(mesh.normalized_coordinates())
-    r = rw.render(mesh, noc, pose[None].float(), K.float(), (height, width))
+    r = rwd.render(mesh, noc, pose[None].float(), K.float(), (height, width))
     ref_face, ref_bary, ref_depth = raycast(mesh.vertices, mesh.faces, pose.double().numpy(), K.double().numpy(),
                                             height, width)
     face = r.face_id[0].numpy()
@@ -27,11 +27,11 @@ def compare_with_reference(mesh, pose, K, height, width):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_rasterizer_matches_raycast_on_linemod(ape, seed):
+def test_rasterizer_matches_raycast_on_linemod(rwd, ape, seed):
     gen = torch.Generator().manual_seed(seed)
     pose = random_poses(1, gen, dist=(0.45, 0.6))[0]
-    K = G.intrinsics_from_fov(72, 88, 500.0)
-    r, agree, bary_err, depth_err, _ = compare_with_reference(ape, pose, K, 72, 88)
+    K = G.pinhole_intrinsics(72, 88, 500.0)
+    r, agree, bary_err, depth_err, _ = compare_with_reference(rwd, ape, pose, K, 72, 88)
     assert agree >= 0.995, f"face ids agree on only {agree:.4f} of covered pixels"
     # float32 rounding of the projected vertices (~4e-6 px at these coordinates) is amplified by the
     # sub-pixel height of a few sliver faces of the scanned mesh: one pixel in a few thousand exceeds 1e-4
@@ -40,7 +40,7 @@ def test_rasterizer_matches_raycast_on_linemod(ape, seed):
     assert depth_err < 1e-5  # metres
 
 
-def test_rasterizer_matches_raycast_on_tiny_cases():
+def test_rasterizer_matches_raycast_on_tiny_cases(rwd):
     # a single triangle, a quad of two triangles and two overlapping triangles at different depths
     tri = rw.make_mesh(np.array([[-0.05, -0.04, 0.0], [0.06, -0.03, 0.01], [0.0, 0.05, -0.01]]), np.array([[0, 1, 2]]))
     quad = rw.make_mesh(np.array([[-0.05, -0.05, 0], [0.05, -0.05, 0], [0.05, 0.05, 0], [-0.05, 0.05, 0]]),
@@ -49,22 +49,22 @@ def test_rasterizer_matches_raycast_on_tiny_cases():
         np.array([[-0.05, -0.05, 0.0], [0.05, -0.05, 0.0], [0.0, 0.05, 0.0],
                   [-0.04, -0.06, -0.02], [0.06, 0.0, -0.02], [-0.04, 0.06, 0.02]]),
         np.array([[0, 1, 2], [3, 4, 5]]))
-    K = G.intrinsics_from_fov(40, 48, 300.0)
+    K = G.pinhole_intrinsics(40, 48, 300.0)
     for mesh in (tri, quad, layered, ellipsoid_mesh()):
         pose = torch.eye(4, dtype=torch.float64)
         pose[:3, :3] = G.so3_exp(torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64))
         pose[:3, 3] = torch.tensor([0.003, -0.002, 0.4])
-        _, agree, bary_err, depth_err, _ = compare_with_reference(mesh, pose, K, 40, 48)
+        _, agree, bary_err, depth_err, _ = compare_with_reference(rwd, mesh, pose, K, 40, 48)
         assert agree >= 0.995, mesh.name
         assert bary_err.max() < 1e-4 and depth_err < 1e-5
 
 
-def test_points_reproject_to_pixel_centres(duck):
+def test_points_reproject_to_pixel_centres(rwd, duck):
     gen = torch.Generator().manual_seed(3)
     poses = random_poses(3, gen)
-    K = G.intrinsics_from_fov(64, 80, 560.0).double()
+    K = G.pinhole_intrinsics(64, 80, 560.0).double()
     noc = torch.from_numpy(duck.normalized_coordinates())
-    r = rw.render(duck, noc, poses.float(), K.float(), (64, 80))
+    r = rwd.render(duck, noc, poses.float(), K.float(), (64, 80))
     for b in range(3):
         ys, xs = torch.nonzero(r.mask[b], as_tuple=True)
         assert ys.numel() > 100
@@ -78,22 +78,22 @@ def test_points_reproject_to_pixel_centres(duck):
         assert (r.features[b][~r.mask[b]] == 0).all() and (r.face_id[b][~r.mask[b]] == -1).all()
 
 
-def test_batched_render_equals_single_renders(duck, ape):
+def test_batched_render_equals_single_renders(rwd, duck, ape):
     gen = torch.Generator().manual_seed(4)
     poses = random_poses(3, gen).float()
-    K = torch.stack([G.intrinsics_from_fov(48, 64, 400.0 + 50 * k) for k in range(3)])
+    K = torch.stack([G.pinhole_intrinsics(48, 64, 400.0 + 50 * k) for k in range(3)])
     meshes = [duck, ape, duck]
     feats = [torch.from_numpy(m.normalized_coordinates()) for m in meshes]
-    batched = rw.render(meshes, feats, poses, K, (48, 64))
+    batched = rwd.render(meshes, feats, poses, K, (48, 64))
     for b in range(3):
-        single = rw.render(meshes[b], feats[b], poses[b : b + 1], K[b], (48, 64))
+        single = rwd.render(meshes[b], feats[b], poses[b : b + 1], K[b], (48, 64))
         assert torch.equal(single.face_id[0], batched.face_id[b])
         assert torch.allclose(single.features[0], batched.features[b])
 
 
-def test_behind_camera_and_near_plane():
+def test_behind_camera_and_near_plane(rwd):
     mesh = ellipsoid_mesh()
-    K = G.intrinsics_from_fov(32, 32, 200.0)
+    K = G.pinhole_intrinsics(32, 32, 200.0)
     noc = torch.from_numpy(mesh.normalized_coordinates())
     behind = torch.eye(4)
     behind[2, 3] = -0.5
@@ -101,21 +101,21 @@ def test_behind_camera_and_near_plane():
     crossing[2, 3] = 0.02  # the blob spans z in [-0.005, 0.045]: triangles cross the near plane (0.01)
     off_screen = torch.eye(4)
     off_screen[:3, 3] = torch.tensor([5.0, 0.0, 0.5])
-    r = rw.render(mesh, noc, torch.stack([behind, crossing, off_screen]), K, (32, 32))
+    r = rwd.render(mesh, noc, torch.stack([behind, crossing, off_screen]), K, (32, 32))
     assert not r.mask[0].any() and not r.mask[2].any()
     assert torch.isfinite(r.features).all() and torch.isfinite(r.depth).all()
     assert (r.depth[1][r.mask[1]] >= 0.01).all()  # nothing nearer than the near plane survives
 
 
-def test_interpolate_features_values_and_gradient_match_numpy(duck, ape):
+def test_interpolate_features_values_and_gradient_match_numpy(rwd, duck, ape):
     """The torch re-interpolation equals the kernel's features, and its gradient to the vertex features is
     the brute-force accumulation sum over pixels of bary_k * upstream onto the face's k-th vertex."""
     gen = torch.Generator().manual_seed(7)
     poses = random_poses(2, gen).float()
-    K = G.intrinsics_from_fov(40, 56, 300.0)
+    K = G.pinhole_intrinsics(40, 56, 300.0)
     meshes = [duck, ape]
     feats = [torch.rand(m.num_vertices, 4, generator=gen, requires_grad=True) for m in meshes]
-    r = rw.render(meshes, [f.detach() for f in feats], poses, K, (40, 56))
+    r = rwd.render(meshes, [f.detach() for f in feats], poses, K, (40, 56))
     out = rw.interpolate_features(r, meshes, feats)
     assert out.shape == (2, 40, 56, 4)
     assert torch.allclose(out, r.features, atol=1e-5)

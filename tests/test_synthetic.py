@@ -4,7 +4,8 @@ import torch
 
 from repose_warp import geometry as G
 from repose_warp import metrics as M
-from repose_warp.data.synthetic import PRESETS, SyntheticGenerator, linemod_meshes, perturb_with_preset
+from repose_warp.data.linemod import linemod_meshes
+from repose_warp.data.synthetic import PRESETS, SyntheticGenerator, perturb_with_preset
 
 from conftest import LINEMOD, TEST_DEVICE, linemod_path
 
@@ -16,7 +17,7 @@ def test_presets_match_pvnet_initial_accuracy():
     for preset, target in (("lm", 0.863), ("lmo", 0.408)):
         accs = []
         for m in meshes.values():
-            pts = torch.from_numpy(m.vertices).double()
+            pts = torch.tensor(m.vertices, dtype=torch.float64)
             gt = torch.eye(4, dtype=torch.float64).repeat(1500, 1, 1)
             gt[:, 2, 3] = 0.9
             init = perturb_with_preset(gt, m.diameter, preset, gen)

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from repose_warp import train as T
-from repose_warp.imageio import read_png
+from repose_warp import training as T
+from repose_warp.training import cli as train_cli
+from repose_warp.images import read_image as read_png
 
 from conftest import LINEMOD, TEST_DEVICE, linemod_path
 
@@ -37,6 +38,7 @@ def test_bad_configs_give_clear_errors(tmp_path):
         T.build(tiny(tmp_path, data=str(tmp_path / "nowhere" / "models")))
 
 
+@pytest.mark.slow
 def test_tiny_training_loss_falls_refinement_helps_and_resumes(tmp_path):
     """About 2 minutes on 2 CPU cores: the LineMOD cat, 64 px crops of a half-size camera, a width-8 U-Net,
     800 steps. Measured on this configuration: held-out mean ADD 10.25 mm initial -> 9.92 mm refined, median
@@ -122,7 +124,7 @@ def test_train_help_explains_every_option(capsys):
 
     assert set(T.FIELD_HELP) == {f.name for f in dataclasses.fields(T.TrainConfig)}
     with pytest.raises(SystemExit) as exit_info:
-        T.main(["--help"])
+        train_cli.main(["--help"])
     assert exit_info.value.code == 0
     text = " ".join(capsys.readouterr().out.split())
     for name, help_text in T.FIELD_HELP.items():

@@ -65,7 +65,7 @@ def test_intrinsics_and_poses_match_gf_projection(tmp_path, offsets, mpu):
     scene = usd.load_scene(path, width=480)
     assert scene.image_size == (320, 480) and scene.objects == ["/World/obj0", "/World/obj1"]
     for b, prim in enumerate(scene.objects):
-        ours = G.project_points(torch.from_numpy(scene.meshes[b].vertices).double()[None], scene.poses[b : b + 1],
+        ours = G.project_points(torch.tensor(scene.meshes[b].vertices, dtype=torch.float64)[None], scene.poses[b : b + 1],
                                 scene.K)[0].numpy()
         ref = gf_pixels(path, scene.camera, prim, None, scene.image_size)
         assert np.abs(ours - ref).max() < 1e-3, f"{prim}: {np.abs(ours - ref).max():.2e} px off Gf's projection"
@@ -78,7 +78,7 @@ def test_real_stage_with_animation_and_centimetres():
         pytest.skip(f"USD data not found at {CUBE}")
     for time in (0.0, 50.0):
         scene = usd.load_scene(CUBE, time=time)
-        ours = G.project_points(torch.from_numpy(scene.meshes[0].vertices).double()[None], scene.poses, scene.K)[0]
+        ours = G.project_points(torch.tensor(scene.meshes[0].vertices, dtype=torch.float64)[None], scene.poses, scene.K)[0]
         ref = gf_pixels(CUBE, scene.camera, scene.objects[0], time, scene.image_size)
         assert np.abs(ours.numpy() - ref).max() < 1e-3
     assert scene.meters_per_unit == 0.01 and abs(float(scene.poses[0, 2, 3]) - 11.29) < 0.01  # metres

@@ -10,7 +10,6 @@ centred on the initial pose's projection, with the shifted K.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,8 +17,7 @@ import torch
 
 from .. import geometry as G
 from ..mesh import Mesh
-
-LINEMOD_K = torch.tensor([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+from .linemod import LINEMOD_K
 
 
 @dataclass(frozen=True)
@@ -280,26 +278,3 @@ class SyntheticGenerator:
             noise = torch.randn(x.shape, generator=device_gen, device=dev)
             noise = noise * (0.03 * torch.rand(B, 1, 1, 1, generator=gen)).to(dev)
         return (x + noise).clamp(0, 1).permute(0, 2, 3, 1)
-
-
-def linemod_meshes(data_dir: str | os.PathLike, names=None) -> tuple[dict, set]:
-    """Load LineMOD meshes (metres) from a BOP ``models`` folder with ``../objects.json`` beside it.
-
-    Returns ``({name: Mesh}, symmetric names)``; ``names`` selects objects by name (default: all).
-    """
-    import json
-
-    from ..mesh import load_mesh
-
-    data_dir = os.fspath(data_dir)
-    info = os.path.join(os.path.dirname(os.path.abspath(data_dir)), "objects.json")
-    if not os.path.isfile(info):
-        raise FileNotFoundError(f"LineMOD objects.json not found next to {data_dir}")
-    objects = json.load(open(info))["objects"]
-    by_name = {v["name"]: (int(k), v.get("symmetric", False)) for k, v in objects.items()}
-    names = list(names) if names else sorted(by_name)
-    unknown = [n for n in names if n not in by_name]
-    if unknown:
-        raise ValueError(f"unknown LineMOD object(s) {unknown}; known: {sorted(by_name)}")
-    meshes = {n: load_mesh(os.path.join(data_dir, f"obj_{by_name[n][0]:06d}.ply"), scale=0.001) for n in names}
-    return meshes, {n for n in names if by_name[n][1]}

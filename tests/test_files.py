@@ -1,11 +1,13 @@
-"""Atomic outputs and the PNG writer/reader."""
+"""Atomic outputs (repose_warp.files) and the PNG writer/reader (repose_warp.images)."""
 
 import os
 
 import numpy as np
 import pytest
 
-from repose_warp.imageio import atomic_output, atomic_write_bytes, read_png, write_png
+from repose_warp.files import atomic_output, atomic_write_bytes
+from repose_warp.images import read_image as read_png
+from repose_warp.images import write_png
 
 
 def test_png_round_trip_and_plain_permissions(tmp_path):

@@ -1,0 +1,121 @@
+"""``TrainConfig``: everything a training run depends on (saved with every checkpoint), its checks and its
+``--help`` texts."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from ..lm import REGIONS, region_help
+
+DIFF_REGIONS = ("object", "crop")  # pixels of L_diff, see loss.diff_mask
+ADD_LOSSES = ("final", "ramp")  # which iterates L_ADD(-S) scores, see loss.add_loss_weights
+MIN_CROP = 32  # the U-Net's output stride is 8; smaller crops hold no object
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on (saved with every checkpoint)."""
+
+    objects: list = field(default_factory=lambda: ["ape"])
+    data: str = ""  # BOP/LineMOD models folder; default: $REPOSE_WARP_DATA/linemod/models or ../shared/data/...
+    background: str = ""  # a real frame for background crops (YCB-Video 000001); optional
+    preset: str = "lm"
+    steps: int = 2000
+    batch_size: int = 4
+    lr: float = 1e-3
+    lr_halve_every: int = 500
+    alpha: float = 0.1
+    iterations: int = 5
+    crop: int = 256
+    image_scale: float = 1.0  # scale of the LineMOD camera (0.5: objects half as large, for CPU runs)
+    width: int = 64
+    channels: int = 3
+    region: str = "interior"  # pixel rule of the LM normal equations (see repose_warp.REGIONS)
+    diff_region: str = "object"  # pixels of L_diff: "object" (visible object, published) or "crop" (+ background)
+    add_loss: str = "final"  # L_ADD(-S) of the final pose (published) or "ramp": of every iterate, weighted k
+    seed: int = 0
+    eval_seed: int = 1000
+    eval_samples: int = 100
+    checkpoint_every: int = 250
+    max_minutes: float = 0.0  # stop (and checkpoint) after this much training time; 0 = no limit
+    device: str = "cuda" if torch.cuda.is_available() else "cpu"
+    out: str = "runs/repose"
+
+    def validate(self) -> "TrainConfig":
+        """Raise ValueError naming the field of the first bad value; returns self."""
+        from ..data.synthetic import PRESETS
+        from .loss import add_loss_weights
+
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {self.preset!r}")
+        for name in ("steps", "batch_size", "iterations", "crop", "width", "channels", "lr_halve_every",
+                     "checkpoint_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+        if self.crop % 8 or self.crop < MIN_CROP:
+            raise ValueError(f"crop: must be a multiple of 8 and at least {MIN_CROP} pixels, got {self.crop}")
+        for name, low in (("lr", 0.0), ("image_scale", 0.0)):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and low < value < math.inf):
+                raise ValueError(f"{name}: must be a positive finite number, got {value!r}")
+        for name in ("alpha", "max_minutes"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0 <= value < math.inf):
+                raise ValueError(f"{name}: must be a finite number >= 0, got {value!r}")
+        if not self.objects:
+            raise ValueError("objects: name at least one LineMOD object")
+        if self.region not in REGIONS:
+            raise ValueError(f"region: expected one of {sorted(REGIONS)}, got {self.region!r}")
+        if self.diff_region not in DIFF_REGIONS:
+            raise ValueError(f"diff_region: expected one of {DIFF_REGIONS}, got {self.diff_region!r}")
+        add_loss_weights(self.add_loss, self.iterations)
+        device = torch.device(self.device)
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device: {self.device} asked for, but this torch has no CUDA device (use --device cpu)")
+        if device.type not in ("cpu", "cuda"):
+            raise ValueError(f"device: expected cpu or cuda[:N], got {self.device!r}")
+        return self
+
+
+# how a resumed run treats a field that differs from its checkpoint's
+ARCHITECTURE_FIELDS = ("objects", "channels", "width")  # shapes of the weights: must match
+SCHEDULE_FIELDS = ("lr", "lr_halve_every")  # honoured: applied to the restored optimiser, and logged
+RUN_FIELDS = ("steps", "max_minutes", "checkpoint_every", "eval_samples", "eval_seed", "out", "device", "data",
+              "background")  # how long and where: free to change
+
+
+# --help text of every TrainConfig field (the CLI is generated from the dataclass)
+FIELD_HELP = {
+    "objects": "LineMOD object names to train on, e.g. ape cat (one texture network each)",
+    "data": "BOP/LineMOD models folder (obj_*.ply and models_info.yml); default: $REPOSE_WARP_DATA/linemod/models "
+            "or ../shared/data/linemod/models",
+    "background": "a real RGB frame (PNG) whose random crops are used as backgrounds, besides procedural ones",
+    "preset": "initial-pose error model: 'lm' (PVNet on LineMOD, ~86%% ADD@0.1d) or 'lmo' (Occlusion-LineMOD, "
+              "~41%%, heavier occlusion)",
+    "steps": "optimiser steps (one synthetic batch each)",
+    "batch_size": "samples per step",
+    "lr": "Adam learning rate",
+    "lr_halve_every": "halve the learning rate every this many steps",
+    "alpha": "weight of L_diff (feature difference at the ground truth) in L = L_ADD(-S) + alpha * L_diff",
+    "iterations": "unrolled Levenberg-Marquardt iterations per refinement",
+    "crop": f"side of the square crops (pixels, a multiple of 8, >= {MIN_CROP}) around the initial pose's "
+            "projected box",
+    "image_scale": "scale of the LineMOD camera; 0.5 makes objects half as large (small CPU runs)",
+    "width": "channel width of the U-Net decoder's first level",
+    "channels": "feature channels d of F_inp and of the deep textures",
+    "region": "pixels of the LM normal equations: " + region_help().replace("%", "%%"),
+    "diff_region": "pixels of L_diff: 'object' (visible object, as published) or 'crop' (also the background)",
+    "add_loss": "which poses L_ADD(-S) scores: 'final' (the refined pose, as published) or 'ramp' (every "
+                "iterate k, weighted k)",
+    "seed": "seed of the training stream (samples and initialisation)",
+    "eval_seed": "seed of the held-out stream used for evaluation",
+    "eval_samples": "held-out samples evaluated after training (0: skip)",
+    "checkpoint_every": "write last.pt every this many steps",
+    "max_minutes": "stop (and checkpoint) after this much training time; 0: no limit",
+    "device": "torch device: cpu or cuda[:N]",
+    "out": "run folder for checkpoints, config.json, loss_curve.png, eval.json and eval_overlays.png",
+}
