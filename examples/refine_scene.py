@@ -23,7 +23,7 @@ import torch
 import repose_warp as rw
 from repose_warp import geometry as G
 from repose_warp import usd
-from repose_warp.cli import HelpFormatter
+from repose_warp.cli import HelpFormatter, run_command
 
 logger = logging.getLogger("refine_scene")
 
@@ -67,6 +67,9 @@ def main(argv=None) -> int:
     ap.add_argument("--camera", help="camera prim path (default: the first camera)")
     ap.add_argument("--objects", nargs="+", help="mesh prim paths (default: every mesh)")
     ap.add_argument("--width", type=int, default=640, help="image width in pixels")
+    ap.add_argument("--height", type=int, help="image height in pixels (default: from the camera's apertures)")
+    ap.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
+                    help="pinhole intrinsics in pixels, for a stage without a camera (needs --height)")
     ap.add_argument("--rotation", type=float, default=6.0, help="max initial rotation error, degrees")
     ap.add_argument("--translation", type=float, default=0.01, help="max initial translation error, metres")
     ap.add_argument("--iterations", type=int, default=10, help="LM iterations")
@@ -84,14 +87,20 @@ def main(argv=None) -> int:
             ap.error(f"{paths[k]} exists; choose another --out (nothing is overwritten)")
     true_path = args.stage or build_bunny_stage(paths["true"])
 
-    truth = usd.load_scene(true_path, camera=args.camera, objects=args.objects, width=args.width)
+    K_user = None
+    if args.intrinsics:
+        fx, fy, cx, cy = args.intrinsics
+        K_user = [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
+    truth = usd.load_scene(true_path, camera=args.camera, objects=args.objects, width=args.width,
+                           height=args.height, K=K_user)
     B, (H, W) = len(truth.objects), truth.image_size
     logger.info("%s: %d objects, camera %s, %dx%d px", true_path, B, truth.camera, W, H)
     gen = torch.Generator().manual_seed(0)
     initial = G.perturb_poses(truth.poses, args.rotation, args.translation, generator=gen)
     usd.write_refined_poses(truth, initial, paths["initial"])  # what a coarse estimator would hand over
 
-    scene = usd.load_scene(paths["initial"], camera=truth.camera, objects=truth.objects, width=args.width)
+    scene = usd.load_scene(paths["initial"], camera=truth.camera or None, objects=truth.objects, width=args.width,
+                           height=args.height, K=K_user, camera_to_world=truth.camera_to_world)
     dev = torch.device(args.device)
     feats = [torch.from_numpy(m.normalized_coordinates()).to(dev) for m in scene.meshes]
     K = scene.K.float().to(dev)
@@ -118,4 +127,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main, sys.argv[1:], "refine_scene.py"))

@@ -185,6 +185,12 @@ class Refiner:
         self._graphs = {}  # use_target_mask -> captured graph
         self._stream = None
         self._generation = 0  # counts differentiable forwards, so a stale backward is detected
+        self._awaiting_backward = False
+
+    @property
+    def busy(self) -> bool:
+        """True while a differentiable call's tape awaits its backward (its buffers must not be reused yet)."""
+        return self._awaiting_backward
 
     def __repr__(self) -> str:
         return (f"Refiner({self.batch.batch} objects, {self.height}x{self.width}x{self.channels}, {self.options}, "
@@ -359,6 +365,7 @@ class _RefineFunction(torch.autograd.Function):
         refiner._copy_inputs(feature_map, vertex_features, damping, poses_init, target_mask, K)
         refiner._zero_grads()
         refiner._generation += 1
+        refiner._awaiting_backward = True
         ctx.generation = refiner._generation
         ctx.tape = refiner._run_recorded(target_mask is not None)
         ctx.refiner = refiner
@@ -374,5 +381,6 @@ class _RefineFunction(torch.autograd.Function):
         r._zero_grads()
         r.history_grad.copy_(grad_history)
         r._backward(ctx.tape)
+        r._awaiting_backward = False
         return (r.target.grad.view(ctx.shape).clone(), r.vertex_features.grad.clone(), r.damping.grad.clone(),
                 r.history_grad[0].clone(), None, None, None)

@@ -31,6 +31,16 @@ __all__ = ["UsdScene", "load_scene", "write_refined_poses", "camera_intrinsics",
 _FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
+def _usd_error_text(exc) -> str:
+    """The messages of a ``Tf.ErrorException`` (USD quotes each after its C++ location), joined."""
+    found = []
+    for chunk in str(exc).split("Error in ")[1:]:
+        _, sep, message = chunk.partition(" : '")
+        if sep:
+            found.append(message.strip().removesuffix("'").strip())
+    return "; ".join(found) if found else str(exc).strip()
+
+
 def open_usd_stage(path: str | os.PathLike):
     """Open a USD stage with clear errors: FileNotFoundError for a missing file, ValueError naming the file for
     an empty file, a file of another format or a syntax error (USD's own ``Tf.ErrorException`` is not leaked)."""
@@ -46,8 +56,7 @@ def open_usd_stage(path: str | os.PathLike):
     try:
         stage = Usd.Stage.Open(path)
     except Tf.ErrorException as exc:
-        first = str(exc).strip().splitlines()
-        raise ValueError(f"{path}: could not read the USD stage: {first[-1] if first else exc}") from None
+        raise ValueError(f"{path}: could not read the USD stage: {_usd_error_text(exc)}") from None
     if stage is None:
         raise ValueError(f"{path}: could not open the USD stage")
     return stage

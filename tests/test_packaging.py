@@ -1,6 +1,8 @@
-"""The kernels/ folder installs as repose_warp.kernels (non-editable install used from another folder)."""
+"""The kernels/ folder installs as repose_warp.kernels (non-editable install used from another folder), the
+source checkout imports it as it is, and the command lines explain themselves."""
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,11 +16,25 @@ pytestmark = pytest.mark.skipif(TEST_DEVICE != "cpu" or not (ROOT / "kernels").i
                                 reason="packaging checks run from a source checkout, on the CPU")
 
 
+def _source_copy(dest: Path) -> Path:
+    """The files a build reads, copied (links kept) so that the build's own folders never land in the checkout."""
+    dest.mkdir()
+    for name in ("pyproject.toml", "README.md", "kernels", "repose_warp"):
+        src = ROOT / name
+        if src.is_dir():
+            shutil.copytree(src, dest / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy(src, dest / name)
+    return dest
+
+
 def test_non_editable_install_imports_kernels_from_another_folder(tmp_path):
     target = tmp_path / "site"
+    before = sorted(p.name for p in ROOT.iterdir())
     build = subprocess.run(
         [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target", str(target),
-         str(ROOT)], capture_output=True, text=True)
+         str(_source_copy(tmp_path / "src"))], capture_output=True, text=True)
+    assert sorted(p.name for p in ROOT.iterdir()) == before  # no build/ or egg-info left in the checkout
     if build.returncode != 0:
         pytest.fail(f"pip install failed:\n{build.stdout}\n{build.stderr}")
     assert (target / "repose_warp" / "kernels" / "rasterize.py").is_file()
@@ -29,6 +45,7 @@ def test_non_editable_install_imports_kernels_from_another_folder(tmp_path):
     assert out.returncode == 0, out.stderr
     lines = out.stdout.split()
     assert all(line.startswith(str(target)) for line in lines), lines
+    assert (target / "repose_warp" / "py.typed").is_file()
 
 
 def test_source_checkout_imports_kernels_from_the_root():
@@ -40,8 +57,20 @@ def test_source_checkout_imports_kernels_from_the_root():
 
 
 def test_cli_help_explains_itself():
-    for args in (["--help"], ["demo", "--help"], ["bench", "--help"]):
+    for args in (["--help"], ["demo", "--help"], ["bench", "--help"], ["train", "--help"]):
         out = subprocess.run([sys.executable, "-m", "repose_warp.cli", *args], cwd=ROOT, capture_output=True,
                              text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
         assert out.returncode == 0, out.stderr
         assert "usage: repose-warp" in out.stdout
+        if args != ["--help"]:
+            assert "(default:" in out.stdout, args
+
+
+def test_example_help_shows_defaults():
+    out = subprocess.run([sys.executable, str(ROOT / "examples" / "refine_scene.py"), "--help"], cwd=ROOT,
+                         capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert out.returncode == 0, out.stderr
+    text = " ".join(out.stdout.split())
+    for option in ("--width WIDTH image width in pixels (default: 640)", "--iterations ITERATIONS LM iterations "
+                   "(default: 10)", "--intrinsics FX FY CX CY"):
+        assert option in text, option

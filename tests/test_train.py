@@ -8,6 +8,7 @@ import torch
 
 from repose_warp import training as T
 from repose_warp.training import cli as train_cli
+from repose_warp.images import OVERLAY_COLORS
 from repose_warp.images import read_image as read_png
 
 from conftest import LINEMOD, TEST_DEVICE, linemod_path
@@ -62,10 +63,10 @@ def test_tiny_training_loss_falls_refinement_helps_and_resumes(tmp_path):
     assert (run / "last.pt").is_file() and (run / "loss_curve.png").read_bytes().startswith(b"\x89PNG")
     assert json.loads((run / "config.json").read_text())["objects"] == ["cat"]
     assert json.loads((run / "eval.json").read_text()) == ev
-    overlays = read_png(run / "eval_overlays.png")  # 6 panels of 64 px crops with a 2 px frame
-    assert overlays.shape == (68, 6 * 68, 3)
-    for color in ((60, 120, 255), (255, 40, 40), (40, 255, 40)):  # gt, initial, refined contours drawn
-        assert (overlays == color).all(-1).sum() > 20, color
+    overlays = read_png(run / "eval_overlays.png")  # 6 panels of 64 px crops with a 2 px frame, and a legend
+    assert overlays.shape == (68 + 18, 6 * 68, 3)
+    for color in OVERLAY_COLORS.values():  # gt, initial, refined contours drawn
+        assert (overlays[:68] == color).all(-1).sum() > 20, color
     # resume: continues at the saved step with the saved optimiser state
     state = torch.load(run / "last.pt", weights_only=False)
     assert state["step"] == 800

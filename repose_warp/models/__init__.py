@@ -1,4 +1,5 @@
-"""Learned parts of RePOSE (torch only; they know nothing of Warp)."""
+"""Learned parts of RePOSE in torch: the U-Net, the deep textures and the damping; :class:`RePOSE` joins them
+to the Warp refinement (:class:`repose_warp.Refiner`), whose autograd op carries gradients back into them."""
 
 from .damping import LearnedDamping
 from .repose import RePOSE, RePOSEOutput

@@ -73,7 +73,10 @@ class TrainConfig:
         if self.diff_region not in DIFF_REGIONS:
             raise ValueError(f"diff_region: expected one of {DIFF_REGIONS}, got {self.diff_region!r}")
         add_loss_weights(self.add_loss, self.iterations)
-        device = torch.device(self.device)
+        try:
+            device = torch.device(self.device)
+        except (RuntimeError, TypeError):
+            raise ValueError(f"device: expected cpu or cuda[:N], got {self.device!r}") from None
         if device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device: {self.device} asked for, but this torch has no CUDA device (use --device cpu)")
         if device.type not in ("cpu", "cuda"):

@@ -1,0 +1,284 @@
+"""Bad input gets a clear error naming the argument (or a correct result), never a crash or silent garbage."""
+
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import repose_warp as rw
+from repose_warp import geometry as G
+from repose_warp import usd
+from repose_warp.files import atomic_output, remove_stale_temporaries
+from repose_warp.training import TrainConfig, load_checkpoint
+
+from conftest import LINEMOD, ellipsoid_mesh, linemod_path
+from reference import raycast
+
+from test_inputs import K, SIZE, case  # noqa: F401  (the small refinement case, a fixture)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------------------------------------- options
+@pytest.mark.parametrize("over, error, match", [
+    (dict(iterations=True), TypeError, "iterations"),
+    (dict(iterations=2.0), TypeError, "iterations"),
+    (dict(damping=None), TypeError, "damping"),
+    (dict(damping=float("inf")), ValueError, "damping"),
+    (dict(region=["interior"]), ValueError, "region"),
+    (dict(min_pixels=float("nan")), ValueError, "min_pixels"),
+    (dict(min_pixels=-1), ValueError, "min_pixels"),
+    (dict(near=float("inf")), ValueError, "near"),
+    (dict(max_translation="0.1"), TypeError, "max_translation"),
+])
+def test_refine_options_name_the_argument(case, over, error, match):
+    mesh, feats, pose, fmap = case
+    with pytest.raises(error, match=match):
+        rw.refine(fmap, mesh, feats, pose, K, **over)
+
+
+def test_lm_options_are_frozen_and_checked():
+    opt = rw.LMOptions()
+    with pytest.raises(Exception):
+        opt.iterations = 3
+    assert opt.replace(iterations=3).iterations == 3 and opt.iterations == 5
+    with pytest.raises(ValueError, match="region"):
+        rw.LMOptions(region="everything")
+    assert set(rw.REGIONS) == {"interior", "mask", "mask_ring"}
+
+
+def test_render_rejects_non_finite_background_and_near(case):
+    mesh, feats, pose, _ = case
+    with pytest.raises(ValueError, match="background"):
+        rw.render(mesh, feats, pose, K, SIZE, background=float("nan"))
+    with pytest.raises(ValueError, match="near"):
+        rw.render(mesh, feats, pose, K, SIZE, near=float("inf"))
+    with pytest.raises(TypeError, match="near"):
+        rw.render(mesh, feats, pose, K, SIZE, near="0.1")
+
+
+def test_meta_tensors_are_refused_by_name(case):
+    mesh, feats, pose, fmap = case
+    with pytest.raises(ValueError, match="poses: is a meta tensor"):
+        rw.render(mesh, feats, pose.to("meta"), K, SIZE)
+    with pytest.raises(ValueError, match="feature_map: is a meta tensor"):
+        rw.refine(fmap.to("meta"), mesh, feats, pose, K)
+
+
+def test_refiner_rejects_a_call_of_another_shape(case):
+    mesh, feats, pose, fmap = case
+    refiner = rw.Refiner(mesh, SIZE, 3, rw.LMOptions(iterations=2))
+    assert torch.isfinite(refiner(fmap, feats, pose, K).poses).all()
+    with pytest.raises(ValueError, match="feature_map: expected shape"):
+        refiner(fmap[:, :20], feats, pose, K)
+
+
+# ------------------------------------------------------------------------------------------------ meshes
+def test_mesh_is_immutable_and_a_batch_is_a_snapshot(case):
+    mesh = case[0]
+    with pytest.raises(ValueError):
+        mesh.vertices[0, 0] = 1.0  # read-only arrays
+    with pytest.raises(Exception):
+        mesh.vertices = mesh.vertices * 2  # frozen dataclass
+    batch = rw.MeshBatch([mesh, mesh])
+    assert batch.batch == 2 and batch.num_vertices == 2 * mesh.num_vertices
+    assert torch.equal(batch.vertices[: mesh.num_vertices], torch.tensor(mesh.vertices))
+
+
+def test_string_scale_and_float32_overflow_are_refused():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float64)
+    with pytest.raises(TypeError, match="scale"):
+        rw.make_mesh(v, np.array([[0, 1, 2]]), scale="0.001")
+    with pytest.raises(ValueError, match="float32"):
+        rw.make_mesh(v * 1e39, np.array([[0, 1, 2]]))  # finite in float64, infinite in float32
+
+
+def test_truncated_ascii_ply_is_refused(tmp_path):
+    src = linemod_path(1).read_text().splitlines()
+    header_end = src.index("end_header")
+    vertices = int(next(l for l in src if l.startswith("element vertex")).split()[-1])
+    cut = tmp_path / "cut.ply"
+    cut.write_text("\n".join(src[: header_end + 1 + vertices + 100]) + "\n")  # 100 of the 11678 faces
+    with pytest.raises(ValueError, match="declares 11678 face"):
+        rw.load_mesh(cut, scale=0.001)
+
+
+def test_huge_triangles_clamp_their_bounding_box():
+    """A triangle whose projection spans far beyond 2^31 pixels still covers exactly the pixels it should."""
+    s = 1e8
+    mesh = rw.make_mesh(np.array([[-s, -s, 0.0], [s, -s, 0.0], [0.0, s, 0.0]]), np.array([[0, 1, 2]]))
+    pose = torch.eye(4)[None].clone()
+    pose[0, 2, 3] = 0.5
+    r = rw.render(mesh, torch.ones(3, 1), pose, K, SIZE)
+    face, _, _ = raycast(mesh.vertices.astype(np.float64), mesh.faces, pose[0].numpy(), K.numpy(), *SIZE)
+    assert (face >= 0).all()
+    assert r.mask.all(), f"{int((~r.mask).sum())} pixels of {r.mask.numel()} not covered"
+
+
+# --------------------------------------------------------------------------------------------------- USD
+def test_bad_usd_files_give_value_errors_naming_the_file(tmp_path):
+    cases = {"syntax.usda": '#usda 1.0\ndef Xform "root" {\n  not usd at all\n', "empty.usda": "",
+             "text.txt": "hello", "fake.usdc": "hello world"}
+    for name, text in cases.items():
+        path = tmp_path / name
+        path.write_text(text)
+        for call in (lambda: usd.load_scene(path), lambda: rw.load_usd_mesh(path)):
+            with pytest.raises(ValueError, match=name.replace(".", r"\.")):
+                call()
+
+
+def test_load_scene_checks_sizes_and_a_stage_without_camera_takes_K(tmp_path):
+    import warp.examples
+
+    bunny = os.path.join(warp.examples.get_asset_directory(), "bunny.usd")  # meshes, no camera
+    for width in (0, -5, 1.5):
+        with pytest.raises(ValueError, match="width"):
+            usd.load_scene(bunny, width=width)
+    with pytest.raises(ValueError, match="no Camera prim.*pass K"):
+        usd.load_scene(bunny)
+    Kn = [[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]]
+    with pytest.raises(ValueError, match="height"):
+        usd.load_scene(bunny, K=Kn)
+    scene = usd.load_scene(bunny, K=Kn, width=640, height=480)
+    assert scene.image_size == (480, 640) and torch.allclose(scene.K, torch.tensor(Kn, dtype=torch.float64))
+    assert len(scene.objects) >= 1 and scene.camera == ""
+
+
+def test_write_refined_poses_refuses_a_non_rigid_pose(tmp_path):
+    from test_usd import make_stage
+
+    scene = usd.load_scene(make_stage(tmp_path / "scene.usda"))
+    poses = scene.poses.clone()
+    poses[0, :3, :3] *= 1.5  # scaled
+    with pytest.raises(ValueError, match=r"poses\[0\]: not a rigid"):
+        usd.write_refined_poses(scene, poses, tmp_path / "out.usda")
+    assert not (tmp_path / "out.usda").exists()
+
+
+# ------------------------------------------------------------------------------------------------- files
+def test_stale_temporaries_of_dead_processes_are_removed(tmp_path):
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    pid = int(dead.stdout)
+    stale = tmp_path / f".tmp-{pid}-abcd-out.png"
+    stale.write_bytes(b"half")
+    mine = tmp_path / f".tmp-{os.getpid()}-efgh-other.png"  # a live writer's temporary stays
+    mine.write_bytes(b"in progress")
+    with atomic_output(tmp_path / "new.bin") as tmp:
+        Path(tmp).write_bytes(b"data")
+    assert not stale.exists() and mine.exists() and (tmp_path / "new.bin").read_bytes() == b"data"
+    assert remove_stale_temporaries(tmp_path) == []
+
+
+def test_atomic_output_syncs_before_the_rename(tmp_path, monkeypatch):
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+    monkeypatch.setattr(os, "fsync", lambda fd: (events.append("fsync"), real_fsync(fd))[1])
+    monkeypatch.setattr(os, "replace", lambda a, b: (events.append("replace"), real_replace(a, b))[1])
+    from repose_warp.training import save_checkpoint
+
+    save_checkpoint({"model": {"w": torch.ones(2)}}, tmp_path / "last.pt")
+    assert events[:2] == ["fsync", "replace"] and "fsync" in events[2:]  # file, then the folder entry
+
+
+# ------------------------------------------------------------------------------------------- checkpoints
+class _Exploit:
+    def __reduce__(self):
+        return (os.system, ("echo pwned > " + str(Path(os.environ.get("EXPLOIT_MARK", "/tmp/rw-exploit"))),))
+
+
+def test_crafted_pickle_checkpoint_is_refused_without_running(tmp_path, monkeypatch):
+    mark = tmp_path / "pwned"
+    monkeypatch.setenv("EXPLOIT_MARK", str(mark))
+    bad = tmp_path / "last.pt"
+    with open(bad, "wb") as f:
+        pickle.dump({"model": _Exploit()}, f, protocol=2)
+    with pytest.raises(ValueError, match="refused without running it"):
+        load_checkpoint(bad)
+    assert not mark.exists()
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+@pytest.mark.parametrize("over, match", [
+    (dict(lr=float("inf")), "lr"), (dict(lr=0.0), "lr"), (dict(crop=8), "crop"), (dict(crop=100), "crop"),
+    (dict(alpha=float("nan")), "alpha"), (dict(device="tpu"), "device"),
+])
+def test_train_config_rejects(over, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(**over).validate()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error of a CPU-only torch")
+def test_train_config_rejects_cuda_without_cuda():
+    with pytest.raises(ValueError, match="no CUDA"):
+        TrainConfig(device="cuda").validate()
+
+
+def test_resume_refuses_other_options_and_honours_the_schedule(tmp_path):
+    from repose_warp.training import train
+
+    linemod_path(1)
+    cfg = dict(objects=["ape"], data=str(LINEMOD), steps=2, batch_size=1, crop=64, image_scale=0.5, width=8,
+               iterations=1, eval_samples=0, checkpoint_every=1, device="cpu", out=str(tmp_path / "run"))
+    train(TrainConfig(**cfg), progress=False)
+    last = str(tmp_path / "run" / "last.pt")
+    with pytest.raises(ValueError, match="--alpha"):
+        train(TrainConfig(**dict(cfg, alpha=0.5, steps=3)), resume=last, progress=False)
+    with pytest.raises(ValueError, match="width"):
+        train(TrainConfig(**dict(cfg, width=16, steps=3)), resume=last, progress=False)
+    out = train(TrainConfig(**dict(cfg, lr=5e-4, lr_halve_every=1, steps=3)), resume=last, progress=False)
+    opt_lr = load_checkpoint(tmp_path / "run" / "last.pt")["optimizer"]["param_groups"][0]["lr"]
+    assert out["steps"] == 3 and opt_lr == pytest.approx(5e-4 * 0.5 ** 3)
+
+
+# ---------------------------------------------------------------------------------------- command line
+def _cli(*args, cwd=ROOT, env=None):
+    return subprocess.run([sys.executable, "-m", "repose_warp.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT), **(env or {})))
+
+
+def test_cli_errors_are_one_line_and_version_works(tmp_path):
+    out = _cli("--version")
+    assert out.returncode == 0 and out.stdout.strip() == f"repose-warp {rw.__version__}"
+    bad = _cli("train", "--data", str(tmp_path / "nowhere"), "--steps", "1", "--device", "cpu",
+               "--out", str(tmp_path / "run"))
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert "LineMOD models folder not found" in bad.stderr
+    if not torch.cuda.is_available():
+        nocuda = _cli("demo", "--device", "cuda", "--out", str(tmp_path / "x.png"))
+        assert nocuda.returncode == 2 and "no CUDA device" in nocuda.stderr and "Traceback" not in nocuda.stderr
+
+
+def test_library_calls_print_nothing_and_keep_warps_settings(tmp_path):
+    code = ("import torch, warp as wp, repose_warp as rw; from repose_warp import geometry as G; "
+            "level = wp.config.log_level; m = rw.make_mesh([[0,0,0],[0.1,0,0],[0,0.1,0]], [[0,1,2]]); "
+            "p = torch.eye(4)[None].clone(); p[0,2,3] = 0.5; "
+            "r = rw.render(m, torch.ones(3,1), p, G.pinhole_intrinsics(16,16,100.0), (16,16)); "
+            "assert wp.config.log_level == level, (wp.config.log_level, level); print('done', int(r.mask.sum()))")
+    quiet = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert quiet.returncode == 0, quiet.stderr
+    assert quiet.stdout.startswith("done") and len(quiet.stdout.strip().splitlines()) == 1, quiet.stdout
+    loud = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT), REPOSE_WARP_VERBOSE="1"))
+    assert loud.returncode == 0 and "Warp" in loud.stdout  # Warp's initialisation line, on request
+
+
+def test_train_reads_a_standard_bop_models_folder(tmp_path):
+    """A BOP models/ folder (PLYs and models_info.yml, no project objects.json) names LineMOD objects itself."""
+    from repose_warp.data.linemod import linemod_meshes
+
+    src = linemod_path(10)  # eggbox: ADD-S by the LineMOD protocol
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / src.name).symlink_to(src)
+    (models / "models_info.yml").write_text("10: {diameter: 142.58, min_x: -75.0}\n")
+    meshes, symmetric = linemod_meshes(models)
+    assert list(meshes) == ["eggbox"] and symmetric == {"eggbox"}
+    with pytest.raises(ValueError, match="unknown LineMOD object"):
+        linemod_meshes(models, ["ape"])
