@@ -18,9 +18,15 @@ Region rules (which pixels enter the sums; ``target_mask``, when used, is inters
 * ``REGION_INTERIOR`` (2): pixels whose whole 5-point stencil lies inside the rendered mask, so every gradient
   is a clean difference of surface features.
 
-Any other code selects no pixel. Per object the reduction writes a ``NORMAL_EQ_SIZE``-vector laid out as
-``[H upper triangle (HESSIAN_SIZE entries, row-major; slot of (r, q) from hessian_slot) | g (6) | cost | count]``:
-``H = sum J^T J``, ``g = sum J^T e``, ``cost = sum |e|^2`` and the number of selected pixels.
+Any other code selects no pixel.
+
+Robust weights (:mod:`.robust`): each selected pixel's terms are weighted by ``w(|e|)`` (iteratively reweighted
+least squares), and its robust cost ``c(|e|)`` (``|e|^2`` for plain least squares) is summed.
+
+Per object the reduction writes a ``NORMAL_EQ_SIZE``-vector laid out as ``[H upper triangle (HESSIAN_SIZE
+entries, row-major; slot of (r, q) from hessian_slot) | g (6) | cost | count | informative]``:
+``H = sum w J^T J``, ``g = sum w J^T e``, ``cost = sum c(|e|)``, the number of selected pixels and the number of
+informative ones (image gradient norm over all channels above ``min_gradient``).
 """
 
 import functools
@@ -28,6 +34,7 @@ import functools
 import warp as wp
 
 from .camera import object_to_camera, pose_translation, projection_pose_jacobian, vec6
+from .robust import robust_weight_cost
 
 REGION_MASK = wp.constant(0)
 REGION_MASK_RING = wp.constant(1)
@@ -38,11 +45,12 @@ HESSIAN_SIZE = wp.constant(21)  # upper triangle of the symmetric 6x6 H
 GRADIENT_OFFSET = wp.constant(21)  # g = J^T e, 6 entries
 COST_INDEX = wp.constant(27)  # sum |e|^2
 COUNT_INDEX = wp.constant(28)  # selected pixels
-NORMAL_EQ_SIZE = 29
-vec29 = wp.types.vector(length=NORMAL_EQ_SIZE, dtype=wp.float32)
+INFORMATIVE_INDEX = wp.constant(29)  # selected pixels with a non-vanishing image gradient
+NORMAL_EQ_SIZE = 30
+vec30 = wp.types.vector(length=NORMAL_EQ_SIZE, dtype=wp.float32)
 
 __all__ = ["REGION_MASK", "REGION_MASK_RING", "REGION_INTERIOR", "HESSIAN_SIZE", "GRADIENT_OFFSET", "COST_INDEX",
-           "COUNT_INDEX", "NORMAL_EQ_SIZE", "vec29", "vec6", "hessian_slot", "select_pixel", "pixel_pose_jacobian",
+           "COUNT_INDEX", "INFORMATIVE_INDEX", "NORMAL_EQ_SIZE", "vec30", "vec6", "hessian_slot", "select_pixel", "pixel_pose_jacobian",
            "channel_terms", "pixel_jacobians", "make_normal_equations_kernel"]
 
 
@@ -160,33 +168,39 @@ def pixel_jacobians(
     intrinsics: wp.array(dtype=wp.mat33),
     height: int,
     width: int,
+    channels: int,
+    robust: int,
+    robust_scale: float,
     jacobian: wp.array3d(dtype=float),
     residual: wp.array2d(dtype=float),
-    selected: wp.array(dtype=wp.int32),
+    weight: wp.array(dtype=float),
 ):
-    """Per-pixel ``J`` (pixels, d, 6), ``e`` (pixels, d) and selection flag; launch dim (pixels, d).
+    """Per-pixel ``J`` (pixels, d, 6), ``e`` (pixels, d) and robust weight (pixels,; -1 where not selected);
+    launch dim = pixels.
 
     The inspection twin of :func:`make_normal_equations_kernel` (same functions, nothing reduced); unselected
     pixels get zeros.
     """
-    i, c = wp.tid()
+    i = wp.tid()
     hw = height * width
     b = i // hw
     ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, points_obj, poses, intrinsics,
                                      b, i - b * hw, height, width)
-    e, gu, gv = channel_terms(rendered, target, grad_u, grad_v, i, c)
-    j = -(gu * ju + gv * jv)
+    r2 = float(0.0)
+    for c in range(channels):
+        e, gu, gv = channel_terms(rendered, target, grad_u, grad_v, i, c)
+        j = -(gu * ju + gv * jv)
+        if not ok:
+            j = vec6()
+            e = 0.0
+        for k in range(6):
+            jacobian[i, c, k] = j[k]
+        residual[i, c] = e
+        r2 += e * e
+    w, cost = robust_weight_cost(r2, robust, robust_scale)
     if not ok:
-        j = vec6()
-        e = 0.0
-    for k in range(6):
-        jacobian[i, c, k] = j[k]
-    residual[i, c] = e
-    if c == 0:
-        flag = int(0)
-        if ok:
-            flag = 1
-        selected[i] = flag
+        w = -1.0
+    weight[i] = w
 
 
 @functools.lru_cache(maxsize=None)
@@ -215,12 +229,15 @@ def make_normal_equations_kernel(channels: int):
         height: int,
         width: int,
         pixels_padded: int,
-        normal_eqs: wp.array(dtype=vec29),
+        robust: int,
+        robust_scale: float,
+        min_gradient: float,
+        normal_eqs: wp.array(dtype=vec30),
     ):
         tid = wp.tid()
         b = tid // pixels_padded
         p = tid - b * pixels_padded
-        out = vec29()
+        out = vec30()
         if p < height * width:
             ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, points_obj, poses,
                                              intrinsics, b, p, height, width)
@@ -233,7 +250,7 @@ def make_normal_equations_kernel(channels: int):
                 s_vv = float(0.0)
                 r_u = float(0.0)
                 r_v = float(0.0)
-                cost = float(0.0)
+                r2 = float(0.0)
                 for c in range(wp.static(channels)):
                     e, gu, gv = channel_terms(rendered, target, grad_u, grad_v, i, c)
                     s_uu += gu * gu
@@ -241,16 +258,19 @@ def make_normal_equations_kernel(channels: int):
                     s_vv += gv * gv
                     r_u += gu * e
                     r_v += gv * e
-                    cost += e * e
+                    r2 += e * e
+                w, cost = robust_weight_cost(r2, robust, robust_scale)
                 for r in range(6):
                     for q in range(6):
                         if q >= r:
                             h = s_uu * ju[r] * ju[q] + s_uv * (ju[r] * jv[q] + jv[r] * ju[q]) + s_vv * jv[r] * jv[q]
-                            out[hessian_slot(r, q)] = h
+                            out[hessian_slot(r, q)] = w * h
                 for r in range(6):
-                    out[GRADIENT_OFFSET + r] = -(r_u * ju[r] + r_v * jv[r])
+                    out[GRADIENT_OFFSET + r] = -w * (r_u * ju[r] + r_v * jv[r])
                 out[COST_INDEX] = cost
                 out[COUNT_INDEX] = 1.0
+                if s_uu + s_vv > min_gradient * min_gradient:
+                    out[INFORMATIVE_INDEX] = 1.0
         block_sum = wp.tile_sum(wp.tile(out, preserve_type=True))
         wp.tile_atomic_add(normal_eqs, block_sum, offset=b)
 

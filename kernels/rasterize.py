@@ -95,6 +95,7 @@ def resolve_pixels(
     vertices_px: wp.array(dtype=wp.vec3),
     height: int,
     width: int,
+    reset_keys: int,
     face_id: wp.array(dtype=wp.int32),
     bary: wp.array(dtype=wp.vec3),
     depth: wp.array(dtype=float),
@@ -102,10 +103,14 @@ def resolve_pixels(
     """Per pixel: winning face (``-1`` = background), perspective-correct barycentrics, depth (metres).
 
     Barycentrics ``b_k = (l_k / z_k) / sum_j (l_j / z_j)`` from the screen-space weights ``l_k``; depth
-    ``z = sum_k b_k z_k``. Background pixels get ``bary = 0`` and ``depth = 0``.
+    ``z = sum_k b_k z_k``. Background pixels get ``bary = 0`` and ``depth = 0``. With ``reset_keys`` the
+    z-buffer is cleared behind the read, ready for the next render (saves :func:`clear_depth_keys`; not under
+    Warp's tape, whose adjoint replay reads the keys again).
     """
     i = wp.tid()
     key = depth_keys[i]
+    if reset_keys != 0:
+        depth_keys[i] = EMPTY_KEY
     if key == EMPTY_KEY:
         face_id[i] = -1
         bary[i] = wp.vec3(0.0)

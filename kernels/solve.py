@@ -1,34 +1,41 @@
-"""Batched damped 6x6 solve (Jacobi-scaled Cholesky), step control and pose update, one thread per object.
+"""Batched damped 6x6 solve (Jacobi-scaled Cholesky), trust region, step acceptance; one thread per object.
 
 Per object ``b``, with ``H``, ``g`` from :mod:`.normal_eqs` and ``D = diag(H)``::
 
     (H + lambda_b D) xi = g          (Marquardt damping, solved as the Jacobi-scaled system
                                       (D^-1/2 H D^-1/2 + lambda_b I) D^1/2 xi = D^-1/2 g)
 
-Step control (a trust region on the increment): if ``|omega| > max_rotation`` (radians) or
-``|tau| > max_translation * t_z`` (a fraction of the object's current depth), the whole step is scaled down
-uniformly to fit, so that poorly constrained directions (depth, first of all) cannot overshoot.
+Trust region: if ``|omega| > max_rotation`` (radians) or ``|tau| > max_translation * t_z`` (a fraction of the
+object's current depth), the whole step is scaled down uniformly to fit, so that poorly constrained directions
+(depth, first of all) cannot overshoot.
 
-Update (left-multiplicative): ``R <- exp([omega]_x) R``, ``t <- t + tau``.
+Candidate (left-multiplicative): ``R <- exp([omega]_x) R``, ``t <- t + tau``. :func:`solve_step` writes the
+candidate pose; :func:`accept_step` then compares the robust cost at the candidate (a second reduction) with the
+cost at the current pose (Levenberg-Marquardt step control): an accepted step moves the pose and divides the
+damping by ``damping_factor``, a rejected one keeps the pose (and its normal equations) and multiplies it.
 
-Status codes per object (``status[b]``): ``STEP_OK`` (0) taken; ``STEP_EMPTY`` (1) fewer than ``min_pixels``
-selected pixels (object off screen, behind the camera, empty mask): pose unchanged; ``STEP_SINGULAR`` (2) the
-system is singular or not finite: pose unchanged; ``STEP_CLIPPED`` (3) taken, shortened by the trust region.
+Status codes per object (``status[b]``): ``STEP_OK`` (0) a full step; ``STEP_EMPTY`` (1) fewer than
+``min_pixels`` selected pixels (object off screen, behind the camera, empty mask); ``STEP_SINGULAR`` (2) too
+little information: fewer than ``min_pixels`` informative pixels (a featureless texture), a diagonal entry of
+``H`` that is zero or not finite, a Jacobi-scaled ``H`` whose smallest Cholesky pivot (undamped) is below
+``RCOND_MIN``, or a non-finite solution; ``STEP_CLIPPED`` (3) a step shortened by the trust region. EMPTY and
+SINGULAR leave the pose as it is.
 """
 
 import warp as wp
 
-from .normal_eqs import COUNT_INDEX, GRADIENT_OFFSET, hessian_slot, vec29
+from .normal_eqs import COST_INDEX, COUNT_INDEX, GRADIENT_OFFSET, INFORMATIVE_INDEX, NORMAL_EQ_SIZE, hessian_slot, vec30
 
 STEP_OK = wp.constant(0)
 STEP_EMPTY = wp.constant(1)
 STEP_SINGULAR = wp.constant(2)
 STEP_CLIPPED = wp.constant(3)
 PIVOT_MIN = wp.constant(1.0e-6)  # on the Jacobi-scaled system, whose diagonal is 1 + lambda
+RCOND_MIN = wp.constant(1.0e-10)  # smallest squared pivot of the undamped Jacobi-scaled H (unit diagonal)
 
 
 @wp.func
-def unpack_hessian(n: vec29):
+def unpack_hessian(n: vec30):
     H = wp.spatial_matrix()
     for r in range(6):
         for q in range(6):
@@ -111,12 +118,40 @@ def apply_increment(T: wp.mat44, omega: wp.vec3, tau: wp.vec3):
 
 
 @wp.func
-def damped_step(n: vec29, lam: float, min_pixels: float):
+def min_squared_pivot(A: wp.spatial_matrix):
+    """Smallest ``L[j, j]^2`` of the Cholesky factorisation of a symmetric 6x6 ``A`` (<= 0 if not definite);
+    for a unit-diagonal ``A`` a lower bound of sorts on its smallest eigenvalue's scale."""
+    L = wp.spatial_matrix()
+    smallest = float(1.0e30)
+    for j in range(6):
+        s = A[j, j]
+        for k in range(6):
+            if k < j:
+                s -= L[j, k] * L[j, k]
+        smallest = wp.min(smallest, s)
+        if not (s > 0.0):
+            s = 1.0
+        ljj = wp.sqrt(s)
+        L[j, j] = ljj
+        for i in range(6):
+            if i > j:
+                v = A[i, j]
+                for k in range(6):
+                    if k < j:
+                        v -= L[i, k] * L[j, k]
+                L[i, j] = v / ljj
+    return smallest
+
+
+@wp.func
+def damped_step(n: vec30, lam: float, min_pixels: float):
     """``(xi, status)``: the Marquardt step of one object's normal equations (zero unless ``STEP_OK``)."""
     xi = wp.spatial_vector()
     code = STEP_OK
     if n[COUNT_INDEX] < min_pixels:
         code = STEP_EMPTY
+    elif n[INFORMATIVE_INDEX] < min_pixels:
+        code = STEP_SINGULAR
     else:
         H = unpack_hessian(n)
         A = wp.spatial_matrix()
@@ -132,6 +167,10 @@ def damped_step(n: vec29, lam: float, min_pixels: float):
                 g[r] = n[GRADIENT_OFFSET + r] * scale[r]
                 for q in range(6):
                     A[r, q] = H[r, q] * scale[r] * scale[q]
+            if not (min_squared_pivot(A) > RCOND_MIN):
+                code = STEP_SINGULAR
+        if code == STEP_OK:
+            for r in range(6):
                 A[r, r] = 1.0 + lam
             xs, ok = cholesky_solve6(A, g)
             for r in range(6):
@@ -145,21 +184,19 @@ def damped_step(n: vec29, lam: float, min_pixels: float):
 
 
 @wp.kernel
-def solve_and_update(
-    normal_eqs: wp.array(dtype=vec29),
+def solve_step(
+    normal_eqs: wp.array(dtype=vec30),
     damping: wp.array(dtype=float),
     min_pixels: float,
     max_rotation: float,
     max_translation: float,
     poses_in: wp.array(dtype=wp.mat44),
-    poses_out: wp.array(dtype=wp.mat44),
+    candidates: wp.array(dtype=wp.mat44),
     steps: wp.array(dtype=wp.spatial_vector),
     status: wp.array(dtype=wp.int32),
 ):
-    """One damped Gauss-Newton step per object; see the module docstring for the rules.
-
-    Every output is written exactly once (Warp's adjoints of array writes require it).
-    """
+    """One damped Gauss-Newton step per object into ``candidates`` (the current pose where no step is taken);
+    see the module docstring. Every output is written exactly once (Warp's adjoints of array writes need it)."""
     b = wp.tid()
     T = poses_in[b]
     xi, code = damped_step(normal_eqs[b], wp.max(damping[b], 0.0), min_pixels)
@@ -180,6 +217,77 @@ def solve_and_update(
     T_new = T
     if code == STEP_OK or code == STEP_CLIPPED:
         T_new = apply_increment(T, omega, tau)
-    poses_out[b] = T_new
+    candidates[b] = T_new
     steps[b] = wp.spatial_vector(omega[0], omega[1], omega[2], tau[0], tau[1], tau[2])
     status[b] = code
+
+
+@wp.func
+def mean_cost(n: vec30):
+    return n[COST_INDEX] / wp.max(n[COUNT_INDEX], 1.0)
+
+
+@wp.kernel
+def accept_step(
+    current: wp.array(dtype=vec30),
+    candidate: wp.array(dtype=vec30),
+    poses_in: wp.array(dtype=wp.mat44),
+    candidates: wp.array(dtype=wp.mat44),
+    damping_in: wp.array(dtype=float),
+    status: wp.array(dtype=wp.int32),
+    step_control: int,
+    min_pixels: float,
+    damping_factor: float,
+    damping_min: float,
+    damping_max: float,
+    poses_out: wp.array(dtype=wp.mat44),
+    current_out: wp.array(dtype=vec30),
+    damping_out: wp.array(dtype=float),
+    accepted: wp.array(dtype=wp.int32),
+):
+    """Keep or take each object's candidate (one thread per object).
+
+    A step that was taken (``STEP_OK`` / ``STEP_CLIPPED``) is accepted when ``step_control == 0`` (plain
+    Gauss-Newton, damping unchanged), or when the candidate has at least ``min_pixels`` selected pixels and a
+    lower mean robust cost than the current pose (damping divided by ``damping_factor``); otherwise the pose and
+    its normal equations are kept and the damping is multiplied by ``damping_factor`` (within
+    ``[damping_min, damping_max]``). EMPTY / SINGULAR objects keep pose and damping. Gradients flow through
+    the branch taken: an accepted step's candidate, or a rejected step's current pose; the damping's through its
+    scaling."""
+    b = wp.tid()
+    code = status[b]
+    lam = damping_in[b]
+    take = int(0)
+    new_lam = lam
+    if code == STEP_OK or code == STEP_CLIPPED:
+        if step_control == 0:
+            take = 1
+        else:
+            cand = candidate[b]
+            if cand[COUNT_INDEX] >= min_pixels and mean_cost(cand) < mean_cost(current[b]):
+                take = 1
+                new_lam = wp.max(lam / damping_factor, damping_min)
+            else:
+                new_lam = wp.min(wp.max(lam, damping_min) * damping_factor, damping_max)
+    if take == 1:
+        poses_out[b] = candidates[b]
+        current_out[b] = candidate[b]
+    else:
+        poses_out[b] = poses_in[b]
+        current_out[b] = current[b]
+    damping_out[b] = new_lam
+    accepted[b] = take
+
+
+@wp.kernel
+def copy_poses(source: wp.array(dtype=wp.mat44), dest: wp.array(dtype=wp.mat44)):
+    """``dest[b] = source[b]`` (a level hand-off; differentiable, unlike a memcpy)."""
+    b = wp.tid()
+    dest[b] = source[b]
+
+
+@wp.kernel
+def copy_floats(source: wp.array(dtype=float), dest: wp.array(dtype=float)):
+    """``dest[b] = source[b]`` (differentiable)."""
+    b = wp.tid()
+    dest[b] = source[b]

@@ -19,7 +19,10 @@ import torch
 
 from .kernels import normal_eqs as _neq
 
-__all__ = ["Region", "REGIONS", "LMOptions", "NormalEquations", "unpack_normal_equations"]
+from .kernels import robust as _robust
+
+__all__ = ["Region", "REGIONS", "ROBUST_LOSSES", "LMOptions", "NormalEquations", "unpack_normal_equations",
+           "pyramid_levels"]
 
 
 class Region(NamedTuple):
@@ -35,6 +38,10 @@ REGIONS: dict[str, Region] = {
     "mask": Region(int(_neq.REGION_MASK), "every pixel of the rendered mask (the paper's wording)"),
     "mask_ring": Region(int(_neq.REGION_MASK_RING), "the rendered mask and its 1-px ring (the published code)"),
 }
+
+
+ROBUST_LOSSES: dict[str, int] = {"none": int(_robust.ROBUST_NONE), "huber": int(_robust.ROBUST_HUBER),
+                                 "cauchy": int(_robust.ROBUST_CAUCHY), "tukey": int(_robust.ROBUST_TUKEY)}
 
 
 def region_help() -> str:
@@ -54,13 +61,29 @@ class LMOptions:
     """Options of the refinement loop (defaults in one place; frozen, hashable).
 
     Attributes:
-        iterations: LM iterations (int >= 1).
-        damping: default Marquardt factor ``lambda >= 0`` of ``(H + lambda diag(H)) xi = g`` (a call may pass a
-            per-object tensor instead).
+        iterations: LM iterations in all (int >= 1), split over the ``pyramid`` levels.
+        damping: initial Marquardt factor ``lambda >= 0`` of ``(H + lambda diag(H)) xi = g`` (a call may pass
+            a per-object tensor instead; with ``step_control`` it then adapts per object).
         region: pixel rule, a key of :data:`REGIONS`.
+        robust: M-estimator on each pixel's residual norm, a key of :data:`ROBUST_LOSSES` ("none": plain least
+            squares); see :mod:`repose_warp.kernels.robust`.
+        robust_scale: its scale ``s`` in feature units (residual norms well below it count as plain least
+            squares).
+        step_control: Levenberg-Marquardt step acceptance: a step is taken only where it lowers the object's
+            mean robust cost; a rejected step keeps the pose and multiplies the damping by ``damping_factor``,
+            an accepted one divides it. False: every step is taken (plain damped Gauss-Newton).
+        damping_factor: the factor of ``step_control`` (> 1).
+        pyramid: image scale factors of the coarse-to-fine levels, coarsest first and ending with 1, e.g.
+            ``(4, 2, 1)``: each level refines against the average-pooled feature map (and mask) at scaled
+            intrinsics, with ``iterations // len(pyramid)`` iterations (the remainder going to the finest).
         max_rotation: trust region on each step's rotation, radians (> 0).
         max_translation: trust region on each step's translation, as a fraction of the object's depth (> 0).
-        min_pixels: objects with fewer selected pixels keep their pose (>= 0).
+        min_pixels: objects with fewer selected (or informative) pixels keep their pose (>= 0).
+        min_gradient: a selected pixel is informative when its image gradient norm (all channels, feature units
+            per pixel) exceeds this; too few informative pixels (a featureless texture) is ``STEP_SINGULAR``.
+        converge_rotation / converge_translation: an object has converged when its last proposed step is below
+            these (radians; fraction of the depth), or its last accepted step changed the cost by less than
+            ``converge_cost`` (relative).
         near: near plane of the renderer, metres (finite, > 0).
 
     Raises:
@@ -70,9 +93,18 @@ class LMOptions:
     iterations: int = 5
     damping: float = 1e-3
     region: str = "interior"
+    robust: str = "cauchy"
+    robust_scale: float = 0.1
+    step_control: bool = True
+    damping_factor: float = 10.0
+    pyramid: tuple = (1,)
     max_rotation: float = 0.2
     max_translation: float = 0.03
     min_pixels: float = 16
+    min_gradient: float = 1e-4
+    converge_rotation: float = 1e-3
+    converge_translation: float = 1e-3
+    converge_cost: float = 1e-4
     near: float = 0.01
 
     def __post_init__(self):
@@ -82,20 +114,41 @@ class LMOptions:
             raise ValueError(f"iterations: expected an int >= 1, got {self.iterations!r}")
         if not isinstance(self.region, str) or self.region not in REGIONS:
             raise ValueError(f"region: expected one of {sorted(REGIONS)}, got {self.region!r}")
+        if not isinstance(self.robust, str) or self.robust not in ROBUST_LOSSES:
+            raise ValueError(f"robust: expected one of {sorted(ROBUST_LOSSES)}, got {self.robust!r}")
+        if not isinstance(self.step_control, bool):
+            raise TypeError(f"step_control: expected a bool, got {type(self.step_control).__name__}")
         damping = _number("damping", self.damping)
         if not (0 <= damping < math.inf):
             raise ValueError(f"damping: must be finite and >= 0, got {self.damping!r}")
-        for name in ("max_rotation", "max_translation", "near"):
+        for name in ("max_rotation", "max_translation", "near", "robust_scale", "converge_rotation",
+                     "converge_translation", "converge_cost"):
             value = _number(name, getattr(self, name))
             if not (0 < value < math.inf):
                 raise ValueError(f"{name}: must be a positive finite number, got {getattr(self, name)!r}")
-        min_pixels = _number("min_pixels", self.min_pixels)
-        if not (0 <= min_pixels < math.inf):
-            raise ValueError(f"min_pixels: must be a finite number >= 0, got {self.min_pixels!r}")
+        if not (1 < _number("damping_factor", self.damping_factor) < math.inf):
+            raise ValueError(f"damping_factor: must be a finite number > 1, got {self.damping_factor!r}")
+        for name in ("min_pixels", "min_gradient"):
+            value = _number(name, getattr(self, name))
+            if not (0 <= value < math.inf):
+                raise ValueError(f"{name}: must be a finite number >= 0, got {getattr(self, name)!r}")
+        pyramid = self.pyramid
+        if isinstance(pyramid, list):
+            object.__setattr__(self, "pyramid", tuple(pyramid))
+            pyramid = self.pyramid
+        if (not isinstance(pyramid, tuple) or not pyramid or pyramid[-1] != 1
+                or any(isinstance(f, bool) or not isinstance(f, int) or f < 1 for f in pyramid)
+                or any(a <= b for a, b in zip(pyramid, pyramid[1:]))):
+            raise ValueError(f"pyramid: expected decreasing integer scale factors ending with 1, e.g. (4, 2, 1); "
+                             f"got {self.pyramid!r}")
 
     @property
     def region_code(self) -> int:
         return REGIONS[self.region].code
+
+    @property
+    def robust_code(self) -> int:
+        return ROBUST_LOSSES[self.robust]
 
     def replace(self, **changes) -> "LMOptions":
         """A copy with ``changes`` applied (validated)."""
@@ -103,18 +156,33 @@ class LMOptions:
 
     def graph_key(self) -> tuple:
         """What a captured loop depends on (``damping`` is an input buffer, not part of the graph)."""
-        return (self.iterations, self.region, float(self.max_rotation), float(self.max_translation),
-                float(self.min_pixels), float(self.near))
+        return tuple(getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "damping")
+
+    @classmethod
+    def published(cls, **changes) -> "LMOptions":
+        """The published code's loop, for ablations: plain damped Gauss-Newton steps (no step control, plain least
+        squares, no pyramid) over the mask and its ring."""
+        return cls(**{**dict(region="mask_ring", robust="none", step_control=False, pyramid=(1,)), **changes})
+
+
+def pyramid_levels(iterations: int, pyramid: tuple) -> list[tuple[int, int]]:
+    """``[(factor, iterations), ...]`` coarsest first: ``iterations // L`` per level, the remainder to the finest
+    levels; with fewer iterations than levels, the coarsest levels are dropped."""
+    levels = list(pyramid)[-iterations:] if iterations < len(pyramid) else list(pyramid)
+    base, extra = divmod(iterations, len(levels))
+    return [(f, base + (1 if k >= len(levels) - extra else 0)) for k, f in enumerate(levels)]
 
 
 class NormalEquations(NamedTuple):
     """Reduced normal equations of B objects (float64): ``H`` (B, 6, 6), ``g`` (B, 6), ``cost`` (B,) the sum of
-    squared residuals, ``count`` (B,) int64 selected pixels."""
+    robust costs (squared residuals for plain least squares), ``count`` (B,) int64 selected pixels,
+    ``informative`` (B,) int64 selected pixels with a non-vanishing image gradient."""
 
     H: torch.Tensor
     g: torch.Tensor
     cost: torch.Tensor
     count: torch.Tensor
+    informative: torch.Tensor
 
 
 def unpack_normal_equations(neq: torch.Tensor) -> NormalEquations:
@@ -125,7 +193,8 @@ def unpack_normal_equations(neq: torch.Tensor) -> NormalEquations:
     H = n.new_zeros(*n.shape[:-1], 6, 6)
     H[..., iu[0], iu[1]] = n[..., : int(_neq.HESSIAN_SIZE)]
     H = H + torch.triu(H, 1).transpose(-1, -2)
-    return NormalEquations(H=H, g=n[..., g0 : g0 + 6], cost=n[..., c], count=n[..., k].round().long())
+    return NormalEquations(H=H, g=n[..., g0 : g0 + 6], cost=n[..., c], count=n[..., k].round().long(),
+                           informative=n[..., int(_neq.INFORMATIVE_INDEX)].round().long())
 
 
 def residual_and_count(neq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

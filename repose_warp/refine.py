@@ -32,10 +32,6 @@ def _caches():
     return _local.batches, _local.refiners
 
 
-def _options(iterations, damping, region, max_rotation, max_translation, min_pixels, near) -> LMOptions:
-    return LMOptions(iterations=iterations, damping=0.0 if isinstance(damping, torch.Tensor) else damping,
-                     region=region, max_rotation=max_rotation, max_translation=max_translation,
-                     min_pixels=min_pixels, near=near)
 
 
 def _cached_refiner(batch, H, W, d, options: LMOptions, use_graph) -> Refiner:
@@ -74,6 +70,11 @@ def refine(
     near: float = LMOptions.near,
     use_graph: bool | None = None,
     options: LMOptions | None = None,
+    *,
+    robust: str = LMOptions.robust,
+    robust_scale: float = LMOptions.robust_scale,
+    step_control: bool = LMOptions.step_control,
+    pyramid: tuple = LMOptions.pyramid,
 ) -> RefineResult:
     """Refine B object poses so that their rendered features match ``feature_map`` (RePOSE's LM loop).
 
@@ -90,8 +91,8 @@ def refine(
         vertex_features: (N, d) float32 tensor or a list of B (N_b, d) tensors (the deep texture).
         poses_init: (B, 4, 4) float32 initial object-to-camera poses (metres).
         K: (3, 3) or (B, 3, 3) float32 intrinsics of the feature map's pixels.
-        iterations, region, max_rotation, max_translation, min_pixels, near: see :class:`~repose_warp.LMOptions`
-            (ignored when ``options`` is given).
+        iterations, region, max_rotation, max_translation, min_pixels, near, robust, robust_scale,
+            step_control, pyramid: see :class:`~repose_warp.LMOptions` (ignored when ``options`` is given).
         damping: Marquardt factor ``lambda >= 0``: a float or a (B,) tensor (a tensor that requires grad is
             learned through the refinement).
         target_mask: optional (B, H, W) bool mask of the object in ``feature_map``; selected pixels must lie
@@ -109,7 +110,10 @@ def refine(
         mismatched ``d`` or bad options.
     """
     if options is None:
-        options = _options(iterations, damping, region, max_rotation, max_translation, min_pixels, near)
+        options = LMOptions(iterations=iterations, damping=0.0 if isinstance(damping, torch.Tensor) else damping,
+                            region=region, max_rotation=max_rotation, max_translation=max_translation,
+                            min_pixels=min_pixels, near=near, robust=robust, robust_scale=robust_scale,
+                            step_control=step_control, pyramid=pyramid)
     elif not isinstance(options, LMOptions):
         raise TypeError(f"options: expected an LMOptions, got {type(options).__name__}")
     B, H, W, d = _feature_map_shape(feature_map)
@@ -133,8 +137,10 @@ def refine(
 
 
 def linearize(feature_map, meshes, vertex_features, poses, K, region: str = LMOptions.region, target_mask=None,
-              near: float = LMOptions.near) -> Linearization:
-    """Render at ``poses`` and return the Gauss-Newton system of the first LM iteration, pixel by pixel too.
+              near: float = LMOptions.near, robust: str = LMOptions.robust,
+              robust_scale: float = LMOptions.robust_scale) -> Linearization:
+    """Render at ``poses`` and return the Gauss-Newton system of the first LM iteration, pixel by pixel too
+    (robust weights included; ``robust="none"`` for plain least squares).
 
     Same arguments and checks as :func:`refine` (see :meth:`Refiner.linearize`).
     """
@@ -143,6 +149,7 @@ def linearize(feature_map, meshes, vertex_features, poses, K, region: str = LMOp
     _checks.check_device(device, "feature_map")
     batches, _ = _caches()
     batch = as_mesh_batch(meshes, B, device, batches)
-    refiner = _cached_refiner(batch, H, W, d, LMOptions(iterations=1, region=region, near=near), False)
+    options = LMOptions(iterations=1, region=region, near=near, robust=robust, robust_scale=robust_scale, pyramid=(1,))
+    refiner = _cached_refiner(batch, H, W, d, options, False)
     with torch.no_grad():
         return refiner.linearize(feature_map, vertex_features, poses, K, target_mask=target_mask)

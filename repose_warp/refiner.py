@@ -29,7 +29,7 @@ from ._warp import DeviceArray, on_stream, torch_stream, warp_session, wp_device
 from .batch import MeshBatch
 from .kernels import gradient, normal_eqs, solve
 from .kernels.solve import STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR
-from .lm import LMOptions, NormalEquations, residual_and_count, unpack_normal_equations
+from .lm import LMOptions, NormalEquations, pyramid_levels, residual_and_count, unpack_normal_equations
 from .render import RenderBuffers
 
 logger = logging.getLogger("repose_warp.refine")
@@ -42,17 +42,23 @@ BLOCK_DIM = 256  # threads per block of the normal-equation reduction
 
 @dataclass
 class RefineResult:
-    """Outputs of a refinement (tensors on the inputs' device).
+    """Outputs of a refinement (tensors on the inputs' device). T is the number of iterations (all levels).
 
     Attributes:
         poses: (B, 4, 4) refined object-to-camera poses.
-        history: (iterations + 1, B, 4, 4) the pose before each iteration, then the final pose.
-        residuals: (iterations, B) mean squared feature residual ``|F_inp - F_rend|^2`` (summed over
-            channels) over the selected pixels, at the pose each iteration started from.
-        pixels: (iterations, B) int number of selected pixels per iteration.
-        status: (iterations, B) int step status: ``STEP_OK`` 0, ``STEP_EMPTY`` 1 (too few pixels, pose kept),
-            ``STEP_SINGULAR`` 2 (singular system, pose kept), ``STEP_CLIPPED`` 3 (step shortened).
-        steps: (iterations, B, 6) the increments taken, ``(omega [rad], tau [m])``.
+        history: (T + 1, B, 4, 4) the pose before each iteration, then the final pose.
+        residuals: (T, B) mean robust cost over the selected pixels (``|e|^2`` for plain least squares) at the
+            pose each iteration started from. Costs of different pyramid levels are not comparable.
+        pixels: (T, B) int number of selected pixels at that pose.
+        status: (T, B) int step status: ``STEP_OK`` 0, ``STEP_EMPTY`` 1 (too few pixels, pose kept),
+            ``STEP_SINGULAR`` 2 (too little information, pose kept), ``STEP_CLIPPED`` 3 (step shortened).
+        steps: (T, B, 6) the increments proposed, ``(omega [rad], tau [m])``.
+        accepted: (T, B) bool, the proposed step was taken (step control; always for taken steps without it).
+        damping: (T, B) the Marquardt factor each iteration's solve used.
+        costs: (T + 1, B) mean robust cost at each pose of ``history`` (on that pose's level).
+        converged: (B,) bool: not failed, and at the end the proposed step was below the convergence thresholds or
+            the last accepted step changed the cost by less than ``converge_cost`` (see :class:`LMOptions`).
+        level: (T,) int, the pyramid scale factor of each iteration.
     """
 
     poses: torch.Tensor
@@ -61,6 +67,11 @@ class RefineResult:
     pixels: torch.Tensor
     status: torch.Tensor
     steps: torch.Tensor
+    accepted: torch.Tensor = None
+    damping: torch.Tensor = None
+    costs: torch.Tensor = None
+    converged: torch.Tensor = None
+    level: torch.Tensor = None
 
     @property
     def failed(self) -> torch.Tensor:
@@ -73,11 +84,13 @@ class Linearization:
     """The LM system at one pose, for inspection and tests (see :meth:`Refiner.linearize`).
 
     Attributes:
-        H: (B, 6, 6) float64 ``sum J^T J`` over the selected pixels, increment order ``(omega, tau)``.
-        g: (B, 6) float64 ``sum J^T e``.
-        cost: (B,) float64 ``sum |e|^2``; pixels: (B,) int64 number of selected pixels.
+        H: (B, 6, 6) float64 ``sum w J^T J`` over the selected pixels, increment order ``(omega, tau)``.
+        g: (B, 6) float64 ``sum w J^T e``.
+        cost: (B,) float64 ``sum c(|e|)`` (robust cost; ``|e|^2`` for plain least squares); pixels: (B,) int64
+            number of selected pixels; informative: (B,) int64 those with a non-vanishing image gradient.
         jacobian: (B, H, W, d, 6) float32 per-pixel ``J = dF_rend / dxi`` (zeros where not selected).
         residual: (B, H, W, d) float32 ``e = F_inp - F_rend`` (zeros where not selected).
+        weight: (B, H, W) float32 robust weight ``w(|e|)`` (0 where not selected).
         selected: (B, H, W) bool, the pixels the region rule selected.
     """
 
@@ -85,14 +98,16 @@ class Linearization:
     g: torch.Tensor
     cost: torch.Tensor
     pixels: torch.Tensor
+    informative: torch.Tensor
     jacobian: torch.Tensor
     residual: torch.Tensor
+    weight: torch.Tensor
     selected: torch.Tensor
 
 
 @dataclass
 class WorkBuffers:
-    """The images one iteration computes: the render and the central-difference gradients (pixels, d)."""
+    """The images one render computes: the render and the central-difference gradients (pixels, d)."""
 
     render: RenderBuffers
     grad_u: DeviceArray
@@ -101,15 +116,154 @@ class WorkBuffers:
 
 @dataclass
 class IterationBuffers:
-    """Warp views of what iteration ``i`` reads and writes (``work`` is shared by all iterations unless the
-    refiner is differentiable)."""
+    """Warp views of what iteration ``i`` of a level reads and writes. ``work`` holds the candidate's render
+    (shared by all iterations unless the refiner is differentiable)."""
 
     work: WorkBuffers
     pose_in: wp.array  # (B,) mat44, history[i]
+    candidate: wp.array  # (B,) mat44, the pose the step proposes
     pose_out: wp.array  # (B,) mat44, history[i + 1]
-    normal_eqs: wp.array  # (B,) vec29
+    current_in: wp.array  # (B,) vec30, normal equations at history[i]
+    reduced: wp.array  # (B,) vec30, normal equations at the candidate
+    current_out: wp.array  # (B,) vec30, normal equations at history[i + 1]
+    damping_in: wp.array  # (B,) float
+    damping_out: wp.array  # (B,) float
     steps: wp.array  # (B,) spatial_vector
     status: wp.array  # (B,) int32
+    accepted: wp.array  # (B,) int32
+
+
+def scale_intrinsics(K: torch.Tensor, factor: int) -> torch.Tensor:
+    """K of an image average-pooled by ``factor`` (pooled pixel ``(0, 0)`` covers the full-resolution pixels
+    ``0 .. factor - 1``, whose centre is at ``(factor - 1) / 2``): ``u_f = (u - (factor - 1) / 2) / factor``."""
+    if factor == 1:
+        return K
+    Kf = K.clone()
+    Kf[..., :2, :] /= factor
+    Kf[..., 0, 2] -= (factor - 1) / (2 * factor)
+    Kf[..., 1, 2] -= (factor - 1) / (2 * factor)
+    return Kf
+
+
+def pool_level(feature_map: torch.Tensor, target_mask, factor: int):
+    """(B, H, W, d) features and optional (B, H, W) bool mask averaged over ``factor x factor`` blocks (the mask
+    keeps the blocks that are at least half inside)."""
+    if factor == 1:
+        return feature_map, target_mask
+    f = torch.nn.functional.avg_pool2d(feature_map.permute(0, 3, 1, 2), factor).permute(0, 2, 3, 1).contiguous()
+    m = None
+    if target_mask is not None:
+        m = torch.nn.functional.avg_pool2d(target_mask[:, None].float(), factor)[:, 0] >= 0.5
+    return f, m
+
+
+class _Level:
+    """Buffers and launches of one pyramid level (one image size, its iterations)."""
+
+    def __init__(self, refiner: "Refiner", factor: int, iterations: int):
+        r = self.refiner = refiner
+        batch, dev, d = r.batch, r.batch.device, r.channels
+        self.factor, self.iterations = factor, iterations
+        self.height, self.width = r.height // factor, r.width // factor
+        if self.height < 3 or self.width < 3:
+            raise ValueError(f"pyramid: factor {factor} leaves a {self.height}x{self.width} image of the "
+                             f"{r.height}x{r.width} input; use smaller factors")
+        B, n, T, diff = batch.batch, batch.batch * self.height * self.width, iterations, r.differentiable
+
+        def array(shape, **kw):
+            return DeviceArray(shape, dev, differentiable=diff, **kw)
+
+        self.target = array((n, d))
+        self.target_mask = array((n,), dtype=torch.uint8, fill=1)
+        self.intrinsics = array((B, 3, 3), wp_dtype=wp.mat33)
+        self.history = torch.zeros(T + 1, B, 4, 4, dtype=torch.float32, device=dev)
+        self.candidates = torch.zeros(T, B, 4, 4, dtype=torch.float32, device=dev)
+        self.reduced = torch.zeros(T + 1, B, normal_eqs.NORMAL_EQ_SIZE, dtype=torch.float32, device=dev)
+        self.current = torch.zeros(T, B, normal_eqs.NORMAL_EQ_SIZE, dtype=torch.float32, device=dev)
+        self.damping = torch.zeros(T + 1, B, dtype=torch.float32, device=dev)
+        self.steps = torch.zeros(T, B, 6, dtype=torch.float32, device=dev)
+        self.status = torch.zeros(T, B, dtype=torch.int32, device=dev)
+        self.accepted = torch.zeros(T, B, dtype=torch.int32, device=dev)
+        self.grads = {name: torch.zeros_like(getattr(self, name)) if diff else None
+                      for name in ("history", "candidates", "reduced", "current", "damping")}
+        self.pixels_padded = int(math.ceil(self.height * self.width / BLOCK_DIM) * BLOCK_DIM)
+
+        def view(name, k, dtype=None):
+            g = self.grads[name]
+            return wp_view(getattr(self, name)[k], dtype, None if g is None else g[k])
+
+        def work():
+            return WorkBuffers(RenderBuffers(batch, self.height, self.width, d, diff), array((n, d)), array((n, d)))
+
+        works = [work() for _ in range(T + 1 if diff else 1)]
+        self.initial_work = works[0]
+        self.initial_pose = view("history", 0, wp.mat44)
+        self.initial_reduced = view("reduced", 0, normal_eqs.vec30)
+        self.initial_damping = view("damping", 0)
+        # normal equations at history[k]: the initial reduction for k = 0, then what each accept kernel kept
+        current_out = [view("current", k, normal_eqs.vec30) for k in range(T)]
+        current_in = [self.initial_reduced] + current_out[:-1]
+        self.iterations_buffers = [
+            IterationBuffers(
+                work=works[k + 1 if diff else 0], pose_in=view("history", k, wp.mat44),
+                candidate=view("candidates", k, wp.mat44), pose_out=view("history", k + 1, wp.mat44),
+                current_in=current_in[k], reduced=view("reduced", k + 1, normal_eqs.vec30), current_out=current_out[k],
+                damping_in=view("damping", k), damping_out=view("damping", k + 1),
+                steps=wp_view(self.steps[k], wp.spatial_vector), status=wp_view(self.status[k]),
+                accepted=wp_view(self.accepted[k]))
+            for k in range(T)]
+
+    def arrays(self) -> list[DeviceArray]:
+        out = [self.target, self.target_mask, self.intrinsics]
+        works = {id(it.work): it.work for it in self.iterations_buffers}
+        works[id(self.initial_work)] = self.initial_work
+        for w in works.values():
+            out += w.render.arrays() + [w.grad_u, w.grad_v]
+        return out
+
+    def zero_grads(self):
+        for a in self.arrays():
+            a.zero_grad()
+        for g in self.grads.values():
+            if g is not None:
+                g.zero_()
+
+    def current_costs(self) -> torch.Tensor:
+        """(T + 1, B, NORMAL_EQ_SIZE): the normal equations at each pose of this level's history."""
+        return torch.cat([self.reduced[:1], self.current])
+
+    # -------------------------------------------------------------------------------------------- launches
+    def _render_and_reduce(self, work: WorkBuffers, pose: wp.array, out: wp.array, use_mask: bool):
+        r, opt = self.refiner, self.refiner.options
+        dev = wp_device(r.batch.device)
+        ren = work.render
+        ren.launch(pose, self.intrinsics.w, r.vertex_features.w, float(opt.near), 0.0)
+        wp.launch(gradient.central_differences, dim=(ren.num_pixels, r.channels), device=dev,
+                  inputs=[ren.features.w, self.height, self.width, work.grad_u.w, work.grad_v.w])
+        out.zero_()
+        wp.launch(r.accumulate, dim=r.batch.batch * self.pixels_padded, block_dim=BLOCK_DIM, device=dev,
+                  inputs=[ren.face_id.w, self.target_mask.w, int(use_mask), opt.region_code, ren.points.w,
+                          ren.features.w, self.target.w, work.grad_u.w, work.grad_v.w, pose, self.intrinsics.w,
+                          self.height, self.width, self.pixels_padded, opt.robust_code, float(opt.robust_scale),
+                          float(opt.min_gradient), out])
+
+    def launch(self, use_mask: bool):
+        """Initial reduction, then per iteration: solve, render and reduce the candidate, accept or reject."""
+        r, opt = self.refiner, self.refiner.options
+        dev, B = wp_device(r.batch.device), r.batch.batch
+        self._render_and_reduce(self.initial_work, self.initial_pose, self.initial_reduced, use_mask)
+        for it in self.iterations_buffers:
+            wp.launch(solve.solve_step, dim=B, device=dev,
+                      inputs=[it.current_in, it.damping_in, float(opt.min_pixels), float(opt.max_rotation),
+                              float(opt.max_translation), it.pose_in, it.candidate, it.steps, it.status])
+            self._render_and_reduce(it.work, it.candidate, it.reduced, use_mask)
+            wp.launch(solve.accept_step, dim=B, device=dev,
+                      inputs=[it.current_in, it.reduced, it.pose_in, it.candidate, it.damping_in, it.status,
+                              int(opt.step_control), float(opt.min_pixels), float(opt.damping_factor),
+                              DAMPING_MIN, DAMPING_MAX, it.pose_out, it.current_out, it.damping_out, it.accepted])
+
+
+DAMPING_MIN, DAMPING_MAX = 1e-6, 1e6  # range of the adapted Marquardt factor
 
 
 class Refiner:
@@ -120,13 +274,18 @@ class Refiner:
             ``device``.
         image_size: (H, W) of the feature maps it will be called with.
         channels: feature width d.
-        options: :class:`~repose_warp.LMOptions` (iterations, region, trust region, ...).
+        options: :class:`~repose_warp.LMOptions` (iterations, region, robust cost, step control, pyramid, ...).
         device: torch device when ``meshes`` is not a MeshBatch (default: cpu).
         differentiable: keep per-iteration buffers and gradients for autograd (training).
         use_graph: capture and replay the loop as a CUDA graph (default: True on CUDA; ignored on the CPU).
 
     Call: ``refiner(feature_map, vertex_features, poses_init, K, damping=None, target_mask=None)`` with the
     shapes of :func:`repose_warp.refine`; returns a :class:`RefineResult` whose tensors are fresh copies.
+
+    Per pyramid level the loop reduces the normal equations at the initial pose, then each iteration solves the
+    damped system for a candidate, renders and reduces at the candidate, and keeps or takes it
+    (:func:`repose_warp.kernels.solve.accept_step`); an accepted candidate's normal equations serve the next
+    iteration, so every iteration costs one render.
     """
 
     def __init__(self, meshes, image_size, channels: int, options: LMOptions | None = None, device=None,
@@ -148,40 +307,10 @@ class Refiner:
         self.batch, self.height, self.width, self.channels = batch, H, W, channels
         self.differentiable = bool(differentiable)
         self.use_graph = dev.type == "cuda" if use_graph is None else bool(use_graph) and dev.type == "cuda"
-        B, n, iters = batch.batch, batch.batch * H * W, self.options.iterations
-
-        def array(shape, **kw):
-            return DeviceArray(shape, dev, differentiable=self.differentiable, **kw)
-
-        self.target = array((n, channels))
-        self.target_mask = array((n,), dtype=torch.uint8, fill=1)
-        self.vertex_features = array((batch.num_vertices, channels))
-        self.intrinsics = array((B, 3, 3), wp_dtype=wp.mat33)
-        self.damping = array((B,))
-        self.history = torch.empty(iters + 1, B, 4, 4, dtype=torch.float32, device=dev)
-        self.history_grad = torch.zeros_like(self.history) if self.differentiable else None
-        self.normal_eqs = torch.zeros(iters, B, normal_eqs.NORMAL_EQ_SIZE, dtype=torch.float32, device=dev)
-        self.normal_eqs_grad = torch.zeros_like(self.normal_eqs) if self.differentiable else None
-        self.steps = torch.zeros(iters, B, 6, dtype=torch.float32, device=dev)
-        self.status = torch.zeros(iters, B, dtype=torch.int32, device=dev)
-        self.pixels_padded = int(math.ceil(H * W / BLOCK_DIM) * BLOCK_DIM)
+        self.vertex_features = DeviceArray((batch.num_vertices, channels), dev, differentiable=self.differentiable)
+        self.damping = DeviceArray((batch.batch,), dev, differentiable=self.differentiable)
         self.accumulate = normal_eqs.make_normal_equations_kernel(channels)
-
-        def work():
-            return WorkBuffers(RenderBuffers(batch, H, W, channels, self.differentiable),
-                               array((n, channels)), array((n, channels)))
-
-        def grad(g, i):
-            return None if g is None else g[i]
-
-        works = [work() for _ in range(iters if self.differentiable else 1)]
-        pose_views = [wp_view(self.history[i], wp.mat44, grad(self.history_grad, i)) for i in range(iters + 1)]
-        self.iteration_buffers = [
-            IterationBuffers(
-                work=works[i if self.differentiable else 0], pose_in=pose_views[i], pose_out=pose_views[i + 1],
-                normal_eqs=wp_view(self.normal_eqs[i], normal_eqs.vec29, grad(self.normal_eqs_grad, i)),
-                steps=wp_view(self.steps[i], wp.spatial_vector), status=wp_view(self.status[i]))
-            for i in range(iters)]
+        self.levels = [_Level(self, f, t) for f, t in pyramid_levels(self.options.iterations, self.options.pyramid)]
         self._graphs = {}  # use_target_mask -> captured graph
         self._stream = None
         self._generation = 0  # counts differentiable forwards, so a stale backward is detected
@@ -203,12 +332,13 @@ class Refiner:
         differentiable = self.differentiable and torch.is_grad_enabled() and any(
             t.requires_grad for t in (feature_map, feats, damping, poses_init))
         if differentiable:
-            history = _RefineFunction.apply(feature_map, feats, damping, poses_init, target_mask, K, self)
+            targets, masks = self._level_inputs(feature_map, target_mask)
+            history = _RefineFunction.apply(feats, damping, poses_init, masks, K, self, *targets)
         else:
             with torch.no_grad():
-                self._copy_inputs(feature_map, feats, damping, poses_init, target_mask, K)
+                self._copy_inputs(*self._level_inputs(feature_map, target_mask), feats, damping, poses_init, K)
             self.run(use_mask)
-            history = self.history.clone()
+            history = self._history()
         return self._result(history)
 
     def check_inputs(self, feature_map, vertex_features, poses_init, K, damping=None, target_mask=None):
@@ -239,35 +369,65 @@ class Refiner:
         return feats, K, damping
 
     def linearize(self, feature_map, vertex_features, poses, K, target_mask=None) -> Linearization:
-        """Render at ``poses`` and return the Gauss-Newton system of the first iteration, pixel by pixel too
-        (the production reduction for ``H``, ``g`` and its per-pixel twin for ``jacobian``, ``residual``)."""
+        """Render at ``poses`` and return the Gauss-Newton system there, pixel by pixel too (the production
+        reduction for ``H``, ``g``, ``cost`` and its per-pixel twin for ``jacobian``, ``residual``, ``weight``).
+        Needs a single-level refiner (``pyramid=(1,)``)."""
+        if len(self.levels) != 1 or self.levels[0].factor != 1:
+            raise ValueError("linearize: needs a refiner without pyramid (options.pyramid == (1,))")
         feats, K, damping = self.check_inputs(feature_map, vertex_features, poses, K, None, target_mask)
         B, H, W, d = self.batch.batch, self.height, self.width, self.channels
-        dev = self.batch.device
+        dev, lv, opt = self.batch.device, self.levels[0], self.options
         jac = torch.zeros(B * H * W, d, 6, dtype=torch.float32, device=dev)
         resid = torch.zeros(B * H * W, d, dtype=torch.float32, device=dev)
-        sel = torch.zeros(B * H * W, dtype=torch.int32, device=dev)
+        weight = torch.zeros(B * H * W, dtype=torch.float32, device=dev)
         use_mask = target_mask is not None
         with torch.no_grad():
-            self._copy_inputs(feature_map, feats, damping, poses, target_mask, K)
+            self._copy_inputs([feature_map], [target_mask], feats, damping, poses, K)
         with warp_session(), on_stream(dev):
-            it = self.iteration_buffers[0]
-            self._launch_iteration(0, use_mask)
-            r = it.work.render
-            wp.launch(normal_eqs.pixel_jacobians, dim=(B * H * W, d), device=wp_device(dev),
-                      inputs=[r.face_id.w, self.target_mask.w, int(use_mask), self.options.region_code, r.points.w,
-                              r.features.w, self.target.w, it.work.grad_u.w, it.work.grad_v.w, it.pose_in,
-                              self.intrinsics.w, H, W],
-                      outputs=[wp_view(jac), wp_view(resid), wp_view(sel)])
-        neq: NormalEquations = unpack_normal_equations(self.normal_eqs[0])
-        return Linearization(H=neq.H, g=neq.g, cost=neq.cost, pixels=neq.count, jacobian=jac.view(B, H, W, d, 6),
-                             residual=resid.view(B, H, W, d), selected=sel.view(B, H, W) > 0)
+            lv._render_and_reduce(lv.initial_work, lv.initial_pose, lv.initial_reduced, use_mask)
+            work = lv.initial_work
+            r = work.render
+            wp.launch(normal_eqs.pixel_jacobians, dim=B * H * W, device=wp_device(dev),
+                      inputs=[r.face_id.w, lv.target_mask.w, int(use_mask), opt.region_code, r.points.w,
+                              r.features.w, lv.target.w, work.grad_u.w, work.grad_v.w, lv.initial_pose,
+                              lv.intrinsics.w, H, W, d, opt.robust_code, float(opt.robust_scale)],
+                      outputs=[wp_view(jac), wp_view(resid), wp_view(weight)])
+        neq: NormalEquations = unpack_normal_equations(lv.reduced[0])
+        selected = weight.view(B, H, W) >= 0
+        return Linearization(H=neq.H, g=neq.g, cost=neq.cost, pixels=neq.count, informative=neq.informative,
+                             jacobian=jac.view(B, H, W, d, 6), residual=resid.view(B, H, W, d),
+                             weight=weight.view(B, H, W).clamp(min=0), selected=selected)
 
     # ------------------------------------------------------------------------------------------ internals
+    def _history(self) -> torch.Tensor:
+        return torch.cat([self.levels[0].history[:1]] + [lv.history[1:] for lv in self.levels]).clone()
+
     def _result(self, history: torch.Tensor) -> RefineResult:
-        residuals, pixels = residual_and_count(self.normal_eqs.detach())
+        opt = self.options
+        with torch.no_grad():
+            per_level = [lv.current_costs() for lv in self.levels]
+            costs = torch.cat([per_level[0][:1]] + [c[1:] for c in per_level])  # (T + 1, B, 30) at each history pose
+            starts = torch.cat([c[:-1] for c in per_level])  # (T, B, 30) at the pose each iteration started from
+            residuals, pixels = residual_and_count(starts)
+            mean_costs, _ = residual_and_count(costs)
+            status = torch.cat([lv.status for lv in self.levels]).to(torch.int64)
+            steps = torch.cat([lv.steps for lv in self.levels])
+            accepted = torch.cat([lv.accepted for lv in self.levels]).bool()
+            damping = torch.cat([lv.damping[:-1] for lv in self.levels])
+            level = torch.cat([torch.full((lv.iterations,), lv.factor, dtype=torch.int64) for lv in self.levels])
+            # convergence on the finest level: a small last proposed step, or a small relative cost change
+            last = self.levels[-1]
+            depth = last.history[-2, :, 2, 3].abs()
+            small_step = ((last.steps[-1, :, :3].norm(dim=-1) < opt.converge_rotation)
+                          & (last.steps[-1, :, 3:].norm(dim=-1) < opt.converge_translation * depth))
+            lc, _ = residual_and_count(last.current_costs())
+            change = (lc[-2] - lc[-1]).abs() / lc[-2].abs().clamp(min=1e-30)
+            small_change = last.accepted[-1].bool() & (change < opt.converge_cost)
+            taken = (last.status[-1] == STEP_OK) | (last.status[-1] == STEP_CLIPPED)
+            converged = taken & (small_step | small_change)
         result = RefineResult(poses=history[-1], history=history, residuals=residuals.clone(), pixels=pixels,
-                              status=self.status.clone().to(torch.int64), steps=self.steps.clone())
+                              status=status, steps=steps, accepted=accepted, damping=damping, costs=mean_costs,
+                              converged=converged, level=level.to(history.device))
         if logger.isEnabledFor(logging.INFO):
             failed = result.failed
             if bool(failed.any()):
@@ -275,46 +435,41 @@ class Refiner:
                             torch.nonzero(failed).flatten().tolist())
         return result
 
-    def _copy_inputs(self, feature_map, vertex_features, damping, poses_init, target_mask, K):
-        B, H, W, d = feature_map.shape
-        self.target.t.copy_(feature_map.reshape(B * H * W, d))
-        if target_mask is not None:
-            self.target_mask.t.copy_(target_mask.reshape(-1))
+    def _level_inputs(self, feature_map, target_mask) -> tuple[list, list]:
+        """The feature map and mask of every level (average-pooled; the finest level's are the inputs)."""
+        pooled = [pool_level(feature_map, target_mask, lv.factor) for lv in self.levels]
+        return [p[0] for p in pooled], [p[1] for p in pooled]
+
+    def _copy_inputs(self, targets, masks, vertex_features, damping, poses_init, K):
+        B = self.batch.batch
         self.vertex_features.t.copy_(vertex_features)
-        self.intrinsics.t.copy_(K)
         self.damping.t.copy_(damping)
-        self.history[0].copy_(poses_init)
+        self.levels[0].history[0].copy_(poses_init)
+        for lv, fmap, mask in zip(self.levels, targets, masks):
+            lv.target.t.copy_(fmap.reshape(-1, self.channels))
+            if mask is not None:
+                lv.target_mask.t.copy_(mask.reshape(-1))
+            lv.intrinsics.t.copy_(scale_intrinsics(K, lv.factor).expand(B, 3, 3))
 
     def _arrays(self) -> list[DeviceArray]:
-        arrays = [self.target, self.target_mask, self.vertex_features, self.intrinsics, self.damping]
-        for work in {id(it.work): it.work for it in self.iteration_buffers}.values():
-            arrays += work.render.arrays() + [work.grad_u, work.grad_v]
-        return arrays
+        return [self.vertex_features, self.damping] + [a for lv in self.levels for a in lv.arrays()]
 
     def _zero_grads(self):
-        for a in self._arrays():
-            a.zero_grad()
-        self.history_grad.zero_()
-        self.normal_eqs_grad.zero_()
-
-    def _launch_iteration(self, i: int, use_mask: bool):
-        opt, it, dev = self.options, self.iteration_buffers[i], wp_device(self.batch.device)
-        r = it.work.render
-        r.launch(it.pose_in, self.intrinsics.w, self.vertex_features.w, float(opt.near), 0.0)
-        wp.launch(gradient.central_differences, dim=(r.num_pixels, self.channels), device=dev,
-                  inputs=[r.features.w, self.height, self.width, it.work.grad_u.w, it.work.grad_v.w])
-        it.normal_eqs.zero_()
-        wp.launch(self.accumulate, dim=self.batch.batch * self.pixels_padded, block_dim=BLOCK_DIM, device=dev,
-                  inputs=[r.face_id.w, self.target_mask.w, int(use_mask), opt.region_code, r.points.w,
-                          r.features.w, self.target.w, it.work.grad_u.w, it.work.grad_v.w, it.pose_in,
-                          self.intrinsics.w, self.height, self.width, self.pixels_padded, it.normal_eqs])
-        wp.launch(solve.solve_and_update, dim=self.batch.batch, device=dev,
-                  inputs=[it.normal_eqs, self.damping.w, float(opt.min_pixels), float(opt.max_rotation),
-                          float(opt.max_translation), it.pose_in, it.pose_out, it.steps, it.status])
+        self.vertex_features.zero_grad()
+        self.damping.zero_grad()
+        for lv in self.levels:
+            lv.zero_grads()
 
     def _launch_all(self, use_mask: bool):
-        for i in range(len(self.iteration_buffers)):
-            self._launch_iteration(i, use_mask)
+        dev = wp_device(self.batch.device)
+        B = self.batch.batch
+        for k, lv in enumerate(self.levels):
+            # each level starts from the previous level's final pose and from the input damping
+            source = self.levels[k - 1].iterations_buffers[-1].pose_out if k else None
+            if source is not None:
+                wp.launch(solve.copy_poses, dim=B, device=dev, inputs=[source], outputs=[lv.initial_pose])
+            wp.launch(solve.copy_floats, dim=B, device=dev, inputs=[self.damping.w], outputs=[lv.initial_damping])
+            lv.launch(use_mask)
 
     def run(self, use_mask: bool = False):
         """Launch the loop on the buffers as they are (inputs already copied): on the CPU directly, on CUDA
@@ -356,21 +511,23 @@ class Refiner:
 class _RefineFunction(torch.autograd.Function):
     """The unrolled refinement as a torch op: forward records Warp's tape, backward replays its adjoints.
 
-    Inputs: feature_map (B,H,W,d), vertex_features (V,d) (all objects concatenated), damping (B,),
-    poses_init (B,4,4); output: the pose history (iterations+1, B, 4, 4). Gradients flow to all four.
+    Inputs: vertex_features (V,d) (all objects concatenated), damping (B,), poses_init (B,4,4), and the feature
+    map of every pyramid level (B,H_l,W_l,d) (average-pooled by torch, so their gradients reach the input
+    map); output: the pose history (T+1, B, 4, 4). Gradients flow to all of them: through each accepted step,
+    and through the kept pose of each rejected one (a rejected candidate's render gets none).
     """
 
     @staticmethod
-    def forward(ctx, feature_map, vertex_features, damping, poses_init, target_mask, K, refiner):
-        refiner._copy_inputs(feature_map, vertex_features, damping, poses_init, target_mask, K)
+    def forward(ctx, vertex_features, damping, poses_init, masks, K, refiner, *targets):
+        refiner._copy_inputs(targets, masks, vertex_features, damping, poses_init, K)
         refiner._zero_grads()
         refiner._generation += 1
         refiner._awaiting_backward = True
         ctx.generation = refiner._generation
-        ctx.tape = refiner._run_recorded(target_mask is not None)
+        ctx.tape = refiner._run_recorded(masks[0] is not None)
         ctx.refiner = refiner
-        ctx.shape = feature_map.shape
-        return refiner.history.clone()
+        ctx.shapes = [t.shape for t in targets]
+        return refiner._history()
 
     @staticmethod
     def backward(ctx, grad_history):
@@ -379,8 +536,14 @@ class _RefineFunction(torch.autograd.Function):
             raise RuntimeError("Refiner: its buffers were reused by a later differentiable call before this "
                                "backward; use one Refiner per refinement in a graph (repose_warp.refine does)")
         r._zero_grads()
-        r.history_grad.copy_(grad_history)
+        # the concatenated history: level 0's poses, then each level's iterates
+        r.levels[0].grads["history"][0].copy_(grad_history[0])
+        k = 1
+        for lv in r.levels:
+            lv.grads["history"][1:].add_(grad_history[k : k + lv.iterations])
+            k += lv.iterations
         r._backward(ctx.tape)
         r._awaiting_backward = False
-        return (r.target.grad.view(ctx.shape).clone(), r.vertex_features.grad.clone(), r.damping.grad.clone(),
-                r.history_grad[0].clone(), None, None, None)
+        targets = [lv.target.grad.view(shape).clone() for lv, shape in zip(r.levels, ctx.shapes)]
+        return (r.vertex_features.grad.clone(), r.damping.grad.clone(), r.levels[0].grads["history"][0].clone(),
+                None, None, None, *targets)

@@ -58,6 +58,7 @@ class RenderBuffers:
 
     def __init__(self, batch: MeshBatch, height: int, width: int, channels: int, differentiable: bool = False):
         self.batch, self.height, self.width, self.channels = batch, height, width, channels
+        self.differentiable = differentiable
         self.num_pixels = n = batch.batch * height * width
         V, dev = batch.num_vertices, batch.device
 
@@ -66,7 +67,8 @@ class RenderBuffers:
 
         self.vertices_cam = array((V, 3), wp_dtype=wp.vec3)
         self.vertices_px = array((V, 3), wp_dtype=wp.vec3)
-        self.depth_keys = array((n,), dtype=torch.int64)
+        # an empty z-buffer; each render leaves it empty again (see launch)
+        self.depth_keys = array((n,), dtype=torch.int64, fill=int(rasterize.EMPTY_KEY))
         self.face_id = array((n,), dtype=torch.int32)
         self.bary = array((n, 3), wp_dtype=wp.vec3)
         self.depth = array((n,))
@@ -80,24 +82,28 @@ class RenderBuffers:
     def launch(self, poses: wp.array, intrinsics: wp.array, vertex_features: wp.array, near: float,
                background: float):
         """Transform, rasterise, resolve and interpolate (features and object-frame points), on the current
-        stream of the device (call under :func:`~repose_warp._warp.warp_session`)."""
+        stream of the device (call under :func:`~repose_warp._warp.warp_session`).
+
+        The z-buffer starts empty and the resolve pass empties it again behind its read; under Warp's tape
+        (``differentiable``), whose adjoint replay of the resolve pass reads the keys again, it is cleared by its
+        own launch before the scatter instead."""
         p, dev = self.batch, wp_device(self.batch.device)
         wp.launch(project.transform_and_project, dim=p.num_vertices, device=dev,
                   inputs=[p.wp_vertices, p.wp_vertex_object, poses, intrinsics, self.vertices_cam.w,
                           self.vertices_px.w])
-        # z-buffer keys are integers (no gradient): keep these two launches off the tape
-        wp.launch(rasterize.clear_depth_keys, dim=self.num_pixels, device=dev, inputs=[self.depth_keys.w],
-                  record_tape=False)
+        # z-buffer keys are integers (no gradient): keep these launches off the tape
+        if self.differentiable:
+            wp.launch(rasterize.clear_depth_keys, dim=self.num_pixels, device=dev, inputs=[self.depth_keys.w],
+                      record_tape=False)
         wp.launch(rasterize.rasterize_faces, dim=p.num_faces, device=dev, record_tape=False,
                   inputs=[p.wp_faces, p.wp_face_object, self.vertices_px.w, near, self.height, self.width,
                           self.depth_keys.w])
         wp.launch(rasterize.resolve_pixels, dim=self.num_pixels, device=dev,
                   inputs=[self.depth_keys.w, p.wp_faces, self.vertices_px.w, self.height, self.width,
-                          self.face_id.w, self.bary.w, self.depth.w])
-        wp.launch(interpolate.interpolate_attributes, dim=(self.num_pixels, self.channels), device=dev,
-                  inputs=[self.face_id.w, self.bary.w, p.wp_faces, vertex_features, background, self.features.w])
-        wp.launch(interpolate.interpolate_attributes, dim=(self.num_pixels, 3), device=dev,
-                  inputs=[self.face_id.w, self.bary.w, p.wp_faces, p.wp_vertices_2d, 0.0, self.points.w])
+                          int(not self.differentiable), self.face_id.w, self.bary.w, self.depth.w])
+        wp.launch(interpolate.interpolate_features_and_points, dim=self.num_pixels, device=dev,
+                  inputs=[self.face_id.w, self.bary.w, p.wp_faces, vertex_features, p.wp_vertices, self.channels,
+                          background, self.features.w, self.points.w])
 
     def result(self) -> RenderResult:
         """The outputs as a :class:`RenderResult` (views of these buffers; face ids made per object)."""

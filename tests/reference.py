@@ -45,3 +45,27 @@ def raycast(vertices, faces, pose, K, height, width, near=0.01):
         bary[idx] = np.stack([1 - uu - vv, uu, vv], 1)
         depth[idx] = lam[rows[has], b]
     return face_id.reshape(height, width), bary.reshape(height, width, 3), depth.reshape(height, width)
+
+
+def robust_weight_cost(r, kind, scale):
+    """(weight, cost = 2 rho) of residual norms ``r`` (float64), written from the M-estimators' textbook forms:
+    rho_huber = r^2/2 | s(r - s/2); rho_cauchy = s^2/2 log(1 + (r/s)^2); rho_tukey = s^2/6 (1 - (1 - (r/s)^2)^3) | s^2/6;
+    weight = rho'(r) / r."""
+    r = np.asarray(r, np.float64)
+    s = float(scale)
+    if kind == "none":
+        rho, drho = r**2 / 2, r
+    elif kind == "huber":
+        rho = np.where(r <= s, r**2 / 2, s * (r - s / 2))
+        drho = np.where(r <= s, r, s)
+    elif kind == "cauchy":
+        rho = s**2 / 2 * np.log1p((r / s) ** 2)
+        drho = r / (1 + (r / s) ** 2)
+    elif kind == "tukey":
+        inside = r < s
+        rho = np.where(inside, s**2 / 6 * (1 - (1 - (r / s) ** 2) ** 3), s**2 / 6)
+        drho = np.where(inside, r * (1 - (r / s) ** 2) ** 2, 0.0)
+    else:
+        raise ValueError(kind)
+    weight = np.where(r > 0, drho / np.where(r > 0, r, 1.0), 1.0)
+    return weight, 2 * rho

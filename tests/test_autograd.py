@@ -47,17 +47,24 @@ def problem(rwd, request):
     return dict(mesh=mesh, feats=feats, target=target, init=init, weights=weights, gen=gen, selection=eroded)
 
 
-def loss(rwd, p, fmap, feats, iterations, damping=1e-3):
+# the unrolled damped Gauss-Newton loop (every step taken, plain least squares): its derivatives are smooth
+PLAIN = dict(robust="none", step_control=False)
+
+
+def loss(rwd, p, fmap, feats, iterations, damping=1e-3, options=PLAIN, accepted=None):
     r = rwd.refine(fmap, p["mesh"], feats, p["init"], K, iterations=iterations, damping=damping, region="mask",
-                  target_mask=p["selection"])
+                  target_mask=p["selection"], **options)
     assert (r.pixels == p["selection"].sum((1, 2))).all(), "the selection must stay fixed for a smooth loss"
-    return (r.poses * p["weights"]).sum()
+    if accepted is not None:  # step control: the finite differences must see the same accept/reject pattern
+        assert torch.equal(r.accepted, accepted), "the accept/reject pattern changed within the difference"
+    return (r.poses * p["weights"]).sum(), r
 
 
-def directional_check(rwd, p, which, iterations, eps):
+def directional_check(rwd, p, which, iterations, eps, options=PLAIN):
     fmap = p["target"].features.clone().requires_grad_(True)
     feats = p["feats"].clone().requires_grad_(True)
-    loss(rwd, p, fmap, feats, iterations).backward()
+    value, r = loss(rwd, p, fmap, feats, iterations, options=options)
+    value.backward()
     x, grad = (fmap, fmap.grad) if which == "feature_map" else (feats, feats.grad)
     direction = torch.randn(x.shape, generator=p["gen"])
     if which == "feature_map":
@@ -66,28 +73,40 @@ def directional_check(rwd, p, which, iterations, eps):
     with torch.no_grad():
         def at(s):
             args = (fmap + s * direction, feats) if which == "feature_map" else (fmap, feats + s * direction)
-            return float(loss(rwd, p, *args, iterations))
+            return float(loss(rwd, p, *args, iterations, options=options, accepted=r.accepted)[0])
 
         steps = np.linspace(-eps, eps, 11)
         fd = np.polyfit(steps, [at(float(s)) for s in steps], 2)[1]
-    return analytic, fd
+    return analytic, fd, r
 
 
 @pytest.mark.parametrize("which", ["feature_map", "vertex_features"])
 @pytest.mark.parametrize("iterations, eps, tol", [(1, 3e-3, 2e-2), (3, 3e-3, 2e-2)])
 def test_refined_pose_gradient_matches_finite_differences(rwd, problem, which, iterations, eps, tol):
-    analytic, fd = directional_check(rwd, problem, which, iterations, eps)
+    analytic, fd, _ = directional_check(rwd, problem, which, iterations, eps)
     assert abs(fd) > 1e-3, "the direction should change the refined pose"
     assert abs(analytic - fd) <= tol * abs(fd), f"{which}: analytic {analytic:.6f} vs finite differences {fd:.6f}"
+
+
+@pytest.mark.parametrize("robust", ["huber", "cauchy", "tukey"])
+def test_gradient_through_robust_weights_and_step_control(rwd, problem, robust):
+    """Robust IRLS weights (their derivative included) and LM step acceptance: the analytic gradient matches
+    finite differences over perturbations that keep the accept/reject pattern (checked at every evaluation).
+    One iteration, whose step lowers the cost clearly; what a rejected step passes on is tested on the
+    acceptance kernel itself (tests/test_step_control.py)."""
+    options = dict(robust=robust, robust_scale=0.2, step_control=True)  # residuals 0.02-0.1: weights 0.8-1
+    analytic, fd, r = directional_check(rwd, problem, "feature_map", 1, 1e-3, options)
+    assert abs(fd) > 1e-3
+    assert abs(analytic - fd) <= 2e-2 * abs(fd) + 2e-3, f"{robust}: analytic {analytic:.6f} vs finite differences {fd:.6f}"
 
 
 def test_damping_gradient_matches_finite_differences(rwd, problem):
     damping = torch.tensor([0.3, 0.1], requires_grad=True)
     fmap = problem["target"].features
-    loss(rwd, problem, fmap, problem["feats"], 2, damping).backward()
+    loss(rwd, problem, fmap, problem["feats"], 2, damping)[0].backward()
     with torch.no_grad():
         steps = np.linspace(-0.05, 0.05, 11)
-        values = [float(loss(rwd, problem, fmap, problem["feats"], 2, damping + torch.tensor([float(s), 0.0])))
+        values = [float(loss(rwd, problem, fmap, problem["feats"], 2, damping + torch.tensor([float(s), 0.0]))[0])
                   for s in steps]
         fd = np.polyfit(steps, values, 2)[1]
     assert abs(fd) > 1e-4
@@ -102,18 +121,18 @@ def test_two_refinements_in_one_graph_and_a_second_backward(rwd, problem):
     g_single = []
     for it in (1, 2):
         f = feats.detach().clone().requires_grad_(True)
-        loss(rwd, problem, fmap.detach(), f, it).backward()
+        loss(rwd, problem, fmap.detach(), f, it)[0].backward()
         g_single.append(f.grad.clone())
-    total = loss(rwd, problem, fmap, feats, 1) + loss(rwd, problem, fmap, feats, 2)
+    total = loss(rwd, problem, fmap, feats, 1)[0] + loss(rwd, problem, fmap, feats, 2)[0]
     total.backward()
     # CUDA atomics sum in any order: float32 rounding differs between runs
     assert torch.allclose(feats.grad, g_single[0] + g_single[1], rtol=1e-3, atol=1e-4)
     # optimiser step, then a fresh forward/backward sees the new values
     opt.step()
     opt.zero_grad()
-    loss(rwd, problem, fmap, feats, 2).backward()
+    loss(rwd, problem, fmap, feats, 2)[0].backward()
     f = feats.detach().clone().requires_grad_(True)
-    loss(rwd, problem, fmap.detach(), f, 2).backward()
+    loss(rwd, problem, fmap.detach(), f, 2)[0].backward()
     assert torch.allclose(feats.grad, f.grad, rtol=1e-3, atol=1e-4)
     assert not torch.allclose(f.grad, g_single[1])
 
@@ -139,7 +158,7 @@ def test_initial_pose_gradient_matches_finite_differences(rwd, problem):
         T0 = torch.cat([torch.cat([R0, (init[0, :3, 3] + xi[3:])[:, None]], 1), init[0, 3:]], 0)
         poses = torch.cat([T0[None], init[1:]]).float()
         r = rwd.refine(p["target"].features, p["mesh"], p["feats"], poses, K, iterations=2, damping=2.0, region="mask",
-                      target_mask=p["selection"])
+                      target_mask=p["selection"], **PLAIN)
         return (r.poses * p["weights"]).sum()
 
     xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)

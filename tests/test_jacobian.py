@@ -10,6 +10,7 @@ from repose_warp import geometry as G
 from repose_warp.kernels import normal_eqs
 
 from conftest import TEST_DEVICE, ellipsoid_mesh, random_poses
+from reference import robust_weight_cost
 
 
 @wp.kernel
@@ -58,7 +59,7 @@ def render_np(rwd, mesh, feats, pose, K, size):
     return rwd.render(mesh, feats, pose[None].float(), K.float(), size).features[0].double().numpy()
 
 
-def make_problem(rwd, mesh, seed=5):
+def make_problem(rwd, mesh, seed=5, robust="none", robust_scale=0.1):
     """Texture = normalised object coordinates; target rendered at a nearby true pose."""
     gen = torch.Generator().manual_seed(seed)
     pose_gt = random_poses(1, gen, dist=(0.55, 0.6))[0]
@@ -68,13 +69,8 @@ def make_problem(rwd, mesh, seed=5):
     feats = torch.from_numpy(mesh.normalized_coordinates())
     target = rwd.render(mesh, feats, pose_gt[None].float(), K.float(), size)
     lin = rwd.linearize(target.features, mesh, feats, pose[None].float(), K.float(), region="interior",
-                       target_mask=target.mask)
+                       target_mask=target.mask, robust=robust, robust_scale=robust_scale)
     return dict(mesh=mesh, feats=feats, pose=pose, K=K, size=size, target=target, lin=lin)
-
-
-@pytest.fixture(scope="module")
-def duck_problem(rwd, duck):
-    return make_problem(rwd, duck)
 
 
 @pytest.fixture(scope="module")
@@ -97,17 +93,35 @@ def finite_difference_jacobian(rwd, p, eps_rot=1e-3, eps_trans=1e-3 * 0.6):
     return np.stack(cols, -1)
 
 
-def test_reduction_equals_sum_of_pixel_terms(duck_problem):
-    lin = duck_problem["lin"]
+@pytest.mark.parametrize("robust", ["none", "huber", "cauchy", "tukey"])
+def test_reduction_equals_sum_of_pixel_terms(rwd, duck, robust):
+    """H = sum w J^T J, g = sum w J^T e, cost = sum 2 rho(|e|), against a numpy sum of the per-pixel twin's
+    terms with weights and costs from the textbook M-estimators (scale 0.02: a share of pixels is down-weighted)."""
+    lin = make_problem(rwd, duck, robust=robust, robust_scale=0.02)["lin"]
     sel = lin.selected[0].numpy()
     J = lin.jacobian[0].double().numpy()[sel]  # (P, d, 6)
     e = lin.residual[0].double().numpy()[sel]  # (P, d)
     assert sel.sum() > 500 and int(lin.pixels[0]) == sel.sum()
-    H_ref = np.einsum("pci,pcj->ij", J, J)
-    g_ref = np.einsum("pci,pc->i", J, e)
+    w, c = robust_weight_cost(np.linalg.norm(e, axis=1), robust, 0.02)
+    assert np.allclose(lin.weight[0].numpy()[sel], w, rtol=1e-4, atol=1e-6)
+    if robust != "none":
+        assert (w < 0.9).mean() > 0.05, "the scale should down-weight some pixels"
+    H_ref = np.einsum("p,pci,pcj->ij", w, J, J)
+    g_ref = np.einsum("p,pci,pc->i", w, J, e)
     assert np.abs(lin.H[0].numpy() - H_ref).max() <= 1e-4 * np.abs(H_ref).max()
     assert np.abs(lin.g[0].numpy() - g_ref).max() <= 1e-4 * np.abs(g_ref).max()
-    assert abs(float(lin.cost[0]) - (e**2).sum()) <= 1e-4 * (e**2).sum()
+    assert abs(float(lin.cost[0]) - c.sum()) <= 1e-4 * c.sum()
+
+
+def test_robust_weights_reduce_to_least_squares_for_small_residuals(rwd, duck):
+    """With a scale far above every residual, each M-estimator gives the plain least-squares system."""
+    plain = make_problem(rwd, duck)["lin"]
+    for robust in ("huber", "cauchy", "tukey"):
+        lin = make_problem(rwd, duck, robust=robust, robust_scale=100.0)["lin"]
+        assert (lin.H - plain.H).abs().max() <= 1e-4 * plain.H.abs().max(), robust
+        assert (lin.g - plain.g).abs().max() <= 1e-4 * plain.g.abs().max(), robust
+        assert torch.allclose(lin.cost, plain.cost, rtol=1e-4), robust
+        assert (lin.weight[lin.selected] > 0.999).all()
 
 
 def test_pixel_jacobian_and_normal_equations_match_finite_differences(rwd, smooth_problem):
