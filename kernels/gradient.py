@@ -1,10 +1,12 @@
 """Image gradient of rendered features.
 
 Rule: 1-pixel central differences ``g_u = (F[x+1] - F[x-1]) / 2``, ``g_v = (F[y+1] - F[y-1]) / 2`` over
-every pixel of every channel, with zero padding outside the image (each object's image is padded on its own).
-Background pixels of ``F_rend`` hold the renderer's background value (0), so a stencil that straddles the
-silhouette differences against it. Which of these gradients enter the normal equations is decided by the
-region rule of :mod:`.normal_eqs`, not here.
+every pixel of every channel. At the image border the missing neighbour repeats the border pixel (a half
+one-sided difference): the border of a crop is not an edge of the object, and zero padding there (the
+published code's rule) would invent one wherever the object is cut by the crop. Background pixels of
+``F_rend`` hold the renderer's background value (0), so a stencil that straddles the silhouette differences
+against it. Which of these gradients enter the normal equations is decided by the region rule of
+:mod:`.normal_eqs`, not here.
 """
 
 import warp as wp
@@ -22,10 +24,11 @@ def central_differences(
     i, c = wp.tid()
     x = i % width
     y = (i // width) % height
-    right = 0.0
-    left = 0.0
-    down = 0.0
-    up = 0.0
+    here = features[i, c]
+    right = here
+    left = here
+    down = here
+    up = here
     if x + 1 < width:
         right = features[i + 1, c]
     if x > 0:

@@ -24,9 +24,13 @@ Robust weights (:mod:`.robust`): each selected pixel's terms are weighted by ``w
 least squares), and its robust cost ``c(|e|)`` (``|e|^2`` for plain least squares) is summed.
 
 Per object the reduction writes a ``NORMAL_EQ_SIZE``-vector laid out as ``[H upper triangle (HESSIAN_SIZE
-entries, row-major; slot of (r, q) from hessian_slot) | g (6) | cost | count | informative]``:
-``H = sum w J^T J``, ``g = sum w J^T e``, ``cost = sum c(|e|)``, the number of selected pixels and the number of
-informative ones (image gradient norm over all channels above ``min_gradient``).
+entries, row-major; slot of (r, q) from hessian_slot) | g (6) | cost | count | informative | image cost | image
+count]``: ``H = sum w J^T J``, ``g = sum w J^T e``, ``cost = sum c(|e|)``, the number of selected pixels, the number
+of informative ones (interior pixels, away from the silhouette, whose image gradient norm over all channels
+exceeds ``min_gradient``: the texture's own information), and the robust cost summed
+over every pixel of the object's image (inside the target mask when one is used) with their number. The image
+cost is what step control compares between poses: unlike the selected pixels, that pixel set does not move
+with the pose, so a pose cannot lower it by rendering fewer pixels.
 """
 
 import functools
@@ -46,11 +50,13 @@ GRADIENT_OFFSET = wp.constant(21)  # g = J^T e, 6 entries
 COST_INDEX = wp.constant(27)  # sum |e|^2
 COUNT_INDEX = wp.constant(28)  # selected pixels
 INFORMATIVE_INDEX = wp.constant(29)  # selected pixels with a non-vanishing image gradient
-NORMAL_EQ_SIZE = 30
-vec30 = wp.types.vector(length=NORMAL_EQ_SIZE, dtype=wp.float32)
+IMAGE_COST_INDEX = wp.constant(30)  # sum c(|e|) over every pixel of the image (inside the target mask if used)
+IMAGE_COUNT_INDEX = wp.constant(31)  # the pixels of that sum
+NORMAL_EQ_SIZE = 32
+vec32 = wp.types.vector(length=NORMAL_EQ_SIZE, dtype=wp.float32)
 
 __all__ = ["REGION_MASK", "REGION_MASK_RING", "REGION_INTERIOR", "HESSIAN_SIZE", "GRADIENT_OFFSET", "COST_INDEX",
-           "COUNT_INDEX", "INFORMATIVE_INDEX", "NORMAL_EQ_SIZE", "vec30", "vec6", "hessian_slot", "select_pixel", "pixel_pose_jacobian",
+           "COUNT_INDEX", "INFORMATIVE_INDEX", "IMAGE_COST_INDEX", "IMAGE_COUNT_INDEX", "NORMAL_EQ_SIZE", "vec32", "vec6", "hessian_slot", "select_pixel", "pixel_pose_jacobian",
            "channel_terms", "pixel_jacobians", "make_normal_equations_kernel"]
 
 
@@ -65,6 +71,18 @@ def rendered_at(face_id: wp.array(dtype=wp.int32), base: int, x: int, y: int, he
     if x < 0 or y < 0 or x >= width or y >= height:
         return False
     return face_id[base + y * width + x] >= 0
+
+
+@wp.func
+def interior_pixel(face_id: wp.array(dtype=wp.int32), base: int, x: int, y: int, height: int, width: int):
+    """The pixel and its four neighbours are rendered: its central differences see only surface features."""
+    return (
+        rendered_at(face_id, base, x, y, height, width)
+        and rendered_at(face_id, base, x + 1, y, height, width)
+        and rendered_at(face_id, base, x - 1, y, height, width)
+        and rendered_at(face_id, base, x, y + 1, height, width)
+        and rendered_at(face_id, base, x, y - 1, height, width)
+    )
 
 
 @wp.func
@@ -102,13 +120,7 @@ def select_pixel(
         elif rendered_at(face_id, base, x, y - 1, height, width):
             src = i - width
     elif region == REGION_INTERIOR:
-        if (
-            inside
-            and rendered_at(face_id, base, x + 1, y, height, width)
-            and rendered_at(face_id, base, x - 1, y, height, width)
-            and rendered_at(face_id, base, x, y + 1, height, width)
-            and rendered_at(face_id, base, x, y - 1, height, width)
-        ):
+        if interior_pixel(face_id, base, x, y, height, width):
             src = i
     return src
 
@@ -232,17 +244,25 @@ def make_normal_equations_kernel(channels: int):
         robust: int,
         robust_scale: float,
         min_gradient: float,
-        normal_eqs: wp.array(dtype=vec30),
+        normal_eqs: wp.array(dtype=vec32),
     ):
         tid = wp.tid()
         b = tid // pixels_padded
         p = tid - b * pixels_padded
-        out = vec30()
+        out = vec32()
         if p < height * width:
+            i = b * height * width + p
+            if use_target_mask == 0 or target_mask[i] != wp.uint8(0):
+                r2_image = float(0.0)
+                for c in range(wp.static(channels)):
+                    e_image = target[i, c] - rendered[i, c]
+                    r2_image += e_image * e_image
+                w_image, cost_image = robust_weight_cost(r2_image, robust, robust_scale)
+                out[IMAGE_COST_INDEX] = cost_image
+                out[IMAGE_COUNT_INDEX] = 1.0
             ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, points_obj, poses,
                                              intrinsics, b, p, height, width)
             if ok:
-                i = b * height * width + p
                 # sum over channels of the 2x2 gradient products, then one outer product per pixel:
                 # sum_c J_c^T J_c = s_uu ju ju^T + s_uv (ju jv^T + jv ju^T) + s_vv jv jv^T
                 s_uu = float(0.0)
@@ -269,8 +289,11 @@ def make_normal_equations_kernel(channels: int):
                     out[GRADIENT_OFFSET + r] = -w * (r_u * ju[r] + r_v * jv[r])
                 out[COST_INDEX] = cost
                 out[COUNT_INDEX] = 1.0
+                # texture information: a non-vanishing gradient away from the silhouette (a featureless texture
+                # has none, whatever its silhouette shows)
                 if s_uu + s_vv > min_gradient * min_gradient:
-                    out[INFORMATIVE_INDEX] = 1.0
+                    if interior_pixel(face_id, b * height * width, p % width, p // width, height, width):
+                        out[INFORMATIVE_INDEX] = 1.0
         block_sum = wp.tile_sum(wp.tile(out, preserve_type=True))
         wp.tile_atomic_add(normal_eqs, block_sum, offset=b)
 

@@ -10,8 +10,8 @@ object's current depth), the whole step is scaled down uniformly to fit, so that
 (depth, first of all) cannot overshoot.
 
 Candidate (left-multiplicative): ``R <- exp([omega]_x) R``, ``t <- t + tau``. :func:`solve_step` writes the
-candidate pose; :func:`accept_step` then compares the robust cost at the candidate (a second reduction) with the
-cost at the current pose (Levenberg-Marquardt step control): an accepted step moves the pose and divides the
+candidate pose; :func:`accept_step` then compares the robust image cost at the candidate (its reduction) with the
+one at the current pose (Levenberg-Marquardt step control): an accepted step moves the pose and divides the
 damping by ``damping_factor``, a rejected one keeps the pose (and its normal equations) and multiplies it.
 
 Status codes per object (``status[b]``): ``STEP_OK`` (0) a full step; ``STEP_EMPTY`` (1) fewer than
@@ -24,7 +24,9 @@ SINGULAR leave the pose as it is.
 
 import warp as wp
 
-from .normal_eqs import COST_INDEX, COUNT_INDEX, GRADIENT_OFFSET, INFORMATIVE_INDEX, NORMAL_EQ_SIZE, hessian_slot, vec30
+from .normal_eqs import (
+    COUNT_INDEX, GRADIENT_OFFSET, IMAGE_COST_INDEX, IMAGE_COUNT_INDEX, INFORMATIVE_INDEX, hessian_slot, vec32,
+)
 
 STEP_OK = wp.constant(0)
 STEP_EMPTY = wp.constant(1)
@@ -35,7 +37,7 @@ RCOND_MIN = wp.constant(1.0e-10)  # smallest squared pivot of the undamped Jacob
 
 
 @wp.func
-def unpack_hessian(n: vec30):
+def unpack_hessian(n: vec32):
     H = wp.spatial_matrix()
     for r in range(6):
         for q in range(6):
@@ -144,7 +146,7 @@ def min_squared_pivot(A: wp.spatial_matrix):
 
 
 @wp.func
-def damped_step(n: vec30, lam: float, min_pixels: float):
+def damped_step(n: vec32, lam: float, min_pixels: float):
     """``(xi, status)``: the Marquardt step of one object's normal equations (zero unless ``STEP_OK``)."""
     xi = wp.spatial_vector()
     code = STEP_OK
@@ -185,7 +187,7 @@ def damped_step(n: vec30, lam: float, min_pixels: float):
 
 @wp.kernel
 def solve_step(
-    normal_eqs: wp.array(dtype=vec30),
+    normal_eqs: wp.array(dtype=vec32),
     damping: wp.array(dtype=float),
     min_pixels: float,
     max_rotation: float,
@@ -223,14 +225,15 @@ def solve_step(
 
 
 @wp.func
-def mean_cost(n: vec30):
-    return n[COST_INDEX] / wp.max(n[COUNT_INDEX], 1.0)
+def image_cost(n: vec32):
+    """Mean robust cost over the object's whole image (see :mod:`.normal_eqs`): the objective of step control."""
+    return n[IMAGE_COST_INDEX] / wp.max(n[IMAGE_COUNT_INDEX], 1.0)
 
 
 @wp.kernel
 def accept_step(
-    current: wp.array(dtype=vec30),
-    candidate: wp.array(dtype=vec30),
+    current: wp.array(dtype=vec32),
+    candidate: wp.array(dtype=vec32),
     poses_in: wp.array(dtype=wp.mat44),
     candidates: wp.array(dtype=wp.mat44),
     damping_in: wp.array(dtype=float),
@@ -241,7 +244,7 @@ def accept_step(
     damping_min: float,
     damping_max: float,
     poses_out: wp.array(dtype=wp.mat44),
-    current_out: wp.array(dtype=vec30),
+    current_out: wp.array(dtype=vec32),
     damping_out: wp.array(dtype=float),
     accepted: wp.array(dtype=wp.int32),
 ):
@@ -249,7 +252,7 @@ def accept_step(
 
     A step that was taken (``STEP_OK`` / ``STEP_CLIPPED``) is accepted when ``step_control == 0`` (plain
     Gauss-Newton, damping unchanged), or when the candidate has at least ``min_pixels`` selected pixels and a
-    lower mean robust cost than the current pose (damping divided by ``damping_factor``); otherwise the pose and
+    lower image cost than the current pose (damping divided by ``damping_factor``); otherwise the pose and
     its normal equations are kept and the damping is multiplied by ``damping_factor`` (within
     ``[damping_min, damping_max]``). EMPTY / SINGULAR objects keep pose and damping. Gradients flow through
     the branch taken: an accepted step's candidate, or a rejected step's current pose; the damping's through its
@@ -264,7 +267,7 @@ def accept_step(
             take = 1
         else:
             cand = candidate[b]
-            if cand[COUNT_INDEX] >= min_pixels and mean_cost(cand) < mean_cost(current[b]):
+            if cand[COUNT_INDEX] >= min_pixels and image_cost(cand) < image_cost(current[b]):
                 take = 1
                 new_lam = wp.max(lam / damping_factor, damping_min)
             else:

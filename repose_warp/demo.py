@@ -41,7 +41,7 @@ def overlay(target, masks_init, masks_final) -> np.ndarray:
 
 
 def run(mesh=None, batch: int = 5, iterations: int = 10, rotation_deg: float = 8.0, translation: float = 0.015,
-        size=(192, 256), device: str = "cpu", seed: int = 0, region: str = "interior"):
+        size=(192, 256), device: str = "cpu", seed: int = 0, region: str = "auto"):
     """Run the demo; returns a dict with the per-iteration median errors and the images for the overlay."""
     import repose_warp as rw
     from repose_warp import geometry as G
@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=10, help="LM iterations")
     ap.add_argument("--rotation", type=float, default=8.0, help="max initial rotation error, degrees")
     ap.add_argument("--translation", type=float, default=0.015, help="max initial translation error, metres")
-    ap.add_argument("--region", default="interior", choices=list(REGIONS),
+    ap.add_argument("--region", default="auto", choices=list(REGIONS),
                     help="pixels of the LM normal equations: " + region_help())
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda[:N]")
     ap.add_argument("--seed", type=int, default=0, help="seed of the initial pose errors")

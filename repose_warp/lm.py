@@ -33,8 +33,9 @@ class Region(NamedTuple):
 
 
 REGIONS: dict[str, Region] = {
-    "interior": Region(int(_neq.REGION_INTERIOR), "pixels whose 5-point stencil lies inside the rendered mask "
-                                                  "(default; converges on exact features)"),
+    "auto": Region(-1, "'interior' with a target mask, 'mask_ring' without one (the default: measured best of "
+                       "each case)"),
+    "interior": Region(int(_neq.REGION_INTERIOR), "pixels whose 5-point stencil lies inside the rendered mask"),
     "mask": Region(int(_neq.REGION_MASK), "every pixel of the rendered mask (the paper's wording)"),
     "mask_ring": Region(int(_neq.REGION_MASK_RING), "the rendered mask and its 1-px ring (the published code)"),
 }
@@ -64,23 +65,30 @@ class LMOptions:
         iterations: LM iterations in all (int >= 1), split over the ``pyramid`` levels.
         damping: initial Marquardt factor ``lambda >= 0`` of ``(H + lambda diag(H)) xi = g`` (a call may pass
             a per-object tensor instead; with ``step_control`` it then adapts per object).
-        region: pixel rule, a key of :data:`REGIONS`.
+        region: pixel rule, a key of :data:`REGIONS` (``"auto"``: ``"interior"`` with a target mask, whose pixels
+            are then clean object pixels, ``"mask_ring"`` without, where the silhouette's ring must do the
+            matching).
         robust: M-estimator on each pixel's residual norm, a key of :data:`ROBUST_LOSSES` ("none": plain least
-            squares); see :mod:`repose_warp.kernels.robust`.
+            squares, the default); see :mod:`repose_warp.kernels.robust`. Measured on exact features without a
+            target mask (BENCHMARKS.md, "Robust loop"), every estimator loses to plain least squares: the
+            largest residuals there are the silhouette's, which is what moves the pose; they pay off against
+            real outliers (occluders, clutter), so the option stays.
         robust_scale: its scale ``s`` in feature units (residual norms well below it count as plain least
             squares).
         step_control: Levenberg-Marquardt step acceptance: a step is taken only where it lowers the object's
             mean robust cost; a rejected step keeps the pose and multiplies the damping by ``damping_factor``,
             an accepted one divides it. False: every step is taken (plain damped Gauss-Newton).
         damping_factor: the factor of ``step_control`` (> 1).
-        pyramid: image scale factors of the coarse-to-fine levels, coarsest first and ending with 1, e.g.
-            ``(4, 2, 1)``: each level refines against the average-pooled feature map (and mask) at scaled
-            intrinsics, with ``iterations // len(pyramid)`` iterations (the remainder going to the finest).
+        pyramid: image scale factors of the coarse-to-fine levels, coarsest first and ending with 1 (default
+            ``(8, 4, 2, 1)``, the measured best): each level refines against the average-pooled feature map (and
+            mask) at scaled intrinsics; the finest level gets half of the iterations, the coarser ones share the
+            rest (:func:`pyramid_levels`); levels whose image would be under 16 pixels are skipped.
         max_rotation: trust region on each step's rotation, radians (> 0).
         max_translation: trust region on each step's translation, as a fraction of the object's depth (> 0).
         min_pixels: objects with fewer selected (or informative) pixels keep their pose (>= 0).
-        min_gradient: a selected pixel is informative when its image gradient norm (all channels, feature units
-            per pixel) exceeds this; too few informative pixels (a featureless texture) is ``STEP_SINGULAR``.
+        min_gradient: an interior pixel (its stencil away from the silhouette) is informative when its image
+            gradient norm (all channels, feature units per pixel) exceeds this; fewer than ``min_pixels`` of them
+            (a featureless texture, whatever its silhouette) is ``STEP_SINGULAR``.
         converge_rotation / converge_translation: an object has converged when its last proposed step is below
             these (radians; fraction of the depth), or its last accepted step changed the cost by less than
             ``converge_cost`` (relative).
@@ -92,12 +100,12 @@ class LMOptions:
 
     iterations: int = 5
     damping: float = 1e-3
-    region: str = "interior"
-    robust: str = "cauchy"
+    region: str = "auto"
+    robust: str = "none"
     robust_scale: float = 0.1
     step_control: bool = True
     damping_factor: float = 10.0
-    pyramid: tuple = (1,)
+    pyramid: tuple = (8, 4, 2, 1)
     max_rotation: float = 0.2
     max_translation: float = 0.03
     min_pixels: float = 16
@@ -142,9 +150,14 @@ class LMOptions:
             raise ValueError(f"pyramid: expected decreasing integer scale factors ending with 1, e.g. (4, 2, 1); "
                              f"got {self.pyramid!r}")
 
-    @property
-    def region_code(self) -> int:
-        return REGIONS[self.region].code
+    def region_code(self, use_target_mask: bool) -> int:
+        """The kernel's region code (``"auto"`` resolved for a call with or without a target mask)."""
+        return REGIONS[self.resolved_region(use_target_mask)].code
+
+    def resolved_region(self, use_target_mask: bool) -> str:
+        if self.region != "auto":
+            return self.region
+        return "interior" if use_target_mask else "mask_ring"
 
     @property
     def robust_code(self) -> int:
@@ -166,23 +179,29 @@ class LMOptions:
 
 
 def pyramid_levels(iterations: int, pyramid: tuple) -> list[tuple[int, int]]:
-    """``[(factor, iterations), ...]`` coarsest first: ``iterations // L`` per level, the remainder to the finest
-    levels; with fewer iterations than levels, the coarsest levels are dropped."""
-    levels = list(pyramid)[-iterations:] if iterations < len(pyramid) else list(pyramid)
-    base, extra = divmod(iterations, len(levels))
-    return [(f, base + (1 if k >= len(levels) - extra else 0)) for k, f in enumerate(levels)]
+    """``[(factor, iterations), ...]`` coarsest first: the finest level gets half of the iterations (rounded up),
+    the coarser levels share the rest evenly (a remainder going to the finer ones); levels left without an
+    iteration are dropped, coarsest first."""
+    if len(pyramid) == 1:
+        return [(pyramid[0], iterations)]
+    finest = (iterations + 1) // 2
+    base, extra = divmod(iterations - finest, len(pyramid) - 1)
+    coarse = [base + (1 if k >= len(pyramid) - 1 - extra else 0) for k in range(len(pyramid) - 1)]
+    return [(f, t) for f, t in zip(pyramid, coarse + [finest]) if t > 0]
 
 
 class NormalEquations(NamedTuple):
     """Reduced normal equations of B objects (float64): ``H`` (B, 6, 6), ``g`` (B, 6), ``cost`` (B,) the sum of
     robust costs (squared residuals for plain least squares), ``count`` (B,) int64 selected pixels,
-    ``informative`` (B,) int64 selected pixels with a non-vanishing image gradient."""
+    ``informative`` (B,) int64 selected pixels with a non-vanishing image gradient, ``image_cost`` (B,) the mean
+    robust cost over the whole image (step control's objective)."""
 
     H: torch.Tensor
     g: torch.Tensor
     cost: torch.Tensor
     count: torch.Tensor
     informative: torch.Tensor
+    image_cost: torch.Tensor
 
 
 def unpack_normal_equations(neq: torch.Tensor) -> NormalEquations:
@@ -194,10 +213,16 @@ def unpack_normal_equations(neq: torch.Tensor) -> NormalEquations:
     H[..., iu[0], iu[1]] = n[..., : int(_neq.HESSIAN_SIZE)]
     H = H + torch.triu(H, 1).transpose(-1, -2)
     return NormalEquations(H=H, g=n[..., g0 : g0 + 6], cost=n[..., c], count=n[..., k].round().long(),
-                           informative=n[..., int(_neq.INFORMATIVE_INDEX)].round().long())
+                           informative=n[..., int(_neq.INFORMATIVE_INDEX)].round().long(), image_cost=image_cost(n))
 
 
 def residual_and_count(neq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(mean squared residual over the selected pixels, pixel count) from the reduced vectors, float32 / int64."""
     count = neq[..., int(_neq.COUNT_INDEX)]
     return neq[..., int(_neq.COST_INDEX)] / count.clamp(min=1), count.round().to(torch.int64)
+
+
+def image_cost(neq: torch.Tensor) -> torch.Tensor:
+    """Mean robust cost over each object's whole image (inside the target mask if used): step control's
+    objective, from the reduced vectors."""
+    return neq[..., int(_neq.IMAGE_COST_INDEX)] / neq[..., int(_neq.IMAGE_COUNT_INDEX)].clamp(min=1)

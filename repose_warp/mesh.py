@@ -187,10 +187,15 @@ def load_mesh(path: str | os.PathLike, scale: float = 1.0) -> Mesh:
         raise FileNotFoundError(f"mesh file not found: {path}")
     name = os.path.basename(path)
     declared = _ply_element_counts(path) if path.lower().endswith(".ply") else {}
+    quiet = logging.getLogger("trimesh")  # e.g. a texture image named by the file but absent: not needed here
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
     try:
         loaded = trimesh.load(path, process=False, force="mesh")
     except Exception as exc:  # trimesh raises many types for bad files
         raise ValueError(f"{name}: could not read mesh: {exc}") from exc
+    finally:
+        quiet.setLevel(level)
     if not isinstance(loaded, trimesh.Trimesh):
         raise ValueError(f"{name}: file holds no triangle mesh (got {type(loaded).__name__})")
     # a file cut short can load without an error but with fewer elements than its header declares

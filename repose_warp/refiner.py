@@ -29,7 +29,7 @@ from ._warp import DeviceArray, on_stream, torch_stream, warp_session, wp_device
 from .batch import MeshBatch
 from .kernels import gradient, normal_eqs, solve
 from .kernels.solve import STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR
-from .lm import LMOptions, NormalEquations, pyramid_levels, residual_and_count, unpack_normal_equations
+from .lm import LMOptions, NormalEquations, image_cost, pyramid_levels, residual_and_count, unpack_normal_equations
 from .render import RenderBuffers
 
 logger = logging.getLogger("repose_warp.refine")
@@ -55,9 +55,12 @@ class RefineResult:
         steps: (T, B, 6) the increments proposed, ``(omega [rad], tau [m])``.
         accepted: (T, B) bool, the proposed step was taken (step control; always for taken steps without it).
         damping: (T, B) the Marquardt factor each iteration's solve used.
-        costs: (T + 1, B) mean robust cost at each pose of ``history`` (on that pose's level).
-        converged: (B,) bool: not failed, and at the end the proposed step was below the convergence thresholds or
-            the last accepted step changed the cost by less than ``converge_cost`` (see :class:`LMOptions`).
+        costs: (T + 1, B) step control's objective at each pose of ``history``: the mean robust cost over the
+            object's whole image (inside the target mask if given), on the level of the iteration that starts
+            there (the last: on the finest level).
+        converged: (B,) bool: a step was proposed at the end, and it was below the convergence thresholds, or the
+            last accepted step changed the cost by less than ``converge_cost`` (see :class:`LMOptions`), or the
+            last two steps were rejected (no nearby pose lowers the cost: a minimum).
         level: (T,) int, the pyramid scale factor of each iteration.
     """
 
@@ -123,9 +126,9 @@ class IterationBuffers:
     pose_in: wp.array  # (B,) mat44, history[i]
     candidate: wp.array  # (B,) mat44, the pose the step proposes
     pose_out: wp.array  # (B,) mat44, history[i + 1]
-    current_in: wp.array  # (B,) vec30, normal equations at history[i]
-    reduced: wp.array  # (B,) vec30, normal equations at the candidate
-    current_out: wp.array  # (B,) vec30, normal equations at history[i + 1]
+    current_in: wp.array  # (B,) vec32, normal equations at history[i]
+    reduced: wp.array  # (B,) vec32, normal equations at the candidate
+    current_out: wp.array  # (B,) vec32, normal equations at history[i + 1]
     damping_in: wp.array  # (B,) float
     damping_out: wp.array  # (B,) float
     steps: wp.array  # (B,) spatial_vector
@@ -165,9 +168,6 @@ class _Level:
         batch, dev, d = r.batch, r.batch.device, r.channels
         self.factor, self.iterations = factor, iterations
         self.height, self.width = r.height // factor, r.width // factor
-        if self.height < 3 or self.width < 3:
-            raise ValueError(f"pyramid: factor {factor} leaves a {self.height}x{self.width} image of the "
-                             f"{r.height}x{r.width} input; use smaller factors")
         B, n, T, diff = batch.batch, batch.batch * self.height * self.width, iterations, r.differentiable
 
         def array(shape, **kw):
@@ -198,16 +198,16 @@ class _Level:
         works = [work() for _ in range(T + 1 if diff else 1)]
         self.initial_work = works[0]
         self.initial_pose = view("history", 0, wp.mat44)
-        self.initial_reduced = view("reduced", 0, normal_eqs.vec30)
+        self.initial_reduced = view("reduced", 0, normal_eqs.vec32)
         self.initial_damping = view("damping", 0)
         # normal equations at history[k]: the initial reduction for k = 0, then what each accept kernel kept
-        current_out = [view("current", k, normal_eqs.vec30) for k in range(T)]
+        current_out = [view("current", k, normal_eqs.vec32) for k in range(T)]
         current_in = [self.initial_reduced] + current_out[:-1]
         self.iterations_buffers = [
             IterationBuffers(
                 work=works[k + 1 if diff else 0], pose_in=view("history", k, wp.mat44),
                 candidate=view("candidates", k, wp.mat44), pose_out=view("history", k + 1, wp.mat44),
-                current_in=current_in[k], reduced=view("reduced", k + 1, normal_eqs.vec30), current_out=current_out[k],
+                current_in=current_in[k], reduced=view("reduced", k + 1, normal_eqs.vec32), current_out=current_out[k],
                 damping_in=view("damping", k), damping_out=view("damping", k + 1),
                 steps=wp_view(self.steps[k], wp.spatial_vector), status=wp_view(self.status[k]),
                 accepted=wp_view(self.accepted[k]))
@@ -242,7 +242,7 @@ class _Level:
                   inputs=[ren.features.w, self.height, self.width, work.grad_u.w, work.grad_v.w])
         out.zero_()
         wp.launch(r.accumulate, dim=r.batch.batch * self.pixels_padded, block_dim=BLOCK_DIM, device=dev,
-                  inputs=[ren.face_id.w, self.target_mask.w, int(use_mask), opt.region_code, ren.points.w,
+                  inputs=[ren.face_id.w, self.target_mask.w, int(use_mask), opt.region_code(use_mask), ren.points.w,
                           ren.features.w, self.target.w, work.grad_u.w, work.grad_v.w, pose, self.intrinsics.w,
                           self.height, self.width, self.pixels_padded, opt.robust_code, float(opt.robust_scale),
                           float(opt.min_gradient), out])
@@ -264,6 +264,7 @@ class _Level:
 
 
 DAMPING_MIN, DAMPING_MAX = 1e-6, 1e6  # range of the adapted Marquardt factor
+MIN_LEVEL_SIZE = 16  # pixels: coarser pyramid levels are skipped
 
 
 class Refiner:
@@ -310,7 +311,9 @@ class Refiner:
         self.vertex_features = DeviceArray((batch.num_vertices, channels), dev, differentiable=self.differentiable)
         self.damping = DeviceArray((batch.batch,), dev, differentiable=self.differentiable)
         self.accumulate = normal_eqs.make_normal_equations_kernel(channels)
-        self.levels = [_Level(self, f, t) for f, t in pyramid_levels(self.options.iterations, self.options.pyramid)]
+        # levels whose image would be smaller than MIN_LEVEL_SIZE pixels are skipped (their iterations go to the others)
+        factors = tuple(f for f in self.options.pyramid if min(H, W) // f >= MIN_LEVEL_SIZE) or (1,)
+        self.levels = [_Level(self, f, t) for f, t in pyramid_levels(self.options.iterations, factors)]
         self._graphs = {}  # use_target_mask -> captured graph
         self._stream = None
         self._generation = 0  # counts differentiable forwards, so a stale backward is detected
@@ -388,7 +391,7 @@ class Refiner:
             work = lv.initial_work
             r = work.render
             wp.launch(normal_eqs.pixel_jacobians, dim=B * H * W, device=wp_device(dev),
-                      inputs=[r.face_id.w, lv.target_mask.w, int(use_mask), opt.region_code, r.points.w,
+                      inputs=[r.face_id.w, lv.target_mask.w, int(use_mask), opt.region_code(use_mask), r.points.w,
                               r.features.w, lv.target.w, work.grad_u.w, work.grad_v.w, lv.initial_pose,
                               lv.intrinsics.w, H, W, d, opt.robust_code, float(opt.robust_scale)],
                       outputs=[wp_view(jac), wp_view(resid), wp_view(weight)])
@@ -406,10 +409,11 @@ class Refiner:
         opt = self.options
         with torch.no_grad():
             per_level = [lv.current_costs() for lv in self.levels]
-            costs = torch.cat([per_level[0][:1]] + [c[1:] for c in per_level])  # (T + 1, B, 30) at each history pose
-            starts = torch.cat([c[:-1] for c in per_level])  # (T, B, 30) at the pose each iteration started from
+            # at the pose each iteration started from, on that iteration's level; then the final pose
+            starts = torch.cat([c[:-1] for c in per_level])  # (T, B, NORMAL_EQ_SIZE)
+            costs = torch.cat([starts, per_level[-1][-1:]])  # (T + 1, B, NORMAL_EQ_SIZE)
             residuals, pixels = residual_and_count(starts)
-            mean_costs, _ = residual_and_count(costs)
+            mean_costs = image_cost(costs)
             status = torch.cat([lv.status for lv in self.levels]).to(torch.int64)
             steps = torch.cat([lv.steps for lv in self.levels])
             accepted = torch.cat([lv.accepted for lv in self.levels]).bool()
@@ -420,11 +424,13 @@ class Refiner:
             depth = last.history[-2, :, 2, 3].abs()
             small_step = ((last.steps[-1, :, :3].norm(dim=-1) < opt.converge_rotation)
                           & (last.steps[-1, :, 3:].norm(dim=-1) < opt.converge_translation * depth))
-            lc, _ = residual_and_count(last.current_costs())
+            lc = image_cost(last.current_costs())
             change = (lc[-2] - lc[-1]).abs() / lc[-2].abs().clamp(min=1e-30)
             small_change = last.accepted[-1].bool() & (change < opt.converge_cost)
             taken = (last.status[-1] == STEP_OK) | (last.status[-1] == STEP_CLIPPED)
-            converged = taken & (small_step | small_change)
+            # or no step near the pose lowers the cost: the last two were rejected (damping raised in between)
+            stuck = (~last.accepted[-2:].bool()).all(0) if last.iterations >= 2 else torch.zeros_like(taken)
+            converged = taken & (small_step | small_change | stuck)
         result = RefineResult(poses=history[-1], history=history, residuals=residuals.clone(), pixels=pixels,
                               status=status, steps=steps, accepted=accepted, damping=damping, costs=mean_costs,
                               converged=converged, level=level.to(history.device))

@@ -49,7 +49,8 @@ def test_lm_options_are_frozen_and_checked():
     assert opt.replace(iterations=3).iterations == 3 and opt.iterations == 5
     with pytest.raises(ValueError, match="region"):
         rw.LMOptions(region="everything")
-    assert set(rw.REGIONS) == {"interior", "mask", "mask_ring"}
+    assert set(rw.REGIONS) == {"auto", "interior", "mask", "mask_ring"}
+    assert opt.resolved_region(True) == "interior" and opt.resolved_region(False) == "mask_ring"
 
 
 def test_render_rejects_non_finite_background_and_near(case):

@@ -95,11 +95,15 @@ def test_trust_region_limits_each_step(rwd, duck):
     assert (rot_step <= 0.01 * (1 + 1e-4)).all()
     assert (trans_step <= 0.002 * depth * (1 + 1e-4)).all()
     assert (res.status == rw.STEP_CLIPPED).any()
-    # the increments are what moved the poses: R_{i+1} = exp(omega) R_i, t_{i+1} = t_i + tau
+    # the accepted increments are what moved the poses: R_{i+1} = exp(omega) R_i, t_{i+1} = t_i + tau; a rejected
+    # step (step control) leaves the pose as it was
     h = res.history.double()
+    acc = res.accepted
+    assert acc.any()
     R_next = G.so3_exp(res.steps[..., :3].double()) @ h[:-1, :, :3, :3]
-    assert torch.allclose(R_next, h[1:, :, :3, :3], atol=1e-5)
-    assert torch.allclose(h[:-1, :, :3, 3] + res.steps[..., 3:].double(), h[1:, :, :3, 3], atol=1e-6)
+    assert torch.allclose(R_next[acc], h[1:, :, :3, :3][acc], atol=1e-5)
+    assert torch.allclose((h[:-1, :, :3, 3] + res.steps[..., 3:].double())[acc], h[1:, :, :3, 3][acc], atol=1e-6)
+    assert torch.equal(h[1:][~acc], h[:-1][~acc])
 
 
 @pytest.mark.parametrize("region", ["mask", "mask_ring", "interior"])

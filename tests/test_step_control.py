@@ -1,0 +1,154 @@
+"""The robust loop: LM step acceptance, adaptive damping, honest failure, coarse-to-fine levels."""
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+import repose_warp as rw
+from repose_warp import geometry as G
+from repose_warp.kernels import normal_eqs as NE
+from repose_warp.kernels import solve
+from repose_warp.refiner import pool_level, scale_intrinsics
+
+from conftest import TEST_DEVICE, ellipsoid_mesh, random_poses
+
+SIZE = (96, 128)
+K = G.pinhole_intrinsics(*SIZE, 560.0)
+
+
+def case(rwd, mesh, n, seed, rot_deg=3.0, trans=0.01):
+    gen = torch.Generator().manual_seed(seed)
+    gt = random_poses(n, gen, dist=(0.45, 0.7)).float()
+    feats = torch.from_numpy(mesh.normalized_coordinates())
+    target = rwd.render(mesh, feats, gt, K, SIZE)
+    init = G.perturb_poses(gt, rot_deg, trans, generator=gen, exact=True)
+    return feats, target, gt, init
+
+
+def _vectors(costs):
+    out = np.zeros((len(costs), NE.NORMAL_EQ_SIZE), np.float32)
+    for b, (cost, count) in enumerate(costs):
+        out[b, int(NE.IMAGE_COST_INDEX)], out[b, int(NE.IMAGE_COUNT_INDEX)] = cost * 100, 100
+        out[b, int(NE.COUNT_INDEX)] = count
+    return out
+
+
+def test_accept_kernel_keeps_or_takes_and_passes_gradients_to_the_branch_taken():
+    dev = "cpu"
+    # objects: lower cost (taken), higher cost (rejected), candidate off screen (rejected), singular (kept)
+    current = wp.array(_vectors([(1.0, 500), (1.0, 500), (1.0, 500), (1.0, 500)]), dtype=NE.vec32, device=dev,
+                       requires_grad=True)
+    candidate = wp.array(_vectors([(0.5, 500), (2.0, 500), (0.1, 3), (0.5, 500)]), dtype=NE.vec32, device=dev,
+                         requires_grad=True)
+    eye = np.tile(np.eye(4, dtype=np.float32), (4, 1, 1))
+    moved = eye.copy()
+    moved[:, 0, 3] = 0.01
+    poses_in = wp.array(eye, dtype=wp.mat44, device=dev, requires_grad=True)
+    candidates = wp.array(moved, dtype=wp.mat44, device=dev, requires_grad=True)
+    damping = wp.array(np.full(4, 0.1, np.float32), dtype=float, device=dev, requires_grad=True)
+    status = wp.array(np.array([0, 3, 0, 2], np.int32), dtype=wp.int32, device=dev)
+    poses_out = wp.zeros(4, dtype=wp.mat44, device=dev, requires_grad=True)
+    current_out = wp.zeros(4, dtype=NE.vec32, device=dev, requires_grad=True)
+    damping_out = wp.zeros(4, dtype=float, device=dev, requires_grad=True)
+    accepted = wp.zeros(4, dtype=wp.int32, device=dev)
+    tape = wp.Tape()
+    with tape:
+        wp.launch(solve.accept_step, dim=4, device=dev,
+                  inputs=[current, candidate, poses_in, candidates, damping, status, 1, 16.0, 10.0, 1e-6, 1e6],
+                  outputs=[poses_out, current_out, damping_out, accepted])
+    assert accepted.numpy().tolist() == [1, 0, 0, 0]
+    out = poses_out.numpy()
+    assert out[0, 0, 3] == pytest.approx(0.01) and (out[1:, 0, 3] == 0).all()
+    assert np.allclose(damping_out.numpy(), [0.01, 1.0, 1.0, 0.1])  # taken /10, rejected x10, singular kept
+    assert np.allclose(current_out.numpy()[0], candidate.numpy()[0]) and np.allclose(current_out.numpy()[1],
+                                                                                        current.numpy()[1])
+    poses_out.grad = wp.array(np.ones((4, 4, 4), np.float32), dtype=wp.mat44, device=dev)
+    damping_out.grad = wp.array(np.ones(4, np.float32), dtype=float, device=dev)
+    tape.backward()
+    g_cand, g_in = candidates.grad.numpy(), poses_in.grad.numpy()
+    assert (g_cand[0] == 1).all() and (g_in[0] == 0).all()  # accepted: through the candidate
+    assert (g_cand[1:] == 0).all() and (g_in[1:] == 1).all()  # rejected / kept: through the current pose
+    assert np.allclose(damping.grad.numpy(), [0.1, 10.0, 10.0, 1.0])  # d(lambda')/d(lambda)
+
+
+def test_plain_loop_takes_every_step(rwd, duck):
+    feats, target, gt, init = case(rwd, duck, 4, seed=1)
+    res = rwd.refine(target.features, duck, feats, init, K, iterations=4, step_control=False, robust="none",
+                     damping=1e-3, target_mask=target.mask)
+    taken = (res.status == rw.STEP_OK) | (res.status == rw.STEP_CLIPPED)
+    assert torch.equal(res.accepted, taken) and (res.damping == 1e-3).all()
+    h = res.history.double()
+    R_next = G.so3_exp(res.steps[..., :3].double()) @ h[:-1, :, :3, :3]
+    assert torch.allclose(R_next, h[1:, :, :3, :3], atol=1e-5)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_cost_never_increases_from_one_accepted_pose_to_the_next(rwd, duck, ape, seed):
+    """Default options, no target mask, harder initial errors: on every pyramid level the objective is
+    monotone, a rejected step leaves the pose as it was and raises the damping."""
+    for mesh in (duck, ape, ellipsoid_mesh()):
+        feats, target, gt, init = case(rwd, mesh, 6, seed, rot_deg=6.0, trans=0.02)
+        res = rwd.refine(target.features, mesh, feats, init, K, iterations=9, pyramid=(4, 2, 1))
+        assert res.level.tolist() == [4] * 2 + [2] * 2 + [1] * 5  # the finest level gets half
+        for k in range(9):
+            if k + 1 < 9 and res.level[k + 1] != res.level[k]:
+                continue  # the next cost is on another level
+            same_level = res.costs[k + 1] <= res.costs[k] * (1 + 1e-6)
+            assert same_level.all(), (mesh.name, k, res.costs[k], res.costs[k + 1])
+            kept = ~res.accepted[k]
+            assert torch.equal(res.history[k + 1][kept], res.history[k][kept])
+            taken = (res.status[k] == rw.STEP_OK) | (res.status[k] == rw.STEP_CLIPPED)
+            if k + 1 < 9 and res.level[k + 1] == res.level[k]:
+                grew = kept & taken
+                assert (res.damping[k + 1][grew] > res.damping[k][grew]).all()
+        rot = rw.geometry.rotation_error_deg(res.poses[:, :3, :3], gt[:, :3, :3])
+        assert rot.median() < rw.geometry.rotation_error_deg(init[:, :3, :3], gt[:, :3, :3]).median()
+
+
+def test_featureless_texture_is_singular_and_keeps_the_pose(rwd, duck):
+    feats, target, gt, init = case(rwd, duck, 5, seed=3)
+    flat = torch.full_like(feats, 0.5)
+    fmap = rwd.render(duck, flat, gt, K, SIZE).features
+    for options in (dict(), dict(pyramid=(4, 2, 1))):
+        res = rwd.refine(fmap, duck, flat, init, K, iterations=4, **options)
+        assert (res.status == rw.STEP_SINGULAR).all(), res.status
+        assert torch.equal(res.poses, init) and res.failed.all() and not res.converged.any()
+
+
+def test_converged_tells_a_good_refinement_from_a_lost_object(rwd, duck):
+    feats, target, gt, init = case(rwd, duck, 4, seed=4, rot_deg=2.0, trans=0.004)
+    lost = init.clone()
+    lost[3, :3, 3] += torch.tensor([0.0, 0.0, 2.0])  # far behind the observed object: a few pixels, wrong place
+    lost[2, 0, 3] = 5.0  # off screen
+    res = rwd.refine(target.features, duck, feats, lost, K, iterations=12)
+    assert res.converged[:2].all() and not res.converged[2] and res.failed[2]
+    rot = G.rotation_error_deg(res.poses[:2, :3, :3], gt[:2, :3, :3])
+    assert (rot < 0.5).all()
+
+
+def test_pyramid_level_is_a_render_at_scaled_intrinsics(rwd, duck):
+    feats, target, gt, init = case(rwd, duck, 3, seed=5)
+    for f in (2, 4):
+        Kf = scale_intrinsics(K, f)
+        small = rwd.render(duck, feats, gt, Kf, (SIZE[0] // f, SIZE[1] // f))
+        pooled, pooled_mask = pool_level(target.features, target.mask, f)
+        # the pooled image and the scaled render see the object in the same place and at the same size
+        ys, xs = torch.meshgrid(torch.arange(SIZE[0] // f).float(), torch.arange(SIZE[1] // f).float(),
+                                indexing="ij")
+        for b in range(3):
+            m1, m2 = small.mask[b].float(), pooled_mask[b].float()
+            c1 = torch.stack([(xs * m1).sum(), (ys * m1).sum()]) / m1.sum()
+            c2 = torch.stack([(xs * m2).sum(), (ys * m2).sum()]) / m2.sum()
+            assert (c1 - c2).abs().max() < 0.3, (f, b, c1, c2)
+            assert abs(float(m1.sum() - m2.sum())) < 0.1 * float(m1.sum())
+        inside = small.mask & pooled_mask
+        assert (small.features - pooled)[inside].abs().mean() < 0.02
+    # and the level's own render is exactly that render (a differentiable refiner keeps every render apart)
+    refiner = rw.Refiner([duck] * 3, SIZE, 3, rw.LMOptions(iterations=2, pyramid=(4, 1)), device=TEST_DEVICE,
+                         differentiable=True)
+    refiner(target.features.to(TEST_DEVICE), feats.to(TEST_DEVICE), gt.to(TEST_DEVICE), K.to(TEST_DEVICE))
+    level = refiner.levels[0]
+    ours = level.initial_work.render.features.t.view(3, SIZE[0] // 4, SIZE[1] // 4, 3).cpu()
+    assert torch.allclose(ours, rwd.render(duck, feats, gt, scale_intrinsics(K, 4), (SIZE[0] // 4, SIZE[1] // 4)).features,
+                          atol=1e-6)
