@@ -1,6 +1,6 @@
 """Warp kernels of repose-warp, one module per pipeline stage.
 
-Installed as ``repose_warp.kernels`` (a setuptools package-dir mapping of this top-level folder).
+Imported as ``repose_warp.kernels`` (``repose_warp/kernels`` links to this top-level folder; wheels hold a copy).
 The kernels know nothing of torch: they read and write ``wp.array`` buffers laid out as
 
 * a batch of ``B`` objects, each rendered into its own ``H x W`` image;
@@ -8,6 +8,8 @@ The kernels know nothing of torch: they read and write ``wp.array`` buffers laid
 * all meshes of a batch concatenated: ``faces`` hold global vertex indices and ``face_object`` /
   ``vertex_object`` give the object each face / vertex belongs to.
 
-Modules, in pipeline order: :mod:`.project`, :mod:`.rasterize`, :mod:`.interpolate`, :mod:`.gradient`,
-:mod:`.normal_eqs`, :mod:`.solve`.
+Modules, in pipeline order: :mod:`.camera` (pose, projection and its Jacobian: the camera model, once),
+:mod:`.project`, :mod:`.rasterize`, :mod:`.interpolate`, :mod:`.gradient`, :mod:`.robust` (M-estimator weights),
+:mod:`.normal_eqs` (region rules, residual and Jacobian, reduction), :mod:`.solve` (damped solve, trust region,
+step acceptance).
 """

@@ -50,17 +50,18 @@ def unpack_hessian(n: vec32):
 
 
 @wp.func
-def cholesky_solve6(A: wp.spatial_matrix, rhs: wp.spatial_vector):
-    """Solve ``A x = rhs`` for symmetric positive definite 6x6 ``A``; returns ``(x, ok)``."""
+def cholesky_factor6(A: wp.spatial_matrix):
+    """``(L, smallest)``: the Cholesky factor of a symmetric 6x6 ``A`` and its smallest squared pivot
+    ``L[j, j]^2`` before any clamping (<= 0: not positive definite; such a pivot is replaced by 1 to go on)."""
     L = wp.spatial_matrix()
-    ok = int(1)
+    smallest = float(1.0e30)
     for j in range(6):
         s = A[j, j]
         for k in range(6):
             if k < j:
                 s -= L[j, k] * L[j, k]
-        if not (s > PIVOT_MIN):
-            ok = 0
+        smallest = wp.min(smallest, s)
+        if not (s > 0.0):
             s = 1.0
         ljj = wp.sqrt(s)
         L[j, j] = ljj
@@ -71,6 +72,17 @@ def cholesky_solve6(A: wp.spatial_matrix, rhs: wp.spatial_vector):
                     if k < j:
                         v -= L[i, k] * L[j, k]
                 L[i, j] = v / ljj
+    return L, smallest
+
+
+@wp.func
+def cholesky_solve6(A: wp.spatial_matrix, rhs: wp.spatial_vector):
+    """Solve ``A x = rhs`` for symmetric positive definite 6x6 ``A``; returns ``(x, ok)`` (ok: every pivot above
+    ``PIVOT_MIN``)."""
+    L, smallest = cholesky_factor6(A)
+    ok = int(0)
+    if smallest > PIVOT_MIN:
+        ok = 1
     y = wp.spatial_vector()
     for i in range(6):
         v = rhs[i]
@@ -120,32 +132,6 @@ def apply_increment(T: wp.mat44, omega: wp.vec3, tau: wp.vec3):
 
 
 @wp.func
-def min_squared_pivot(A: wp.spatial_matrix):
-    """Smallest ``L[j, j]^2`` of the Cholesky factorisation of a symmetric 6x6 ``A`` (<= 0 if not definite);
-    for a unit-diagonal ``A`` a lower bound of sorts on its smallest eigenvalue's scale."""
-    L = wp.spatial_matrix()
-    smallest = float(1.0e30)
-    for j in range(6):
-        s = A[j, j]
-        for k in range(6):
-            if k < j:
-                s -= L[j, k] * L[j, k]
-        smallest = wp.min(smallest, s)
-        if not (s > 0.0):
-            s = 1.0
-        ljj = wp.sqrt(s)
-        L[j, j] = ljj
-        for i in range(6):
-            if i > j:
-                v = A[i, j]
-                for k in range(6):
-                    if k < j:
-                        v -= L[i, k] * L[j, k]
-                L[i, j] = v / ljj
-    return smallest
-
-
-@wp.func
 def damped_step(n: vec32, lam: float, min_pixels: float):
     """``(xi, status)``: the Marquardt step of one object's normal equations (zero unless ``STEP_OK``)."""
     xi = wp.spatial_vector()
@@ -169,7 +155,8 @@ def damped_step(n: vec32, lam: float, min_pixels: float):
                 g[r] = n[GRADIENT_OFFSET + r] * scale[r]
                 for q in range(6):
                     A[r, q] = H[r, q] * scale[r] * scale[q]
-            if not (min_squared_pivot(A) > RCOND_MIN):
+            L, smallest = cholesky_factor6(A)
+            if not (smallest > RCOND_MIN):
                 code = STEP_SINGULAR
         if code == STEP_OK:
             for r in range(6):

@@ -27,11 +27,23 @@ def add(poses_pred: torch.Tensor, poses_gt: torch.Tensor, points: torch.Tensor) 
     return (_transform(poses_pred, points) - _transform(poses_gt, points)).norm(dim=-1).mean(-1)
 
 
-def add_s(poses_pred: torch.Tensor, poses_gt: torch.Tensor, points: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
-    """(B,) mean over predicted points of the distance to the nearest ground-truth point (symmetric objects)."""
+def add_s(poses_pred: torch.Tensor, poses_gt: torch.Tensor, points: torch.Tensor, chunk: int = 2048,
+          max_elements: int = 1 << 25) -> torch.Tensor:
+    """(B,) mean over predicted points of the distance to the nearest ground-truth point (symmetric objects).
+
+    The distance matrices are built in blocks of at most ``chunk`` predicted points and about ``max_elements``
+    entries (samples x points x points), so that memory stays bounded for large batches and meshes."""
     pred, gt = _transform(poses_pred, points), _transform(poses_gt, points)
-    nearest = torch.cat([torch.cdist(pred[:, s : s + chunk], gt).amin(-1) for s in range(0, pred.shape[1], chunk)], 1)
-    return nearest.mean(-1)
+    B, N = pred.shape[:2]
+    rows = max(1, max_elements // max(N, 1))  # (sample, point) rows per block
+    per_sample = max(1, min(B, rows // N)) if rows >= N else 1
+    chunk = max(1, min(N, rows, chunk))
+    out = []
+    for b0 in range(0, B, per_sample):
+        p, g = pred[b0 : b0 + per_sample], gt[b0 : b0 + per_sample]
+        nearest = torch.cat([torch.cdist(p[:, s : s + chunk], g).amin(-1) for s in range(0, N, chunk)], 1)
+        out.append(nearest.mean(-1))
+    return torch.cat(out)
 
 
 def add_or_add_s(poses_pred, poses_gt, points, symmetric) -> torch.Tensor:

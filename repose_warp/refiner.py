@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -164,7 +165,8 @@ class _Level:
     """Buffers and launches of one pyramid level (one image size, its iterations)."""
 
     def __init__(self, refiner: "Refiner", factor: int, iterations: int):
-        r = self.refiner = refiner
+        # a weak reference: a cycle level <-> refiner would keep the buffers alive until a full garbage collection
+        r = self.refiner = weakref.proxy(refiner)
         batch, dev, d = r.batch, r.batch.device, r.channels
         self.factor, self.iterations = factor, iterations
         self.height, self.width = r.height // factor, r.width // factor
