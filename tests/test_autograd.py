@@ -48,7 +48,7 @@ def problem(rwd, request):
 
 
 # the unrolled damped Gauss-Newton loop (every step taken, plain least squares): its derivatives are smooth
-PLAIN = dict(robust="none", step_control=False)
+PLAIN = dict(robust="none", step_control=False, pyramid=(1,))
 
 
 def loss(rwd, p, fmap, feats, iterations, damping=1e-3, options=PLAIN, accepted=None):
@@ -94,7 +94,7 @@ def test_gradient_through_robust_weights_and_step_control(rwd, problem, robust):
     finite differences over perturbations that keep the accept/reject pattern (checked at every evaluation).
     One iteration, whose step lowers the cost clearly; what a rejected step passes on is tested on the
     acceptance kernel itself (tests/test_step_control.py)."""
-    options = dict(robust=robust, robust_scale=0.2, step_control=True)  # residuals 0.02-0.1: weights 0.8-1
+    options = dict(robust=robust, robust_scale=0.2, step_control=True, pyramid=(1,))  # residuals 0.02-0.1: weights 0.8-1
     analytic, fd, r = directional_check(rwd, problem, "feature_map", 1, 1e-3, options)
     assert abs(fd) > 1e-3
     assert abs(analytic - fd) <= 2e-2 * abs(fd) + 2e-3, f"{robust}: analytic {analytic:.6f} vs finite differences {fd:.6f}"

@@ -34,7 +34,7 @@ def build(config: TrainConfig):
     # the loop the training evidence was measured with: damped Gauss-Newton steps at full resolution (the robust
     # loop's step control and pyramid are not yet measured in training)
     model = RePOSE(meshes, channels=config.channels, iterations=config.iterations, width=config.width,
-                   region=config.region, step_control=False, pyramid=(1,), robust="none").to(config.device)
+                   region=config.region, step_control=False, pyramid=(1,), robust="none", min_gradient=0.0).to(config.device)
     train_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.seed,
                                    config.device, config.image_scale)
     eval_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.eval_seed,
