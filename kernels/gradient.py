@@ -1,9 +1,9 @@
 """Image gradient of rendered features.
 
 Rule: 1-pixel central differences ``g_u = (F[x+1] - F[x-1]) / 2``, ``g_v = (F[y+1] - F[y-1]) / 2`` over
-every pixel of every channel. At the image border the missing neighbour repeats the border pixel (a half
-one-sided difference): the border of a crop is not an edge of the object, and zero padding there (the
-published code's rule) would invent one wherever the object is cut by the crop. Background pixels of
+every pixel of every channel. At the image border, with ``replicate_border`` the missing neighbour repeats the
+border pixel (a half one-sided difference): the border of a crop is not an edge of the object, and zero padding
+there (the published code's rule, ``replicate_border = 0``) invents one wherever the object is cut by the crop. Background pixels of
 ``F_rend`` hold the renderer's background value (0), so a stencil that straddles the silhouette differences
 against it. Which of these gradients enter the normal equations is decided by the region rule of
 :mod:`.normal_eqs`, not here.
@@ -17,6 +17,7 @@ def central_differences(
     features: wp.array2d(dtype=float),
     height: int,
     width: int,
+    replicate_border: int,
     grad_u: wp.array2d(dtype=float),
     grad_v: wp.array2d(dtype=float),
 ):
@@ -24,7 +25,9 @@ def central_differences(
     i, c = wp.tid()
     x = i % width
     y = (i // width) % height
-    here = features[i, c]
+    here = float(0.0)  # zero padding (the published code's rule)
+    if replicate_border != 0:
+        here = features[i, c]
     right = here
     left = here
     down = here

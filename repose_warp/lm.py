@@ -92,6 +92,8 @@ class LMOptions:
         converge_rotation / converge_translation: an object has converged when its last proposed step is below
             these (radians; fraction of the depth), or its last accepted step changed the cost by less than
             ``converge_cost`` (relative).
+        border: the image gradient at the image border: ``"replicate"`` (the border pixel repeats; a crop's edge
+            is not the object's) or ``"zero"`` (zero padding, the published code's rule).
         near: near plane of the renderer, metres (finite, > 0).
 
     Raises:
@@ -113,6 +115,7 @@ class LMOptions:
     converge_rotation: float = 1e-3
     converge_translation: float = 1e-3
     converge_cost: float = 1e-4
+    border: str = "replicate"
     near: float = 0.01
 
     def __post_init__(self):
@@ -124,6 +127,8 @@ class LMOptions:
             raise ValueError(f"region: expected one of {sorted(REGIONS)}, got {self.region!r}")
         if not isinstance(self.robust, str) or self.robust not in ROBUST_LOSSES:
             raise ValueError(f"robust: expected one of {sorted(ROBUST_LOSSES)}, got {self.robust!r}")
+        if self.border not in ("replicate", "zero"):
+            raise ValueError(f"border: expected 'replicate' or 'zero', got {self.border!r}")
         if not isinstance(self.step_control, bool):
             raise TypeError(f"step_control: expected a bool, got {type(self.step_control).__name__}")
         damping = _number("damping", self.damping)
@@ -175,7 +180,8 @@ class LMOptions:
     def published(cls, **changes) -> "LMOptions":
         """The published code's loop, for ablations: plain damped Gauss-Newton steps (no step control, plain least
         squares, no pyramid) over the mask and its ring."""
-        return cls(**{**dict(region="mask_ring", robust="none", step_control=False, pyramid=(1,)), **changes})
+        return cls(**{**dict(region="mask_ring", robust="none", step_control=False, pyramid=(1,), border="zero"),
+                      **changes})
 
 
 def pyramid_levels(iterations: int, pyramid: tuple) -> list[tuple[int, int]]:

@@ -241,7 +241,8 @@ class _Level:
         ren = work.render
         ren.launch(pose, self.intrinsics.w, r.vertex_features.w, float(opt.near), 0.0)
         wp.launch(gradient.central_differences, dim=(ren.num_pixels, r.channels), device=dev,
-                  inputs=[ren.features.w, self.height, self.width, work.grad_u.w, work.grad_v.w])
+                  inputs=[ren.features.w, self.height, self.width, int(opt.border == "replicate"), work.grad_u.w,
+                          work.grad_v.w])
         out.zero_()
         wp.launch(r.accumulate, dim=r.batch.batch * self.pixels_padded, block_dim=BLOCK_DIM, device=dev,
                   inputs=[ren.face_id.w, self.target_mask.w, int(use_mask), opt.region_code(use_mask), ren.points.w,

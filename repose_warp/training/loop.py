@@ -31,10 +31,10 @@ def build(config: TrainConfig):
     config.validate()
     meshes, symmetric = linemod_meshes(config.data or default_models_dir(), config.objects)
     backgrounds = [read_image(config.background)] if config.background else []
-    # the loop the training evidence was measured with: damped Gauss-Newton steps at full resolution (the robust
-    # loop's step control and pyramid are not yet measured in training)
+    # the loop the training evidence was measured with: damped Gauss-Newton steps at full resolution, zero-padded
+    # gradient (the robust loop's step control, pyramid and border rule are not yet measured in training)
     model = RePOSE(meshes, channels=config.channels, iterations=config.iterations, width=config.width,
-                   region=config.region, step_control=False, pyramid=(1,), robust="none", min_gradient=0.0).to(config.device)
+                   region=config.region, step_control=False, pyramid=(1,), robust="none", border="zero").to(config.device)
     train_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.seed,
                                    config.device, config.image_scale)
     eval_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.eval_seed,
