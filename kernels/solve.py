@@ -18,7 +18,7 @@ Status codes per object (``status[b]``): ``STEP_OK`` (0) a full step; ``STEP_EMP
 ``min_pixels`` selected pixels (object off screen, behind the camera, empty mask); ``STEP_SINGULAR`` (2) too
 little information: fewer than ``min_pixels`` informative pixels (a featureless texture), a diagonal entry of
 ``H`` that is zero or not finite, a Jacobi-scaled ``H`` whose smallest Cholesky pivot (undamped) is below
-``RCOND_MIN``, or a non-finite solution; ``STEP_CLIPPED`` (3) a step shortened by the trust region. EMPTY and
+``min_rcond``, or a non-finite solution; ``STEP_CLIPPED`` (3) a step shortened by the trust region. EMPTY and
 SINGULAR leave the pose as it is.
 """
 
@@ -33,7 +33,6 @@ STEP_EMPTY = wp.constant(1)
 STEP_SINGULAR = wp.constant(2)
 STEP_CLIPPED = wp.constant(3)
 PIVOT_MIN = wp.constant(1.0e-6)  # on the Jacobi-scaled system, whose diagonal is 1 + lambda
-RCOND_MIN = wp.constant(1.0e-10)  # smallest squared pivot of the undamped Jacobi-scaled H (unit diagonal)
 
 
 @wp.func
@@ -132,7 +131,7 @@ def apply_increment(T: wp.mat44, omega: wp.vec3, tau: wp.vec3):
 
 
 @wp.func
-def damped_step(n: vec32, lam: float, min_pixels: float):
+def damped_step(n: vec32, lam: float, min_pixels: float, min_rcond: float):
     """``(xi, status)``: the Marquardt step of one object's normal equations (zero unless ``STEP_OK``)."""
     xi = wp.spatial_vector()
     code = STEP_OK
@@ -156,7 +155,7 @@ def damped_step(n: vec32, lam: float, min_pixels: float):
                 for q in range(6):
                     A[r, q] = H[r, q] * scale[r] * scale[q]
             L, smallest = cholesky_factor6(A)
-            if not (smallest > RCOND_MIN):
+            if not (smallest > min_rcond):
                 code = STEP_SINGULAR
         if code == STEP_OK:
             for r in range(6):
@@ -177,6 +176,7 @@ def solve_step(
     normal_eqs: wp.array(dtype=vec32),
     damping: wp.array(dtype=float),
     min_pixels: float,
+    min_rcond: float,
     max_rotation: float,
     max_translation: float,
     poses_in: wp.array(dtype=wp.mat44),
@@ -188,7 +188,7 @@ def solve_step(
     see the module docstring. Every output is written exactly once (Warp's adjoints of array writes need it)."""
     b = wp.tid()
     T = poses_in[b]
-    xi, code = damped_step(normal_eqs[b], wp.max(damping[b], 0.0), min_pixels)
+    xi, code = damped_step(normal_eqs[b], wp.max(damping[b], 0.0), min_pixels, min_rcond)
     omega = wp.vec3(xi[0], xi[1], xi[2])
     tau = wp.vec3(xi[3], xi[4], xi[5])
     shrink = float(1.0)

@@ -89,6 +89,8 @@ class LMOptions:
         min_gradient: an interior pixel (its stencil away from the silhouette) is informative when its image
             gradient norm (all channels, feature units per pixel) exceeds this; fewer than ``min_pixels`` of them
             (a featureless texture, whatever its silhouette) is ``STEP_SINGULAR``.
+        min_rcond: smallest squared Cholesky pivot of the undamped Jacobi-scaled ``H`` (unit diagonal) below which
+            the system counts as ill-conditioned (``STEP_SINGULAR``); 0 disables the check.
         converge_rotation / converge_translation: an object has converged when its last proposed step is below
             these (radians; fraction of the depth), or its last accepted step changed the cost by less than
             ``converge_cost`` (relative).
@@ -112,6 +114,7 @@ class LMOptions:
     max_translation: float = 0.03
     min_pixels: float = 16
     min_gradient: float = 1e-4
+    min_rcond: float = 1e-10
     converge_rotation: float = 1e-3
     converge_translation: float = 1e-3
     converge_cost: float = 1e-4
@@ -141,7 +144,7 @@ class LMOptions:
                 raise ValueError(f"{name}: must be a positive finite number, got {getattr(self, name)!r}")
         if not (1 < _number("damping_factor", self.damping_factor) < math.inf):
             raise ValueError(f"damping_factor: must be a finite number > 1, got {self.damping_factor!r}")
-        for name in ("min_pixels", "min_gradient"):
+        for name in ("min_pixels", "min_gradient", "min_rcond"):
             value = _number(name, getattr(self, name))
             if not (0 <= value < math.inf):
                 raise ValueError(f"{name}: must be a finite number >= 0, got {getattr(self, name)!r}")

@@ -257,7 +257,7 @@ class _Level:
         self._render_and_reduce(self.initial_work, self.initial_pose, self.initial_reduced, use_mask)
         for it in self.iterations_buffers:
             wp.launch(solve.solve_step, dim=B, device=dev,
-                      inputs=[it.current_in, it.damping_in, float(opt.min_pixels), float(opt.max_rotation),
+                      inputs=[it.current_in, it.damping_in, float(opt.min_pixels), float(opt.min_rcond), float(opt.max_rotation),
                               float(opt.max_translation), it.pose_in, it.candidate, it.steps, it.status])
             self._render_and_reduce(it.work, it.candidate, it.reduced, use_mask)
             wp.launch(solve.accept_step, dim=B, device=dev,

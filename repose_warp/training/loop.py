@@ -32,9 +32,10 @@ def build(config: TrainConfig):
     meshes, symmetric = linemod_meshes(config.data or default_models_dir(), config.objects)
     backgrounds = [read_image(config.background)] if config.background else []
     # the loop the training evidence was measured with: damped Gauss-Newton steps at full resolution, zero-padded
-    # gradient (the robust loop's step control, pyramid and border rule are not yet measured in training)
+    # gradient, no information checks (the robust loop is not yet measured in training)
     model = RePOSE(meshes, channels=config.channels, iterations=config.iterations, width=config.width,
-                   region=config.region, step_control=False, pyramid=(1,), robust="none", border="zero").to(config.device)
+                   region=config.region, step_control=False, pyramid=(1,), robust="none", border="zero",
+                   min_gradient=0.0, min_rcond=0.0).to(config.device)
     train_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.seed,
                                    config.device, config.image_scale)
     eval_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.eval_seed,
