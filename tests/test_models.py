@@ -1,5 +1,6 @@
 """Model shapes and end-to-end gradient flow through RePOSE."""
 
+import pytest
 import torch
 
 import repose_warp as rw
@@ -11,17 +12,99 @@ from conftest import TEST_DEVICE, ellipsoid_mesh
 
 def test_unet_shapes_and_errors():
     net = UNet(out_channels=5, width=8, decoder_width=16)
-    y = net(torch.rand(2, 3, 32, 40))
-    assert y.shape == (2, 32, 40, 5) and y.is_contiguous()
-    import pytest
+    y, logits = net(torch.rand(2, 3, 32, 40))
+    assert y.shape == (2, 32, 40, 5) and y.is_contiguous() and y.dtype == torch.float32
+    assert logits.shape == (2, 32, 40) and logits.dtype == torch.float32
 
     with pytest.raises(ValueError, match="multiples of 8"):
         net(torch.rand(1, 3, 30, 40))
 
 
+def test_mask_loss_is_balanced_bce_and_learns():
+    """mask_loss equals a hand-written class-balanced BCE, and a few steps of it on the mask head alone make the
+    head's mask match a fixed target (the loss falls, the IoU rises)."""
+    from repose_warp.training import mask_loss
+
+    torch.manual_seed(0)
+    logits = torch.randn(2, 8, 8)
+    target = torch.zeros(2, 8, 8, dtype=torch.bool)
+    target[0, 2:5, 2:5] = True
+    target[1, :, :4] = True
+    loss = mask_loss(logits, target)
+    for b in range(2):
+        p = target[b].float().mean().clamp(1e-3, 0.5)
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(logits[b], target[b].float(), reduction="none")
+        expected = (torch.where(target[b], 0.5 / p, 0.5 / (1 - p)) * bce).mean()
+        assert torch.allclose(loss[b], expected, rtol=1e-5)
+    net = UNet(out_channels=3, width=8, decoder_width=16)
+    images = torch.rand(2, 3, 32, 32)
+    images[0, :, 8:20, 8:20] = 1.0  # a bright square: the "object"
+    visible = torch.zeros(2, 32, 32, dtype=torch.bool)
+    visible[0, 8:20, 8:20] = True
+    visible[1, 16:, 16:] = True
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    first = None
+    for _ in range(60):
+        _, logits = net(images)
+        loss = mask_loss(logits, visible).mean()
+        first = first if first is not None else float(loss.detach())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    _, logits = net(images)
+    iou = ((logits > 0) & visible).sum() / ((logits > 0) | visible).sum()
+    assert float(loss.detach()) < 0.3 * first and float(iou) > 0.8, (first, float(loss.detach()), float(iou))
+
+
+def test_encoder_loads_torchvision_format_weights(tmp_path):
+    """The encoder's state dict has torchvision resnet18's names and shapes (checked against torchvision itself
+    where it is installed); such a file, with fc and a "module." prefix, loads; a wrong one is refused."""
+    from repose_warp.models.unet import ResNet18Encoder, load_encoder_weights
+
+    enc = ResNet18Encoder(64)
+    own = enc.state_dict()
+    assert len(own) == 120 and own["layer4.1.conv2.weight"].shape == (512, 512, 3, 3)
+    assert own["layer2.0.downsample.0.weight"].shape == (128, 64, 1, 1)
+    try:
+        import torchvision
+    except ImportError:
+        torchvision = None
+    if torchvision is not None:
+        tv = {k: v for k, v in torchvision.models.resnet18().state_dict().items() if not k.startswith("fc.")}
+        assert {k: tuple(v.shape) for k, v in tv.items()} == {k: tuple(v.shape) for k, v in own.items()}
+    donor = ResNet18Encoder(64)
+    for p in donor.parameters():
+        torch.nn.init.normal_(p)
+    state = {f"module.{k}": v for k, v in donor.state_dict().items()}
+    state["module.fc.weight"], state["module.fc.bias"] = torch.zeros(1000, 512), torch.zeros(1000)
+    torch.save({"state_dict": state}, tmp_path / "r18.pth")
+    ignored = load_encoder_weights(enc, str(tmp_path / "r18.pth"))
+    assert ignored == ["fc.bias", "fc.weight"]
+    assert torch.equal(enc.layer3[1].conv1.weight, donor.layer3[1].conv1.weight)
+    with pytest.raises(ValueError, match="not a ResNet-18 of this width"):
+        load_encoder_weights(ResNet18Encoder(32), str(tmp_path / "r18.pth"))
+    with pytest.raises(ValueError, match="no such file"):
+        load_encoder_weights(enc, str(tmp_path / "missing.pth"))
+
+    class Evil:
+        def __reduce__(self):
+            return (open, (str(tmp_path / "pwned"), "w"))
+
+    torch.save({"conv1.weight": Evil()}, tmp_path / "evil.pth")
+    with pytest.raises(ValueError, match="not a plain torch state dict"):
+        load_encoder_weights(enc, str(tmp_path / "evil.pth"))
+    assert not (tmp_path / "pwned").exists()
+
+
 def test_texture_net():
     t = TextureNet(7, out_channels=4)
     assert t().shape == (7, 4)
+    init = torch.rand(7, 3) - 0.5
+    t = TextureNet(7, out_channels=5, init=init)  # starts as the identity on the first 3 channels
+    assert torch.equal(t()[:, :3], init) and torch.equal(t()[:, 3:], torch.zeros(7, 2))
+    t().sum().backward()  # and every part can learn from there
+    assert t.latent.grad.abs().sum() > 0 and t.mlp[2].weight.grad[:, 6:].abs().sum() > 0
 
 
 def test_repose_gradients_reach_every_learned_part(rwd):
@@ -42,4 +125,5 @@ def test_repose_gradients_reach_every_learned_part(rwd):
     loss.backward()
     assert model.textures["blob"].latent.grad.abs().sum() > 0
     assert model.unet.head.weight.grad.abs().sum() > 0
+    assert out.mask_logits.shape == (1, *size) and out.target_mask.dtype == torch.bool
     assert model.damping.raw.grad is not None and torch.isfinite(model.damping.raw.grad)

@@ -193,62 +193,73 @@ class SyntheticGenerator:
             return None
         return torch.Generator(device=self.device).manual_seed(self.seed * 1_000_003 + index + 7_777_777)
 
-    # --- image synthesis helpers (all driven by the batch's generator; images built on self.device) ---
+    # --- image synthesis helpers: the small random draws come from the batch's (CPU) generator, all of them
+    # up front and batched; the images are built on self.device with batched tensor operations (no per-sample
+    # loop over image-sized work, no host synchronisation) ---
     def _backgrounds(self, size, gen):
-        S, dev = self.crop, self.device
-        out = []
-        for _ in range(size):
-            kind = int(torch.randint(3 if self.backgrounds else 2, (1,), generator=gen))
-            if kind == 2:
-                src = self._background_tensors[int(torch.randint(len(self.backgrounds), (1,), generator=gen))]
+        S, dev, B = self.crop, self.device, size
+        kinds = torch.randint(3 if self.backgrounds else 2, (B,), generator=gen)
+        # stripes / checker of two random colours
+        c0, c1 = torch.rand(B, 3, generator=gen), torch.rand(B, 3, generator=gen)
+        period = (4 + torch.randint(40, (B,), generator=gen)).float()
+        angle = torch.rand(B, generator=gen) * math.pi
+        checker = torch.rand(B, generator=gen) >= 0.5
+        # smooth colour noise
+        low = torch.rand(B, 3, 8, 8, generator=gen)
+        yy, xx = torch.meshgrid(torch.arange(S, device=dev, dtype=torch.float32),
+                                torch.arange(S, device=dev, dtype=torch.float32), indexing="ij")
+        per = period.to(dev)[:, None, None]
+        stripes = torch.floor((xx * angle.cos().to(dev)[:, None, None] + yy * angle.sin().to(dev)[:, None, None]) / per) % 2
+        squares = (torch.floor(xx / per) + torch.floor(yy / per)) % 2
+        pattern = torch.where(checker.to(dev)[:, None, None], squares, stripes)[..., None]
+        out = c0.to(dev)[:, None, None] * (1 - pattern) + c1.to(dev)[:, None, None] * pattern
+        noise = torch.nn.functional.interpolate(low.to(dev), size=(S, S), mode="bicubic", align_corners=False)
+        out = torch.where((kinds == 1).to(dev)[:, None, None, None], noise.permute(0, 2, 3, 1).clamp(0, 1), out)
+        if self.backgrounds:  # crops of real frames
+            source = torch.randint(len(self.backgrounds), (B,), generator=gen)
+            corner = torch.rand(B, 2, generator=gen)
+            crops = []
+            for b in torch.nonzero(kinds == 2).flatten().tolist():
+                src = self._background_tensors[int(source[b])]
                 h, w = src.shape[:2]
-                y = int(torch.randint(max(h - S, 0) + 1, (1,), generator=gen))
-                x = int(torch.randint(max(w - S, 0) + 1, (1,), generator=gen))
-                crop = src[y : y + S, x : x + S].float() / 255
-                out.append(torch.nn.functional.pad(crop.permute(2, 0, 1), (0, S - crop.shape[1], 0, S - crop.shape[0]),
-                                                   mode="replicate").permute(1, 2, 0))
-            elif kind == 1:  # smooth colour noise
-                low = torch.rand(1, 3, 8, 8, generator=gen).to(dev)
-                out.append(torch.nn.functional.interpolate(low, size=(S, S), mode="bicubic", align_corners=False)[0]
-                           .permute(1, 2, 0).clamp(0, 1))
-            else:  # stripes / checker of two random colours
-                c0, c1 = torch.rand(3, generator=gen).to(dev), torch.rand(3, generator=gen).to(dev)
-                period = 4 + int(torch.randint(40, (1,), generator=gen))
-                yy, xx = torch.meshgrid(torch.arange(S, device=dev), torch.arange(S, device=dev), indexing="ij")
-                angle = torch.rand(1, generator=gen).item() * math.pi
-                u = (xx * math.cos(angle) + yy * math.sin(angle)) // period
-                pattern = (u % 2).float() if torch.rand(1, generator=gen).item() < 0.5 else (
-                    ((xx // period) + (yy // period)) % 2).float()
-                out.append(c0 * (1 - pattern[..., None]) + c1 * pattern[..., None])
-        return torch.stack(out)
+                y, x = int(corner[b, 0] * (max(h - S, 0) + 1)), int(corner[b, 1] * (max(w - S, 0) + 1))
+                crop = src[y : y + S, x : x + S].permute(2, 0, 1).float() / 255
+                crops.append((b, torch.nn.functional.pad(crop[None], (0, S - crop.shape[2], 0, S - crop.shape[1]),
+                                                         mode="replicate")[0].permute(1, 2, 0)))
+            if crops:
+                index = torch.tensor([b for b, _ in crops], device=dev)
+                out = out.index_copy(0, index, torch.stack([c for _, c in crops]))
+        return out
 
     def _occlude(self, img, mask, gen):
+        """An elliptic occluder of a random colour entering the object's box from one side, covering a fraction
+        of it drawn from the preset's range (batched)."""
         lo, hi = self.preset.occlusion
-        B, S = img.shape[0], self.crop
-        yy, xx = torch.meshgrid(torch.arange(S, device=img.device), torch.arange(S, device=img.device), indexing="ij")
-        img, mask = img.clone(), mask.clone()
-        for b in range(B):
-            frac = lo + (hi - lo) * torch.rand(1, generator=gen).item()
-            ys, xs = torch.nonzero(mask[b], as_tuple=True)
-            if frac <= 0 or ys.numel() == 0:
-                continue
-            y0, y1, x0, x1 = ys.min().item(), ys.max().item(), xs.min().item(), xs.max().item()
-            h, w = y1 - y0 + 1, x1 - x0 + 1
-            side = torch.randint(4, (1,), generator=gen).item()  # occluder enters from one side of the box
-            cut = frac * (h if side < 2 else w)
-            cy = y0 + (cut / 2 if side == 0 else h - cut / 2 if side == 1 else h * torch.rand(1, generator=gen).item())
-            cx = x0 + (cut / 2 if side == 2 else w - cut / 2 if side == 3 else w * torch.rand(1, generator=gen).item())
-            ry = max(cut / 2, 2) if side < 2 else h * (0.3 + 0.5 * torch.rand(1, generator=gen).item())
-            rx = max(cut / 2, 2) if side >= 2 else w * (0.3 + 0.5 * torch.rand(1, generator=gen).item())
-            occ = ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1
-            colour = torch.rand(3, generator=gen).to(img.device)
-            img[b][occ] = colour
-            mask[b] &= ~occ
-        return img, mask
+        B, S, dev = img.shape[0], self.crop, img.device
+        frac = (lo + (hi - lo) * torch.rand(B, generator=gen)).to(dev)
+        side = torch.randint(4, (B,), generator=gen).to(dev)
+        r1, r2 = torch.rand(B, generator=gen).to(dev), torch.rand(B, generator=gen).to(dev)
+        colour = torch.rand(B, 3, generator=gen).to(dev)
+        idx = torch.arange(S, device=dev, dtype=torch.float32)
+        rows, cols = mask.any(2), mask.any(1)  # (B, S)
+        y0 = torch.where(rows, idx, float(S)).amin(1)
+        y1 = torch.where(rows, idx, -1.0).amax(1)
+        x0 = torch.where(cols, idx, float(S)).amin(1)
+        x1 = torch.where(cols, idx, -1.0).amax(1)
+        h, w = y1 - y0 + 1, x1 - x0 + 1
+        vertical = side < 2  # enters from the top (0) or the bottom (1); else from the left (2) or the right (3)
+        cut = frac * torch.where(vertical, h, w)
+        cy = y0 + torch.where(side == 0, cut / 2, torch.where(side == 1, h - cut / 2, h * r1))
+        cx = x0 + torch.where(side == 2, cut / 2, torch.where(side == 3, w - cut / 2, w * r1))
+        ry = torch.where(vertical, (cut / 2).clamp(min=2), h * (0.3 + 0.5 * r2))
+        rx = torch.where(vertical, w * (0.3 + 0.5 * r2), (cut / 2).clamp(min=2))
+        v = lambda t: t[:, None, None]  # noqa: E731
+        occ = ((idx[None, :, None] - v(cy)) / v(ry)) ** 2 + ((idx[None, None, :] - v(cx)) / v(rx)) ** 2 <= 1
+        occ &= v((frac > 0) & rows.any(1))
+        return torch.where(occ[..., None], colour[:, None, None], img), mask & ~occ
 
     def _jitter(self, img, gen, device_gen=None):
-        B = img.shape[0]
-        dev = img.device
+        B, S, dev = img.shape[0], img.shape[1], img.device
         bright = (1 + 0.4 * (torch.rand(B, 1, 1, 1, generator=gen) - 0.5)).to(dev)
         contrast = (1 + 0.4 * (torch.rand(B, 1, 1, 1, generator=gen) - 0.5)).to(dev)
         sat = (1 + 0.4 * (torch.rand(B, 1, 1, 1, generator=gen) - 0.5)).to(dev)
@@ -256,21 +267,16 @@ class SyntheticGenerator:
         img = grey + (img - grey) * sat
         img = (img - 0.5) * contrast + 0.5
         img = img * bright
-        x = img.permute(0, 3, 1, 2)
+        # Gaussian blur of sigma in [0, 1.2) (none below 0.3), separable 7 taps, one grouped convolution each way
         sigma = torch.rand(B, generator=gen) * 1.2
-        out = []
-        for b in range(B):
-            s = float(sigma[b])
-            if s > 0.3:
-                k = torch.arange(-3, 4, dtype=torch.float32, device=dev)
-                w = torch.exp(-k**2 / (2 * s * s))
-                w = (w / w.sum())
-                xb = torch.nn.functional.conv2d(x[b : b + 1].transpose(0, 1), w.view(1, 1, 1, 7), padding=(0, 3))
-                xb = torch.nn.functional.conv2d(xb, w.view(1, 1, 7, 1), padding=(3, 0)).transpose(0, 1)
-                out.append(xb)
-            else:
-                out.append(x[b : b + 1])
-        x = torch.cat(out)
+        k = torch.arange(-3, 4, dtype=torch.float32)
+        taps = torch.exp(-k**2 / (2 * sigma.clamp(min=0.3)[:, None] ** 2))
+        taps = torch.where((sigma > 0.3)[:, None], taps / taps.sum(1, keepdim=True), (k == 0).float())
+        taps = taps.repeat_interleave(3, 0).to(dev)  # (B*3, 7)
+        x = img.permute(0, 3, 1, 2).reshape(1, B * 3, S, S)
+        x = torch.nn.functional.conv2d(x, taps.view(B * 3, 1, 1, 7), padding=(0, 3), groups=B * 3)
+        x = torch.nn.functional.conv2d(x, taps.view(B * 3, 1, 7, 1), padding=(3, 0), groups=B * 3)
+        x = x.view(B, 3, S, S)
         if device_gen is None:  # the CPU stream: noise first, then its amplitude
             noise = torch.randn(x.shape, generator=gen)
             noise = (noise * (0.03 * torch.rand(B, 1, 1, 1, generator=gen))).to(dev)

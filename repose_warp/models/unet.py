@@ -1,40 +1,55 @@
-"""ResNet-18 encoder and U-Net decoder that turn an image into the d-channel feature map F_inp."""
+"""ResNet-18 encoder and U-Net decoder: an image -> the d-channel feature map F_inp and the object's mask logits."""
 
 from __future__ import annotations
+
+import os
 
 import torch
 from torch import nn
 
+__all__ = ["BasicBlock", "ResNet18Encoder", "UNet", "load_encoder_weights"]
+
 
 class BasicBlock(nn.Module):
+    """torchvision's ResNet BasicBlock (same module names), with dilation (torchvision's raises for dilation > 1)."""
+
     def __init__(self, cin: int, cout: int, stride: int = 1, dilation: int = 1):
         super().__init__()
         self.conv1 = nn.Conv2d(cin, cout, 3, stride, padding=dilation, dilation=dilation, bias=False)
         self.bn1 = nn.BatchNorm2d(cout)
+        self.relu = nn.ReLU(inplace=True)
         self.conv2 = nn.Conv2d(cout, cout, 3, 1, padding=dilation, dilation=dilation, bias=False)
         self.bn2 = nn.BatchNorm2d(cout)
-        self.down = None
+        self.downsample = None
         if stride != 1 or cin != cout:
-            self.down = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+            self.downsample = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
 
     def forward(self, x):
-        y = torch.relu(self.bn1(self.conv1(x)))
+        y = self.relu(self.bn1(self.conv1(x)))
         y = self.bn2(self.conv2(y))
-        return torch.relu(y + (x if self.down is None else self.down(x)))
+        return self.relu(y + (x if self.downsample is None else self.downsample(x)))
 
 
 class ResNet18Encoder(nn.Module):
-    """ResNet-18 with dilated last stages (output stride 8, as PVNet's backbone), randomly initialised.
+    """ResNet-18 with dilated last stages (output stride 8, as PVNet's backbone).
 
-    ``forward(x)`` with x (B, 3, H, W) returns the skip features
-    ``[s2 (B,64,H/2,W/2), s4 (B,64,H/4,W/4), s8 (B,512,H/8,W/8)]``.
+    The modules and parameter names and shapes are torchvision's ``resnet18`` (``conv1``, ``bn1``,
+    ``layer1``..``layer4``, blocks with ``conv1/bn1/conv2/bn2/downsample``; its ``fc`` is not used): any state
+    dict of a torchvision ResNet-18 (ImageNet, or a pose estimator's backbone) loads into it with
+    :func:`load_encoder_weights`. Strides 2 of layer3 and layer4 are replaced by dilations 2 and 4 (no weight
+    changes shape). Randomly initialised (``width=64``: ResNet-18 itself; other widths: a slimmer copy).
+
+    ``forward(x)`` with x (B, 3, H, W) normalised returns the skip features
+    ``[s2 (B,w,H/2,W/2), s4 (B,w,H/4,W/4), s8 (B,8w,H/8,W/8)]``.
     """
 
     def __init__(self, width: int = 64):
         super().__init__()
         w = width
-        self.stem = nn.Sequential(nn.Conv2d(3, w, 7, 2, 3, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True))
-        self.pool = nn.MaxPool2d(3, 2, 1)
+        self.conv1 = nn.Conv2d(3, w, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(w)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
         self.layer1 = nn.Sequential(BasicBlock(w, w), BasicBlock(w, w))
         self.layer2 = nn.Sequential(BasicBlock(w, 2 * w, 2), BasicBlock(2 * w, 2 * w))
         self.layer3 = nn.Sequential(BasicBlock(2 * w, 4 * w, 1, 2), BasicBlock(4 * w, 4 * w, 1, 2))
@@ -42,10 +57,51 @@ class ResNet18Encoder(nn.Module):
         self.channels = (w, w, 8 * w)
 
     def forward(self, x):
-        s2 = self.stem(x)
-        s4 = self.layer1(self.pool(s2))
+        s2 = self.relu(self.bn1(self.conv1(x)))
+        s4 = self.layer1(self.maxpool(s2))
         s8 = self.layer4(self.layer3(self.layer2(s4)))
         return [s2, s4, s8]
+
+
+_PREFIXES = ("module.", "backbone.", "encoder.", "resnet.", "unet.encoder.")
+
+
+def load_encoder_weights(encoder: ResNet18Encoder, source) -> list:
+    """Load a torchvision-format ResNet-18 state dict into ``encoder``; returns the keys it ignored.
+
+    ``source``: a path (``torch.load(..., weights_only=True)``: a pickle that would run code is refused) or a
+    dict; a checkpoint with the state dict under ``state_dict`` or ``model`` is unwrapped, and the prefixes
+    ``module.``, ``backbone.``, ``encoder.``, ``resnet.`` are stripped. ``fc.*`` (the classifier) and other keys
+    the encoder does not have are ignored and returned; a missing encoder key or a shape that differs raises
+    ValueError naming them (nothing is loaded then)."""
+    if isinstance(source, (str, os.PathLike)):
+        try:
+            state = torch.load(source, map_location="cpu", weights_only=True)
+        except FileNotFoundError:
+            raise ValueError(f"encoder weights: {source}: no such file") from None
+        except Exception as exc:  # weights_only refusal, truncated or foreign file
+            raise ValueError(f"encoder weights: {source}: not a plain torch state dict ({exc.__class__.__name__}: "
+                             f"{str(exc).splitlines()[0][:200]})") from None
+    else:
+        state = source
+    for key in ("state_dict", "model"):
+        if isinstance(state, dict) and isinstance(state.get(key), dict):
+            state = state[key]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError("encoder weights: expected a state dict of tensors")
+    own = encoder.state_dict()
+    # the one prefix (if any) under which the encoder's keys are found is stripped from every key that has it
+    prefix = next((p for p in _PREFIXES if any(k.startswith(p) and k[len(p):] in own for k in state)), "")
+    renamed = {k[len(prefix):] if prefix and k.startswith(prefix) else k: v for k, v in state.items()}
+    missing = [k for k in own if k not in renamed]
+    wrong = [f"{k} {tuple(renamed[k].shape)} (expected {tuple(own[k].shape)})" for k in own
+             if k in renamed and renamed[k].shape != own[k].shape]
+    if missing or wrong:
+        raise ValueError("encoder weights: not a ResNet-18 of this width: "
+                         + (f"missing {missing[:5]}{'...' if len(missing) > 5 else ''} " if missing else "")
+                         + (f"shape mismatch {wrong[:3]}" if wrong else ""))
+    encoder.load_state_dict({k: renamed[k] for k in own})
+    return sorted(k for k in renamed if k not in own)
 
 
 def conv_bn_lrelu(cin, cout):
@@ -53,10 +109,14 @@ def conv_bn_lrelu(cin, cout):
 
 
 class UNet(nn.Module):
-    """Encoder + decoder with skip connections up to full resolution (the published decoder's shape).
+    """Encoder + decoder with skip connections up to full resolution (the published decoder's shape), with two
+    heads on the last level: the d feature channels F_inp and one channel of mask logits (the object's
+    visible pixels).
 
-    ``forward(images)``: images (B, 3, H, W) float in [0, 1], H and W multiples of 8 -> features
-    (B, H, W, d) channels-last float32 (the layout :func:`repose_warp.refine` takes).
+    ``forward(images)``: images (B, 3, H, W) float in [0, 1], H and W multiples of 8 -> ``(features, mask_logits)``:
+    features (B, H, W, d) channels-last float32 (the layout :func:`repose_warp.refine` takes) and mask_logits
+    (B, H, W) float32 (``> 0``: the object). Under ``torch.autocast`` the convolutions run in the autocast
+    dtype and both outputs come back as float32.
     """
 
     def __init__(self, out_channels: int = 3, width: int = 64, decoder_width: int = 64):
@@ -69,10 +129,11 @@ class UNet(nn.Module):
         self.up2 = conv_bn_lrelu(dw + c2, dw // 2)
         self.up1 = conv_bn_lrelu(dw // 2 + 3, dw // 2)
         self.head = nn.Conv2d(dw // 2, out_channels, 1)
+        self.mask_head = nn.Conv2d(dw // 2, 1, 1)
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
+    def forward(self, images: torch.Tensor):
         if images.ndim != 4 or images.shape[1] != 3 or images.shape[2] % 8 or images.shape[3] % 8:
             raise ValueError(f"images: expected (B, 3, H, W) with H, W multiples of 8, got {tuple(images.shape)}")
         x = (images - self.mean) / self.std
@@ -81,5 +142,8 @@ class UNet(nn.Module):
         y = self.up8(s8)
         y = self.up4(torch.cat([up(y, size=s4.shape[-2:], mode="bilinear", align_corners=False), s4], 1))
         y = self.up2(torch.cat([up(y, size=s2.shape[-2:], mode="bilinear", align_corners=False), s2], 1))
-        y = self.up1(torch.cat([up(y, size=images.shape[-2:], mode="bilinear", align_corners=False), images], 1))
-        return self.head(y).permute(0, 2, 3, 1).contiguous()
+        y = self.up1(torch.cat([up(y, size=images.shape[-2:], mode="bilinear", align_corners=False),
+                                images.to(y.dtype)], 1))
+        features = self.head(y).float().permute(0, 2, 3, 1).contiguous()
+        mask_logits = self.mask_head(y).float()[:, 0].contiguous()
+        return features, mask_logits
