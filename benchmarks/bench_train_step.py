@@ -1,9 +1,16 @@
-"""Where a training step's time goes: synthetic batch, forward (U-Net + 5 LM iterations + loss), backward and
-optimiser step, each timed with a device synchronisation around it; medians over ``--repeats`` steps after
-``--warmup`` steps. Example: ``python benchmarks/bench_train_step.py --device cuda --batch-size 16``.
+"""Where a training step's time goes, and what a step costs in a steady stream.
 
-The synchronisations serialise host and device, so the sum is an upper bound of a training step's time; the
-split is what this script is for (the training loop itself runs without them)."""
+Two measurements, both after ``--warmup`` steps:
+
+* **parts** (per step, medians over ``--repeats`` steps): synthetic batch, forward (U-Net, and for the refine
+  stage the unrolled LM and the loss), backward, optimiser step. On CUDA each part is bracketed by CUDA events
+  recorded on the stream, with no synchronisation inside the step; on the CPU by the host clock.
+* **stream**: ``--repeats`` steps back to back, timed by one pair of CUDA events around all of them (host clock on
+  the CPU): the time a step adds to a training run, with host and device work overlapping as they do in
+  ``repose-warp train``.
+
+Example: ``python benchmarks/bench_train_step.py --device cuda --batch-size 16 --stage refine --json step.json``
+"""
 
 import argparse
 import json
@@ -17,9 +24,45 @@ import torch
 from repose_warp import training as T
 
 
-def sync(device):
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize()
+class Clock:
+    """Marks on the device's stream (CUDA events) or the host clock (CPU); read after one synchronisation."""
+
+    def __init__(self, device):
+        self.cuda = torch.device(device).type == "cuda"
+        self.marks = []
+
+    def mark(self):
+        if self.cuda:
+            e = torch.cuda.Event(enable_timing=True)
+            e.record()
+            self.marks.append(e)
+        else:
+            self.marks.append(time.perf_counter())
+
+    def intervals_ms(self):
+        if self.cuda:
+            torch.cuda.synchronize()
+            return [a.elapsed_time(b) for a, b in zip(self.marks, self.marks[1:])]
+        return [1e3 * (b - a) for a, b in zip(self.marks, self.marks[1:])]
+
+
+def one_step(model, opt, gen, cfg, stage, index, clock=None):
+    mark = clock.mark if clock else (lambda: None)
+    mark()
+    batch = gen.batch(index, cfg.batch_size)
+    mark()
+    if stage == "features":
+        loss, _ = T.feature_stage_loss(model, batch, cfg.diff_region, cfg.mask_weight)
+    else:
+        loss, _, _ = T.compute_loss(model, batch, cfg.alpha, cfg.iterations, cfg.diff_region, cfg.add_loss,
+                                    cfg.mask_weight)
+    mark()
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    mark()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+    opt.step()
+    mark()
 
 
 def main(argv=None) -> int:
@@ -31,41 +74,46 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--crop", type=int, default=256)
     ap.add_argument("--width", type=int, default=64)
-    ap.add_argument("--region", default="mask_ring")
-    ap.add_argument("--warmup", type=int, default=3)
-    ap.add_argument("--repeats", type=int, default=10)
-    ap.add_argument("--json", help="write the medians (seconds) to this file")
+    ap.add_argument("--iterations", type=int, default=5)
+    ap.add_argument("--stage", default="refine", choices=["features", "refine"])
+    ap.add_argument("--amp", action=argparse.BooleanOptionalAction, default=True,
+                    help="bf16 autocast + channels-last U-Net on CUDA")
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--json", help="write the results (milliseconds) to this file")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     cfg = T.TrainConfig(objects=args.objects, data=args.data, background=args.background, device=args.device,
-                        batch_size=args.batch_size, crop=args.crop, width=args.width, region=args.region,
-                        eval_samples=0, alpha=1.0)
+                        batch_size=args.batch_size, crop=args.crop, width=args.width, iterations=args.iterations,
+                        eval_samples=0, amp=args.amp, stage=args.stage)
     model, gen, _ = T.build(cfg)
+    model.train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    rows = {"data": [], "forward": [], "backward": [], "step": []}
-    for i in range(args.warmup + args.repeats):
-        sync(args.device)
-        t0 = time.perf_counter()
-        batch = gen.batch(i, args.batch_size)
-        sync(args.device)
-        t1 = time.perf_counter()
-        loss, _, _ = T.compute_loss(model, batch, cfg.alpha, cfg.iterations)
-        sync(args.device)
-        t2 = time.perf_counter()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sync(args.device)
-        t3 = time.perf_counter()
-        if i >= args.warmup:
-            for key, value in zip(rows, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
-                rows[key].append(value)
-    medians = {k: statistics.median(v) for k, v in rows.items()}
-    logging.info("batch %d, crop %d, %s: %s -> %.2f steps/s", args.batch_size, args.crop, args.device,
-                 ", ".join(f"{k} {1e3 * v:.1f} ms" for k, v in medians.items()), 1 / medians["step"])
+    for i in range(args.warmup):
+        one_step(model, opt, gen, cfg, args.stage, i)
+    parts = {"data": [], "forward": [], "backward": [], "optimizer": [], "step": []}
+    for i in range(args.repeats):
+        clock = Clock(args.device)
+        one_step(model, opt, gen, cfg, args.stage, args.warmup + i, clock)
+        times = clock.intervals_ms()
+        for key, value in zip(parts, times + [sum(times)]):
+            parts[key].append(value)
+    medians = {k: statistics.median(v) for k, v in parts.items()}
+    clock = Clock(args.device)
+    clock.mark()
+    for i in range(args.repeats):
+        one_step(model, opt, gen, cfg, args.stage, 10_000 + i)
+    clock.mark()
+    stream_ms = clock.intervals_ms()[0] / args.repeats
+    card = torch.cuda.get_device_name() if clock.cuda else "cpu"
+    logging.info("%s, stage %s, batch %d, crop %d, %d iterations, amp %s", card, args.stage, args.batch_size,
+                 args.crop, args.iterations, args.amp)
+    logging.info("| part | median ms |\n| --- | --- |\n%s", "\n".join(f"| {k} | {v:.2f} |" for k, v in medians.items()))
+    logging.info("stream: %.2f ms a step (%d steps back to back) -> %.1f steps/s, %.0f samples/s", stream_ms,
+                 args.repeats, 1e3 / stream_ms, 1e3 * args.batch_size / stream_ms)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"args": vars(args), "median_s": medians}, f, indent=1)
+            json.dump({"card": card, "args": vars(args), "median_ms": medians, "stream_ms": stream_ms}, f, indent=1)
     return 0
 
 

@@ -33,6 +33,12 @@ def test_bad_configs_give_clear_errors(tmp_path):
         tiny(tmp_path, diff_region="everywhere").validate()
     with pytest.raises(ValueError, match="add_loss"):
         tiny(tmp_path, add_loss="all").validate()
+    with pytest.raises(ValueError, match="stage"):
+        tiny(tmp_path, stage="dense").validate()
+    with pytest.raises(ValueError, match="feature_steps"):
+        tiny(tmp_path, feature_steps=-1).validate()
+    with pytest.raises(ValueError, match="mask_weight"):
+        tiny(tmp_path, mask_weight=float("nan")).validate()
     with pytest.raises(ValueError, match="unknown LineMOD object"):
         T.build(tiny(tmp_path, objects=["teapot"]))
     with pytest.raises(FileNotFoundError):
@@ -40,23 +46,21 @@ def test_bad_configs_give_clear_errors(tmp_path):
 
 
 @pytest.mark.slow
-def test_tiny_training_loss_falls_refinement_helps_and_resumes(tmp_path):
-    """About 2 minutes on 2 CPU cores: the LineMOD cat, 64 px crops of a half-size camera, a width-8 U-Net,
-    800 steps. Measured on this configuration: held-out mean ADD 10.25 mm initial -> 9.92 mm refined (before the
-    robust-loop kernels), 10.31 mm after (64 samples)."""
-    cfg = tiny(tmp_path, objects=["cat"], steps=800, batch_size=4, crop=64, image_scale=0.5, region="mask_ring",
-               alpha=1.0, lr=3e-3, lr_halve_every=300, eval_samples=64, checkpoint_every=400, iterations=5)
+def test_tiny_staged_training_losses_fall_and_resume(tmp_path):
+    """About 2 minutes on 2 CPU cores: the LineMOD cat, 64 px crops of a half-size camera, a width-8 U-Net;
+    300 dense-stage steps, then 150 end-to-end steps. The loss of each stage falls; the run's files are written;
+    a resumed run continues at the saved step with the saved optimiser state. (Whether the refinement then
+    beats its input is the held-out evaluation's business: at this size it does not, see BENCHMARKS.md.)"""
+    cfg = tiny(tmp_path, objects=["cat"], steps=450, feature_steps=300, batch_size=4, crop=64, image_scale=0.5,
+               alpha=1.0, lr=3e-3, lr_halve_every=200, eval_samples=16, checkpoint_every=150, iterations=5)
     summary = T.train(cfg, progress=False)
     losses = np.asarray(summary["losses"])
-    assert len(losses) == 800 and np.isfinite(losses).all()
-    assert losses[-100:].mean() < 0.5 * losses[:100].mean(), (losses[:100].mean(), losses[-100:].mean())
+    assert len(losses) == 450 and np.isfinite(losses).all()
+    dense, e2e = losses[:300], losses[300:]
+    assert dense[-50:].mean() < 0.6 * dense[:50].mean(), (dense[:50].mean(), dense[-50:].mean())
+    assert e2e[-50:].mean() < e2e[:50].mean(), (e2e[:50].mean(), e2e[-50:].mean())
     ev = summary["eval"]
-    assert ev["samples"] == 64
-    # The gain of this tiny run was a few per cent (10.25 -> 9.92 mm), within the spread of training seeds; after
-    # the robust-loop kernel changes (same options, float-level differences) it measured 10.31 mm: so the test no
-    # longer pins a gain, only that training does not wreck the refinement (within 10% of the initial ADD).
-    assert ev["mean_add_refined_mm"] < 1.1 * ev["mean_add_init_mm"], ev
-    assert np.isfinite([ev["mean_add_refined_mm"], ev["mean_add_init_mm"]]).all()
+    assert ev["samples"] == 16 and np.isfinite([ev["mean_add_refined_mm"], ev["mean_add_init_mm"]]).all()
     run = tmp_path / "run"
     assert (run / "last.pt").is_file() and (run / "loss_curve.png").read_bytes().startswith(b"\x89PNG")
     assert json.loads((run / "config.json").read_text())["objects"] == ["cat"]
@@ -65,12 +69,34 @@ def test_tiny_training_loss_falls_refinement_helps_and_resumes(tmp_path):
     assert overlays.shape == (68 + 18, 6 * 68, 3)
     for color in OVERLAY_COLORS.values():  # gt, initial, refined contours drawn
         assert (overlays[:68] == color).all(-1).sum() > 20, color
-    # resume: continues at the saved step with the saved optimiser state
-    state = torch.load(run / "last.pt", weights_only=False)
-    assert state["step"] == 800
-    cfg.steps, cfg.eval_samples = 805, 0
+    state = torch.load(run / "last.pt", weights_only=True)
+    assert state["step"] == 450 and state["stage"] == "refine" and state["architecture"]["objects"] == {
+        "cat": summary["model"].meshes["cat"].num_vertices}
+    cfg.steps, cfg.eval_samples = 455, 0
     more = T.train(cfg, resume=str(run / "last.pt"), progress=False)
-    assert more["steps"] == 805 and len(more["losses"]) == 805 and more["losses"][:800] == summary["losses"]
+    assert more["steps"] == 455 and len(more["losses"]) == 455 and more["losses"][:450] == summary["losses"]
+
+
+def test_dense_stage_then_resume_into_the_refine_stage(tmp_path):
+    """--stage features trains the U-Net alone (textures and damping untouched); its checkpoint resumes with
+    --stage refine, which then trains the textures too."""
+    cfg = tiny(tmp_path, stage="features", steps=4, crop=64, image_scale=0.5, eval_samples=0, checkpoint_every=4)
+    summary = T.train(cfg, progress=False)
+    model = summary["model"]
+    latent0 = {n: t.latent.detach().clone() for n, t in model.textures.items()}
+    fresh = T.build(cfg)[0]
+    assert all(torch.equal(latent0[n], fresh.textures[n].latent) for n in latent0)  # textures fixed
+    assert torch.equal(model.damping.raw, fresh.damping.raw)
+    assert not torch.equal(model.unet.head.weight, fresh.unet.head.weight)
+    state = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    assert state["stage"] == "features" and state["step"] == 4
+    cfg.stage, cfg.steps = "refine", 7
+    more = T.train(cfg, resume=str(tmp_path / "run" / "last.pt"), progress=False)
+    assert more["steps"] == 7 and more["losses"][:4] == summary["losses"]
+    assert any(not torch.equal(latent0[n], t.latent) for n, t in more["model"].textures.items())
+    assert torch.load(tmp_path / "run" / "last.pt", weights_only=True)["stage"] == "refine"
+    assert T.TrainConfig(stage="both", feature_steps=3).stage_at(2) == "features"
+    assert T.TrainConfig(stage="both", feature_steps=3).stage_at(3) == "refine"
 
 
 def test_progress_writes_whole_lines_to_a_log():

@@ -1,8 +1,10 @@
-"""Training RePOSE end to end on synthetic renders of real meshes (the published code has no training).
+"""Training RePOSE on synthetic renders of real meshes (the published code has no training), in two stages.
 
-``L = L_ADD(-S) + alpha * L_diff`` (:mod:`.loss`), with ``L_diff`` the squared difference of ``F_inp`` and the
-texture rendered at the ground-truth pose over the visible object, divided by its area; Adam, learning rate
-halved on a schedule; the LM iterations unrolled. Modules: :mod:`.config` (the run's options), :mod:`.loss`,
+The dense stage (``--stage features``) trains the U-Net alone: ``L = L_diff + mask_weight * L_mask``, F_inp
+regressing the textures rendered at the ground-truth pose (fixed at their normalised-coordinate start) over the
+visible object, and the mask head the visible mask. The end-to-end stage (``--stage refine``) unrolls the LM on
+the predicted mask: ``L = L_ADD(-S) + alpha * L_diff + mask_weight * L_mask`` (:mod:`.loss`), textures
+learnable. ``--stage both`` (default) runs the first, then the second. Adam, learning rate halved on a schedule. Modules: :mod:`.config` (the run's options), :mod:`.loss`,
 :mod:`.checkpoint` (atomic, ``weights_only`` loading), :mod:`.report` (progress, evaluation, overlays, loss
 curve), :mod:`.loop` (``build``, ``train``), :mod:`.cli` (``repose-warp train``).
 """
@@ -10,8 +12,8 @@ curve), :mod:`.loop` (``build``, ``train``), :mod:`.cli` (``repose-warp train``)
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import FIELD_HELP, TrainConfig
 from .loop import build, train
-from .loss import add_errors, add_loss_weights, compute_loss, diff_mask
+from .loss import add_errors, add_loss_weights, compute_loss, diff_mask, feature_stage_loss, mask_loss
 from .report import Progress, evaluate, save_overlays
 
 __all__ = ["TrainConfig", "FIELD_HELP", "build", "train", "compute_loss", "add_errors", "add_loss_weights",
-           "diff_mask", "Progress", "evaluate", "save_overlays", "load_checkpoint", "save_checkpoint"]
+           "diff_mask", "feature_stage_loss", "mask_loss", "Progress", "evaluate", "save_overlays", "load_checkpoint", "save_checkpoint"]

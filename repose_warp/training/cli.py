@@ -25,6 +25,9 @@ def parser() -> argparse.ArgumentParser:
         value = getattr(defaults, f.name)
         if f.name == "objects":
             ap.add_argument("--objects", nargs="+", default=value, help=FIELD_HELP[f.name])
+        elif isinstance(value, bool):
+            ap.add_argument(f"--{f.name.replace('_', '-')}", action=argparse.BooleanOptionalAction, default=value,
+                            help=FIELD_HELP[f.name])
         else:
             ap.add_argument(f"--{f.name.replace('_', '-')}", type=type(value), default=value,
                             help=FIELD_HELP[f.name])

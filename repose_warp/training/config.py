@@ -12,6 +12,7 @@ from ..lm import REGIONS, region_help
 
 DIFF_REGIONS = ("object", "crop")  # pixels of L_diff, see loss.diff_mask
 ADD_LOSSES = ("final", "ramp")  # which iterates L_ADD(-S) scores, see loss.add_loss_weights
+STAGES = ("features", "refine", "both")  # see TrainConfig.stage_at
 MIN_CROP = 32  # the U-Net's output stride is 8; smaller crops hold no object
 
 
@@ -23,16 +24,21 @@ class TrainConfig:
     data: str = ""  # BOP/LineMOD models folder; default: $REPOSE_WARP_DATA/linemod/models or ../shared/data/...
     background: str = ""  # a real frame for background crops (YCB-Video 000001); optional
     preset: str = "lm"
+    stage: str = "both"
+    feature_steps: int = 1000  # with stage "both": the first this many steps are the dense stage
     steps: int = 2000
     batch_size: int = 4
     lr: float = 1e-3
     lr_halve_every: int = 500
     alpha: float = 0.1
+    mask_weight: float = 1.0
     iterations: int = 5
     crop: int = 256
     image_scale: float = 1.0  # scale of the LineMOD camera (0.5: objects half as large, for CPU runs)
     width: int = 64
     channels: int = 3
+    encoder_weights: str = ""  # a torchvision-format ResNet-18 state dict to start the encoder from
+    amp: bool = True  # bf16 autocast + channels-last for the U-Net on CUDA
     region: str = "interior"  # pixel rule of the LM normal equations (see repose_warp.REGIONS)
     diff_region: str = "object"  # pixels of L_diff: "object" (visible object, published) or "crop" (+ background)
     add_loss: str = "final"  # L_ADD(-S) of the final pose (published) or "ramp": of every iterate, weighted k
@@ -43,6 +49,13 @@ class TrainConfig:
     max_minutes: float = 0.0  # stop (and checkpoint) after this much training time; 0 = no limit
     device: str = "cuda" if torch.cuda.is_available() else "cpu"
     out: str = "runs/repose"
+
+    def stage_at(self, step: int) -> str:
+        """The stage of step ``step`` (0-based): "features" (the dense stage: the U-Net regresses the textures
+        rendered at the ground truth and the mask; textures fixed) or "refine" (end to end through the LM)."""
+        if self.stage == "both":
+            return "features" if step < self.feature_steps else "refine"
+        return self.stage
 
     def validate(self) -> "TrainConfig":
         """Raise ValueError naming the field of the first bad value; returns self."""
@@ -62,7 +75,13 @@ class TrainConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and low < value < math.inf):
                 raise ValueError(f"{name}: must be a positive finite number, got {value!r}")
-        for name in ("alpha", "max_minutes"):
+        if self.stage not in STAGES:
+            raise ValueError(f"stage: expected one of {STAGES}, got {self.stage!r}")
+        if isinstance(self.feature_steps, bool) or not isinstance(self.feature_steps, int) or self.feature_steps < 0:
+            raise ValueError(f"feature_steps: must be an integer >= 0, got {self.feature_steps!r}")
+        if not isinstance(self.amp, bool):
+            raise ValueError(f"amp: must be True or False, got {self.amp!r}")
+        for name in ("alpha", "max_minutes", "mask_weight"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0 <= value < math.inf):
                 raise ValueError(f"{name}: must be a finite number >= 0, got {value!r}")
@@ -88,7 +107,8 @@ class TrainConfig:
 ARCHITECTURE_FIELDS = ("objects", "channels", "width")  # shapes of the weights: must match
 SCHEDULE_FIELDS = ("lr", "lr_halve_every")  # honoured: applied to the restored optimiser, and logged
 RUN_FIELDS = ("steps", "max_minutes", "checkpoint_every", "eval_samples", "eval_seed", "out", "device", "data",
-              "background")  # how long and where: free to change
+              "background", "stage", "feature_steps", "encoder_weights", "amp")  # how long, where, which stage
+# (a run resumes across stages: a dense-stage checkpoint continues with --stage refine), free to change
 
 
 # --help text of every TrainConfig field (the CLI is generated from the dataclass)
@@ -99,10 +119,15 @@ FIELD_HELP = {
     "background": "a real RGB frame (PNG) whose random crops are used as backgrounds, besides procedural ones",
     "preset": "initial-pose error model: 'lm' (PVNet on LineMOD, ~86%% ADD@0.1d) or 'lmo' (Occlusion-LineMOD, "
               "~41%%, heavier occlusion)",
-    "steps": "optimiser steps (one synthetic batch each)",
+    "stage": "what is trained: 'features' (dense stage: the U-Net regresses the textures rendered at the ground "
+             "truth over the visible object, and its mask; textures fixed), 'refine' (end to end: L_ADD(-S) + alpha "
+             "L_diff + mask loss through the unrolled LM, textures learnable) or 'both' (features, then refine)",
+    "feature_steps": "with --stage both: the first this many steps are the dense stage, the rest end to end",
+    "steps": "optimiser steps in all (one synthetic batch each), counted over both stages",
     "batch_size": "samples per step",
     "lr": "Adam learning rate",
     "lr_halve_every": "halve the learning rate every this many steps",
+    "mask_weight": "weight of the mask head's binary cross-entropy on the visible-object mask (both stages)",
     "alpha": "weight of L_diff (feature difference at the ground truth) in L = L_ADD(-S) + alpha * L_diff",
     "iterations": "unrolled Levenberg-Marquardt iterations per refinement",
     "crop": f"side of the square crops (pixels, a multiple of 8, >= {MIN_CROP}) around the initial pose's "
@@ -110,6 +135,10 @@ FIELD_HELP = {
     "image_scale": "scale of the LineMOD camera; 0.5 makes objects half as large (small CPU runs)",
     "width": "channel width of the U-Net decoder's first level",
     "channels": "feature channels d of F_inp and of the deep textures",
+    "encoder_weights": "a torchvision-format ResNet-18 state dict (.pth; ImageNet or a pose estimator's backbone) "
+                       "to start the encoder from; needs --width 64; default: random weights",
+    "amp": "run the U-Net in bf16 autocast with channels-last tensors on CUDA (the LM stays float32); "
+           "--no-amp for float32",
     "region": "pixels of the LM normal equations: " + region_help().replace("%", "%%"),
     "diff_region": "pixels of L_diff: 'object' (visible object, as published) or 'crop' (also the background)",
     "add_loss": "which poses L_ADD(-S) scores: 'final' (the refined pose, as published) or 'ramp' (every "

@@ -13,7 +13,7 @@ import torch
 from ..files import atomic_write_bytes
 from .checkpoint import load_checkpoint, resume_changes, save_checkpoint
 from .config import TrainConfig
-from .loss import compute_loss
+from .loss import compute_loss, feature_stage_loss
 from .report import Progress, evaluate, save_loss_curve, save_overlays
 
 logger = logging.getLogger("repose_warp.train")
@@ -31,11 +31,14 @@ def build(config: TrainConfig):
     config.validate()
     meshes, symmetric = linemod_meshes(config.data or default_models_dir(), config.objects)
     backgrounds = [read_image(config.background)] if config.background else []
-    # the loop the training evidence was measured with: damped Gauss-Newton steps at full resolution, zero-padded
-    # gradient, no information checks (the robust loop is not yet measured in training)
+    # the default (robust) loop, with the mask head's mask as the target mask
     model = RePOSE(meshes, channels=config.channels, iterations=config.iterations, width=config.width,
-                   region=config.region, step_control=False, pyramid=(1,), robust="none", border="zero",
-                   min_gradient=0.0, min_rcond=0.0).to(config.device)
+                   amp=config.amp, region=config.region).to(config.device)
+    if config.encoder_weights:
+        ignored = model.load_encoder_weights(config.encoder_weights)
+        logger.info("encoder initialised from %s (ignored: %s)", config.encoder_weights, ", ".join(ignored) or "none")
+    if config.amp and torch.device(config.device).type == "cuda":
+        model.unet.to(memory_format=torch.channels_last)
     train_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.seed,
                                    config.device, config.image_scale)
     eval_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.eval_seed,
@@ -73,40 +76,68 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
             _apply_schedule(opt, sched, config, step)
             logger.info("resume: honouring %s; learning rate now %.3g", ", ".join(
                 f"{k} {a!r} -> {b!r}" for k, (a, b) in changes.items()), opt.param_groups[0]["lr"])
-        logger.info("resumed from %s at step %d", resume, step)
+        logger.info("resumed from %s at step %d (%s stage)", resume, step, state.get("stage", "refine"))
     os.makedirs(config.out, exist_ok=True)
     atomic_write_bytes(os.path.join(config.out, "config.json"),
                        json.dumps(dataclasses.asdict(config), indent=1).encode(), overwrite=True)
 
     def save(tag):
         save_checkpoint({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                         "step": step, "losses": losses, "config": dataclasses.asdict(config)},
+                         "step": step, "losses": losses, "config": dataclasses.asdict(config),
+                         "stage": config.stage_at(max(step - 1, 0)), "architecture": model.architecture()},
                         os.path.join(config.out, f"{tag}.pt"))
         save_loss_curve(losses, os.path.join(config.out, "loss_curve.png"))
 
     bar = Progress(config.steps, step) if progress else None
     model.train()
     started = time.time()
+    pending = []  # per-step stats as device tensors, read back in groups (no host synchronisation per step)
+
+    def drain():
+        if pending:
+            keys = list(pending[0][1])
+            rows = torch.stack([torch.stack([st[k].float() for k in keys]) for _, st in pending]).cpu().tolist()
+            for (stage, _), row in zip(pending, rows):
+                losses.append(row[0])
+                if bar:
+                    bar.update(stage=stage, **dict(zip(keys, row)))
+            pending.clear()
+
+    stage = None
     while step < config.steps:
         if config.max_minutes > 0 and time.time() - started > 60 * config.max_minutes:
+            drain()
             logger.info("stopping at step %d: --max-minutes %.1f reached", step, config.max_minutes)
             save("last")
             break
+        if config.stage_at(step) != stage:
+            drain()
+            stage = config.stage_at(step)
+            logger.info("step %d: %s stage", step, stage)
         batch = train_gen.batch(step, config.batch_size)
-        loss, stats, _ = compute_loss(model, batch, config.alpha, config.iterations, config.diff_region,
-                                      config.add_loss)
+        if stage == "features":
+            loss, stats = feature_stage_loss(model, batch, config.diff_region, config.mask_weight)
+        else:
+            loss, stats, _ = compute_loss(model, batch, config.alpha, config.iterations, config.diff_region,
+                                          config.add_loss, config.mask_weight)
         opt.zero_grad(set_to_none=True)
-        if torch.isfinite(loss) and loss.requires_grad:
+        if loss.requires_grad:
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            norm = torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            finite = torch.isfinite(norm)  # a non-finite gradient is dropped, without waiting for the device
+            for p in model.parameters():
+                if p.grad is not None:
+                    p.grad = torch.where(finite, p.grad, 0.0)
             opt.step()
         sched.step()
         step += 1
-        losses.append(stats["loss"])
-        if bar:
-            bar.update(loss=stats["loss"], add_mm=stats["add_mm"], init_mm=stats["add0_mm"])
+        pending.append((stage, stats))
+        if len(pending) >= 20:
+            drain()
         if step % config.checkpoint_every == 0 or step == config.steps:
+            drain()
             save("last")
+    drain()
     if bar:
         bar.close()
     summary = {"steps": step, "losses": losses}

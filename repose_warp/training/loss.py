@@ -6,7 +6,7 @@ import torch
 
 from .config import ADD_LOSSES, DIFF_REGIONS
 
-__all__ = ["add_errors", "diff_mask", "add_loss_weights", "compute_loss"]
+__all__ = ["add_errors", "diff_mask", "add_loss_weights", "mask_loss", "feature_stage_loss", "compute_loss"]
 
 
 def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.Tensor, symmetric: torch.Tensor):
@@ -46,13 +46,61 @@ def add_loss_weights(add_loss: str, iterations: int) -> list:
     raise ValueError(f"add_loss: expected one of {ADD_LOSSES}, got {add_loss!r}")
 
 
-def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str = "object", add_loss: str = "final"):
-    """Training loss of one synthetic batch; returns (loss, stats dict, model output).
+def mask_loss(mask_logits: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    """(B,) binary cross-entropy of the mask head's logits (B,H,W) against the visible-object mask (B,H,W)
+    bool, averaged over each crop's pixels, the positives weighted so that they count as much as the
+    background (an object covers a few per cent of a crop)."""
+    target = visible.float()
+    pos = target.mean((1, 2), keepdim=True).clamp(1e-3, 0.5)
+    weight = torch.where(visible, 0.5 / pos, 0.5 / (1 - pos))
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(mask_logits, target, weight=weight, reduction="none")
+    return bce.mean((1, 2))
 
-    ``L = L_ADD(-S) [metres] + alpha * L_diff``; ``L_ADD(-S)``: mean ADD(-S) of the refined poses against the
-    ground truth, or a weighted sum over the iterates (:func:`add_loss_weights`); ``L_diff``: squared feature
-    difference of F_inp and the textures rendered at the ground truth, summed over channels, averaged over the
-    pixels of :func:`diff_mask`."""
+
+def _masked_mean_sq(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B,) squared difference summed over channels, averaged over the pixels of mask (B,H,W)."""
+    m = mask.unsqueeze(-1).float()
+    return (((a - b) ** 2) * m).sum((1, 2, 3)) / m.sum((1, 2, 3)).clamp(min=1)
+
+
+def _mask_iou(mask_logits: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    pred = mask_logits.detach() > 0
+    inter = (pred & visible).sum((1, 2)).float()
+    union = (pred | visible).sum((1, 2)).float().clamp(min=1)
+    return (inter / union).mean()
+
+
+def feature_stage_loss(model, batch, diff_region: str = "object", mask_weight: float = 1.0):
+    """The dense stage's loss of one synthetic batch; returns (loss, stats: 0-d tensors, detached).
+
+    ``L = L_diff + mask_weight * L_mask``: L_diff as in :func:`compute_loss`, with the textures fixed (their
+    current values, detached: at the start of training the normalised object coordinates), so the U-Net learns to
+    regress them; L_mask: :func:`mask_loss`. No refinement runs."""
+    from ..render import render
+
+    fmap, logits = model.features(batch.images)
+    meshes = [model.meshes[n] for n in batch.names]
+    with torch.no_grad():
+        feats = [f.detach() for f in model.vertex_features(batch.names)]
+        at_gt = render(meshes, feats, batch.poses_gt, batch.K, fmap.shape[1:3])
+    l_diff = _masked_mean_sq(fmap, at_gt.features, diff_mask(batch.masks, at_gt.mask, diff_region))
+    l_mask = mask_loss(logits, batch.masks)
+    loss = l_diff.mean() + mask_weight * l_mask.mean()
+    stats = {"loss": loss.detach(), "diff": l_diff.detach().mean(), "mask_bce": l_mask.detach().mean(),
+             "mask_iou": _mask_iou(logits, batch.masks)}
+    return loss, stats
+
+
+def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str = "object", add_loss: str = "final",
+                 mask_weight: float = 0.0):
+    """Training loss of one synthetic batch; returns (loss, stats: 0-d detached tensors, model output). Nothing
+    here waits for the device (no host synchronisation).
+
+    ``L = L_ADD(-S) [metres] + alpha * L_diff + mask_weight * L_mask``; ``L_ADD(-S)``: mean ADD(-S) of the
+    refined poses against the ground truth, or a weighted sum over the iterates (:func:`add_loss_weights`);
+    ``L_diff``: squared feature difference of F_inp and the textures rendered at the ground truth, summed over
+    channels, averaged over the pixels of :func:`diff_mask`; ``L_mask``: :func:`mask_loss` of the mask head
+    (whose hard mask the LM used)."""
     from ..render import interpolate_features, render
 
     weights = add_loss_weights(add_loss, iterations)
@@ -66,15 +114,15 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
         at_gt = render(meshes, [f.detach() for f in out.vertex_features], batch.poses_gt, batch.K,
                        out.feature_map.shape[1:3])
     f_gt = interpolate_features(at_gt, meshes, out.vertex_features)
-    mask = diff_mask(batch.masks, at_gt.mask, diff_region).unsqueeze(-1).float()
-    area = mask.sum((1, 2, 3)).clamp(min=1)
-    l_diff = (((out.feature_map - f_gt) ** 2) * mask).sum((1, 2, 3)) / area
+    l_diff = _masked_mean_sq(out.feature_map, f_gt, diff_mask(batch.masks, at_gt.mask, diff_region))
+    l_mask = mask_loss(out.mask_logits, batch.masks)
     # non-finite refinements (diverged poses) must not poison the optimiser: they are skipped
     ok = torch.stack([torch.isfinite(a) for _, a in scored]).all(0)
-    l_add = sum(w * a[ok].mean() for w, a in scored) if bool(ok.any()) else add.new_zeros(())
-    loss = l_add + alpha * l_diff.mean()
+    count = ok.sum().clamp(min=1)
+    l_add = sum(w * torch.where(ok, a, 0.0).sum() / count for w, a in scored)
+    loss = l_add + alpha * l_diff.mean() + mask_weight * l_mask.mean()
     with torch.no_grad():
         add0 = add_errors(model.meshes, batch.names, batch.poses_init, batch.poses_gt, batch.symmetric)
-    stats = {"loss": float(loss.detach()), "add_mm": float(add.detach().mean()) * 1e3, "add0_mm": float(add0.mean()) * 1e3,
-             "diff": float(l_diff.detach().mean())}
+    stats = {"loss": loss.detach(), "add_mm": add.detach().mean() * 1e3, "add0_mm": add0.mean() * 1e3,
+             "diff": l_diff.detach().mean(), "mask_iou": _mask_iou(out.mask_logits, batch.masks)}
     return loss, stats, out

@@ -28,7 +28,7 @@ class Progress:
         rate = (self.n - self.start) / max(time.time() - self.t0, 1e-9)
         eta = (self.total - self.n) / max(rate, 1e-9)
         bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        text = " ".join(f"{k} {v:.4g}" for k, v in stats.items())
+        text = " ".join(f"{k} {v}" if isinstance(v, str) else f"{k} {v:.4g}" for k, v in stats.items())
         line = f"[{bar}] {self.n}/{self.total} {text} ({rate:.2f} it/s, eta {eta:.0f}s)"
         if self.tty:
             self.stream.write(f"\r{line} ")
