@@ -1,7 +1,11 @@
-"""Geometric refinement demo: refine perturbed poses of a mesh against features rendered at the true pose.
+"""Refinement demos.
 
-The texture is the mesh's normalised object coordinates (no learning): this exercises rendering, Jacobians
-and the batched LM solver end to end. Default mesh: the Stanford bunny that ships with warp-lang.
+Geometric (default): refine perturbed poses of a mesh against features rendered at the true pose. The texture
+is the mesh's normalised object coordinates (no learning): this exercises rendering, Jacobians and the batched
+LM solver end to end. Default mesh: the Stanford bunny that ships with warp-lang.
+
+Learned (``--learned``): a shipped pretrained RePOSE model (:mod:`repose_warp.pretrained`) refines initial poses
+of its object in synthetic shaded crops (held-out seed), from the images alone; needs the LineMOD meshes.
 """
 
 from __future__ import annotations
@@ -67,6 +71,36 @@ def run(mesh=None, batch: int = 5, iterations: int = 10, rotation_deg: float = 8
             "result": result}
 
 
+def run_learned(model_spec: str = "", obj: str = "", count: int = 6, preset: str = "lm", device: str = "cpu",
+                seed: int = 4242, models_dir: str | None = None, out: str = "out/repose_demo_learned.png") -> dict:
+    """Refine ``count`` synthetic crops of ``obj`` with a pretrained model (name or checkpoint path; default:
+    the first shipped one) and write an overlay; returns per-sample ADD(-S) before and after (metres)."""
+    from . import pretrained
+    from .data.linemod import LINEMOD_SYMMETRIC
+    from .data.synthetic import SyntheticGenerator
+    from .training import add_errors, save_overlays
+
+    if not model_spec:
+        names = pretrained.available()
+        if not names:
+            raise ValueError("--learned: this installation ships no pretrained model (see repose_warp.pretrained)")
+        model_spec = names[0]
+    model = (pretrained.from_checkpoint(model_spec, device, models_dir) if os.path.isfile(model_spec)
+             else pretrained.load(model_spec, device, models_dir))
+    obj = obj or sorted(model.meshes)[0]
+    if obj not in model.meshes:
+        raise ValueError(f"--object {obj}: the model refines {sorted(model.meshes)}")
+    gen = SyntheticGenerator({obj: model.meshes[obj]}, preset, (), LINEMOD_SYMMETRIC, 256, seed, device)
+    batch = gen.batch(0, count)
+    with torch.no_grad():
+        result = model(batch.images, batch.names, batch.poses_init, batch.K)
+    before = add_errors(model.meshes, batch.names, batch.poses_init, batch.poses_gt, batch.symmetric).cpu()
+    after = add_errors(model.meshes, batch.names, result.poses, batch.poses_gt, batch.symmetric).cpu()
+    save_overlays(model, gen, out, count, model.iterations)
+    return {"object": obj, "before": before, "after": after, "diameter": float(model.meshes[obj].diameter),
+            "out": out}
+
+
 def main(argv=None) -> int:
     from .cli import HelpFormatter
 
@@ -85,8 +119,18 @@ def main(argv=None) -> int:
                     help="pixels of the LM normal equations: " + region_help())
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda[:N]")
     ap.add_argument("--seed", type=int, default=0, help="seed of the initial pose errors")
-    ap.add_argument("--out", default="out/repose_demo.png",
-                    help="overlay PNG (red: initial, green: refined); a rerun replaces it")
+    ap.add_argument("--out", default="",
+                    help="overlay PNG (red: initial, green: refined); a rerun replaces it (default: "
+                         "out/repose_demo.png, with --learned out/repose_demo_learned.png)")
+    learned = ap.add_argument_group("learned refinement (--learned)")
+    learned.add_argument("--learned", action="store_true",
+                         help="refine synthetic shaded crops of a LineMOD object with a pretrained model, from the "
+                              "image alone (needs the LineMOD meshes: --data or $REPOSE_WARP_DATA)")
+    learned.add_argument("--model", default="", help="shipped model name or training checkpoint (default: the "
+                                                      "first shipped model)")
+    learned.add_argument("--object", default="", help="object to refine (default: the model's first)")
+    learned.add_argument("--preset", default="lm", choices=["lm", "lmo"], help="initial-pose error preset")
+    learned.add_argument("--data", default="", help="LineMOD models folder (default: the data folder)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     import repose_warp as rw
@@ -94,6 +138,17 @@ def main(argv=None) -> int:
     from .cli import check_device_arg
 
     check_device_arg(ap, args.device)
+    if args.learned:
+        out_path = args.out or "out/repose_demo_learned.png"
+        res = run_learned(args.model, args.object, max(args.batch, 1), args.preset, args.device, args.seed + 4242,
+                          args.data or None, out_path)
+        d = res["diameter"]
+        logger.info("%s: ADD(-S) before -> after (mm; < 0.1 d = %.1f mm is correct)", res["object"], 100 * d)
+        for b, a in zip(res["before"].tolist(), res["after"].tolist()):
+            logger.info("  %7.2f -> %7.2f %s", 1e3 * b, 1e3 * a, "better" if a < b else "worse")
+        logger.info("wrote %s (blue: truth, red: initial, green: refined)", out_path)
+        return 0
+    args.out = args.out or "out/repose_demo.png"
     mesh = rw.load_mesh(args.mesh, scale=args.scale) if args.mesh else None
     out = run(mesh, args.batch, args.iterations, args.rotation, args.translation, device=args.device,
               seed=args.seed, region=args.region)

@@ -1,51 +1,48 @@
 #!/usr/bin/env bash
-# On the GPU machine (after the Warp bundle is staged into /tmp/rw_site): install the project and train one
-# run within a time budget; config.json, eval.json, loss_curve.png, eval_overlays.png and the log go to $OUT.
-# Usage: TRAIN_SECONDS=480 bash scripts/gpu_train.sh DATA_DIR RUN_DIR [repose-warp train args...]
-#   DATA_DIR holds linemod/models (and optionally 000001-color.png, used for background crops).
-#   A short probe run (same args, 120 steps) measures it/s; the run then gets --steps = rate x TRAIN_SECONDS and its
-#   learning rate is halved every quarter of them (unless the args set --steps / --lr-halve-every).
-#   DEADLINE=<epoch seconds> sets TRAIN_SECONDS to what is left of it after the probe, less EVAL_RESERVE
-#   (60 s) for start-up and evaluation, and caps the run with --max-minutes (a call's time limit, staging included).
-#   STEPS=N skips the probe; PROBE_ONLY=1 stops after it (probe in one call, the run in the next).
-#   STEP_BENCH=1 first times a training step's parts (benchmarks/bench_train_step.py, batch 16) into
-#   $OUT/step.json. Staging that fits two calls: send .device/p0 with the data (copy it to /tmp, it stays
-#   there while the machine is warm), then .device/p1 and .device/p2 together with this script.
+# On the GPU machine (after the Warp bundle is staged into /tmp/rw_site): train, continuing a run from its last
+# checkpoint, so that one training can span several calls of at most 10 minutes while the machine stays up.
+# Usage: STEPS=N DEADLINE=<epoch s> bash scripts/gpu_train.sh DATA_DIR RUN_DIR [repose-warp train args...]
+#   STEPS: the run's total optimiser steps (both stages); each call trains until DEADLINE (less EVAL_RESERVE,
+#     default 30 s, and what evaluation needs) and checkpoints RUN_DIR/last.pt; the next call with the same
+#     RUN_DIR resumes from it (RESUME=path takes another checkpoint, e.g. one brought back in the working tree).
+#   EVAL=N: held-out samples evaluated at the end of this call (default 0: none).
+#   EXPORT=NAME: write the model as shipped weights (float16 parts of <= 16 MiB, manifest.json) into
+#     $OUT/pretrained, with the run's eval.json when there is one.
+#   STEP_BENCH=1: first time a training step's parts (benchmarks/bench_train_step.py, batch 16, both stages).
+# config.json, eval.json, loss_curve.png, eval_overlays.png, the log and the step timings go to $OUT.
 set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 DATA="$1"; RUN="$2"; shift 2
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 source /tmp/rw_site/env.sh
-if [ ! -d /tmp/rw_proj/repose_warp ]; then
-  pip install -q --no-deps --no-build-isolation --no-index --target /tmp/rw_proj "$REPO" 2>&1 | grep -v "root' user" || true
-fi
+rm -rf /tmp/rw_proj  # this call's working tree, not an earlier call's
+pip install -q --no-deps --no-build-isolation --no-index --target /tmp/rw_proj "$REPO" 2>&1 | grep -v "root' user" || true
 export PYTHONPATH=/tmp/rw_proj${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/card.txt"
 BG=(); [ -f "$DATA/000001-color.png" ] && BG=(--background "$DATA/000001-color.png")
-ARGS=(--data "$DATA/linemod/models" "${BG[@]}" --device "${DEVICE:-cuda}" "$@")
-if [ "${STEP_BENCH:-0}" = 1 ]; then
-  (cd /tmp && python "$REPO/benchmarks/bench_train_step.py" --device "${DEVICE:-cuda}" --batch-size 16 \
-    --data "$DATA/linemod/models" "${BG[@]}" --json "$OUT/step.json" 2>&1 | grep -v "^Module\|^Warp\|^   " | tail -2)
-fi
+quiet() { grep -v "^Module\|^Warp\|^   "; }
 cd /tmp
-MAX_MIN=()
-train() { python -m repose_warp.cli train "${ARGS[@]}" "$@" 2>&1 | grep -v "^Module\|^Warp\|^   "; }
-if [ -z "${STEPS:-}" ]; then
-  train --steps 5 --eval-samples 0 --out /tmp/rw_probe > /dev/null   # compiles the kernels
-  # the probe's rate is its progress bar's (steps over loop time; start-up excluded). The wall-time
-  # difference of a 20- and a 120-step run, used before, read 23 it/s on an H200 that then trained at 12.4
-  train --steps 120 --eval-samples 0 --out /tmp/rw_probe_120 > "$OUT/probe.log"
-  RATE=$(grep -o '([0-9.]* it/s' "$OUT/probe.log" | tail -1 | tr -d '(' | cut -d' ' -f1)
-  RATE=${RATE:-1}
-  if [ -n "${DEADLINE:-}" ]; then   # epoch seconds by which the run and its evaluation must be done
-    TRAIN_SECONDS=$(( DEADLINE - $(date +%s) - ${EVAL_RESERVE:-60} ))
-    TRAIN_SECONDS=$(( TRAIN_SECONDS < 30 ? 30 : TRAIN_SECONDS ))  # --max-minutes 0 or less would mean no limit
-    MAX_MIN=(--max-minutes "$(python -c "print(round(${TRAIN_SECONDS} / 60, 2))")")
-  fi
-  STEPS=$(python -c "print(max(100, int($RATE * ${TRAIN_SECONDS:-480})))")
-  echo "probe: $RATE it/s -> --steps $STEPS" | tee "$OUT/probe.txt"
+if [ "${STEP_BENCH:-0}" = 1 ]; then
+  for stage in features refine; do
+    python "$REPO/benchmarks/bench_train_step.py" --device cuda --batch-size 16 --stage $stage \
+      --data "$DATA/linemod/models" "${BG[@]}" --json "$OUT/step_$stage.json" 2>&1 | quiet | tail -9
+  done
 fi
-[ "${PROBE_ONLY:-0}" = 1 ] && exit 0
-train --steps "$STEPS" --lr-halve-every $((STEPS / 4 + 1)) "${MAX_MIN[@]}" --out "$RUN" "$@" | tee "$OUT/train.log" | tail -4
+ARGS=(--data "$DATA/linemod/models" "${BG[@]}" --device cuda --steps "${STEPS:-6000}" --out "$RUN"
+      --eval-samples "${EVAL:-0}" "$@")
+RES="${RESUME:-}"; [ -z "$RES" ] && [ -f "$RUN/last.pt" ] && RES="$RUN/last.pt"
+[ -n "$RES" ] && ARGS+=(--resume "$RES")
+if [ -n "${DEADLINE:-}" ]; then
+  LEFT=$(( DEADLINE - $(date +%s) - ${EVAL_RESERVE:-30} - ${EVAL:-0} / 10 ))
+  LEFT=$(( LEFT < 30 ? 30 : LEFT ))
+  ARGS+=(--max-minutes "$(python -c "print(round($LEFT / 60, 2))")")
+fi
+python -m repose_warp.cli train "${ARGS[@]}" 2>&1 | quiet | tee -a "$OUT/train.log" | grep -v "^\[" | tail -6
+grep "^\[" "$OUT/train.log" | tail -2
 for f in config.json eval.json loss_curve.png eval_overlays.png; do [ -f "$RUN/$f" ] && cp "$RUN/$f" "$OUT/"; done
+if [ -n "${EXPORT:-}" ]; then
+  EV=(); [ -f "$RUN/eval.json" ] && EV=(--evaluation "$RUN/eval.json")
+  python -m repose_warp.pretrained export "$RUN/last.pt" --name "$EXPORT" --folder "$OUT/pretrained" "${EV[@]}" \
+    --training "{\"card\": \"$(cut -d, -f1 "$OUT/card.txt")\", \"date\": \"$(date -u +%F)\", \"args\": \"$*\"}" 2>&1 | quiet
+fi
 ls "$OUT"

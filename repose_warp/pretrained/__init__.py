@@ -1,0 +1,188 @@
+"""Pretrained RePOSE models shipped with the package.
+
+Each model is a float16 state dict split into parts of at most 16 MiB (``<name>.pt.000``, ``.001``, ...) and
+an entry in ``manifest.json`` (objects, architecture, SHA-256 of the joined bytes, how it was trained). The
+meshes are not shipped: a model's textures are per vertex of the BOP LineMOD meshes, read from a models folder
+at load time (``$REPOSE_WARP_DATA/linemod/models`` or ``../shared/data/linemod/models`` by default).
+
+>>> from repose_warp import pretrained
+>>> pretrained.available()                       # doctest: +SKIP
+['linemod4']
+>>> model = pretrained.load("ape", device="cuda")  # the model that knows the ape  # doctest: +SKIP
+
+``python -m repose_warp.pretrained export RUN/last.pt --name NAME`` writes a training checkpoint in this format.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import logging
+import os
+import sys
+
+import torch
+
+__all__ = ["available", "objects", "info", "load", "from_checkpoint", "export"]
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+PART_BYTES = 16 * 2**20  # each file of a model stays within 16 MiB
+logger = logging.getLogger("repose_warp.pretrained")
+
+
+def _manifest(folder: str = HERE) -> dict:
+    path = os.path.join(folder, "manifest.json")
+    if not os.path.isfile(path):
+        return {}
+    with open(path) as f:
+        return json.load(f)
+
+
+def available(folder: str = HERE) -> list[str]:
+    """Names of the shipped models (sorted)."""
+    return sorted(_manifest(folder))
+
+
+def objects(folder: str = HERE) -> dict[str, str]:
+    """``{object name: model name}`` of every object a shipped model refines."""
+    return {obj: name for name, entry in sorted(_manifest(folder).items()) for obj in entry["architecture"]["objects"]}
+
+
+def info(name: str, folder: str = HERE) -> dict:
+    """The manifest entry of a model (or of the model that knows object ``name``): objects, architecture,
+    files, sha256, training (command, steps, card, date) and its held-out evaluation where recorded."""
+    manifest = _manifest(folder)
+    if name not in manifest:
+        owners = objects(folder)
+        if name not in owners:
+            raise ValueError(f"pretrained: no model or object named {name!r}; models: {sorted(manifest)}, "
+                             f"objects: {sorted(owners)}")
+        name = owners[name]
+    return dict(manifest[name], name=name)
+
+
+def _read_parts(entry: dict, folder: str) -> bytes:
+    blob = b"".join(open(os.path.join(folder, f), "rb").read() for f in entry["files"])
+    digest = hashlib.sha256(blob).hexdigest()
+    if digest != entry["sha256"]:
+        raise ValueError(f"pretrained {entry['name']}: the weight files do not match the manifest's checksum "
+                         f"(sha256 {digest[:12]}... vs {entry['sha256'][:12]}...): damaged or incomplete files")
+    return blob
+
+
+def load(name: str, device=None, models_dir: str | None = None, folder: str = HERE):
+    """A shipped model as a :class:`repose_warp.models.RePOSE` in eval mode (float32 weights).
+
+    Args:
+        name: a model name from :func:`available` or an object name (the model that refines it).
+        device: torch device (default: CUDA when available, else the CPU).
+        models_dir: BOP LineMOD models folder holding the objects' meshes (default: the data folder).
+
+    The weights are read with ``torch.load(..., weights_only=True)`` after their SHA-256 is checked; a mesh
+    whose vertex count differs from the one the model was trained on raises ValueError."""
+    entry = info(name, folder)
+    arch = entry["architecture"]
+    try:
+        state = torch.load(io.BytesIO(_read_parts(entry, folder)), map_location="cpu", weights_only=True)
+    except ValueError:
+        raise
+    except Exception as exc:
+        raise ValueError(f"pretrained {entry['name']}: not a plain state dict (refused without running it): "
+                         f"{str(exc).splitlines()[0][:200]}") from None
+    return _build(arch, state, device, models_dir, f"pretrained {entry['name']}")
+
+
+def _build(arch: dict, state: dict, device, models_dir, what: str):
+    from ..data.linemod import default_models_dir, linemod_meshes
+    from ..models import RePOSE
+
+    meshes, _ = linemod_meshes(models_dir or default_models_dir(), list(arch["objects"]))
+    for obj, count in arch["objects"].items():
+        if meshes[obj].num_vertices != count:
+            raise ValueError(f"{what}: the mesh of {obj} has {meshes[obj].num_vertices} vertices, the model was "
+                             f"trained on {count} (a different mesh file)")
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    model = RePOSE(meshes, channels=arch["channels"], iterations=arch["iterations"], width=arch["width"],
+                   amp=device.type == "cuda", **arch.get("refine_options", {}))
+    try:
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    except RuntimeError as exc:
+        raise ValueError(f"{what}: weights do not fit the model: {str(exc).splitlines()[0][:300]}") from None
+    return model.to(device).eval()
+
+
+def from_checkpoint(path: str, device=None, models_dir: str | None = None):
+    """The model of a ``repose-warp train`` checkpoint (``last.pt``) as a :class:`~repose_warp.models.RePOSE` in
+    eval mode; read with ``weights_only=True`` like :func:`load`."""
+    from ..training.checkpoint import load_checkpoint
+
+    state = load_checkpoint(path, map_location="cpu")
+    if "architecture" not in state:
+        raise ValueError(f"{path}: a checkpoint without the model's architecture (written before 0.3)")
+    return _build(state["architecture"], state["model"], device, models_dir, str(path))
+
+
+def export(checkpoint: str, name: str, folder: str = HERE, training: dict | None = None,
+           evaluation: dict | None = None) -> dict:
+    """Write the model of a training checkpoint as shipped weights: float16 state dict in parts of at most
+    16 MiB into ``folder`` and its manifest entry (replacing one of the same name). Files are written
+    atomically; returns the entry."""
+    from ..files import atomic_write_bytes
+    from ..training.checkpoint import load_checkpoint
+
+    if not name.isidentifier():
+        raise ValueError(f"name: use letters, digits and underscores, got {name!r}")
+    state = load_checkpoint(checkpoint, map_location="cpu")
+    if "architecture" not in state:
+        raise ValueError(f"{checkpoint}: a checkpoint without the model's architecture (written before 0.3)")
+    half = {k: v.half() if v.is_floating_point() else v for k, v in state["model"].items()}
+    buf = io.BytesIO()
+    torch.save(half, buf)
+    blob = buf.getvalue()
+    os.makedirs(folder, exist_ok=True)
+    files = []
+    for k, start in enumerate(range(0, len(blob), PART_BYTES)):
+        files.append(f"{name}.pt.{k:03d}")
+        atomic_write_bytes(os.path.join(folder, files[-1]), blob[start : start + PART_BYTES], overwrite=True)
+    for stale in os.listdir(folder):  # parts of an earlier, larger export of this name
+        if stale.startswith(f"{name}.pt.") and stale not in files:
+            os.remove(os.path.join(folder, stale))
+    entry = {"architecture": state["architecture"], "files": files, "bytes": len(blob),
+             "sha256": hashlib.sha256(blob).hexdigest(), "steps": int(state["step"]),
+             "config": state.get("config", {}), "training": training or {}, "evaluation": evaluation or {}}
+    manifest = _manifest(folder)
+    manifest[name] = entry
+    atomic_write_bytes(os.path.join(folder, "manifest.json"), (json.dumps(manifest, indent=1) + "\n").encode(),
+                       overwrite=True)
+    return entry
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m repose_warp.pretrained",
+                                 description="List the shipped models, or export a training checkpoint as one.")
+    sub = ap.add_subparsers(dest="command", required=True)
+    sub.add_parser("list", help="the shipped models and their objects")
+    ex = sub.add_parser("export", help="write RUN/last.pt as float16 parts of <= 16 MiB and a manifest entry")
+    ex.add_argument("checkpoint")
+    ex.add_argument("--name", required=True, help="model name (letters, digits, underscores)")
+    ex.add_argument("--folder", default=HERE, help="where the parts and manifest.json go (default: the package)")
+    ex.add_argument("--training", default="{}", help="JSON: how it was trained (command, card, date)")
+    ex.add_argument("--evaluation", default="", help="an eval.json of the run to record")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if args.command == "list":
+        for name in available():
+            entry = info(name)
+            logger.info("%s: %s (%d steps, %.1f MB)", name, ", ".join(entry["architecture"]["objects"]),
+                        entry["steps"], entry["bytes"] / 1e6)
+        return 0
+    evaluation = json.load(open(args.evaluation)) if args.evaluation else None
+    entry = export(args.checkpoint, args.name, args.folder, json.loads(args.training), evaluation)
+    logger.info("wrote %s: %s (%.1f MB)", args.name, ", ".join(entry["files"]), entry["bytes"] / 1e6)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

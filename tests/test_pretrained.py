@@ -1,0 +1,91 @@
+"""Shipped weights: export of a checkpoint into float16 parts, safe loading, and (where weights ship) that each
+shipped model refines a held-out synthetic sample of its objects closer to the truth than its initial pose."""
+
+import hashlib
+import json
+
+import pytest
+import torch
+
+from repose_warp import pretrained
+from repose_warp import training as T
+
+from conftest import LINEMOD, TEST_DEVICE, linemod_path
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    linemod_path(1)
+    out = tmp_path_factory.mktemp("run")
+    cfg = T.TrainConfig(objects=["ape"], data=str(LINEMOD), steps=3, feature_steps=2, batch_size=2, crop=64,
+                        image_scale=0.5, width=8, iterations=2, eval_samples=0, device=TEST_DEVICE, out=str(out))
+    summary = T.train(cfg, progress=False)
+    return out / "last.pt", summary["model"]
+
+
+def test_export_splits_checks_and_loads(tiny_checkpoint, tmp_path, monkeypatch):
+    path, trained = tiny_checkpoint
+    monkeypatch.setattr(pretrained, "PART_BYTES", 100_000)  # small parts: several files for this small model
+    entry = pretrained.export(str(path), "tiny", str(tmp_path), training={"card": "cpu"})
+    assert len(entry["files"]) >= 2 and all((tmp_path / f).stat().st_size <= 100_000 for f in entry["files"])
+    assert pretrained.available(str(tmp_path)) == ["tiny"]
+    assert pretrained.objects(str(tmp_path)) == {"ape": "tiny"}
+    assert pretrained.info("ape", str(tmp_path))["name"] == "tiny"
+    model = pretrained.load("ape", device=TEST_DEVICE, models_dir=str(LINEMOD), folder=str(tmp_path))
+    assert not model.training and sorted(model.meshes) == ["ape"]
+    for (k, v), (k2, v2) in zip(model.state_dict().items(), trained.state_dict().items()):
+        assert k == k2
+        expected = v2.half().float() if v2.is_floating_point() else v2
+        assert torch.equal(v.cpu(), expected.cpu()), k
+    with pytest.raises(ValueError, match="no model or object named"):
+        pretrained.info("teapot", str(tmp_path))
+    # a smaller re-export of the same name removes the parts it no longer needs
+    monkeypatch.setattr(pretrained, "PART_BYTES", 16 * 2**20)
+    entry = pretrained.export(str(path), "tiny", str(tmp_path))
+    assert entry["files"] == ["tiny.pt.000"] and sorted(p.name for p in tmp_path.glob("tiny.pt.*")) == ["tiny.pt.000"]
+
+
+def test_damaged_or_crafted_weights_are_refused(tiny_checkpoint, tmp_path):
+    path, _ = tiny_checkpoint
+    pretrained.export(str(path), "tiny", str(tmp_path))
+    part = tmp_path / "tiny.pt.000"
+    blob = part.read_bytes()
+    part.write_bytes(blob[:-10])
+    with pytest.raises(ValueError, match="checksum"):
+        pretrained.load("tiny", TEST_DEVICE, str(LINEMOD), str(tmp_path))
+
+    class Evil:
+        def __reduce__(self):
+            return (open, (str(tmp_path / "pwned"), "w"))
+
+    import io
+
+    buf = io.BytesIO()
+    torch.save({"unet.head.weight": Evil()}, buf)
+    part.write_bytes(buf.getvalue())
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    manifest["tiny"]["sha256"] = hashlib.sha256(buf.getvalue()).hexdigest()  # even with a matching checksum
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="refused without running it"):
+        pretrained.load("tiny", TEST_DEVICE, str(LINEMOD), str(tmp_path))
+    assert not (tmp_path / "pwned").exists()
+
+
+@pytest.mark.parametrize("name", pretrained.available() or [pytest.param("none", marks=pytest.mark.skip(
+    reason="this checkout ships no pretrained weights (repose_warp/pretrained/manifest.json)"))])
+def test_shipped_model_refines_closer_than_its_input(name):
+    """Each object of each shipped model: 8 held-out synthetic crops (a seed training never used, 'lm' preset);
+    the refined mean ADD(-S) is below the initial one."""
+    from repose_warp.data.linemod import LINEMOD_SYMMETRIC
+    from repose_warp.data.synthetic import SyntheticGenerator
+
+    linemod_path(1)
+    model = pretrained.load(name, device=TEST_DEVICE, models_dir=str(LINEMOD))
+    for obj in sorted(model.meshes):
+        gen = SyntheticGenerator({obj: model.meshes[obj]}, "lm", (), LINEMOD_SYMMETRIC, 256, 777, TEST_DEVICE)
+        batch = gen.batch(0, 8)
+        with torch.no_grad():
+            out = model(batch.images, batch.names, batch.poses_init, batch.K)
+        before = T.add_errors(model.meshes, batch.names, batch.poses_init, batch.poses_gt, batch.symmetric)
+        after = T.add_errors(model.meshes, batch.names, out.poses, batch.poses_gt, batch.symmetric)
+        assert float(after.mean()) < float(before.mean()), (obj, before.tolist(), after.tolist())
