@@ -127,3 +127,40 @@ def test_repose_gradients_reach_every_learned_part(rwd):
     assert model.unet.head.weight.grad.abs().sum() > 0
     assert out.mask_logits.shape == (1, *size) and out.target_mask.dtype == torch.bool
     assert model.damping.raw.grad is not None and torch.isfinite(model.damping.raw.grad)
+
+
+def test_refine_frames_runs_the_unet_once_per_frame_and_refines_crops(rwd):
+    """Three objects in two 64x80 frames: one U-Net call on both frames; each object's result equals the
+    per-object call on the same window of that frame's features with the window's intrinsics."""
+    blob = ellipsoid_mesh(rings=8, segments=12)
+    dev = torch.device(TEST_DEVICE)
+    torch.manual_seed(0)
+    model = RePOSE({"blob": blob}, channels=3, iterations=2, width=8).to(dev).eval()
+    frames = torch.rand(2, 3, 64, 80, device=dev)
+    K = G.pinhole_intrinsics(64, 80, 150.0).to(dev).expand(2, 3, 3).clone()
+    K[1, 0, 2] += 7.0
+    poses = torch.eye(4).repeat(3, 1, 1)
+    poses[:, 2, 3] = 0.5
+    poses[:, 0, 3] = torch.tensor([-0.05, 0.06, 0.0])
+    poses = poses.to(dev)
+    calls = []
+    model.unet.register_forward_hook(lambda m, i, o: calls.append(i[0].shape))
+    with torch.no_grad():
+        out = model.refine_frames(frames, [0, 0, 1], ["blob"] * 3, poses, K, crop=32)
+    assert calls == [(2, 3, 64, 80)]
+    assert out.feature_map.shape == (3, 32, 32, 3) and out.crop_offsets.shape == (3, 2)
+    assert (out.crop_offsets >= 0).all() and (out.crop_offsets[:, 0] <= 80 - 32).all()
+    with torch.no_grad():
+        fmap, logits = model.features(frames)
+        for b, f in enumerate([0, 0, 1]):
+            x0, y0 = out.crop_offsets[b].tolist()
+            assert torch.equal(out.feature_map[b], fmap[f, y0 : y0 + 32, x0 : x0 + 32])
+            assert torch.allclose(out.crop_K[b], G.crop_intrinsics(K[f], torch.tensor([x0, y0], dtype=K.dtype,
+                                                                                      device=dev)))
+        single = model._refine(out.feature_map[2:], out.mask_logits[2:], ["blob"], poses[2:], out.crop_K[2:],
+                               None, None, "predicted")
+    assert torch.allclose(single.poses, out.poses[2:], atol=1e-6)
+    with pytest.raises(ValueError, match="frame_index"):
+        model.refine_frames(frames, [0, 2, 1], ["blob"] * 3, poses, K, crop=32)
+    with pytest.raises(ValueError, match="crop"):
+        model.refine_frames(frames, [0, 0, 1], ["blob"] * 3, poses, K, crop=128)

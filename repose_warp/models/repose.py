@@ -30,6 +30,8 @@ class RePOSEOutput:
     vertex_features: list
     damping: torch.Tensor
     refine: object
+    crop_K: torch.Tensor | None = None  # (B,3,3) intrinsics of the crops refined (refine_frames only)
+    crop_offsets: torch.Tensor | None = None  # (B,2) int64 (x0, y0) of each crop in its frame (refine_frames only)
 
 
 class RePOSE(nn.Module):
@@ -116,18 +118,69 @@ class RePOSE(nn.Module):
         uses none (the region rule then falls back to its mask-free pixels). The mask is a hard selection, not
         differentiated through: the mask head learns from its own loss. An object whose predicted mask is
         empty gets no pixels and keeps its initial pose (``STEP_SINGULAR``)."""
+        self._check_names(names)
+        if len(names) != images.shape[0]:
+            raise ValueError(f"names: {len(names)} names for {images.shape[0]} images")
+        fmap, mask_logits = self.features(images)
+        return self._refine(fmap, mask_logits, names, poses_init, K, iterations, target_mask, mask)
+
+    def refine_frames(self, frames: torch.Tensor, frame_index, names: list[str], poses_init: torch.Tensor,
+                      K: torch.Tensor, crop: int = 256, iterations: int | None = None,
+                      target_mask: torch.Tensor | None = None, mask: str = "predicted") -> RePOSEOutput:
+        """Frame-level inference: the U-Net runs once per frame, then every object is refined against a
+        ``crop`` x ``crop`` window of its frame's F_inp (and mask), centred on the projection of its initial
+        pose's origin and kept inside the frame, with the window's shifted intrinsics.
+
+        Args:
+            frames: (F,3,H,W) float in [0,1], H, W multiples of 8 and at least ``crop``.
+            frame_index: (B,) int, the frame of each object. names: B object names.
+            poses_init: (B,4,4) object to camera (metres). K: (F,3,3) intrinsics of the frames (pixels).
+            target_mask: optional (F,H,W) bool masks of the frames (cropped like the features).
+        Returns: :class:`RePOSEOutput` with the crops' ``feature_map`` / ``mask_logits``, ``crop_K`` and
+        ``crop_offsets``. Objects close together share pixels of the one mask head's mask (it marks "the
+        object" of a training crop, not which object)."""
+        self._check_names(names)
+        if frames.ndim != 4 or frames.shape[2] < crop or frames.shape[3] < crop:
+            raise ValueError(f"frames: expected (F, 3, H, W) with H, W >= crop = {crop}, got {tuple(frames.shape)}")
+        F, _, H, W = frames.shape
+        index = torch.as_tensor(frame_index, device=frames.device).long()
+        if index.ndim != 1 or index.numel() != len(names):
+            raise ValueError(f"frame_index: expected ({len(names)},) indices, one per name")
+        if index.numel() and (int(index.min()) < 0 or int(index.max()) >= F):
+            raise ValueError(f"frame_index: indices must lie in [0, {F}), got {index.tolist()}")
+        if K.shape != (F, 3, 3):
+            raise ValueError(f"K: expected ({F}, 3, 3) intrinsics of the frames, got {tuple(K.shape)}")
+        from .. import geometry as G
+
+        fmap, mask_logits = self.features(frames)
+        Kb = K[index].to(poses_init.dtype)
+        with torch.no_grad():
+            centre = G.project_points(poses_init.new_zeros(len(names), 1, 3), poses_init.detach(), Kb)[:, 0]
+            limit = torch.tensor([W - crop, H - crop], device=centre.device, dtype=centre.dtype)
+            offset = (centre - crop / 2).round().clamp(min=torch.zeros_like(limit), max=limit).long()
+        ar = torch.arange(crop, device=frames.device)
+        rows = (offset[:, 1:2] + ar)[:, :, None]
+        cols = (offset[:, 0:1] + ar)[:, None, :]
+        f = index[:, None, None]
+        fmap_c, logits_c = fmap[f, rows, cols], mask_logits[f, rows, cols]
+        mask_c = target_mask[f, rows, cols] if target_mask is not None else None
+        K_c = G.crop_intrinsics(Kb, offset.to(Kb.dtype))
+        out = self._refine(fmap_c, logits_c, names, poses_init, K_c, iterations, mask_c, mask)
+        out.crop_K, out.crop_offsets = K_c, offset
+        return out
+
+    def _check_names(self, names):
         unknown = [n for n in names if n not in self.textures]
         if unknown:
             raise ValueError(f"names: unknown object(s) {unknown}; this model knows {sorted(self.textures)}")
-        if len(names) != images.shape[0]:
-            raise ValueError(f"names: {len(names)} names for {images.shape[0]} images")
+
+    def _refine(self, fmap, mask_logits, names, poses_init, K, iterations, target_mask, mask) -> RePOSEOutput:
         if mask not in ("predicted", "none"):
             raise ValueError(f"mask: expected 'predicted' or 'none', got {mask!r}")
-        fmap, mask_logits = self.features(images)
         if target_mask is None and mask == "predicted":
             target_mask = (mask_logits > 0).detach()
         feats = self.vertex_features(names)
-        damping = self.damping(images.shape[0])
+        damping = self.damping(fmap.shape[0])
         iterations = self.iterations if iterations is None else int(iterations)
         if iterations == 0:  # the initial poses, for accuracy-against-iterations tables
             return RePOSEOutput(poses_init, poses_init[None], fmap, mask_logits, target_mask, feats, damping, None)
