@@ -9,6 +9,7 @@
 #   EXPORT=NAME: write the model as shipped weights (float16 parts of <= 16 MiB, manifest.json) into
 #     $OUT/pretrained, with the run's eval.json when there is one.
 #   STEP_BENCH=1: first time a training step's parts (benchmarks/bench_train_step.py, batch 16, both stages).
+#   BENCH=1: first run `repose-warp bench` (the refinement loop: 1/5/10 objects, 256x256, 50 repeats).
 # config.json, eval.json, loss_curve.png, eval_overlays.png, the log and the step timings go to $OUT.
 set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
@@ -22,6 +23,10 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 BG=(); [ -f "$DATA/000001-color.png" ] && BG=(--background "$DATA/000001-color.png")
 quiet() { grep -v "^Module\|^Warp\|^   "; }
 cd /tmp
+if [ "${BENCH:-0}" = 1 ]; then
+  python -m repose_warp.bench --device cuda --data "$DATA/linemod/models" --sizes 256x256 --repeats 50 \
+    --json "$OUT/bench.json" 2>&1 | quiet | grep -v "^timing" | tail -12
+fi
 if [ "${STEP_BENCH:-0}" = 1 ]; then
   for stage in features refine; do
     python "$REPO/benchmarks/bench_train_step.py" --device cuda --batch-size 16 --stage $stage \

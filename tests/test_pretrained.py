@@ -89,3 +89,18 @@ def test_shipped_model_refines_closer_than_its_input(name):
         before = T.add_errors(model.meshes, batch.names, batch.poses_init, batch.poses_gt, batch.symmetric)
         after = T.add_errors(model.meshes, batch.names, out.poses, batch.poses_gt, batch.symmetric)
         assert float(after.mean()) < float(before.mean()), (obj, before.tolist(), after.tolist())
+
+
+def test_demo_learned_writes_an_overlay(tiny_checkpoint, tmp_path):
+    from repose_warp import demo
+
+    path, _ = tiny_checkpoint
+    out = tmp_path / "learned.png"
+    res = demo.run_learned(str(path), "ape", count=2, device=TEST_DEVICE, models_dir=str(LINEMOD), out=str(out))
+    assert res["object"] == "ape" and res["before"].shape == (2,) and res["after"].shape == (2,)
+    assert out.read_bytes().startswith(b"\x89PNG")
+    with pytest.raises(ValueError, match="the model refines"):
+        demo.run_learned(str(path), "duck", count=1, device=TEST_DEVICE, models_dir=str(LINEMOD), out=str(out))
+    code = demo.main(["--learned", "--model", str(path), "--batch", "1", "--device", TEST_DEVICE, "--data",
+                      str(LINEMOD), "--out", str(tmp_path / "cli.png")])
+    assert code == 0 and (tmp_path / "cli.png").is_file()
