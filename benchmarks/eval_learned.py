@@ -57,7 +57,7 @@ def evaluate_object(model, name, preset, samples, batch_size, iterations, seed, 
                 start.record()
             t0 = time.perf_counter()
             out = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=k, target_mask=gt_mask,
-                        mask="none" if mask == "none" else "predicted")
+                        mask="soft" if mask == "truth" else mask)
             if dev.type == "cuda":
                 end.record()
                 torch.cuda.synchronize()
@@ -88,8 +88,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--crop", type=int, default=256)
     ap.add_argument("--image-scale", type=float, default=1.0, help="camera scale, as the model was trained with")
-    ap.add_argument("--mask", default="predicted", choices=["predicted", "none", "truth"],
-                    help="the LM's target mask: the mask head's (default), none, or the ground truth (ablation)")
+    ap.add_argument("--mask", default="soft", choices=["soft", "hard", "none", "truth"],
+                    help="how the mask enters the LM: the mask head as soft weights (default) or hard target mask, none, or the ground truth as weights (ablation)")
     ap.add_argument("--data", default="", help="LineMOD models folder (default: the shared data)")
     ap.add_argument("--background", default="", help="a real frame for background crops (as in training)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")

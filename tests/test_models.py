@@ -125,7 +125,9 @@ def test_repose_gradients_reach_every_learned_part(rwd):
     loss.backward()
     assert model.textures["blob"].latent.grad.abs().sum() > 0
     assert model.unet.head.weight.grad.abs().sum() > 0
-    assert out.mask_logits.shape == (1, *size) and out.target_mask.dtype == torch.bool
+    assert out.mask_logits.shape == (1, *size) and out.target_mask is None  # soft mode: weights, no target mask
+    hard = model(torch.rand(1, 3, *size, device=dev), ["blob"], init, K[None], mask="hard")
+    assert hard.target_mask.dtype == torch.bool and hard.target_mask.shape == (1, *size)
     assert model.damping.raw.grad is not None and torch.isfinite(model.damping.raw.grad)
 
 
@@ -158,7 +160,7 @@ def test_refine_frames_runs_the_unet_once_per_frame_and_refines_crops(rwd):
             assert torch.allclose(out.crop_K[b], G.crop_intrinsics(K[f], torch.tensor([x0, y0], dtype=K.dtype,
                                                                                       device=dev)))
         single = model._refine(out.feature_map[2:], out.mask_logits[2:], ["blob"], poses[2:], out.crop_K[2:],
-                               None, None, "predicted")
+                               None, None, "soft")
     assert torch.allclose(single.poses, out.poses[2:], atol=1e-6)
     with pytest.raises(ValueError, match="frame_index"):
         model.refine_frames(frames, [0, 2, 1], ["blob"] * 3, poses, K, crop=32)

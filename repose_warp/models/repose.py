@@ -15,12 +15,17 @@ from .damping import LearnedDamping
 from .texture import TextureNet
 from .unet import UNet
 
+MASK_MODES = ("soft", "hard", "none")
+# The LM sees the object at this level above the renderer's zero background: textures and F_inp are offset by it
+# (textures start at the normalised coordinates - 0.5, so the object's centre would otherwise look like background)
+OBJECT_LEVEL = 1.0
+
 
 @dataclass
 class RePOSEOutput:
     """poses (B,4,4) refined; history (iterations+1,B,4,4); feature_map (B,H,W,d) F_inp; mask_logits (B,H,W)
-    of the mask head (> 0: the object); target_mask (B,H,W) bool, the pixels the LM used as the object's (None:
-    none); vertex_features: list of B (N_b, d) textures used; damping (B,); refine: the RefineResult."""
+    of the mask head (> 0: the object); target_mask (B,H,W) bool, the LM's target mask ("hard" mode; None
+    otherwise); vertex_features: list of B (N_b, d) textures used; damping (B,); refine: the RefineResult."""
 
     poses: torch.Tensor
     history: torch.Tensor
@@ -44,7 +49,11 @@ class RePOSE(nn.Module):
             with :meth:`load_encoder_weights`).
         amp: on CUDA, run the U-Net in bf16 autocast with channels-last tensors (the refinement stays float32).
         refine_options: fields of :class:`repose_warp.LMOptions` (region, trust region, ...); by default the
-            robust loop of :class:`~repose_warp.LMOptions` with the predicted mask as the target mask.
+            robust loop of :class:`~repose_warp.LMOptions` with ``region="interior"``.
+
+    Inside the LM, textures and F_inp are offset by ``OBJECT_LEVEL`` (1.0), so that every object pixel differs
+    from the renderer's zero background, and F_inp is weighted by the mask head (see :meth:`forward`): a
+    render that spills over the object's predicted silhouette then pays for it.
 
     ``forward`` refines through :class:`repose_warp.Refiner` objects that the model keeps per batch layout
     (object names, image size, iterations, device) and reuses from call to call; a refiner whose
@@ -65,8 +74,9 @@ class RePOSE(nn.Module):
             name: TextureNet(m.num_vertices, channels, init=torch.from_numpy(m.normalized_coordinates()) - 0.5)
             for name, m in self.meshes.items()})
         self.damping = LearnedDamping(initial=1.0)  # heavy at first: untrained features must not move poses far
-        self.refine_options = refine_options
-        self.lm_options = LMOptions(iterations=iterations, **refine_options)
+        self.refine_options = dict(refine_options)
+        self.refine_options.setdefault("region", "interior")
+        self.lm_options = LMOptions(iterations=iterations, **self.refine_options)
         self._refiners = {}  # (names, H, W, d, iterations, device) -> Refiner
 
     def refiner(self, names: list[str], image_size, iterations: int, device) -> Refiner:
@@ -109,15 +119,22 @@ class RePOSE(nn.Module):
 
     def forward(self, images: torch.Tensor, names: list[str], poses_init: torch.Tensor, K: torch.Tensor,
                 iterations: int | None = None, target_mask: torch.Tensor | None = None,
-                mask: str = "predicted") -> RePOSEOutput:
+                mask: str = "soft") -> RePOSEOutput:
         """Refine ``poses_init`` (B,4,4, object to camera, metres) of the objects ``names`` (B) seen in
         ``images`` (B,3,H,W) float in [0,1] with intrinsics ``K`` (B,3,3, pixels).
 
-        The LM's target mask: ``target_mask`` (B,H,W) bool where given (e.g. ground truth, for ablations);
-        otherwise ``mask="predicted"`` (default) takes the mask head's pixels (logits > 0), ``mask="none"``
-        uses none (the region rule then falls back to its mask-free pixels). The mask is a hard selection, not
-        differentiated through: the mask head learns from its own loss. An object whose predicted mask is
-        empty gets no pixels and keeps its initial pose (``STEP_SINGULAR``)."""
+        How the mask head's mask enters the LM (``mask``):
+
+        * ``"soft"`` (default): the LM's target is ``(F_inp + OBJECT_LEVEL) * sigmoid(mask_logits)`` over the
+          whole crop, with no target mask: object pixels keep their features, background pixels go to the
+          renderer's zero background, so a pose whose render leaves the predicted silhouette costs more.
+          Differentiable: the LM's gradients reach the mask head too.
+        * ``"hard"``: the mask head's pixels (logits > 0) as the LM's ``target_mask`` (a selection, not
+          differentiated); an object whose predicted mask is empty keeps its initial pose (``STEP_SINGULAR``).
+        * ``"none"``: ``F_inp + OBJECT_LEVEL`` as it is, no mask.
+
+        ``target_mask`` (B,H,W) bool, where given (e.g. the ground truth, for ablations), replaces the predicted
+        mask: as the soft weights' 0/1 in ``"soft"``, as the target mask otherwise."""
         self._check_names(names)
         if len(names) != images.shape[0]:
             raise ValueError(f"names: {len(names)} names for {images.shape[0]} images")
@@ -126,7 +143,7 @@ class RePOSE(nn.Module):
 
     def refine_frames(self, frames: torch.Tensor, frame_index, names: list[str], poses_init: torch.Tensor,
                       K: torch.Tensor, crop: int = 256, iterations: int | None = None,
-                      target_mask: torch.Tensor | None = None, mask: str = "predicted") -> RePOSEOutput:
+                      target_mask: torch.Tensor | None = None, mask: str = "soft") -> RePOSEOutput:
         """Frame-level inference: the U-Net runs once per frame, then every object is refined against a
         ``crop`` x ``crop`` window of its frame's F_inp (and mask), centred on the projection of its initial
         pose's origin and kept inside the frame, with the window's shifted intrinsics.
@@ -175,15 +192,21 @@ class RePOSE(nn.Module):
             raise ValueError(f"names: unknown object(s) {unknown}; this model knows {sorted(self.textures)}")
 
     def _refine(self, fmap, mask_logits, names, poses_init, K, iterations, target_mask, mask) -> RePOSEOutput:
-        if mask not in ("predicted", "none"):
-            raise ValueError(f"mask: expected 'predicted' or 'none', got {mask!r}")
-        if target_mask is None and mask == "predicted":
-            target_mask = (mask_logits > 0).detach()
+        if mask not in MASK_MODES:
+            raise ValueError(f"mask: expected one of {MASK_MODES}, got {mask!r}")
+        target = fmap + OBJECT_LEVEL
+        lm_mask = None
+        if mask == "soft":
+            weight = target_mask.float() if target_mask is not None else torch.sigmoid(mask_logits)
+            target = target * weight[..., None]
+        elif mask == "hard":
+            lm_mask = target_mask if target_mask is not None else (mask_logits > 0).detach()
         feats = self.vertex_features(names)
+        lm_feats = [f + OBJECT_LEVEL for f in feats]
         damping = self.damping(fmap.shape[0])
         iterations = self.iterations if iterations is None else int(iterations)
         if iterations == 0:  # the initial poses, for accuracy-against-iterations tables
-            return RePOSEOutput(poses_init, poses_init[None], fmap, mask_logits, target_mask, feats, damping, None)
+            return RePOSEOutput(poses_init, poses_init[None], fmap, mask_logits, lm_mask, feats, damping, None)
         refiner = self.refiner(names, fmap.shape[1:3], iterations, fmap.device)
-        res = refiner(fmap, feats, poses_init, K, damping=damping, target_mask=target_mask)
-        return RePOSEOutput(res.poses, res.history, fmap, mask_logits, target_mask, feats, damping, res)
+        res = refiner(target.contiguous(), lm_feats, poses_init, K, damping=damping, target_mask=lm_mask)
+        return RePOSEOutput(res.poses, res.history, fmap, mask_logits, lm_mask, feats, damping, res)
