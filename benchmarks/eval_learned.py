@@ -93,10 +93,25 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default="", help="LineMOD models folder (default: the shared data)")
     ap.add_argument("--background", default="", help="a real frame for background crops (as in training)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--lm", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="override LMOptions fields of the model's loop, e.g. pyramid=1,  robust=huber (ablations)")
     ap.add_argument("--json", help="write the results to this file")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     model = load_model(args.model, args.device, args.data)
+    if args.lm:
+        import ast
+
+        changes = {}
+        for item in args.lm:
+            key, _, text = item.partition("=")
+            try:
+                changes[key] = ast.literal_eval(text)
+            except (ValueError, SyntaxError):
+                changes[key] = text
+        model.lm_options = model.lm_options.replace(**changes)
+        model.refine_options.update(changes)
+        model._refiners.clear()
     names = args.objects or sorted(model.meshes)
     card = torch.cuda.get_device_name() if torch.device(args.device).type == "cuda" else "cpu"
     results = {"card": card, "args": vars(args), "results": {}}

@@ -1,0 +1,245 @@
+"""``repose-warp refine``: refine the pose estimates of a BOP scene with a learned RePOSE model.
+
+Inputs: a BOP scene folder (``scene_camera.json``, ``rgb/``), a BOP results CSV of initial estimates
+(``scene_id,im_id,obj_id,score,R,t,time``), the objects' meshes (a BOP ``models/`` folder) and a model (a shipped
+name from :mod:`repose_warp.pretrained` or a ``repose-warp train`` checkpoint). Images are refined in groups of
+``--batch-images``: the U-Net runs once per image and every object of the image is refined against a window of
+its features (:meth:`repose_warp.models.RePOSE.refine_frames`).
+
+Outputs, in a new or empty-of-them ``--out`` folder, each written atomically (an existing one is never
+replaced, and the inputs are only read): ``refined.csv`` (BOP results of the refined poses, ``time`` = measured
+seconds per image), ``refined.json`` (per object: initial and refined pose, step status, convergence, cost),
+and with ``--overlays`` one PNG per image (initial contours red, refined green). Estimates of objects the model
+does not know are passed through unrefined (status ``unknown-object``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+logger = logging.getLogger("repose_warp.refine")
+
+__all__ = ["refine_bop_scene", "main"]
+
+STATUS_NAMES = {0: "ok", 1: "empty", 2: "singular", 3: "clipped"}
+
+
+def _load_model(spec: str, device, models_dir):
+    from . import pretrained
+
+    if os.path.isfile(spec):
+        return pretrained.from_checkpoint(spec, device, models_dir)
+    return pretrained.load(spec, device, models_dir)
+
+
+def _frame_tensor(path: str, device) -> torch.Tensor:
+    """(3, H8, W8) float in [0, 1], padded at the bottom and right to multiples of 8 (K unchanged)."""
+    from .images import read_image
+
+    img = torch.from_numpy(np.ascontiguousarray(read_image(path))).permute(2, 0, 1).float() / 255
+    H, W = img.shape[1:]
+    pad = (0, (-W) % 8, 0, (-H) % 8)
+    if any(pad):
+        img = torch.nn.functional.pad(img[None], pad, mode="replicate")[0]
+    return img.to(device)
+
+
+def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str, out_dir: str, crop: int = 256,
+                     batch_images: int = 4, iterations: int | None = None, overlays: bool = False,
+                     progress: bool = True) -> dict:
+    """Refine every estimate of ``estimates_csv`` that belongs to the scene in ``scene_dir``; write the outputs
+    into ``out_dir``; returns the summary written to ``refined.json``. ``model``: a :class:`RePOSE` (eval mode).
+
+    Everything is checked before the first output is written: a scene without ``scene_camera.json``, an
+    estimate whose image or camera entry is missing, a CSV with bad rotations, an object id absent from
+    ``models_dir`` raise FileNotFoundError / ValueError, and nothing is left in ``out_dir``."""
+    from . import bop
+    from .data.linemod import linemod_objects
+    from .files import atomic_write_bytes
+    from .training.report import Progress
+
+    scene = bop.read_scene(scene_dir)
+    estimates = bop.read_results(estimates_csv)
+    if scene.scene_id >= 0:
+        other = sorted({e.scene_id for e in estimates if e.scene_id != scene.scene_id})
+        estimates = [e for e in estimates if e.scene_id == scene.scene_id]
+        if other:
+            logger.info("ignoring estimates of scene(s) %s (the folder is scene %d)", other, scene.scene_id)
+    if not estimates:
+        raise ValueError(f"{estimates_csv}: no estimates for scene {scene.scene_id} ({scene_dir})")
+    names = {obj_id: name for name, (obj_id, _) in linemod_objects(models_dir).items()}
+    for e in estimates:
+        if e.im_id not in scene.cameras:
+            raise ValueError(f"{estimates_csv}: image {e.im_id} has no entry in {scene_dir}/scene_camera.json")
+        if e.im_id not in scene.images:
+            raise FileNotFoundError(f"{scene_dir}/rgb: no image {e.im_id:06d}.png or .jpg (estimate of object "
+                                    f"{e.obj_id})")
+        if e.obj_id not in names:
+            raise ValueError(f"{estimates_csv}: object id {e.obj_id} is not in {models_dir} (obj_{e.obj_id:06d}.ply "
+                             f"and models_info.yml)")
+        if e.pose[2, 3] <= 0:
+            raise ValueError(f"{estimates_csv}: image {e.im_id}, object {e.obj_id}: t_z = {e.pose[2, 3]:.4f} m is not "
+                             "in front of the camera")
+    outputs = [os.path.join(out_dir, f) for f in ("refined.csv", "refined.json")]
+    if overlays:
+        outputs += [os.path.join(out_dir, "overlays", f"{max(scene.scene_id, 0):06d}_{i:06d}.png")
+                    for i in sorted({e.im_id for e in estimates})]
+    taken = [p for p in outputs if os.path.exists(p)]
+    if taken:
+        raise FileExistsError(f"{taken[0]} exists; choose another --out folder (nothing was overwritten)")
+
+    device = next(model.parameters()).device
+    by_image = {}
+    for k, e in enumerate(estimates):
+        by_image.setdefault(e.im_id, []).append(k)
+    image_ids = sorted(by_image)
+    refined = [None] * len(estimates)
+    records = [None] * len(estimates)
+    overlay_images = {}
+    bar = Progress(len(image_ids)) if progress else None
+    for start in range(0, len(image_ids), batch_images):
+        group = image_ids[start : start + batch_images]
+        frames = [_frame_tensor(scene.images[i], device) for i in group]
+        subgroups = {}  # images of one size go together
+        for i, f in zip(group, frames):
+            subgroups.setdefault(tuple(f.shape), []).append((i, f))
+        for shape, members in subgroups.items():
+            ids = [i for i, _ in members]
+            rows = [k for i in ids for k in by_image[i] if names[estimates[k].obj_id] in model.meshes]
+            for i in ids:
+                for k in by_image[i]:
+                    if names[estimates[k].obj_id] not in model.meshes:
+                        refined[k] = estimates[k].pose
+                        records[k] = {"status": "unknown-object", "converged": False}
+            if not rows:
+                continue
+            frame_of = {i: n for n, i in enumerate(ids)}
+            K = torch.tensor(np.stack([scene.cameras[i] for i in ids]), dtype=torch.float32, device=device)
+            poses = torch.tensor(np.stack([estimates[k].pose for k in rows]), dtype=torch.float32, device=device)
+            side = min(crop, shape[1] // 8 * 8, shape[2] // 8 * 8)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                out = model.refine_frames(torch.stack([f for _, f in members]),
+                                          [frame_of[estimates[k].im_id] for k in rows],
+                                          [names[estimates[k].obj_id] for k in rows], poses, K, crop=side,
+                                          iterations=iterations)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            per_image = (time.perf_counter() - t0) / len(ids)
+            res = out.refine
+            final = out.poses.detach().double().cpu().numpy()
+            status = res.status[-1].cpu().tolist() if res is not None else [0] * len(rows)
+            converged = res.converged.cpu().tolist() if res is not None else [False] * len(rows)
+            costs = res.costs.cpu().numpy() if res is not None else np.zeros((1, len(rows)))
+            for j, k in enumerate(rows):
+                refined[k] = final[j]
+                records[k] = {"status": STATUS_NAMES.get(int(status[j]), str(status[j])),
+                              "converged": bool(converged[j]), "cost_initial": float(costs[0, j]),
+                              "cost_final": float(costs[-1, j])}
+            for i in ids:
+                for k in by_image[i]:
+                    estimates[k].time = per_image
+            if overlays:
+                _collect_overlays(overlay_images, model, members, ids, rows, estimates, names, poses, out.poses, K)
+            if bar:
+                for _ in ids:
+                    bar.update(objects=len(rows))
+    if bar:
+        bar.close()
+
+    from dataclasses import replace
+
+    results = [replace(e, pose=refined[k]) for k, e in enumerate(estimates)]
+    entries = []
+    for k, e in enumerate(estimates):
+        entries.append({"scene_id": e.scene_id, "im_id": e.im_id, "obj_id": e.obj_id, "name": names[e.obj_id],
+                        "score": e.score, **records[k], "time_per_image_s": e.time,
+                        "pose_initial": e.pose.tolist(), "pose_refined": np.asarray(refined[k]).tolist()})
+    summary = {"scene": scene_dir, "estimates": estimates_csv, "images": len(image_ids), "objects": len(estimates),
+               "device": str(device), "iterations": iterations or model.iterations, "crop": crop,
+               "mean_time_per_image_s": float(np.mean([e.time for e in estimates])), "results": entries}
+    os.makedirs(out_dir, exist_ok=True)
+    bop.write_results(outputs[0], results)
+    atomic_write_bytes(outputs[1], (json.dumps(summary, indent=1) + "\n").encode())
+    if overlays:
+        from .images import write_png
+
+        for i, img in overlay_images.items():
+            write_png(os.path.join(out_dir, "overlays", f"{max(scene.scene_id, 0):06d}_{i:06d}.png"), img)
+    return summary
+
+
+def _collect_overlays(store, model, members, ids, rows, estimates, names, poses_init, poses_refined, K):
+    from .images import OVERLAY_COLORS, overlay_panels
+    from .render import render
+
+    H, W = members[0][1].shape[1:]
+    frame_of = {i: n for n, i in enumerate(ids)}
+    meshes = [model.meshes[names[estimates[k].obj_id]] for k in rows]
+    Kb = K[[frame_of[estimates[k].im_id] for k in rows]]
+    ones = [torch.ones(m.num_vertices, 1, device=K.device) for m in meshes]
+    masks = {label: render(meshes, ones, p.detach().float(), Kb, (H, W)).mask.cpu().numpy()
+             for label, p in (("initial", poses_init), ("refined", poses_refined))}
+    for i, frame in members:
+        sel = [j for j, k in enumerate(rows) if estimates[k].im_id == i]
+        image = (frame.permute(1, 2, 0).clamp(0, 1).cpu().numpy() * 255).astype(np.uint8)[None]
+        outlines = [(label, masks[label][sel].any(0)[None], OVERLAY_COLORS[label]) for label in ("initial", "refined")]
+        store[i] = overlay_panels(image, outlines)
+
+
+def main(argv=None) -> int:
+    from .cli import HelpFormatter, check_device_arg
+    from .data.linemod import default_models_dir
+
+    ap = argparse.ArgumentParser(
+        prog="repose-warp refine", formatter_class=HelpFormatter,
+        description="Refine the initial pose estimates of a BOP scene (a BOP results CSV) with a learned RePOSE "
+                    "model; writes refined.csv (BOP results, measured time per image), refined.json (per-object "
+                    "status and cost) and, with --overlays, one PNG per image into --out. Inputs are never "
+                    "modified and no existing output is replaced.",
+        epilog="example: repose-warp refine --bop data/lm/test/000001 --estimates pvnet_lm-test.csv "
+               "--model runs/ape/last.pt --out refined/ --overlays")
+    ap.add_argument("--bop", required=True, help="BOP scene folder (scene_camera.json, rgb/)")
+    ap.add_argument("--estimates", required=True, help="BOP results CSV of the initial estimates "
+                                                       "(scene_id,im_id,obj_id,score,R,t,time; t in mm)")
+    ap.add_argument("--model", required=True, help="shipped model name (python -m repose_warp.pretrained list) or a "
+                                                   "repose-warp train checkpoint")
+    ap.add_argument("--models", default="", help="BOP models folder with the objects' meshes (obj_NNNNNN.ply, mm, "
+                                                 "and models_info.yml); default: the LineMOD models of the data folder")
+    ap.add_argument("--out", required=True, help="output folder (created; existing outputs are never replaced)")
+    ap.add_argument("--crop", type=int, default=256, help="side of the window of features each object is refined in")
+    ap.add_argument("--batch-images", type=int, default=4, help="images per U-Net call")
+    ap.add_argument("--iterations", type=int, default=None, help="LM iterations (default: the model's)")
+    ap.add_argument("--overlays", action="store_true", help="write one PNG per image: initial (red) and refined "
+                                                            "(green) contours")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda[:N]")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    check_device_arg(ap, args.device)
+    if args.crop < 32 or args.crop % 8:
+        ap.error(f"--crop {args.crop}: must be a multiple of 8 and at least 32")
+    if args.batch_images < 1:
+        ap.error("--batch-images: must be at least 1")
+    if args.iterations is not None and args.iterations < 0:
+        ap.error("--iterations: must be >= 0")
+    models_dir = args.models or default_models_dir()
+    model = _load_model(args.model, args.device, models_dir)
+    summary = refine_bop_scene(args.bop, args.estimates, model, models_dir, args.out, args.crop, args.batch_images,
+                               args.iterations, args.overlays)
+    logger.info("refined %d estimates in %d images (%.1f ms per image on %s); wrote %s", summary["objects"],
+                summary["images"], 1e3 * summary["mean_time_per_image_s"], summary["device"], args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

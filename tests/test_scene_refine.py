@@ -1,0 +1,148 @@
+"""repose-warp refine on a small BOP scene written here: a CSV -> refine -> CSV round trip, inputs untouched,
+outputs never replaced, and malformed inputs as clear errors with nothing written."""
+
+import hashlib
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from repose_warp import bop
+from repose_warp import geometry as G
+from repose_warp import training as T
+
+from conftest import LINEMOD, TEST_DEVICE, linemod_path
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """Scene 000003: two 480x640 images of the ape and the duck (LineMOD camera), initial estimates perturbed by
+    3 deg / 5 mm, plus a tiny checkpoint that knows only the ape."""
+    from repose_warp.data.linemod import LINEMOD_K, linemod_meshes
+    from repose_warp.images import write_png
+    from repose_warp.render import render
+
+    linemod_path(1)
+    root = tmp_path_factory.mktemp("bop")
+    folder = root / "000003"
+    (folder / "rgb").mkdir(parents=True)
+    meshes, _ = linemod_meshes(str(LINEMOD), ["ape", "duck"])
+    gen = torch.Generator().manual_seed(3)
+    cameras, rows = {}, []
+    for im_id in (0, 7):
+        poses = []
+        for k, (name, x) in enumerate((("ape", -0.06), ("duck", 0.07))):
+            T_ = G.look_at_pose([0.3 * math.cos(im_id + k), 0.3 * math.sin(im_id + k), 0.6], up=(0.0, 0.0, 1.0))
+            T_[:3, 3] = torch.tensor([x, 0.02, 0.75])
+            poses.append(T_)
+        poses = torch.stack(poses).float()
+        ms = [meshes["ape"], meshes["duck"]]
+        r = render(ms, [torch.from_numpy(m.colors.copy()) for m in ms], poses, LINEMOD_K, (480, 640))
+        bg = torch.tensor([0.4, 0.45, 0.5])  # both objects in one image (apart, so no depth order is needed)
+        img = torch.where(r.mask[0, ..., None], r.features[0], torch.where(r.mask[1, ..., None], r.features[1], bg))
+        write_png(str(folder / "rgb" / f"{im_id:06d}.png"), (img.clamp(0, 1).numpy() * 255).astype(np.uint8))
+        cameras[str(im_id)] = {"cam_K": LINEMOD_K.flatten().tolist(), "depth_scale": 1.0}
+        init = G.perturb_poses(poses.double(), 3.0, 0.005, generator=gen)
+        for obj_id, p in zip((1, 9), init):
+            rows.append(bop.Estimate(3, im_id, obj_id, 0.9, p.numpy(), 0.05))
+    (folder / "scene_camera.json").write_text(json.dumps(cameras))
+    csv_path = root / "initial.csv"
+    bop.write_results(csv_path, rows)
+    run = root / "run"
+    cfg = T.TrainConfig(objects=["ape"], data=str(LINEMOD), steps=2, feature_steps=1, batch_size=2, crop=64,
+                        image_scale=0.5, width=8, iterations=2, eval_samples=0, device=TEST_DEVICE, out=str(run))
+    T.train(cfg, progress=False)
+    return folder, csv_path, run / "last.pt", rows
+
+
+def digest(folder):
+    return {p.relative_to(folder): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*"))
+            if p.is_file()}
+
+
+def test_results_csv_round_trip(scene, tmp_path):
+    _, csv_path, _, rows = scene
+    back = bop.read_results(csv_path)
+    assert [(e.scene_id, e.im_id, e.obj_id) for e in back] == [(e.scene_id, e.im_id, e.obj_id) for e in rows]
+    for a, b in zip(back, rows):
+        assert np.allclose(a.pose, b.pose, atol=1e-8) and a.time == pytest.approx(0.05)
+    with pytest.raises(FileExistsError):
+        bop.write_results(csv_path, rows)
+
+
+def test_refine_bop_scene_writes_new_outputs_and_leaves_inputs(scene, tmp_path):
+    from repose_warp import scene_refine
+
+    folder, csv_path, ckpt, rows = scene
+    before = digest(folder.parent)
+    out = tmp_path / "out"
+    code = scene_refine.main(["--bop", str(folder), "--estimates", str(csv_path), "--model", str(ckpt),
+                              "--models", str(LINEMOD), "--out", str(out), "--overlays", "--device", TEST_DEVICE,
+                              "--crop", "128"])
+    assert code == 0
+    assert digest(folder.parent) == before  # inputs byte for byte unchanged
+    refined = bop.read_results(out / "refined.csv")
+    assert [(e.im_id, e.obj_id) for e in refined] == [(e.im_id, e.obj_id) for e in rows]
+    summary = json.loads((out / "refined.json").read_text())
+    by_obj = {(r["im_id"], r["obj_id"]): r for r in summary["results"]}
+    for e, r in zip(rows, refined):
+        entry = by_obj[(e.im_id, e.obj_id)]
+        assert r.time > 0 and entry["time_per_image_s"] == pytest.approx(r.time, rel=1e-5)
+        if e.obj_id == 9:  # the model does not know the duck: passed through
+            assert entry["status"] == "unknown-object" and np.allclose(r.pose, e.pose, atol=1e-6)
+        else:
+            assert entry["status"] in ("ok", "clipped", "singular", "empty")
+            assert np.isfinite(r.pose).all() and np.allclose(entry["pose_initial"], e.pose)
+    assert sorted(p.name for p in (out / "overlays").iterdir()) == ["000003_000000.png", "000003_000007.png"]
+    # a second run into the same folder replaces nothing
+    with pytest.raises(FileExistsError):
+        scene_refine.refine_bop_scene(str(folder), str(csv_path), None, str(LINEMOD), str(out))
+
+
+def test_malformed_inputs_are_clear_errors_and_write_nothing(scene, tmp_path):
+    from repose_warp import pretrained, scene_refine
+
+    folder, csv_path, ckpt, rows = scene
+    model = pretrained.from_checkpoint(str(ckpt), TEST_DEVICE, str(LINEMOD))
+    out = tmp_path / "out"
+
+    def run(scene_dir=folder, estimates=csv_path):
+        return scene_refine.refine_bop_scene(str(scene_dir), str(estimates), model, str(LINEMOD), str(out),
+                                             progress=False)
+
+    bad = tmp_path / "bad.csv"
+    text = csv_path.read_text().splitlines()
+    fields = text[1].split(",")
+    fields[4] = "1 0 0 0 1 0 0 0 2"  # not a rotation
+    bad.write_text("\n".join([text[0], ",".join(fields)]) + "\n")
+    with pytest.raises(ValueError, match="line 2: R is not a rotation"):
+        run(estimates=bad)
+    bad.write_text("scene_id,im_id,obj_id\n3,0,1\n")
+    with pytest.raises(ValueError, match="missing column"):
+        run(estimates=bad)
+    fields = text[1].split(",")
+    fields[2] = "42"  # an object id the models folder lacks
+    bad.write_text("\n".join([text[0], ",".join(fields)]) + "\n")
+    with pytest.raises(ValueError, match="object id 42"):
+        run(estimates=bad)
+    fields = text[1].split(",")
+    fields[1] = "5"  # an image without a camera entry
+    bad.write_text("\n".join([text[0], ",".join(fields)]) + "\n")
+    with pytest.raises(ValueError, match="image 5 has no entry"):
+        run(estimates=bad)
+    import shutil
+
+    broken = tmp_path / "000003"
+    shutil.copytree(folder, broken)
+    (broken / "rgb" / "000007.png").unlink()
+    with pytest.raises(FileNotFoundError, match="no image 000007"):
+        run(scene_dir=broken)
+    (broken / "scene_camera.json").unlink()
+    with pytest.raises(FileNotFoundError, match="no scene_camera.json"):
+        run(scene_dir=broken)
+    (broken / "scene_camera.json").write_text('{"0": {"cam_K": [1, 2, 3]}}')
+    with pytest.raises(ValueError, match="cam_K must be 9 numbers"):
+        run(scene_dir=broken)
+    assert not out.exists()  # nothing was written by any failed run
