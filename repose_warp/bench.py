@@ -123,6 +123,40 @@ def bench_case(meshes, batch, size, iterations, device, warmup, repeats):
     return row
 
 
+def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, device, warmup, repeats, width=64):
+    """The whole RePOSE inference on one frame: the U-Net once on a (H, W) frame (untrained weights, bf16 +
+    channels-last on CUDA), then ``objects`` objects refined against windows of its features
+    (:meth:`RePOSE.refine_frames`); also the U-Net alone and the old per-object call (the U-Net once per
+    object on its own crop)."""
+    from . import geometry as G
+    from .models import RePOSE
+
+    named = {f"obj{k}": m for k, m in enumerate(meshes)}
+    model = RePOSE(named, channels=3, iterations=iterations, width=width, amp=device.type == "cuda").to(device).eval()
+    if device.type == "cuda":
+        model.unet.to(memory_format=torch.channels_last)
+    gen = torch.Generator().manual_seed(1)
+    names = [f"obj{k % len(meshes)}" for k in range(objects)]
+    poses = G.sample_look_at_poses(objects, gen, lateral=0.2).float().to(device)
+    K = LINEMOD_K.clone()
+    K[:2] *= size[1] / 640  # the LineMOD camera scaled to the frame width
+    K = K.to(device)
+    frame = torch.rand(1, 3, *size, generator=gen).to(device)
+    side = min(crop, size[0], size[1])
+    timer = Timer(device)
+    row = {"objects": objects, "height": size[0], "width": size[1], "crop": side, "iterations": iterations}
+    with torch.no_grad():
+        row["unet_ms"] = timer(lambda: model.features(frame), warmup, repeats)
+        row["pipeline_ms"] = timer(lambda: model.refine_frames(frame, [0] * objects, names, poses, K[None],
+                                                               crop=side), warmup, repeats)
+        centre = G.project_points(torch.zeros(1, 3, device=device), poses, K)[:, 0]
+        Kc = G.crop_intrinsics(K.expand(objects, 3, 3), (centre - side / 2).round())
+        crops = torch.rand(objects, 3, side, side, generator=gen).to(device)
+        row["per_object_crops_ms"] = timer(lambda: model(crops, names, poses, Kc), warmup, repeats)
+    row["frames_per_s"] = 1e3 / row["pipeline_ms"]
+    return row
+
+
 def main(argv=None) -> int:
     from .cli import HelpFormatter
 
@@ -140,6 +174,10 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=10, help="untimed runs before timing")
     ap.add_argument("--repeats", type=int, default=100, help="timed runs (the median is reported)")
     ap.add_argument("--quick", action="store_true", help="smoke run: batch 1 and 5 at 256x256, 3 repeats")
+    ap.add_argument("--pipeline", action="store_true",
+                    help="time the whole RePOSE inference instead (U-Net once per frame + the objects' refinement, "
+                         "untrained weights): --batches objects per frame, --sizes frame sizes")
+    ap.add_argument("--crop", type=int, default=256, help="--pipeline: window of features per object")
     ap.add_argument("--json", default="bench_results.json", help="where to write the JSON results (replaced if it "
                     "exists, atomically)")
     args = ap.parse_args(argv)
@@ -162,8 +200,12 @@ def main(argv=None) -> int:
     rows = []
     for size in sizes:
         for batch in args.batches:
-            logger.info("timing batch %d at %dx%d ...", batch, size[1], size[0])
-            rows.append(bench_case(meshes, batch, size, args.iterations, device, args.warmup, args.repeats))
+            logger.info("timing %s %d at %dx%d ...", "objects" if args.pipeline else "batch", batch, size[1], size[0])
+            if args.pipeline:
+                rows.append(bench_pipeline(meshes, batch, size, args.iterations, args.crop, device, args.warmup,
+                                           args.repeats))
+            else:
+                rows.append(bench_case(meshes, batch, size, args.iterations, device, args.warmup, args.repeats))
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
     meta = {"date": date.today().isoformat(), "device": card, "torch": torch.__version__,
             "warp": __import__("warp").__version__, "command": " ".join(["repose-warp bench"] + (argv or sys.argv[1:]))}
@@ -171,11 +213,14 @@ def main(argv=None) -> int:
 
     replaced = os.path.exists(args.json)
     atomic_write_bytes(args.json, json.dumps({"meta": meta, "rows": rows}, indent=1).encode(), overwrite=True)
-    cols = ["batch", "height", "width", "pixels_per_object", "render_ms", "iteration_nograph_ms", "loop_nograph_ms",
-            "refine_call_nograph_ms"]
-    if device.type == "cuda":
-        cols += ["iteration_graph_ms", "loop_graph_ms", "refine_call_graph_ms"]
-    cols += ["rot_err_init_deg", "rot_err_final_deg"]
+    if args.pipeline:
+        cols = ["objects", "height", "width", "crop", "unet_ms", "pipeline_ms", "frames_per_s", "per_object_crops_ms"]
+    else:
+        cols = ["batch", "height", "width", "pixels_per_object", "render_ms", "iteration_nograph_ms",
+                "loop_nograph_ms", "refine_call_nograph_ms"]
+        if device.type == "cuda":
+            cols += ["iteration_graph_ms", "loop_graph_ms", "refine_call_graph_ms"]
+        cols += ["rot_err_init_deg", "rot_err_final_deg"]
     print(f"# {card}, {meta['date']}, torch {meta['torch']}, warp {meta['warp']}, {args.iterations} iterations")
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
