@@ -1,4 +1,4 @@
-"""``repose-warp`` command line: ``repose-warp {demo,bench,refine,train} --help``.
+"""``repose-warp`` command line: ``repose-warp {demo,bench,eval,refine,train} --help``.
 
 Errors a user can fix (a missing file, a bad option, an output that exists, no CUDA device) end in one line on
 stderr and exit status 2; ``--traceback`` shows the whole traceback instead.
@@ -12,6 +12,7 @@ import sys
 COMMANDS = {
     "demo": ("repose_warp.demo", "refine perturbed poses against rendered features, write an overlay PNG"),
     "bench": ("repose_warp.bench", "time render / LM iteration / refinement on LineMOD meshes"),
+    "eval": ("repose_warp.evaluation", "the evaluation protocol (held-out synthetic LineMOD, ADD(-S), AUC, iterations)"),
     "refine": ("repose_warp.scene_refine", "refine a BOP scene's pose estimates (results CSV) with a learned model"),
     "train": ("repose_warp.training.cli", "train the U-Net, deep textures and damping on synthetic LineMOD data"),
 }

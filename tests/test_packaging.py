@@ -57,7 +57,8 @@ def test_source_checkout_imports_kernels_from_the_root():
 
 
 def test_cli_help_explains_itself():
-    for args in (["--help"], ["demo", "--help"], ["bench", "--help"], ["train", "--help"], ["refine", "--help"]):
+    for args in (["--help"], ["demo", "--help"], ["bench", "--help"], ["train", "--help"], ["refine", "--help"],
+                 ["eval", "--help"]):
         out = subprocess.run([sys.executable, "-m", "repose_warp.cli", *args], cwd=ROOT, capture_output=True,
                              text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
         assert out.returncode == 0, out.stderr

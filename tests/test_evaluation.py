@@ -1,0 +1,55 @@
+"""repose-warp eval: the protocol's numbers agree with a direct computation, and its report files are written."""
+
+import json
+
+import pytest
+import torch
+
+from repose_warp import evaluation, pretrained
+from repose_warp import training as T
+
+from conftest import LINEMOD, TEST_DEVICE, linemod_path
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    linemod_path(1)
+    out = tmp_path_factory.mktemp("run")
+    cfg = T.TrainConfig(objects=["ape"], data=str(LINEMOD), steps=2, feature_steps=1, batch_size=2, crop=64,
+                        image_scale=0.5, width=8, iterations=2, eval_samples=0, device=TEST_DEVICE, out=str(out))
+    T.train(cfg, progress=False)
+    return out / "last.pt"
+
+
+def test_protocol_matches_a_direct_computation(checkpoint):
+    """The 0-iteration row is the initial poses' ADD(-S) accuracy and mean, computed here independently."""
+    from repose_warp import metrics as M
+    from repose_warp.data.linemod import LINEMOD_SYMMETRIC
+    from repose_warp.data.synthetic import SyntheticGenerator
+
+    model = pretrained.from_checkpoint(str(checkpoint), TEST_DEVICE, str(LINEMOD))
+    res = evaluation.evaluate_model(model, ["ape"], ["lm"], samples=6, iterations=(0, 2), seed=11, crop=64,
+                                    batch_size=4, image_scale=0.5, progress=False)
+    gen = SyntheticGenerator({"ape": model.meshes["ape"]}, "lm", (), LINEMOD_SYMMETRIC, 64, 11, TEST_DEVICE, 0.5)
+    batches = [gen.batch(0, 4), gen.batch(1, 2)]
+    e = torch.cat([T.add_errors(model.meshes, b.names, b.poses_init, b.poses_gt, b.symmetric).cpu() for b in batches])
+    d = torch.cat([b.diameters.cpu() for b in batches])
+    row0 = res["lm"]["ape"][0]
+    assert row0["samples"] == 6
+    assert row0["acc"] == pytest.approx(float(M.accuracy(e, d)))
+    assert row0["mean_add_mm"] == pytest.approx(float(e.mean()) * 1e3, rel=1e-5)
+    assert 0 <= res["lm"]["ape"][2]["acc"] <= 1 and res["lm"]["ape"][2]["ms_per_batch"] > 0
+
+
+def test_eval_command_writes_the_report(checkpoint, tmp_path):
+    out = tmp_path / "ev"
+    assert evaluation.main(["--model", str(checkpoint), "--objects", "ape", "duck", "--presets", "lm",
+                            "--samples", "2", "--batch-size", "2", "--crop", "64", "--image-scale", "0.5",
+                            "--iterations", "0", "1", "--rgb-ablation", "--data", str(LINEMOD),
+                            "--device", TEST_DEVICE, "--out", str(out)]) == 0
+    report = json.loads((out / "eval.json").read_text())
+    assert report["results"]["missing"] == ["duck"] and set(report["results"]["learned"]["lm"]) == {"ape"}
+    assert set(report["results"]["rgb"]["lm"]["ape"]) == {"initial", "refined"}
+    text = (out / "eval.md").read_text()
+    assert "| ape |" in text and "RGB ablation" in text and "without a model" in text
+    assert (out / "accuracy_vs_iterations.png").read_bytes().startswith(b"\x89PNG")
