@@ -10,7 +10,8 @@ Outputs, in a new or empty-of-them ``--out`` folder, each written atomically (an
 replaced, and the inputs are only read): ``refined.csv`` (BOP results of the refined poses, ``time`` = measured
 seconds per image), ``refined.json`` (per object: initial and refined pose, step status, convergence, cost),
 and with ``--overlays`` one PNG per image (initial contours red, refined green). Estimates of objects the model
-does not know are passed through unrefined (status ``unknown-object``).
+does not know are passed through unrefined (status ``unknown-object``). ``--track`` treats the images as a
+sequence (each object starts from its previous refined pose unless it was lost).
 """
 
 from __future__ import annotations
@@ -54,9 +55,14 @@ def _frame_tensor(path: str, device) -> torch.Tensor:
 
 def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str, out_dir: str, crop: int = 256,
                      batch_images: int = 4, iterations: int | None = None, overlays: bool = False,
-                     progress: bool = True) -> dict:
+                     progress: bool = True, track: bool = False, lost_iou: float = 0.5) -> dict:
     """Refine every estimate of ``estimates_csv`` that belongs to the scene in ``scene_dir``; write the outputs
     into ``out_dir``; returns the summary written to ``refined.json``. ``model``: a :class:`RePOSE` (eval mode).
+
+    ``track``: the images form a sequence (in image-id order): each object starts from its refined pose of the
+    previous image (one instance per object id), unless that result was lost: the intersection over union of
+    its rendered silhouette and the mask head's mask in its window is below ``lost_iou`` (or the pose is not
+    finite), and then it starts again from the image's own estimate (``start`` in the JSON says which).
 
     Everything is checked before the first output is written: a scene without ``scene_camera.json``, an
     estimate whose image or camera entry is missing, a CSV with bad rotations, an object id absent from
@@ -105,6 +111,9 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
     records = [None] * len(estimates)
     overlay_images = {}
     bar = Progress(len(image_ids)) if progress else None
+    tracked = {}  # obj_id -> refined pose of the previous image (tracking)
+    if track:
+        batch_images = 1  # each image starts from the previous one's result
     for start in range(0, len(image_ids), batch_images):
         group = image_ids[start : start + batch_images]
         frames = [_frame_tensor(scene.images[i], device) for i in group]
@@ -123,34 +132,47 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
                 continue
             frame_of = {i: n for n, i in enumerate(ids)}
             K = torch.tensor(np.stack([scene.cameras[i] for i in ids]), dtype=torch.float32, device=device)
-            poses = torch.tensor(np.stack([estimates[k].pose for k in rows]), dtype=torch.float32, device=device)
+            starts = []
+            for k in rows:  # tracking: an object starts from its previous refined pose, where it has one
+                previous = tracked.get(estimates[k].obj_id) if track else None
+                starts.append(("previous", previous) if previous is not None else ("estimate", estimates[k].pose))
+            poses = torch.tensor(np.stack([p for _, p in starts]), dtype=torch.float32, device=device)
             side = min(crop, shape[1] // 8 * 8, shape[2] // 8 * 8)
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            t0 = time.perf_counter()
-            with torch.no_grad():
-                out = model.refine_frames(torch.stack([f for _, f in members]),
-                                          [frame_of[estimates[k].im_id] for k in rows],
-                                          [names[estimates[k].obj_id] for k in rows], poses, K, crop=side,
-                                          iterations=iterations)
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            per_image = (time.perf_counter() - t0) / len(ids)
-            res = out.refine
-            final = out.poses.detach().double().cpu().numpy()
-            status = res.status[-1].cpu().tolist() if res is not None else [0] * len(rows)
-            converged = res.converged.cpu().tolist() if res is not None else [False] * len(rows)
-            costs = res.costs.cpu().numpy() if res is not None else np.zeros((1, len(rows)))
+            stacked = torch.stack([f for _, f in members])
+            row_frames = [frame_of[estimates[k].im_id] for k in rows]
+            row_names = [names[estimates[k].obj_id] for k in rows]
+            t0 = _now(device)
+            out, run = _refine_rows(model, stacked, row_frames, row_names, poses, K, side, iterations)
+            if track:
+                agreement = _mask_agreement(model, out, row_names, side)
+                lost = [j for j, (kind, _) in enumerate(starts) if kind == "previous"
+                        and not (agreement[j] >= lost_iou and np.isfinite(run["poses"][j]).all())]
+                if lost:  # lost objects start again from this frame's estimate
+                    fallback = torch.tensor(np.stack([estimates[rows[j]].pose for j in lost]), dtype=torch.float32,
+                                            device=device)
+                    _, again = _refine_rows(model, stacked, [row_frames[j] for j in lost],
+                                            [row_names[j] for j in lost], fallback, K, side, iterations)
+                    for n, j in enumerate(lost):
+                        for key in run:
+                            run[key][j] = again[key][n]
+                        starts[j] = ("estimate (lost)", estimates[rows[j]].pose)
+                run["agreement"] = agreement
+            per_image = (_now(device) - t0) / len(ids)
             for j, k in enumerate(rows):
-                refined[k] = final[j]
-                records[k] = {"status": STATUS_NAMES.get(int(status[j]), str(status[j])),
-                              "converged": bool(converged[j]), "cost_initial": float(costs[0, j]),
-                              "cost_final": float(costs[-1, j])}
+                refined[k] = run["poses"][j]
+                records[k] = {"status": STATUS_NAMES.get(int(run["status"][j]), str(run["status"][j])),
+                              "converged": bool(run["converged"][j]), "cost_initial": float(run["cost_initial"][j]),
+                              "cost_final": float(run["cost_final"][j]), "start": starts[j][0]}
+                if track:
+                    records[k]["mask_agreement"] = float(run["agreement"][j])
+                    tracked[estimates[k].obj_id] = run["poses"][j]
             for i in ids:
                 for k in by_image[i]:
                     estimates[k].time = per_image
             if overlays:
-                _collect_overlays(overlay_images, model, members, ids, rows, estimates, names, poses, out.poses, K)
+                _collect_overlays(overlay_images, model, members, ids, rows, estimates, names,
+                                  torch.tensor(np.stack([estimates[k].pose for k in rows]), dtype=torch.float32),
+                                  torch.tensor(np.stack(run["poses"]), dtype=torch.float32), K)
             if bar:
                 for _ in ids:
                     bar.update(objects=len(rows))
@@ -166,6 +188,7 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
                         "score": e.score, **records[k], "time_per_image_s": e.time,
                         "pose_initial": e.pose.tolist(), "pose_refined": np.asarray(refined[k]).tolist()})
     summary = {"scene": scene_dir, "estimates": estimates_csv, "images": len(image_ids), "objects": len(estimates),
+               "tracking": bool(track),
                "device": str(device), "iterations": iterations or model.iterations, "crop": crop,
                "mean_time_per_image_s": float(np.mean([e.time for e in estimates])), "results": entries}
     os.makedirs(out_dir, exist_ok=True)
@@ -177,6 +200,39 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
         for i, img in overlay_images.items():
             write_png(os.path.join(out_dir, "overlays", f"{max(scene.scene_id, 0):06d}_{i:06d}.png"), img)
     return summary
+
+
+def _now(device) -> float:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter()
+
+
+def _refine_rows(model, frames, row_frames, row_names, poses, K, side, iterations):
+    """One frame-level call; returns (output, per-row lists: poses (4,4) float64, status, converged, costs)."""
+    with torch.no_grad():
+        out = model.refine_frames(frames, row_frames, row_names, poses, K, crop=side, iterations=iterations)
+    res, n = out.refine, len(row_names)
+    run = {"poses": list(out.poses.detach().double().cpu().numpy()),
+           "status": res.status[-1].cpu().tolist() if res is not None else [0] * n,
+           "converged": res.converged.cpu().tolist() if res is not None else [False] * n,
+           "cost_initial": res.costs[0].cpu().tolist() if res is not None else [0.0] * n,
+           "cost_final": res.costs[-1].cpu().tolist() if res is not None else [0.0] * n}
+    return out, run
+
+
+def _mask_agreement(model, out, row_names, side) -> list:
+    """Per object: IoU of the silhouette rendered at its refined pose and the mask head's mask, in its window."""
+    from .render import render
+
+    meshes = [model.meshes[n] for n in row_names]
+    ones = [torch.ones(m.num_vertices, 1, device=out.poses.device) for m in meshes]
+    with torch.no_grad():
+        rendered = render(meshes, ones, out.poses.detach().float(), out.crop_K.float(), (side, side)).mask
+    predicted = out.mask_logits > 0
+    inter = (rendered & predicted).sum((1, 2)).float()
+    union = (rendered | predicted).sum((1, 2)).float().clamp(min=1)
+    return (inter / union).cpu().tolist()
 
 
 def _collect_overlays(store, model, members, ids, rows, estimates, names, poses_init, poses_refined, K):
@@ -220,6 +276,12 @@ def main(argv=None) -> int:
     ap.add_argument("--crop", type=int, default=256, help="side of the window of features each object is refined in")
     ap.add_argument("--batch-images", type=int, default=4, help="images per U-Net call")
     ap.add_argument("--iterations", type=int, default=None, help="LM iterations (default: the model's)")
+    ap.add_argument("--track", action="store_true",
+                    help="the images are a sequence: each object starts from its refined pose of the previous image "
+                         "unless that was lost (see --lost-iou), then from the image's own estimate")
+    ap.add_argument("--lost-iou", type=float, default=0.5,
+                    help="with --track: an object is lost when the IoU of its refined silhouette and the predicted "
+                         "mask falls below this")
     ap.add_argument("--overlays", action="store_true", help="write one PNG per image: initial (red) and refined "
                                                             "(green) contours")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda[:N]")
@@ -235,7 +297,7 @@ def main(argv=None) -> int:
     models_dir = args.models or default_models_dir()
     model = _load_model(args.model, args.device, models_dir)
     summary = refine_bop_scene(args.bop, args.estimates, model, models_dir, args.out, args.crop, args.batch_images,
-                               args.iterations, args.overlays)
+                               args.iterations, args.overlays, track=args.track, lost_iou=args.lost_iou)
     logger.info("refined %d estimates in %d images (%.1f ms per image on %s); wrote %s", summary["objects"],
                 summary["images"], 1e3 * summary["mean_time_per_image_s"], summary["device"], args.out)
     return 0

@@ -146,3 +146,26 @@ def test_malformed_inputs_are_clear_errors_and_write_nothing(scene, tmp_path):
     with pytest.raises(ValueError, match="cam_K must be 9 numbers"):
         run(scene_dir=broken)
     assert not out.exists()  # nothing was written by any failed run
+
+
+def test_tracking_starts_from_the_previous_pose_unless_lost(scene, tmp_path):
+    """--track: the second image's ape starts from the first image's refined ape; with a loss threshold no
+    result can meet (IoU > 1), every tracked start is judged lost and restarts from the image's estimate."""
+    from repose_warp import pretrained, scene_refine
+
+    folder, csv_path, ckpt, rows = scene
+    model = pretrained.from_checkpoint(str(ckpt), TEST_DEVICE, str(LINEMOD))
+    kept = scene_refine.refine_bop_scene(str(folder), str(csv_path), model, str(LINEMOD), str(tmp_path / "a"),
+                                         crop=128, progress=False, track=True, lost_iou=0.0)
+    ape = [r for r in kept["results"] if r["obj_id"] == 1]
+    assert kept["tracking"] and [r["start"] for r in ape] == ["estimate", "previous"]
+    assert all(0.0 <= r["mask_agreement"] <= 1.0 for r in ape)
+    lost = scene_refine.refine_bop_scene(str(folder), str(csv_path), model, str(LINEMOD), str(tmp_path / "b"),
+                                         crop=128, progress=False, track=True, lost_iou=1.01)
+    ape_lost = [r for r in lost["results"] if r["obj_id"] == 1]
+    assert [r["start"] for r in ape_lost] == ["estimate", "estimate (lost)"]
+    # restarted from the estimate, the second image's result is the untracked run's
+    plain = scene_refine.refine_bop_scene(str(folder), str(csv_path), model, str(LINEMOD), str(tmp_path / "c"),
+                                          crop=128, progress=False, batch_images=1)
+    second = [r for r in plain["results"] if r["obj_id"] == 1][1]
+    assert np.allclose(ape_lost[1]["pose_refined"], second["pose_refined"], atol=1e-5)
