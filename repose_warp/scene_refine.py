@@ -28,7 +28,7 @@ import torch
 
 logger = logging.getLogger("repose_warp.refine")
 
-__all__ = ["refine_bop_scene", "main"]
+__all__ = ["refine_bop_scene", "refine_usd_stage", "main"]
 
 STATUS_NAMES = {0: "ok", 1: "empty", 2: "singular", 3: "clipped"}
 
@@ -170,9 +170,9 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
                 for k in by_image[i]:
                     estimates[k].time = per_image
             if overlays:
-                _collect_overlays(overlay_images, model, members, ids, rows, estimates, names,
-                                  torch.tensor(np.stack([estimates[k].pose for k in rows]), dtype=torch.float32),
-                                  torch.tensor(np.stack(run["poses"]), dtype=torch.float32), K)
+                _collect_overlays(overlay_images, [model.meshes[n] for n in row_names], members, row_frames,
+                                  torch.tensor(np.stack([estimates[k].pose for k in rows])),
+                                  torch.tensor(np.stack(run["poses"])), K)
             if bar:
                 for _ in ids:
                     bar.update(objects=len(rows))
@@ -199,6 +199,75 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
 
         for i, img in overlay_images.items():
             write_png(os.path.join(out_dir, "overlays", f"{max(scene.scene_id, 0):06d}_{i:06d}.png"), img)
+    return summary
+
+
+def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = None, width: int = 640,
+                     crop: int = 256, iterations: int | None = None, overlays: bool = False) -> dict:
+    """Refine the objects of a USD stage from the image its camera saw; write a layer over the stage.
+
+    The stage carries repose-warp's attributes (:data:`repose_warp.usd.IMAGE_ATTRIBUTE` on the camera: the
+    image; :data:`repose_warp.usd.OBJECT_ATTRIBUTE` on each Mesh to refine: the model's object name); each such
+    mesh must be the model's mesh (same vertex count) in the model's object frame. Writes
+    ``<stage name>_refined.usda`` (a layer that sublayers the input and overrides the refined objects'
+    transforms; the input is not modified), ``refined.json`` and with ``overlays`` ``overlay.png`` into
+    ``out_dir``; nothing existing is replaced."""
+    from . import usd
+    from .files import atomic_write_bytes
+
+    scene = usd.load_scene(stage_path, camera=camera, width=width)
+    image, names = usd.repose_attributes(stage_path, scene)
+    index = {p: k for k, p in enumerate(scene.objects)}
+    for prim_path, name in names.items():
+        if name not in model.meshes:
+            raise ValueError(f"{stage_path}: {prim_path}.{usd.OBJECT_ATTRIBUTE} = {name!r}: the model refines "
+                             f"{sorted(model.meshes)}")
+        got, want = scene.meshes[index[prim_path]].num_vertices, model.meshes[name].num_vertices
+        if got != want:
+            raise ValueError(f"{stage_path}: {prim_path} has {got} vertices, the model's {name} has {want}: the stage "
+                             "must hold the mesh the model was trained on")
+        if float(scene.poses[index[prim_path], 2, 3]) <= 0:
+            raise ValueError(f"{stage_path}: {prim_path} is behind the camera")
+    stem = os.path.splitext(os.path.basename(stage_path))[0]
+    outputs = [os.path.join(out_dir, f"{stem}_refined.usda"), os.path.join(out_dir, "refined.json")]
+    if overlays:
+        outputs.append(os.path.join(out_dir, "overlay.png"))
+    taken = [p for p in outputs if os.path.exists(p)]
+    if taken:
+        raise FileExistsError(f"{taken[0]} exists; choose another --out folder (nothing was overwritten)")
+    device = next(model.parameters()).device
+    frame = _frame_tensor(image, device)
+    H, W = scene.image_size
+    if tuple(frame.shape[1:]) != (-(-H // 8) * 8, -(-W // 8) * 8):
+        from .images import read_image
+
+        h, w = read_image(image).shape[:2]
+        raise ValueError(f"{image} is {w}x{h} pixels, the camera's image is {W}x{H} (--width and its apertures)")
+    prims = sorted(names, key=index.get)
+    rows = [index[p] for p in prims]
+    poses = scene.poses[rows].float().to(device)
+    K = scene.K.float().to(device)[None]
+    side = min(crop, frame.shape[1] // 8 * 8, frame.shape[2] // 8 * 8)
+    t0 = _now(device)
+    out, run = _refine_rows(model, frame[None], [0] * len(rows), [names[p] for p in prims], poses, K, side,
+                            iterations)
+    seconds = _now(device) - t0
+    os.makedirs(out_dir, exist_ok=True)
+    usd.write_pose_layer(scene, {p: run["poses"][j] for j, p in enumerate(prims)}, outputs[0])
+    entries = [{"prim": p, "name": names[p], "status": STATUS_NAMES.get(int(run["status"][j]), str(run["status"][j])),
+                "converged": bool(run["converged"][j]), "cost_initial": float(run["cost_initial"][j]),
+                "cost_final": float(run["cost_final"][j]), "pose_initial": scene.poses[index[p]].tolist(),
+                "pose_refined": run["poses"][j].tolist()} for j, p in enumerate(prims)]
+    summary = {"stage": stage_path, "image": image, "layer": outputs[0], "device": str(device), "seconds": seconds,
+               "results": entries}
+    atomic_write_bytes(outputs[1], (json.dumps(summary, indent=1) + "\n").encode())
+    if overlays:
+        from .images import write_png
+
+        store = {}
+        _collect_overlays(store, [model.meshes[names[p]] for p in prims], [(0, frame)], [0] * len(rows), poses,
+                          torch.tensor(np.stack(run["poses"])), K)
+        write_png(outputs[2], store[0])
     return summary
 
 
@@ -235,19 +304,19 @@ def _mask_agreement(model, out, row_names, side) -> list:
     return (inter / union).cpu().tolist()
 
 
-def _collect_overlays(store, model, members, ids, rows, estimates, names, poses_init, poses_refined, K):
+def _collect_overlays(store, meshes, members, row_frames, poses_init, poses_refined, K):
+    """Overlay of each frame of ``members`` [(image id, (3,H,W) frame)]: the contours of its objects (``meshes``,
+    ``row_frames``: index into members per object) at the initial (red) and refined (green) poses."""
     from .images import OVERLAY_COLORS, overlay_panels
     from .render import render
 
     H, W = members[0][1].shape[1:]
-    frame_of = {i: n for n, i in enumerate(ids)}
-    meshes = [model.meshes[names[estimates[k].obj_id]] for k in rows]
-    Kb = K[[frame_of[estimates[k].im_id] for k in rows]]
+    Kb = K[row_frames]
     ones = [torch.ones(m.num_vertices, 1, device=K.device) for m in meshes]
-    masks = {label: render(meshes, ones, p.detach().float(), Kb, (H, W)).mask.cpu().numpy()
+    masks = {label: render(meshes, ones, p.detach().float().to(K.device), Kb, (H, W)).mask.cpu().numpy()
              for label, p in (("initial", poses_init), ("refined", poses_refined))}
-    for i, frame in members:
-        sel = [j for j, k in enumerate(rows) if estimates[k].im_id == i]
+    for n, (i, frame) in enumerate(members):
+        sel = [j for j, f in enumerate(row_frames) if f == n]
         image = (frame.permute(1, 2, 0).clamp(0, 1).cpu().numpy() * 255).astype(np.uint8)[None]
         outlines = [(label, masks[label][sel].any(0)[None], OVERLAY_COLORS[label]) for label in ("initial", "refined")]
         store[i] = overlay_panels(image, outlines)
@@ -265,9 +334,16 @@ def main(argv=None) -> int:
                     "modified and no existing output is replaced.",
         epilog="example: repose-warp refine --bop data/lm/test/000001 --estimates pvnet_lm-test.csv "
                "--model runs/ape/last.pt --out refined/ --overlays")
-    ap.add_argument("--bop", required=True, help="BOP scene folder (scene_camera.json, rgb/)")
-    ap.add_argument("--estimates", required=True, help="BOP results CSV of the initial estimates "
-                                                       "(scene_id,im_id,obj_id,score,R,t,time; t in mm)")
+    source = ap.add_mutually_exclusive_group(required=True)
+    source.add_argument("--bop", help="BOP scene folder (scene_camera.json, rgb/); needs --estimates")
+    source.add_argument("--usd", help="USD stage: camera with repose:image (the image it saw), meshes with "
+                                      "repose:object (the model's object name) at their initial poses; writes "
+                                      "<stage>_refined.usda, a layer over the stage")
+    ap.add_argument("--estimates", help="with --bop: BOP results CSV of the initial estimates "
+                                        "(scene_id,im_id,obj_id,score,R,t,time; t in mm)")
+    ap.add_argument("--camera", help="with --usd: camera prim path (default: the first camera)")
+    ap.add_argument("--width", type=int, default=640, help="with --usd: image width in pixels (height from the "
+                                                           "camera's apertures)")
     ap.add_argument("--model", required=True, help="shipped model name (python -m repose_warp.pretrained list) or a "
                                                    "repose-warp train checkpoint")
     ap.add_argument("--models", default="", help="BOP models folder with the objects' meshes (obj_NNNNNN.ply, mm, "
@@ -294,8 +370,16 @@ def main(argv=None) -> int:
         ap.error("--batch-images: must be at least 1")
     if args.iterations is not None and args.iterations < 0:
         ap.error("--iterations: must be >= 0")
+    if args.bop and not args.estimates:
+        ap.error("--bop needs --estimates (the initial estimates as a BOP results CSV)")
     models_dir = args.models or default_models_dir()
     model = _load_model(args.model, args.device, models_dir)
+    if args.usd:
+        summary = refine_usd_stage(args.usd, model, args.out, args.camera, args.width, args.crop, args.iterations,
+                                   args.overlays)
+        logger.info("refined %d objects of %s in %.1f ms on %s; wrote %s", len(summary["results"]), args.usd,
+                    1e3 * summary["seconds"], summary["device"], summary["layer"])
+        return 0
     summary = refine_bop_scene(args.bop, args.estimates, model, models_dir, args.out, args.crop, args.batch_images,
                                args.iterations, args.overlays, track=args.track, lost_iou=args.lost_iou)
     logger.info("refined %d estimates in %d images (%.1f ms per image on %s); wrote %s", summary["objects"],

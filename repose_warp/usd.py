@@ -313,3 +313,83 @@ def write_refined_poses(scene: UsdScene, poses: torch.Tensor, out_path: str | os
     with atomic_output(out_path, overwrite, suffix=os.path.splitext(out_path)[1] or ".usda") as tmp:
         flat.GetRootLayer().Export(tmp)
     return out_path
+
+
+# repose-warp's attributes on a stage (the namespaced schema read by `repose-warp refine --usd`)
+IMAGE_ATTRIBUTE = "repose:image"  # on the camera prim: asset path of the RGB image it saw (relative to the stage)
+OBJECT_ATTRIBUTE = "repose:object"  # on a Mesh prim: the model's object name (e.g. "ape"); others are not refined
+
+
+def repose_attributes(path: str | os.PathLike, scene: UsdScene) -> tuple[str, dict]:
+    """(image path, ``{mesh prim path: object name}``) from the ``repose:`` attributes of a stage.
+
+    Raises ValueError naming the prim when the camera has no ``repose:image``, the image does not exist, or no
+    mesh has ``repose:object``."""
+    from pxr import Sdf
+
+    stage = open_usd_stage(path)
+    cam = stage.GetPrimAtPath(scene.camera) if scene.camera else None
+    attr = cam.GetAttribute(IMAGE_ATTRIBUTE) if cam else None
+    value = attr.Get() if attr and attr.HasValue() else None
+    if value is None:
+        raise ValueError(f"{path}: the camera {scene.camera or '(none)'} has no {IMAGE_ATTRIBUTE} attribute (the "
+                         "image it saw)")
+    text = value.path if isinstance(value, Sdf.AssetPath) else str(value)
+    image = text if os.path.isabs(text) else os.path.join(os.path.dirname(os.path.abspath(path)), text)
+    if not os.path.isfile(image):
+        raise FileNotFoundError(f"{path}: {scene.camera}.{IMAGE_ATTRIBUTE} = {text!r}: no such image ({image})")
+    names = {}
+    for prim_path in scene.objects:
+        a = stage.GetPrimAtPath(prim_path).GetAttribute(OBJECT_ATTRIBUTE)
+        if a and a.HasValue():
+            names[prim_path] = str(a.Get())
+    if not names:
+        raise ValueError(f"{path}: no Mesh prim has a {OBJECT_ATTRIBUTE} attribute naming its object")
+    return image, names
+
+
+def write_pose_layer(scene: UsdScene, poses: dict, out_path: str | os.PathLike, overwrite: bool = False) -> str:
+    """Write a new layer over ``scene.path`` (which it sublayers, so the input is referenced, never copied or
+    touched) that sets refined object-to-camera poses: for each ``{prim path: (4,4) pose}`` an ``over`` of the
+    prim with one ``xformOp:transform:repose`` as its whole op order, at the scene's time (default time if
+    None). Objects not in ``poses`` keep the input's transforms. Atomic: temporary file + rename."""
+    from pxr import Gf, Sdf, Usd, UsdGeom
+
+    out_path = os.fspath(out_path)
+    if os.path.abspath(out_path) == os.path.abspath(scene.path):
+        raise ValueError("out_path: refusing to overwrite the input stage")
+    if os.path.exists(out_path) and not overwrite:
+        raise FileExistsError(f"{out_path} exists; choose another output path (nothing was overwritten)")
+    from ._checks import check_poses
+
+    for prim_path, pose in poses.items():
+        if prim_path not in scene.objects:
+            raise ValueError(f"poses: {prim_path} is not an object of the scene")
+        check_poses(torch.as_tensor(np.asarray(pose)[None], dtype=torch.float64), arg=f"poses[{prim_path}]")
+    folder = os.path.dirname(os.path.abspath(out_path))
+    layer = Sdf.Layer.CreateAnonymous(".usda")
+    layer.subLayerPaths.append(os.path.relpath(os.path.abspath(scene.path), folder))
+    stage = open_usd_stage(scene.path)  # the composed input, read for the objects' scales and parents
+    tc = _time_code(scene.time)
+    out_stage = Usd.Stage.Open(layer)
+    for prim_path, pose in poses.items():
+        prim = stage.GetPrimAtPath(prim_path)
+        old = _column(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(tc))
+        scale = np.cbrt(abs(np.linalg.det(old[:3, :3])))
+        T = np.array(pose, dtype=np.float64)
+        T[:3, 3] = T[:3, 3] / scene.meters_per_unit
+        T[:3, :3] = T[:3, :3] * scale
+        world = scene.camera_to_world @ _FLIP @ T
+        parent = prim.GetParent()
+        parent_m = _column(UsdGeom.Xformable(parent).ComputeLocalToWorldTransform(tc)) \
+            if parent and parent.IsA(UsdGeom.Xformable) else np.eye(4)
+        local = np.linalg.inv(parent_m) @ world
+        over = UsdGeom.Xformable(out_stage.OverridePrim(prim_path))
+        op = over.AddTransformOp(opSuffix="repose")
+        over.SetXformOpOrder([op])
+        op.Set(Gf.Matrix4d(local.T.tolist()), tc if scene.time is not None else Usd.TimeCode.Default())
+    text = layer.ExportToString()
+    with atomic_output(out_path, overwrite, suffix=os.path.splitext(out_path)[1] or ".usda") as tmp:
+        with open(tmp, "w") as f:
+            f.write(text)
+    return out_path

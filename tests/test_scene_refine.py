@@ -169,3 +169,61 @@ def test_tracking_starts_from_the_previous_pose_unless_lost(scene, tmp_path):
                                           crop=128, progress=False, batch_images=1)
     second = [r for r in plain["results"] if r["obj_id"] == 1][1]
     assert np.allclose(ape_lost[1]["pose_refined"], second["pose_refined"], atol=1e-5)
+
+
+def test_refine_usd_stage_writes_a_layer_over_the_input(scene, tmp_path):
+    """A stage in centimetres, Z up: the LineMOD ape as a Mesh with repose:object, a camera with repose:image.
+    The refined layer sublayers the input (left byte for byte), and opening it places the ape at the refined
+    pose reported in refined.json; a stage without the attributes is a clear error."""
+    pytest.importorskip("pxr")
+    from pxr import Gf, Sdf, UsdGeom, Usd
+
+    from repose_warp import pretrained, scene_refine, usd
+    from repose_warp.data.linemod import linemod_meshes
+    from repose_warp.images import write_png
+    from repose_warp.render import render
+
+    _, _, ckpt, _ = scene
+    model = pretrained.from_checkpoint(str(ckpt), TEST_DEVICE, str(LINEMOD))
+    ape = linemod_meshes(str(LINEMOD), ["ape"])[0]["ape"]
+    path = tmp_path / "in" / "ape.usda"
+    path.parent.mkdir()
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageMetersPerUnit(stage, 0.01)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    m = UsdGeom.Mesh.Define(stage, "/World/ape")
+    m.CreatePointsAttr([Gf.Vec3f(*map(float, v * 100)) for v in ape.vertices])
+    m.CreateFaceVertexCountsAttr([3] * ape.num_faces)
+    m.CreateFaceVertexIndicesAttr(ape.faces.ravel().tolist())
+    m.AddTranslateOp().Set(Gf.Vec3d(1.0, 2.0, 3.0))
+    m.AddRotateXYZOp().Set(Gf.Vec3f(80.0, 5.0, 30.0))
+    cam = UsdGeom.Camera.Define(stage, "/World/camera")
+    cam.CreateFocalLengthAttr(30.0)
+    cam.CreateHorizontalApertureAttr(36.0)
+    cam.CreateVerticalApertureAttr(27.0)
+    view = Gf.Matrix4d().SetLookAt(Gf.Vec3d(0.0, -60.0, 30.0), Gf.Vec3d(1.0, 2.0, 3.0), Gf.Vec3d(0, 0, 1))
+    cam.AddTransformOp().Set(view.GetInverse())
+    stage.GetRootLayer().Save()
+    with pytest.raises(ValueError, match="no repose:image"):
+        scene_refine.refine_usd_stage(str(path), model, str(tmp_path / "x"))
+    truth = usd.load_scene(str(path))
+    r = render([ape], [torch.from_numpy(ape.colors.copy())], truth.poses.float(), truth.K.float(), truth.image_size)
+    img = torch.where(r.mask[0, ..., None], r.features[0], torch.tensor([0.4, 0.45, 0.5]))
+    write_png(str(path.parent / "frame.png"), (img.clamp(0, 1).numpy() * 255).astype(np.uint8))
+    cam.GetPrim().CreateAttribute(usd.IMAGE_ATTRIBUTE, Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath("frame.png"))
+    with pytest.raises(ValueError, match="no Mesh prim has a repose:object"):
+        stage.GetRootLayer().Save()
+        scene_refine.refine_usd_stage(str(path), model, str(tmp_path / "x"))
+    m.GetPrim().CreateAttribute(usd.OBJECT_ATTRIBUTE, Sdf.ValueTypeNames.String).Set("ape")
+    stage.GetRootLayer().Save()
+    before = path.read_bytes()
+    out = tmp_path / "out"
+    summary = scene_refine.refine_usd_stage(str(path), model, str(out), overlays=True)
+    assert path.read_bytes() == before and not (tmp_path / "x").exists()
+    layer = out / "ape_refined.usda"
+    assert "subLayers" in layer.read_text() and (out / "overlay.png").is_file()
+    refined = usd.load_scene(str(layer))
+    assert np.allclose(refined.poses[0].numpy(), summary["results"][0]["pose_refined"], atol=1e-5)
+    assert np.allclose(usd.load_scene(str(path)).poses.numpy(), truth.poses.numpy())
+    with pytest.raises(FileExistsError):
+        scene_refine.refine_usd_stage(str(path), model, str(out))
