@@ -10,13 +10,19 @@ from .mesh import Mesh
 
 
 class Pending:
-    """Value checks collected as device booleans and decided with one host synchronisation."""
+    """Value checks collected as device booleans and decided with one host synchronisation.
 
-    def __init__(self):
+    ``enabled=False``: the value checks are skipped altogether (not computed, no synchronisation); the checks
+    of shapes, dtypes and devices, which need no device work, still run."""
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = bool(enabled)
         self.items: list[tuple[torch.Tensor, str]] = []
         self._seen: set[int] = set()
 
     def add(self, ok: torch.Tensor, message: str, key=None):
+        if not self.enabled:
+            return
         if key is not None:
             if key in self._seen:
                 return
@@ -66,7 +72,7 @@ def check_tensor(x, arg: str, ndim: int | tuple[int, ...], dtype=None, device=No
         raise ValueError(f"{arg}: expected a floating-point tensor, got {x.dtype}")
     if device is not None and x.device != device:
         raise ValueError(f"{arg}: is on {x.device}, expected {device} (all tensors must share one device)")
-    if finite and x.is_floating_point():
+    if finite and x.is_floating_point() and (pending is None or pending.enabled):
         ok = torch.isfinite(x).all()
         if pending is not None:
             pending.add(ok, f"{arg}: contains NaN or infinite values", key=(id(x), x.data_ptr()))
@@ -81,6 +87,8 @@ def check_poses(poses, device=None, arg: str = "poses", pending: Pending | None 
     check_tensor(poses, arg, 3, device=device, pending=pending)
     if tuple(poses.shape[1:]) != (4, 4) or poses.shape[0] == 0:
         raise ValueError(f"{arg}: expected shape (B, 4, 4) with B >= 1, got {tuple(poses.shape)}")
+    if not pending.enabled:
+        return poses
     p = poses.detach().double()
     R = p[:, :3, :3]
     eye = torch.eye(3, dtype=p.dtype, device=p.device)
@@ -105,6 +113,8 @@ def check_intrinsics(K, batch: int, device=None, arg: str = "K", pending: Pendin
         K = K.unsqueeze(0).expand(batch, 3, 3)
     if tuple(K.shape) != (batch, 3, 3):
         raise ValueError(f"{arg}: expected shape (3, 3) or ({batch}, 3, 3), got {tuple(K.shape)}")
+    if not pending.enabled:
+        return K
     k = K.detach()
     bad = (k[:, 0, 0] <= 0) | (k[:, 1, 1] <= 0) | (k[:, 1, 0] != 0) | (k[:, 2, 0] != 0) | (k[:, 2, 1] != 0) | (k[:, 2, 2] != 1)
     pending.add(~bad.any(), f"{arg}: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
@@ -189,6 +199,8 @@ def check_damping(damping, batch: int, device, pending: Pending | None = None) -
         damping_t = damping.to(torch.float32).expand(batch) if damping.ndim == 0 else damping.to(torch.float32)
         if damping_t.shape != (batch,):
             raise ValueError(f"damping: expected a scalar or shape ({batch},), got {tuple(damping.shape)}")
+        if pending is not None and not pending.enabled:
+            return damping_t
         ok = (damping_t >= 0).all()
         if pending is not None:
             pending.add(ok, "damping: must be >= 0")

@@ -115,6 +115,10 @@ def bench_case(meshes, batch, size, iterations, device, warmup, repeats):
             return rw.refine(fmap, objs, feats_d, init_d, K_d, options=options, target_mask=mask, use_graph=graph)
 
         row[f"refine_call_{tag}_ms"] = timer(refine_call, warmup, repeats)
+        # a Refiner called on trusted inputs: validate=False, no host synchronisation
+        call = rw.Refiner(mesh_batch, size, 3, options, use_graph=graph)
+        row[f"refiner_novalidate_{tag}_ms"] = timer(
+            lambda c=call: c(fmap, feats_d, init_d, K_d, target_mask=mask, validate=False), warmup, repeats)
     res = rw.refine(fmap, objs, feats_d, init_d, K_d, options=options, target_mask=mask)
     rot = G.rotation_error_deg(res.poses.cpu()[:, :3, :3], poses[:, :3, :3])
     rot0 = G.rotation_error_deg(init[:, :3, :3], poses[:, :3, :3])
@@ -219,7 +223,7 @@ def main(argv=None) -> int:
         cols = ["batch", "height", "width", "pixels_per_object", "render_ms", "iteration_nograph_ms",
                 "loop_nograph_ms", "refine_call_nograph_ms"]
         if device.type == "cuda":
-            cols += ["iteration_graph_ms", "loop_graph_ms", "refine_call_graph_ms"]
+            cols += ["iteration_graph_ms", "loop_graph_ms", "refine_call_graph_ms", "refiner_novalidate_graph_ms"]
         cols += ["rot_err_init_deg", "rot_err_final_deg"]
     print(f"# {card}, {meta['date']}, torch {meta['torch']}, warp {meta['warp']}, {args.iterations} iterations")
     print("| " + " | ".join(cols) + " |")

@@ -332,8 +332,14 @@ class Refiner:
                 f"{self.batch.device}{', differentiable' if self.differentiable else ''})")
 
     # ----------------------------------------------------------------------------------------------- calls
-    def __call__(self, feature_map, vertex_features, poses_init, K, damping=None, target_mask=None) -> RefineResult:
-        feats, K, damping = self.check_inputs(feature_map, vertex_features, poses_init, K, damping, target_mask)
+    def __call__(self, feature_map, vertex_features, poses_init, K, damping=None, target_mask=None,
+                 validate: bool = True) -> RefineResult:
+        """Refine (see the class docstring). ``validate=False`` skips the value checks (finite inputs, rigid
+        poses, the intrinsics' form, damping >= 0) and with them the call's one host synchronisation: for a
+        refiner replayed in a loop on inputs known to be valid (invalid ones then give undefined results);
+        shapes, dtypes and devices are checked either way."""
+        feats, K, damping = self.check_inputs(feature_map, vertex_features, poses_init, K, damping, target_mask,
+                                              validate)
         use_mask = target_mask is not None
         differentiable = self.differentiable and torch.is_grad_enabled() and any(
             t.requires_grad for t in (feature_map, feats, damping, poses_init))
@@ -347,14 +353,15 @@ class Refiner:
             history = self._history()
         return self._result(history)
 
-    def check_inputs(self, feature_map, vertex_features, poses_init, K, damping=None, target_mask=None):
+    def check_inputs(self, feature_map, vertex_features, poses_init, K, damping=None, target_mask=None,
+                     validate: bool = True):
         """Validate a call's inputs against this refiner; returns (concatenated features, (B,3,3) K, (B,) damping).
 
         Raises ValueError / TypeError naming the argument. Value checks (finite, rigid poses, intrinsics form)
         are decided with one host synchronisation."""
         B, H, W, d = self.batch.batch, self.height, self.width, self.channels
         device = self.batch.device
-        pending = _checks.Pending()
+        pending = _checks.Pending(enabled=validate)
         _checks.check_tensor(feature_map, "feature_map", 4, dtype=torch.float32, device=device, pending=pending)
         if tuple(feature_map.shape) != (B, H, W, d):
             raise ValueError(f"feature_map: expected shape {(B, H, W, d)} for this refiner, got {tuple(feature_map.shape)}")

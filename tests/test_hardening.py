@@ -79,6 +79,22 @@ def test_refiner_rejects_a_call_of_another_shape(case):
         refiner(fmap[:, :20], feats, pose, K)
 
 
+def test_validate_false_skips_only_the_value_checks(case):
+    """validate=False (no host synchronisation) gives the validated call's result on valid inputs, still
+    refuses a wrong shape, and lets a NaN pose through (which validate=True refuses)."""
+    mesh, feats, pose, fmap = case
+    refiner = rw.Refiner(mesh, SIZE, 3, rw.LMOptions(iterations=2))
+    checked = refiner(fmap, feats, pose, K).poses.clone()
+    assert torch.equal(refiner(fmap, feats, pose, K, validate=False).poses, checked)
+    with pytest.raises(ValueError, match="feature_map: expected shape"):
+        refiner(fmap[:, :20], feats, pose, K, validate=False)
+    bad = pose.clone()
+    bad[0, 0, 3] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        refiner(fmap, feats, bad, K)
+    refiner(fmap, feats, bad, K, validate=False)  # not checked: the caller vouches for the inputs
+
+
 # ------------------------------------------------------------------------------------------------ meshes
 def test_mesh_is_immutable_and_a_batch_is_a_snapshot(case):
     mesh = case[0]
