@@ -85,8 +85,7 @@ def run_learned(model_spec: str = "", obj: str = "", count: int = 6, preset: str
         if not names:
             raise ValueError("--learned: this installation ships no pretrained model (see repose_warp.pretrained)")
         model_spec = names[0]
-    model = (pretrained.from_checkpoint(model_spec, device, models_dir) if os.path.isfile(model_spec)
-             else pretrained.load(model_spec, device, models_dir))
+    model = pretrained.load(model_spec, device, models_dir)
     obj = obj or sorted(model.meshes)[0]
     if obj not in model.meshes:
         raise ValueError(f"--object {obj}: the model refines {sorted(model.meshes)}")

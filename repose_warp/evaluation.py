@@ -263,8 +263,7 @@ def main(argv=None) -> int:
     from . import pretrained
 
     data = args.data or default_models_dir()
-    model = (pretrained.from_checkpoint(args.model, args.device, data) if os.path.isfile(args.model)
-             else pretrained.load(args.model, args.device, data))
+    model = pretrained.load(args.model, args.device, data)
     wanted = args.objects or [LINEMOD_NAMES[k] for k in sorted(LINEMOD_NAMES)]
     objects = [o for o in wanted if o in model.meshes]
     results = {"missing": [o for o in wanted if o not in model.meshes]}

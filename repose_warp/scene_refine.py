@@ -33,14 +33,6 @@ __all__ = ["refine_bop_scene", "refine_usd_stage", "main"]
 STATUS_NAMES = {0: "ok", 1: "empty", 2: "singular", 3: "clipped"}
 
 
-def _load_model(spec: str, device, models_dir):
-    from . import pretrained
-
-    if os.path.isfile(spec):
-        return pretrained.from_checkpoint(spec, device, models_dir)
-    return pretrained.load(spec, device, models_dir)
-
-
 def _frame_tensor(path: str, device) -> torch.Tensor:
     """(3, H8, W8) float in [0, 1], padded at the bottom and right to multiples of 8 (K unchanged)."""
     from .images import read_image
@@ -373,7 +365,9 @@ def main(argv=None) -> int:
     if args.bop and not args.estimates:
         ap.error("--bop needs --estimates (the initial estimates as a BOP results CSV)")
     models_dir = args.models or default_models_dir()
-    model = _load_model(args.model, args.device, models_dir)
+    from . import pretrained
+
+    model = pretrained.load(args.model, args.device, models_dir)
     if args.usd:
         summary = refine_usd_stage(args.usd, model, args.out, args.camera, args.width, args.crop, args.iterations,
                                    args.overlays)

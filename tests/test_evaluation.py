@@ -8,17 +8,12 @@ import torch
 from repose_warp import evaluation, pretrained
 from repose_warp import training as T
 
-from conftest import LINEMOD, TEST_DEVICE, linemod_path
+from conftest import LINEMOD, TEST_DEVICE, train_tiny_checkpoint
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    linemod_path(1)
-    out = tmp_path_factory.mktemp("run")
-    cfg = T.TrainConfig(objects=["ape"], data=str(LINEMOD), steps=2, feature_steps=1, batch_size=2, crop=64,
-                        image_scale=0.5, width=8, iterations=2, eval_samples=0, device=TEST_DEVICE, out=str(out))
-    T.train(cfg, progress=False)
-    return out / "last.pt"
+    return train_tiny_checkpoint(tmp_path_factory.mktemp("run"))
 
 
 def test_protocol_matches_a_direct_computation(checkpoint):

@@ -10,17 +10,13 @@ import torch
 from repose_warp import pretrained
 from repose_warp import training as T
 
-from conftest import LINEMOD, TEST_DEVICE, linemod_path
+from conftest import LINEMOD, TEST_DEVICE, linemod_path, train_tiny_checkpoint
 
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
-    linemod_path(1)
-    out = tmp_path_factory.mktemp("run")
-    cfg = T.TrainConfig(objects=["ape"], data=str(LINEMOD), steps=3, feature_steps=2, batch_size=2, crop=64,
-                        image_scale=0.5, width=8, iterations=2, eval_samples=0, device=TEST_DEVICE, out=str(out))
-    summary = T.train(cfg, progress=False)
-    return out / "last.pt", summary["model"]
+    path = train_tiny_checkpoint(tmp_path_factory.mktemp("run"))
+    return path, pretrained.from_checkpoint(str(path), TEST_DEVICE, str(LINEMOD))
 
 
 def test_export_splits_checks_and_loads(tiny_checkpoint, tmp_path, monkeypatch):

@@ -11,9 +11,8 @@ import torch
 
 from repose_warp import bop
 from repose_warp import geometry as G
-from repose_warp import training as T
 
-from conftest import LINEMOD, TEST_DEVICE, linemod_path
+from conftest import LINEMOD, TEST_DEVICE, linemod_path, train_tiny_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -50,11 +49,7 @@ def scene(tmp_path_factory):
     (folder / "scene_camera.json").write_text(json.dumps(cameras))
     csv_path = root / "initial.csv"
     bop.write_results(csv_path, rows)
-    run = root / "run"
-    cfg = T.TrainConfig(objects=["ape"], data=str(LINEMOD), steps=2, feature_steps=1, batch_size=2, crop=64,
-                        image_scale=0.5, width=8, iterations=2, eval_samples=0, device=TEST_DEVICE, out=str(run))
-    T.train(cfg, progress=False)
-    return folder, csv_path, run / "last.pt", rows
+    return folder, csv_path, train_tiny_checkpoint(root / "run"), rows
 
 
 def digest(folder):

@@ -76,12 +76,15 @@ def load(name: str, device=None, models_dir: str | None = None, folder: str = HE
     """A shipped model as a :class:`repose_warp.models.RePOSE` in eval mode (float32 weights).
 
     Args:
-        name: a model name from :func:`available` or an object name (the model that refines it).
+        name: a model name from :func:`available`, an object name (the model that refines it), or the path of a
+            ``repose-warp train`` checkpoint (see :func:`from_checkpoint`).
         device: torch device (default: CUDA when available, else the CPU).
         models_dir: BOP LineMOD models folder holding the objects' meshes (default: the data folder).
 
     The weights are read with ``torch.load(..., weights_only=True)`` after their SHA-256 is checked; a mesh
     whose vertex count differs from the one the model was trained on raises ValueError."""
+    if os.path.isfile(name):
+        return from_checkpoint(name, device, models_dir)
     entry = info(name, folder)
     arch = entry["architecture"]
     try:
