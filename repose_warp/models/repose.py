@@ -119,7 +119,7 @@ class RePOSE(nn.Module):
 
     def forward(self, images: torch.Tensor, names: list[str], poses_init: torch.Tensor, K: torch.Tensor,
                 iterations: int | None = None, target_mask: torch.Tensor | None = None,
-                mask: str = "soft") -> RePOSEOutput:
+                mask: str = "soft", features_only: bool = False):
         """Refine ``poses_init`` (B,4,4, object to camera, metres) of the objects ``names`` (B) seen in
         ``images`` (B,3,H,W) float in [0,1] with intrinsics ``K`` (B,3,3, pixels).
 
@@ -134,10 +134,15 @@ class RePOSE(nn.Module):
         * ``"none"``: ``F_inp + OBJECT_LEVEL`` as it is, no mask.
 
         ``target_mask`` (B,H,W) bool, where given (e.g. the ground truth, for ablations), replaces the predicted
-        mask: as the soft weights' 0/1 in ``"soft"``, as the target mask otherwise."""
+        mask: as the soft weights' 0/1 in ``"soft"``, as the target mask otherwise.
+
+        ``features_only=True`` returns ``(F_inp, mask_logits)`` without refining (the dense training stage, through
+        the same ``forward`` so that DistributedDataParallel sees it)."""
         self._check_names(names)
         if len(names) != images.shape[0]:
             raise ValueError(f"names: {len(names)} names for {images.shape[0]} images")
+        if features_only:
+            return self.features(images)
         fmap, mask_logits = self.features(images)
         return self._refine(fmap, mask_logits, names, poses_init, K, iterations, target_mask, mask)
 

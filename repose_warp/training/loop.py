@@ -21,8 +21,11 @@ logger = logging.getLogger("repose_warp.train")
 __all__ = ["build", "train"]
 
 
-def build(config: TrainConfig):
-    """(model, training generator, held-out generator) for ``config`` (validated first)."""
+def build(config: TrainConfig, rank: int = 0, device: str | None = None):
+    """(model, training generator, held-out generator) for ``config`` (validated first); ``rank`` picks the
+    training stream of a distributed run (seed ``config.seed + RANK_SEED_STRIDE * rank``), ``device`` overrides
+    ``config.device`` (a rank's own GPU)."""
+    from .distributed import RANK_SEED_STRIDE
     from ..data.linemod import default_models_dir, linemod_meshes
     from ..data.synthetic import SyntheticGenerator
     from ..images import read_image
@@ -32,17 +35,18 @@ def build(config: TrainConfig):
     meshes, symmetric = linemod_meshes(config.data or default_models_dir(), config.objects)
     backgrounds = [read_image(config.background)] if config.background else []
     # the default (robust) loop, with the mask head's mask as the target mask
+    device = device or config.device
     model = RePOSE(meshes, channels=config.channels, iterations=config.iterations, width=config.width,
-                   amp=config.amp, region=config.region).to(config.device)
+                   amp=config.amp, region=config.region).to(device)
     if config.encoder_weights:
         ignored = model.load_encoder_weights(config.encoder_weights)
         logger.info("encoder initialised from %s (ignored: %s)", config.encoder_weights, ", ".join(ignored) or "none")
-    if config.amp and torch.device(config.device).type == "cuda":
+    if config.amp and torch.device(device).type == "cuda":
         model.unet.to(memory_format=torch.channels_last)
-    train_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.seed,
-                                   config.device, config.image_scale)
+    train_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop,
+                                   config.seed + RANK_SEED_STRIDE * rank, device, config.image_scale)
     eval_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.eval_seed,
-                                  config.device, config.image_scale)
+                                  device, config.image_scale)
     return model, train_gen, eval_gen
 
 
@@ -59,14 +63,21 @@ def _apply_schedule(opt, sched, config: TrainConfig, step: int):
 def train(config: TrainConfig, resume: str | None = None, progress: bool = True) -> dict:
     """Train and return a summary (losses, evaluation). Writes checkpoints, ``config.json`` and
     ``loss_curve.png`` into ``config.out``; ``resume`` continues from a checkpoint (see
-    :func:`~repose_warp.training.checkpoint.resume_changes` for which options may differ)."""
+    :func:`~repose_warp.training.checkpoint.resume_changes` for which options may differ).
+
+    Under ``torchrun`` (``WORLD_SIZE`` > 1) every rank trains on its own stream through DistributedDataParallel
+    and rank 0 writes the outputs (see :mod:`.distributed`)."""
+    from .distributed import setup, wrap
+
+    ctx = setup(config.device)
     torch.manual_seed(config.seed)
-    model, train_gen, eval_gen = build(config)
+    model, train_gen, eval_gen = build(config, ctx.rank, ctx.device)
+    progress = progress and ctx.is_main
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=config.lr_halve_every, gamma=0.5)
     step, losses = 0, []
     if resume:
-        state = load_checkpoint(resume, map_location=config.device)
+        state = load_checkpoint(resume, map_location=ctx.device)
         changes = resume_changes(state.get("config", {}), dataclasses.asdict(config))
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
@@ -77,11 +88,15 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
             logger.info("resume: honouring %s; learning rate now %.3g", ", ".join(
                 f"{k} {a!r} -> {b!r}" for k, (a, b) in changes.items()), opt.param_groups[0]["lr"])
         logger.info("resumed from %s at step %d (%s stage)", resume, step, state.get("stage", "refine"))
-    os.makedirs(config.out, exist_ok=True)
-    atomic_write_bytes(os.path.join(config.out, "config.json"),
-                       json.dumps(dataclasses.asdict(config), indent=1).encode(), overwrite=True)
+    if ctx.is_main:
+        os.makedirs(config.out, exist_ok=True)
+        atomic_write_bytes(os.path.join(config.out, "config.json"),
+                           json.dumps(dataclasses.asdict(config), indent=1).encode(), overwrite=True)
+    net = wrap(model, ctx)  # what the losses call: DDP over the model when distributed
 
     def save(tag):
+        if not ctx.is_main:
+            return
         save_checkpoint({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                          "step": step, "losses": losses, "config": dataclasses.asdict(config),
                          "stage": config.stage_at(max(step - 1, 0)), "architecture": model.architecture()},
@@ -105,7 +120,7 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
 
     stage = None
     while step < config.steps:
-        if config.max_minutes > 0 and time.time() - started > 60 * config.max_minutes:
+        if config.max_minutes > 0 and ctx.any(time.time() - started > 60 * config.max_minutes):
             drain()
             logger.info("stopping at step %d: --max-minutes %.1f reached", step, config.max_minutes)
             save("last")
@@ -116,9 +131,9 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
             logger.info("step %d: %s stage", step, stage)
         batch = train_gen.batch(step, config.batch_size)
         if stage == "features":
-            loss, stats = feature_stage_loss(model, batch, config.diff_region, config.mask_weight)
+            loss, stats = feature_stage_loss(net, batch, config.diff_region, config.mask_weight)
         else:
-            loss, stats, _ = compute_loss(model, batch, config.alpha, config.iterations, config.diff_region,
+            loss, stats, _ = compute_loss(net, batch, config.alpha, config.iterations, config.diff_region,
                                           config.add_loss, config.mask_weight)
         opt.zero_grad(set_to_none=True)
         if loss.requires_grad:
@@ -141,7 +156,7 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
     if bar:
         bar.close()
     summary = {"steps": step, "losses": losses}
-    if config.eval_samples > 0:
+    if config.eval_samples > 0 and ctx.is_main:
         summary["eval"] = evaluate(model, eval_gen, config.eval_samples, config.batch_size, config.iterations)
         atomic_write_bytes(os.path.join(config.out, "eval.json"), json.dumps(summary["eval"], indent=1).encode(),
                            overwrite=True)

@@ -77,11 +77,13 @@ def feature_stage_loss(model, batch, diff_region: str = "object", mask_weight: f
     current values, detached: at the start of training the normalised object coordinates), so the U-Net learns to
     regress them; L_mask: :func:`mask_loss`. No refinement runs."""
     from ..render import render
+    from .distributed import unwrap
 
-    fmap, logits = model.features(batch.images)
-    meshes = [model.meshes[n] for n in batch.names]
+    net = unwrap(model)  # ``model`` may be a DistributedDataParallel wrapper: called, its module read
+    fmap, logits = model(batch.images, batch.names, batch.poses_init, batch.K, features_only=True)
+    meshes = [net.meshes[n] for n in batch.names]
     with torch.no_grad():
-        feats = [f.detach() for f in model.vertex_features(batch.names)]
+        feats = [f.detach() for f in net.vertex_features(batch.names)]
         at_gt = render(meshes, feats, batch.poses_gt, batch.K, fmap.shape[1:3])
     l_diff = _masked_mean_sq(fmap, at_gt.features, diff_mask(batch.masks, at_gt.mask, diff_region))
     l_mask = mask_loss(logits, batch.masks)
@@ -102,9 +104,11 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     channels, averaged over the pixels of :func:`diff_mask`; ``L_mask``: :func:`mask_loss` of the mask head
     (whose hard mask the LM used)."""
     from ..render import interpolate_features, render
+    from .distributed import unwrap
 
     weights = add_loss_weights(add_loss, iterations)
     out = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=iterations)
+    model = unwrap(model)  # a DistributedDataParallel wrapper is called, its module read
     add = add_errors(model.meshes, batch.names, out.poses, batch.poses_gt, batch.symmetric)
     scored = [(w, add if k == iterations else
                add_errors(model.meshes, batch.names, out.history[k], batch.poses_gt, batch.symmetric))
