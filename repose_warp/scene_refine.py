@@ -11,7 +11,9 @@ replaced, and the inputs are only read): ``refined.csv`` (BOP results of the ref
 seconds per image), ``refined.json`` (per object: initial and refined pose, step status, convergence, cost),
 and with ``--overlays`` one PNG per image (initial contours red, refined green). Estimates of objects the model
 does not know are passed through unrefined (status ``unknown-object``). ``--track`` treats the images as a
-sequence (each object starts from its previous refined pose unless it was lost).
+sequence (each object starts from its previous refined pose unless it was lost). Under ``torchrun
+--nproc_per_node N`` the images are sharded over the processes (gloo on the CPU, NCCL with one GPU each) and
+rank 0 gathers the results and writes the same outputs a single process writes.
 """
 
 from __future__ import annotations
@@ -99,10 +101,16 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
     for k, e in enumerate(estimates):
         by_image.setdefault(e.im_id, []).append(k)
     image_ids = sorted(by_image)
+    all_image_ids = image_ids
+    ctx = _dist_context(device)
+    if ctx.active:  # torchrun: each rank refines every world_size-th image; rank 0 gathers and writes
+        if track:
+            raise ValueError("--track: a sequence is refined in order, by one process (run it without torchrun)")
+        image_ids = image_ids[ctx.rank :: ctx.world_size]
     refined = [None] * len(estimates)
     records = [None] * len(estimates)
     overlay_images = {}
-    bar = Progress(len(image_ids)) if progress else None
+    bar = Progress(len(image_ids)) if progress and ctx.is_main else None
     tracked = {}  # obj_id -> refined pose of the previous image (tracking)
     if track:
         batch_images = 1  # each image starts from the previous one's result
@@ -170,6 +178,17 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
                     bar.update(objects=len(rows))
     if bar:
         bar.close()
+    if ctx.active:
+        mine = {k: (refined[k], records[k], estimates[k].time) for k in range(len(estimates)) if records[k] is not None}
+        parts = [None] * ctx.world_size if ctx.is_main else None
+        torch.distributed.gather_object((mine, overlay_images), parts, dst=0)
+        if not ctx.is_main:
+            return {}
+        for part, images in parts:
+            for k, (pose, record, seconds) in part.items():
+                refined[k], records[k], estimates[k].time = pose, record, seconds
+            overlay_images.update(images)
+        image_ids = all_image_ids
 
     from dataclasses import replace
 
@@ -261,6 +280,14 @@ def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = 
                           torch.tensor(np.stack(run["poses"])), K)
         write_png(outputs[2], store[0])
     return summary
+
+
+def _dist_context(device):
+    """The torchrun process group if this process is one of several (joined on first use), else a
+    single-process context."""
+    from .training.distributed import setup
+
+    return setup(str(device))
 
 
 def _now(device) -> float:
@@ -366,8 +393,10 @@ def main(argv=None) -> int:
         ap.error("--bop needs --estimates (the initial estimates as a BOP results CSV)")
     models_dir = args.models or default_models_dir()
     from . import pretrained
+    from .training.distributed import setup
 
-    model = pretrained.load(args.model, args.device, models_dir)
+    ctx = setup(args.device)  # under torchrun: this rank's device (cuda:LOCAL_RANK) and the process group
+    model = pretrained.load(args.model, ctx.device, models_dir)
     if args.usd:
         summary = refine_usd_stage(args.usd, model, args.out, args.camera, args.width, args.crop, args.iterations,
                                    args.overlays)
@@ -376,8 +405,10 @@ def main(argv=None) -> int:
         return 0
     summary = refine_bop_scene(args.bop, args.estimates, model, models_dir, args.out, args.crop, args.batch_images,
                                args.iterations, args.overlays, track=args.track, lost_iou=args.lost_iou)
-    logger.info("refined %d estimates in %d images (%.1f ms per image on %s); wrote %s", summary["objects"],
-                summary["images"], 1e3 * summary["mean_time_per_image_s"], summary["device"], args.out)
+    if ctx.is_main:
+        logger.info("refined %d estimates in %d images (%.1f ms per image on %s, %d process%s); wrote %s",
+                    summary["objects"], summary["images"], 1e3 * summary["mean_time_per_image_s"], summary["device"],
+                    ctx.world_size, "es" if ctx.world_size > 1 else "", args.out)
     return 0
 
 

@@ -222,3 +222,36 @@ def test_refine_usd_stage_writes_a_layer_over_the_input(scene, tmp_path):
     assert np.allclose(usd.load_scene(str(path)).poses.numpy(), truth.poses.numpy())
     with pytest.raises(FileExistsError):
         scene_refine.refine_usd_stage(str(path), model, str(out))
+
+
+def test_torchrun_shards_images_and_writes_the_single_process_outputs(scene, tmp_path):
+    """Two gloo processes, one image each: rank 0 gathers and writes refined.csv / refined.json equal to the
+    single-process run's except the measured times."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    folder, csv_path, ckpt, _ = scene
+    root = Path(__file__).resolve().parents[1]
+    args = ["--bop", str(folder), "--estimates", str(csv_path), "--model", str(ckpt), "--models", str(LINEMOD),
+            "--crop", "128", "--device", "cpu"]
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(root))
+    one = subprocess.run([sys.executable, "-m", "repose_warp.cli", "refine", *args, "--out", str(tmp_path / "one")],
+                         env=env, capture_output=True, text=True, timeout=300)
+    assert one.returncode == 0, one.stderr[-2000:]
+    two = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                          str(29900 + (os.getpid() % 90)), "-m", "repose_warp.cli", "refine", *args,
+                          "--out", str(tmp_path / "two")], env=env, capture_output=True, text=True, timeout=300)
+    assert two.returncode == 0, two.stderr[-2000:]
+
+    a, b = bop.read_results(tmp_path / "one" / "refined.csv"), bop.read_results(tmp_path / "two" / "refined.csv")
+    assert [(e.scene_id, e.im_id, e.obj_id, e.score) for e in a] == [(e.scene_id, e.im_id, e.obj_id, e.score) for e in b]
+    for x, y in zip(a, b):  # up to floating-point order (one U-Net batch of two frames vs two of one)
+        assert np.allclose(x.pose, y.pose, atol=1e-5)
+    ja, jb = (json.loads((tmp_path / d / "refined.json").read_text()) for d in ("one", "two"))
+    assert ja["images"] == jb["images"] == 2 and len(ja["results"]) == len(jb["results"])
+    for x, y in zip(ja["results"], jb["results"]):
+        assert {k: v for k, v in x.items() if not k.startswith(("pose", "cost", "time"))} == {
+            k: v for k, v in y.items() if not k.startswith(("pose", "cost", "time"))}
+        assert np.allclose(x["pose_refined"], y["pose_refined"], atol=1e-5)
