@@ -17,9 +17,12 @@ def parser() -> argparse.ArgumentParser:
     defaults = TrainConfig()
     ap = argparse.ArgumentParser(
         prog="repose-warp train",
-        description="Train RePOSE (U-Net decoder, deep textures, damping) end to end on synthetic renders of "
-                    "LineMOD meshes; writes checkpoints, a loss curve and a held-out evaluation into --out.",
-        epilog="example: repose-warp train --objects ape --device cuda --max-minutes 10 --eval-samples 500",
+        description="Train RePOSE (U-Net with mask head, deep textures, damping) on synthetic renders of LineMOD "
+                    "meshes, a dense stage then end to end (--stage); writes checkpoints, a loss curve and a "
+                    "held-out evaluation into --out.",
+        epilog="example: repose-warp train --objects ape --device cuda --max-minutes 10 --eval-samples 500; "
+               "several processes: torchrun --nproc_per_node N -m repose_warp.cli train ... (DDP, one stream per "
+               "rank, effective batch --batch-size x N, --lr as given, rank 0 writes)",
         formatter_class=HelpFormatter)
     for f in dataclasses.fields(TrainConfig):
         value = getattr(defaults, f.name)
