@@ -155,3 +155,19 @@ def test_train_help_explains_every_option(capsys):
     for name, help_text in T.FIELD_HELP.items():
         assert f"--{name.replace('_', '-')}" in text
         assert " ".join(help_text.replace("%%", "%").split()) in text, name
+
+
+def test_fixed_point_term_is_the_drift_from_the_truth(tmp_path):
+    """fixed_point_weight w adds w times the mean ADD(-S) of a refinement started at the ground truth, computed
+    here directly from the model's soft-mask loop on the same features."""
+    cfg = tiny(tmp_path, iterations=2, crop=64, image_scale=0.5)
+    model, gen, _ = T.build(cfg)
+    batch = gen.batch(0, 2)
+    base, _, out = T.compute_loss(model, batch, 0.1, 2)
+    with_fp, stats, _ = T.compute_loss(model, batch, 0.1, 2, fixed_point_weight=2.0)
+    direct = model(batch.images, batch.names, batch.poses_gt, batch.K, iterations=2)
+    drift = T.add_errors(model.meshes, batch.names, direct.poses, batch.poses_gt, batch.symmetric).mean().detach()
+    assert float(stats["drift_mm"]) == pytest.approx(float(drift) * 1e3, rel=1e-4, abs=1e-6)
+    assert float((with_fp - base).detach()) == pytest.approx(2.0 * float(drift), rel=1e-4, abs=1e-9)
+    with_fp.backward()
+    assert model.unet.head.weight.grad is not None and torch.isfinite(model.unet.head.weight.grad).all()

@@ -32,6 +32,7 @@ class TrainConfig:
     lr_halve_every: int = 500
     alpha: float = 0.1
     mask_weight: float = 1.0
+    fixed_point_weight: float = 0.0  # weight of the drift of a refinement started at the ground truth
     iterations: int = 5
     crop: int = 256
     image_scale: float = 1.0  # scale of the LineMOD camera (0.5: objects half as large, for CPU runs)
@@ -81,7 +82,7 @@ class TrainConfig:
             raise ValueError(f"feature_steps: must be an integer >= 0, got {self.feature_steps!r}")
         if not isinstance(self.amp, bool):
             raise ValueError(f"amp: must be True or False, got {self.amp!r}")
-        for name in ("alpha", "max_minutes", "mask_weight"):
+        for name in ("alpha", "max_minutes", "mask_weight", "fixed_point_weight"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0 <= value < math.inf):
                 raise ValueError(f"{name}: must be a finite number >= 0, got {value!r}")
@@ -128,6 +129,9 @@ FIELD_HELP = {
     "lr": "Adam learning rate",
     "lr_halve_every": "halve the learning rate every this many steps",
     "mask_weight": "weight of the mask head's binary cross-entropy on the visible-object mask (both stages)",
+    "fixed_point_weight": "end-to-end stage: weight of the mean ADD(-S) of a second refinement started at the "
+                          "ground truth (its drift; zero where the true pose is a fixed point of the LM on the "
+                          "learned features); 0: off",
     "alpha": "weight of L_diff (feature difference at the ground truth) in L = L_ADD(-S) + alpha * L_diff",
     "iterations": "unrolled Levenberg-Marquardt iterations per refinement",
     "crop": f"side of the square crops (pixels, a multiple of 8, >= {MIN_CROP}) around the initial pose's "

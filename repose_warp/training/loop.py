@@ -134,7 +134,7 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
             loss, stats = feature_stage_loss(net, batch, config.diff_region, config.mask_weight)
         else:
             loss, stats, _ = compute_loss(net, batch, config.alpha, config.iterations, config.diff_region,
-                                          config.add_loss, config.mask_weight)
+                                          config.add_loss, config.mask_weight, config.fixed_point_weight)
         opt.zero_grad(set_to_none=True)
         if loss.requires_grad:
             loss.backward()

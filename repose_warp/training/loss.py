@@ -94,15 +94,17 @@ def feature_stage_loss(model, batch, diff_region: str = "object", mask_weight: f
 
 
 def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str = "object", add_loss: str = "final",
-                 mask_weight: float = 0.0):
+                 mask_weight: float = 0.0, fixed_point_weight: float = 0.0):
     """Training loss of one synthetic batch; returns (loss, stats: 0-d detached tensors, model output). Nothing
     here waits for the device (no host synchronisation).
 
     ``L = L_ADD(-S) [metres] + alpha * L_diff + mask_weight * L_mask``; ``L_ADD(-S)``: mean ADD(-S) of the
     refined poses against the ground truth, or a weighted sum over the iterates (:func:`add_loss_weights`);
     ``L_diff``: squared feature difference of F_inp and the textures rendered at the ground truth, summed over
-    channels, averaged over the pixels of :func:`diff_mask`; ``L_mask``: :func:`mask_loss` of the mask head
-    (whose hard mask the LM used)."""
+    channels, averaged over the pixels of :func:`diff_mask`; ``L_mask``: :func:`mask_loss` of the mask head.
+    ``fixed_point_weight`` > 0 adds that weight times the mean ADD(-S) of a second refinement on the same
+    features started *at the ground truth*: its drift, which is zero only where the true pose is a fixed point of
+    the LM on the learned features."""
     from ..render import interpolate_features, render
     from .distributed import unwrap
 
@@ -125,8 +127,17 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     count = ok.sum().clamp(min=1)
     l_add = sum(w * torch.where(ok, a, 0.0).sum() / count for w, a in scored)
     loss = l_add + alpha * l_diff.mean() + mask_weight * l_mask.mean()
+    drift = None
+    if fixed_point_weight > 0:
+        at_truth = model._refine(out.feature_map, out.mask_logits, batch.names, batch.poses_gt, batch.K, iterations,
+                                 None, "soft")
+        drift = add_errors(model.meshes, batch.names, at_truth.poses, batch.poses_gt, batch.symmetric)
+        drift = torch.where(torch.isfinite(drift), drift, 0.0)
+        loss = loss + fixed_point_weight * drift.mean()
     with torch.no_grad():
         add0 = add_errors(model.meshes, batch.names, batch.poses_init, batch.poses_gt, batch.symmetric)
     stats = {"loss": loss.detach(), "add_mm": add.detach().mean() * 1e3, "add0_mm": add0.mean() * 1e3,
              "diff": l_diff.detach().mean(), "mask_iou": _mask_iou(out.mask_logits, batch.masks)}
+    if drift is not None:
+        stats["drift_mm"] = drift.detach().mean() * 1e3
     return loss, stats, out
