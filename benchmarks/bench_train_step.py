@@ -51,11 +51,7 @@ def one_step(model, opt, gen, cfg, stage, index, clock=None):
     mark()
     batch = gen.batch(index, cfg.batch_size)
     mark()
-    if stage == "features":
-        loss, _ = T.feature_stage_loss(model, batch, cfg.diff_region, cfg.mask_weight)
-    else:
-        loss, _, _ = T.compute_loss(model, batch, cfg.alpha, cfg.iterations, cfg.diff_region, cfg.add_loss,
-                                    cfg.mask_weight)
+    loss, _ = T.stage_loss(model, batch, cfg, stage)
     mark()
     opt.zero_grad(set_to_none=True)
     loss.backward()

@@ -32,11 +32,7 @@ def reference_first_moment(cfg):
     for gen in (gen0, gen1):
         model.zero_grad(set_to_none=True)
         batch = gen.batch(0, cfg.batch_size)
-        if cfg.stage == "features":
-            loss, _ = T.feature_stage_loss(model, batch, cfg.diff_region, cfg.mask_weight)
-        else:
-            loss, _, _ = T.compute_loss(model, batch, cfg.alpha, cfg.iterations, cfg.diff_region, cfg.add_loss,
-                                        cfg.mask_weight)
+        loss, _ = T.stage_loss(model, batch, cfg, cfg.stage)
         loss.backward()
         grads.append([None if p.grad is None else p.grad.clone() for p in model.parameters()])
     for p, g0, g1 in zip(model.parameters(), *grads):

@@ -87,10 +87,9 @@ def load(name: str, device=None, models_dir: str | None = None, folder: str = HE
         return from_checkpoint(name, device, models_dir)
     entry = info(name, folder)
     arch = entry["architecture"]
+    blob = _read_parts(entry, folder)  # ValueError on a checksum mismatch
     try:
-        state = torch.load(io.BytesIO(_read_parts(entry, folder)), map_location="cpu", weights_only=True)
-    except ValueError:
-        raise
+        state = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
     except Exception as exc:
         raise ValueError(f"pretrained {entry['name']}: not a plain state dict (refused without running it): "
                          f"{str(exc).splitlines()[0][:200]}") from None

@@ -13,7 +13,7 @@ import torch
 from ..files import atomic_write_bytes
 from .checkpoint import load_checkpoint, resume_changes, save_checkpoint
 from .config import TrainConfig
-from .loss import compute_loss, feature_stage_loss
+from .loss import stage_loss
 from .report import Progress, evaluate, save_loss_curve, save_overlays
 
 logger = logging.getLogger("repose_warp.train")
@@ -130,11 +130,7 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
             stage = config.stage_at(step)
             logger.info("step %d: %s stage", step, stage)
         batch = train_gen.batch(step, config.batch_size)
-        if stage == "features":
-            loss, stats = feature_stage_loss(net, batch, config.diff_region, config.mask_weight)
-        else:
-            loss, stats, _ = compute_loss(net, batch, config.alpha, config.iterations, config.diff_region,
-                                          config.add_loss, config.mask_weight, config.fixed_point_weight)
+        loss, stats = stage_loss(net, batch, config, stage)
         opt.zero_grad(set_to_none=True)
         if loss.requires_grad:
             loss.backward()

@@ -6,7 +6,8 @@ import torch
 
 from .config import ADD_LOSSES, DIFF_REGIONS
 
-__all__ = ["add_errors", "diff_mask", "add_loss_weights", "mask_loss", "feature_stage_loss", "compute_loss"]
+__all__ = ["add_errors", "diff_mask", "add_loss_weights", "mask_loss", "feature_stage_loss", "compute_loss",
+           "stage_loss"]
 
 
 def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.Tensor, symmetric: torch.Tensor):
@@ -141,3 +142,13 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     if drift is not None:
         stats["drift_mm"] = drift.detach().mean() * 1e3
     return loss, stats, out
+
+
+def stage_loss(model, batch, config, stage: str):
+    """(loss, stats) of one batch in ``stage`` ("features" or "refine") with ``config``'s loss options: the one
+    loss a training step takes (the loop, the step benchmark and the distributed test all call this)."""
+    if stage == "features":
+        return feature_stage_loss(model, batch, config.diff_region, config.mask_weight)
+    loss, stats, _ = compute_loss(model, batch, config.alpha, config.iterations, config.diff_region, config.add_loss,
+                                  config.mask_weight, config.fixed_point_weight)
+    return loss, stats
