@@ -12,7 +12,7 @@ import numpy as np
 
 from .files import atomic_write_bytes
 
-__all__ = ["read_image", "write_png", "encode_png", "contour", "overlay_panels", "draw_legend", "OVERLAY_COLORS"]
+__all__ = ["read_image", "image_size", "write_png", "encode_png", "contour", "overlay_panels", "draw_legend", "OVERLAY_COLORS"]
 
 # one colour per pose in every overlay the package draws
 OVERLAY_COLORS = {"truth": (60, 120, 255), "initial": (255, 40, 40), "refined": (40, 220, 40)}
@@ -30,6 +30,20 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     try:
         with Image.open(path) as img:
             return np.asarray(img.convert("RGB")).copy()
+    except (UnidentifiedImageError, OSError) as exc:
+        raise ValueError(f"{path}: not a readable image ({exc})") from None
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(H, W) of an image file, from its header (the pixels are not decoded); errors as :func:`read_image`."""
+    from PIL import Image, UnidentifiedImageError
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"image not found: {path}")
+    try:
+        with Image.open(path) as img:
+            return img.height, img.width
     except (UnidentifiedImageError, OSError) as exc:
         raise ValueError(f"{path}: not a readable image ({exc})") from None
 

@@ -214,71 +214,127 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
 
 
 def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = None, width: int = 640,
-                     crop: int = 256, iterations: int | None = None, overlays: bool = False) -> dict:
-    """Refine the objects of a USD stage from the image its camera saw; write a layer over the stage.
+                     crop: int = 256, iterations: int | None = None, overlays: bool = False, track: bool = False,
+                     lost_iou: float = 0.5, progress: bool = True) -> dict:
+    """Refine the objects of a USD stage from the image(s) its camera saw; write a layer over the stage.
 
     The stage carries repose-warp's attributes (:data:`repose_warp.usd.IMAGE_ATTRIBUTE` on the camera: the
     image; :data:`repose_warp.usd.OBJECT_ATTRIBUTE` on each Mesh to refine: the model's object name); each such
-    mesh must be the model's mesh (same vertex count) in the model's object frame. Writes
-    ``<stage name>_refined.usda`` (a layer that sublayers the input and overrides the refined objects'
-    transforms; the input is not modified), ``refined.json`` and with ``overlays`` ``overlay.png`` into
-    ``out_dir``; nothing existing is replaced."""
+    mesh must be the model's mesh (same vertex count) in the model's object frame. Where ``repose:image`` has
+    time samples the stage is a sequence: every sampled time is refined (camera, intrinsics and initial poses
+    read at that time) and the refined poses are written as time samples. ``track`` (a sequence only): each
+    object starts from its refined pose of the previous time unless that result was lost (IoU of its rendered
+    silhouette and the mask head's mask below ``lost_iou``, or a non-finite pose); then from the stage's pose at
+    the time (``start`` in the JSON says which).
+
+    Writes ``<stage name>_refined.usda`` (a layer that sublayers the input and overrides the refined objects'
+    transforms; the input is not modified), ``refined.json`` (per object and time: status, convergence, cost,
+    initial and refined pose) and with ``overlays`` ``overlay.png`` (a sequence: ``overlays/<frame>.png``) into
+    ``out_dir``; nothing existing is replaced and nothing is written when an input is bad."""
     from . import usd
     from .files import atomic_write_bytes
+    from .training.report import Progress
 
-    scene = usd.load_scene(stage_path, camera=camera, width=width)
-    image, names = usd.repose_attributes(stage_path, scene)
-    index = {p: k for k, p in enumerate(scene.objects)}
-    for prim_path, name in names.items():
-        if name not in model.meshes:
-            raise ValueError(f"{stage_path}: {prim_path}.{usd.OBJECT_ATTRIBUTE} = {name!r}: the model refines "
-                             f"{sorted(model.meshes)}")
-        got, want = scene.meshes[index[prim_path]].num_vertices, model.meshes[name].num_vertices
-        if got != want:
-            raise ValueError(f"{stage_path}: {prim_path} has {got} vertices, the model's {name} has {want}: the stage "
-                             "must hold the mesh the model was trained on")
-        if float(scene.poses[index[prim_path], 2, 3]) <= 0:
-            raise ValueError(f"{stage_path}: {prim_path} is behind the camera")
+    times = usd.sequence_times(stage_path, camera)
+    if track and len(times) < 2:
+        raise ValueError(f"{stage_path}: --track needs a sequence: the camera's {usd.IMAGE_ATTRIBUTE} has "
+                         f"{len(times)} time samples (one image per time)")
+    sequence = bool(times)
+    frames = []  # (scene, image, names, prims) per time, all checked before anything is refined or written
+    for t in times or [None]:
+        scene = usd.load_scene(stage_path, camera=camera, width=width, time=t)
+        image, names = usd.repose_attributes(stage_path, scene)
+        index = {p: k for k, p in enumerate(scene.objects)}
+        at = "" if t is None else f" at time {t:g}"
+        for prim_path, name in names.items():
+            if name not in model.meshes:
+                raise ValueError(f"{stage_path}: {prim_path}.{usd.OBJECT_ATTRIBUTE} = {name!r}: the model refines "
+                                 f"{sorted(model.meshes)}")
+            got, want = scene.meshes[index[prim_path]].num_vertices, model.meshes[name].num_vertices
+            if got != want:
+                raise ValueError(f"{stage_path}: {prim_path} has {got} vertices, the model's {name} has {want}: the "
+                                 "stage must hold the mesh the model was trained on")
+            if float(scene.poses[index[prim_path], 2, 3]) <= 0:
+                raise ValueError(f"{stage_path}: {prim_path} is behind the camera{at}")
+        H, W = scene.image_size
+        from .images import image_size
+
+        h, w = image_size(image)
+        if (h, w) != (H, W):
+            raise ValueError(f"{image} is {w}x{h} pixels, the camera's image{at} is {W}x{H} (--width and its "
+                             "apertures)")
+        frames.append((scene, image, names, sorted(names, key=index.get)))
     stem = os.path.splitext(os.path.basename(stage_path))[0]
     outputs = [os.path.join(out_dir, f"{stem}_refined.usda"), os.path.join(out_dir, "refined.json")]
     if overlays:
-        outputs.append(os.path.join(out_dir, "overlay.png"))
+        outputs.append(os.path.join(out_dir, "overlays" if sequence else "overlay.png"))
     taken = [p for p in outputs if os.path.exists(p)]
     if taken:
         raise FileExistsError(f"{taken[0]} exists; choose another --out folder (nothing was overwritten)")
     device = next(model.parameters()).device
-    frame = _frame_tensor(image, device)
-    H, W = scene.image_size
-    if tuple(frame.shape[1:]) != (-(-H // 8) * 8, -(-W // 8) * 8):
-        from .images import read_image
-
-        h, w = read_image(image).shape[:2]
-        raise ValueError(f"{image} is {w}x{h} pixels, the camera's image is {W}x{H} (--width and its apertures)")
-    prims = sorted(names, key=index.get)
-    rows = [index[p] for p in prims]
-    poses = scene.poses[rows].float().to(device)
-    K = scene.K.float().to(device)[None]
-    side = min(crop, frame.shape[1] // 8 * 8, frame.shape[2] // 8 * 8)
-    t0 = _now(device)
-    out, run = _refine_rows(model, frame[None], [0] * len(rows), [names[p] for p in prims], poses, K, side,
-                            iterations)
-    seconds = _now(device) - t0
+    tracked = {}  # prim path -> refined pose of the previous time (tracking)
+    samples, entries, frame_records, overlay_images = [], [], [], {}
+    bar = Progress(len(frames)) if progress and sequence else None
+    for n, (scene, image, names, prims) in enumerate(frames):
+        frame = _frame_tensor(image, device)
+        index = {p: k for k, p in enumerate(scene.objects)}
+        rows = [index[p] for p in prims]
+        row_names = [names[p] for p in prims]
+        starts = [("previous", tracked[p]) if track and p in tracked else ("stage", scene.poses[index[p]].numpy())
+                  for p in prims]
+        poses = torch.tensor(np.stack([s for _, s in starts]), dtype=torch.float32, device=device)
+        K = scene.K.float().to(device)[None]
+        side = min(crop, frame.shape[1] // 8 * 8, frame.shape[2] // 8 * 8)
+        t0 = _now(device)
+        out, run = _refine_rows(model, frame[None], [0] * len(rows), row_names, poses, K, side, iterations)
+        if track:
+            agreement = _mask_agreement(model, out, row_names, side)
+            lost = [j for j, (kind, _) in enumerate(starts) if kind == "previous"
+                    and not (agreement[j] >= lost_iou and np.isfinite(run["poses"][j]).all())]
+            if lost:  # lost objects start again from the stage's pose at this time
+                fallback = scene.poses[[rows[j] for j in lost]].float().to(device)
+                _, again = _refine_rows(model, frame[None], [0] * len(lost), [row_names[j] for j in lost],
+                                        fallback, K, side, iterations)
+                for m, j in enumerate(lost):
+                    for key in run:
+                        run[key][j] = again[key][m]
+                    starts[j] = ("stage (lost)", scene.poses[rows[j]].numpy())
+            run["agreement"] = agreement
+        seconds = _now(device) - t0
+        refined = {p: run["poses"][j] for j, p in enumerate(prims)}
+        samples.append((scene, refined))
+        for j, p in enumerate(prims):
+            entry = {"prim": p, "name": names[p], "time": scene.time,
+                     "status": STATUS_NAMES.get(int(run["status"][j]), str(run["status"][j])),
+                     "converged": bool(run["converged"][j]), "cost_initial": float(run["cost_initial"][j]),
+                     "cost_final": float(run["cost_final"][j]), "start": starts[j][0],
+                     "pose_initial": scene.poses[index[p]].tolist(), "pose_refined": run["poses"][j].tolist()}
+            if track:
+                entry["mask_agreement"] = float(run["agreement"][j])
+                tracked[p] = run["poses"][j]
+            entries.append(entry)
+        frame_records.append({"time": scene.time, "image": image, "seconds": seconds})
+        if overlays:
+            _collect_overlays(overlay_images, [model.meshes[r] for r in row_names], [(n, frame)], [0] * len(rows),
+                              torch.tensor(np.stack([scene.poses[r].numpy() for r in rows])),
+                              torch.tensor(np.stack(run["poses"])), K)
+        if bar:
+            bar.update(objects=len(rows))
+    if bar:
+        bar.close()
     os.makedirs(out_dir, exist_ok=True)
-    usd.write_pose_layer(scene, {p: run["poses"][j] for j, p in enumerate(prims)}, outputs[0])
-    entries = [{"prim": p, "name": names[p], "status": STATUS_NAMES.get(int(run["status"][j]), str(run["status"][j])),
-                "converged": bool(run["converged"][j]), "cost_initial": float(run["cost_initial"][j]),
-                "cost_final": float(run["cost_final"][j]), "pose_initial": scene.poses[index[p]].tolist(),
-                "pose_refined": run["poses"][j].tolist()} for j, p in enumerate(prims)]
-    summary = {"stage": stage_path, "image": image, "layer": outputs[0], "device": str(device), "seconds": seconds,
+    usd.write_pose_samples(samples, outputs[0])
+    summary = {"stage": stage_path, "layer": outputs[0], "device": str(device), "tracking": bool(track),
+               "times": times, "frames": frame_records, "seconds": float(sum(f["seconds"] for f in frame_records)),
                "results": entries}
+    if not sequence:
+        summary["image"] = frame_records[0]["image"]
     atomic_write_bytes(outputs[1], (json.dumps(summary, indent=1) + "\n").encode())
     if overlays:
         from .images import write_png
 
-        store = {}
-        _collect_overlays(store, [model.meshes[names[p]] for p in prims], [(0, frame)], [0] * len(rows), poses,
-                          torch.tensor(np.stack(run["poses"])), K)
-        write_png(outputs[2], store[0])
+        for n, img in overlay_images.items():
+            write_png(os.path.join(outputs[2], f"{n:06d}.png") if sequence else outputs[2], img)
     return summary
 
 
@@ -355,9 +411,10 @@ def main(argv=None) -> int:
                "--model runs/ape/last.pt --out refined/ --overlays")
     source = ap.add_mutually_exclusive_group(required=True)
     source.add_argument("--bop", help="BOP scene folder (scene_camera.json, rgb/); needs --estimates")
-    source.add_argument("--usd", help="USD stage: camera with repose:image (the image it saw), meshes with "
-                                      "repose:object (the model's object name) at their initial poses; writes "
-                                      "<stage>_refined.usda, a layer over the stage")
+    source.add_argument("--usd", help="USD stage: camera with repose:image (the image it saw; time-sampled for a "
+                                      "sequence, one image per time), meshes with repose:object (the model's "
+                                      "object name) at their initial poses; writes <stage>_refined.usda, a layer "
+                                      "over the stage (time samples for a sequence)")
     ap.add_argument("--estimates", help="with --bop: BOP results CSV of the initial estimates "
                                         "(scene_id,im_id,obj_id,score,R,t,time; t in mm)")
     ap.add_argument("--camera", help="with --usd: camera prim path (default: the first camera)")
@@ -372,8 +429,10 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-images", type=int, default=4, help="images per U-Net call")
     ap.add_argument("--iterations", type=int, default=None, help="LM iterations (default: the model's)")
     ap.add_argument("--track", action="store_true",
-                    help="the images are a sequence: each object starts from its refined pose of the previous image "
-                         "unless that was lost (see --lost-iou), then from the image's own estimate")
+                    help="the images are a sequence (--bop: in image-id order; --usd: the time samples of the "
+                         "camera's repose:image): each object starts from its refined pose of the previous image "
+                         "unless that was lost (see --lost-iou), then from the image's own estimate (--usd: the "
+                         "stage's pose at that time); refined poses go into the layer as time samples")
     ap.add_argument("--lost-iou", type=float, default=0.5,
                     help="with --track: an object is lost when the IoU of its refined silhouette and the predicted "
                          "mask falls below this")
@@ -399,8 +458,9 @@ def main(argv=None) -> int:
     model = pretrained.load(args.model, ctx.device, models_dir)
     if args.usd:
         summary = refine_usd_stage(args.usd, model, args.out, args.camera, args.width, args.crop, args.iterations,
-                                   args.overlays)
-        logger.info("refined %d objects of %s in %.1f ms on %s; wrote %s", len(summary["results"]), args.usd,
+                                   args.overlays, track=args.track, lost_iou=args.lost_iou)
+        logger.info("refined %d objects at %d time%s of %s in %.1f ms on %s; wrote %s", len(summary["results"]),
+                    len(summary["frames"]), "s" if len(summary["frames"]) > 1 else "", args.usd,
                     1e3 * summary["seconds"], summary["device"], summary["layer"])
         return 0
     summary = refine_bop_scene(args.bop, args.estimates, model, models_dir, args.out, args.crop, args.batch_images,

@@ -25,8 +25,8 @@ import torch
 from .files import atomic_output
 from .mesh import Mesh, make_mesh
 
-__all__ = ["UsdScene", "load_scene", "write_refined_poses", "camera_intrinsics", "load_usd_mesh", "open_usd_stage",
-           "find_usd_prim"]
+__all__ = ["UsdScene", "load_scene", "write_refined_poses", "write_pose_layer", "write_pose_samples", "sequence_times",
+           "repose_attributes", "camera_intrinsics", "load_usd_mesh", "open_usd_stage", "find_usd_prim"]
 
 _FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -320,29 +320,42 @@ IMAGE_ATTRIBUTE = "repose:image"  # on the camera prim: asset path of the RGB im
 OBJECT_ATTRIBUTE = "repose:object"  # on a Mesh prim: the model's object name (e.g. "ape"); others are not refined
 
 
+def sequence_times(path: str | os.PathLike, camera: str | None = None) -> list:
+    """The time codes of a stage's sequence: the time samples of the camera's :data:`IMAGE_ATTRIBUTE` (one image
+    per time), sorted; an empty list when that attribute has no time samples (a single view at the default
+    time). ``camera``: the camera prim path (default: the first Camera prim)."""
+    stage = open_usd_stage(path)
+    cam = find_usd_prim(stage, camera, "Camera")
+    attr = cam.GetAttribute(IMAGE_ATTRIBUTE)
+    return [float(t) for t in attr.GetTimeSamples()] if attr else []
+
+
 def repose_attributes(path: str | os.PathLike, scene: UsdScene) -> tuple[str, dict]:
-    """(image path, ``{mesh prim path: object name}``) from the ``repose:`` attributes of a stage.
+    """(image path, ``{mesh prim path: object name}``) from the ``repose:`` attributes of a stage, at
+    ``scene.time`` (the image may be time-sampled: one per frame of a sequence).
 
     Raises ValueError naming the prim when the camera has no ``repose:image``, the image does not exist, or no
     mesh has ``repose:object``."""
     from pxr import Sdf
 
     stage = open_usd_stage(path)
+    tc = _time_code(scene.time)
+    at = "" if scene.time is None else f" at time {scene.time:g}"
     cam = stage.GetPrimAtPath(scene.camera) if scene.camera else None
     attr = cam.GetAttribute(IMAGE_ATTRIBUTE) if cam else None
-    value = attr.Get() if attr and attr.HasValue() else None
+    value = attr.Get(tc) if attr and attr.HasValue() else None
     if value is None:
-        raise ValueError(f"{path}: the camera {scene.camera or '(none)'} has no {IMAGE_ATTRIBUTE} attribute (the "
+        raise ValueError(f"{path}: the camera {scene.camera or '(none)'} has no {IMAGE_ATTRIBUTE} attribute{at} (the "
                          "image it saw)")
     text = value.path if isinstance(value, Sdf.AssetPath) else str(value)
     image = text if os.path.isabs(text) else os.path.join(os.path.dirname(os.path.abspath(path)), text)
     if not os.path.isfile(image):
-        raise FileNotFoundError(f"{path}: {scene.camera}.{IMAGE_ATTRIBUTE} = {text!r}: no such image ({image})")
+        raise FileNotFoundError(f"{path}: {scene.camera}.{IMAGE_ATTRIBUTE}{at} = {text!r}: no such image ({image})")
     names = {}
     for prim_path in scene.objects:
         a = stage.GetPrimAtPath(prim_path).GetAttribute(OBJECT_ATTRIBUTE)
         if a and a.HasValue():
-            names[prim_path] = str(a.Get())
+            names[prim_path] = str(a.Get(tc))
     if not names:
         raise ValueError(f"{path}: no Mesh prim has a {OBJECT_ATTRIBUTE} attribute naming its object")
     return image, names
@@ -353,41 +366,72 @@ def write_pose_layer(scene: UsdScene, poses: dict, out_path: str | os.PathLike, 
     touched) that sets refined object-to-camera poses: for each ``{prim path: (4,4) pose}`` an ``over`` of the
     prim with one ``xformOp:transform:repose`` as its whole op order, at the scene's time (default time if
     None). Objects not in ``poses`` keep the input's transforms. Atomic: temporary file + rename."""
+    return write_pose_samples([(scene, poses)], out_path, overwrite)
+
+
+def write_pose_samples(frames: list, out_path: str | os.PathLike, overwrite: bool = False) -> str:
+    """:func:`write_pose_layer` for a sequence: ``frames`` is a list of ``(UsdScene, {prim path: (4,4) pose})``,
+    the scenes of one stage read at distinct time codes (each pose relative to that time's camera); each refined
+    prim gets one ``xformOp:transform:repose`` with a time sample per frame (USD holds the first and last sample
+    outside them and interpolates between). A single frame at the default time writes a default value.
+
+    Raises ValueError for an empty list, scenes of different stages, repeated or mixed default/sampled times,
+    unknown prims or non-rigid poses; FileExistsError for an existing ``out_path`` (unless ``overwrite``)."""
     from pxr import Gf, Sdf, Usd, UsdGeom
 
     out_path = os.fspath(out_path)
-    if os.path.abspath(out_path) == os.path.abspath(scene.path):
+    if not frames:
+        raise ValueError("frames: nothing to write")
+    first = frames[0][0]
+    times = [scene.time for scene, _ in frames]
+    if any(scene.path != first.path for scene, _ in frames):
+        raise ValueError("frames: the scenes come from different stages")
+    if len(frames) > 1 and (None in times or len(set(times)) != len(times)):
+        raise ValueError(f"frames: a sequence needs distinct time codes, got {times}")
+    if os.path.abspath(out_path) == os.path.abspath(first.path):
         raise ValueError("out_path: refusing to overwrite the input stage")
     if os.path.exists(out_path) and not overwrite:
         raise FileExistsError(f"{out_path} exists; choose another output path (nothing was overwritten)")
     from ._checks import check_poses
 
-    for prim_path, pose in poses.items():
-        if prim_path not in scene.objects:
-            raise ValueError(f"poses: {prim_path} is not an object of the scene")
-        check_poses(torch.as_tensor(np.asarray(pose)[None], dtype=torch.float64), arg=f"poses[{prim_path}]")
+    for scene, poses in frames:
+        for prim_path, pose in poses.items():
+            if prim_path not in scene.objects:
+                raise ValueError(f"poses: {prim_path} is not an object of the scene")
+            check_poses(torch.as_tensor(np.asarray(pose)[None], dtype=torch.float64), arg=f"poses[{prim_path}]")
     folder = os.path.dirname(os.path.abspath(out_path))
     layer = Sdf.Layer.CreateAnonymous(".usda")
-    layer.subLayerPaths.append(os.path.relpath(os.path.abspath(scene.path), folder))
-    stage = open_usd_stage(scene.path)  # the composed input, read for the objects' scales and parents
-    tc = _time_code(scene.time)
+    stage = open_usd_stage(first.path)  # the composed input, read for the objects' scales and parents
     out_stage = Usd.Stage.Open(layer)
-    for prim_path, pose in poses.items():
-        prim = stage.GetPrimAtPath(prim_path)
-        old = _column(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(tc))
-        scale = np.cbrt(abs(np.linalg.det(old[:3, :3])))
-        T = np.array(pose, dtype=np.float64)
-        T[:3, 3] = T[:3, 3] / scene.meters_per_unit
-        T[:3, :3] = T[:3, :3] * scale
-        world = scene.camera_to_world @ _FLIP @ T
-        parent = prim.GetParent()
-        parent_m = _column(UsdGeom.Xformable(parent).ComputeLocalToWorldTransform(tc)) \
-            if parent and parent.IsA(UsdGeom.Xformable) else np.eye(4)
-        local = np.linalg.inv(parent_m) @ world
-        over = UsdGeom.Xformable(out_stage.OverridePrim(prim_path))
-        op = over.AddTransformOp(opSuffix="repose")
-        over.SetXformOpOrder([op])
-        op.Set(Gf.Matrix4d(local.T.tolist()), tc if scene.time is not None else Usd.TimeCode.Default())
+    # stage metadata is read from the root layer only: the layer over the input must repeat its units and axes
+    for key in ("metersPerUnit", "upAxis", "timeCodesPerSecond", "framesPerSecond"):
+        if stage.HasAuthoredMetadata(key):
+            out_stage.SetMetadata(key, stage.GetMetadata(key))
+    UsdGeom.SetStageMetersPerUnit(out_stage, UsdGeom.GetStageMetersPerUnit(stage))
+    if len(frames) > 1:
+        out_stage.SetStartTimeCode(min(times))
+        out_stage.SetEndTimeCode(max(times))
+    ops = {}
+    for scene, poses in frames:
+        tc = _time_code(scene.time)
+        for prim_path, pose in poses.items():
+            prim = stage.GetPrimAtPath(prim_path)
+            old = _column(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(tc))
+            scale = np.cbrt(abs(np.linalg.det(old[:3, :3])))
+            T = np.array(pose, dtype=np.float64)
+            T[:3, 3] = T[:3, 3] / scene.meters_per_unit
+            T[:3, :3] = T[:3, :3] * scale
+            world = scene.camera_to_world @ _FLIP @ T
+            parent = prim.GetParent()
+            parent_m = _column(UsdGeom.Xformable(parent).ComputeLocalToWorldTransform(tc)) \
+                if parent and parent.IsA(UsdGeom.Xformable) else np.eye(4)
+            local = np.linalg.inv(parent_m) @ world
+            if prim_path not in ops:
+                over = UsdGeom.Xformable(out_stage.OverridePrim(prim_path))
+                ops[prim_path] = over.AddTransformOp(opSuffix="repose")
+                over.SetXformOpOrder([ops[prim_path]])
+            ops[prim_path].Set(Gf.Matrix4d(local.T.tolist()), tc)
+    layer.subLayerPaths.append(os.path.relpath(os.path.abspath(first.path), folder))  # after authoring: relative
     text = layer.ExportToString()
     with atomic_output(out_path, overwrite, suffix=os.path.splitext(out_path)[1] or ".usda") as tmp:
         with open(tmp, "w") as f:

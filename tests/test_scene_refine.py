@@ -222,6 +222,86 @@ def test_refine_usd_stage_writes_a_layer_over_the_input(scene, tmp_path):
     assert np.allclose(usd.load_scene(str(path)).poses.numpy(), truth.poses.numpy())
     with pytest.raises(FileExistsError):
         scene_refine.refine_usd_stage(str(path), model, str(out))
+    with pytest.raises(ValueError, match="--track needs a sequence"):
+        scene_refine.refine_usd_stage(str(path), model, str(tmp_path / "y"), track=True)
+    assert not (tmp_path / "y").exists()
+
+
+def test_refine_usd_sequence_tracks_and_writes_time_samples(scene, tmp_path):
+    """A stage whose camera's repose:image is time-sampled (three frames, the ape moving, its authored pose a
+    perturbed one per time): every time is refined, the layer holds one time sample per frame (opening it at a
+    time places the ape at that time's refined pose), --track starts from the previous result (or from the
+    stage's pose when lost), and a missing frame image is a clear error that writes nothing."""
+    pytest.importorskip("pxr")
+    from pxr import Gf, Sdf, UsdGeom, Usd
+
+    from repose_warp import pretrained, scene_refine, usd
+    from repose_warp.data.linemod import LINEMOD_K, linemod_meshes
+    from repose_warp.images import write_png
+    from repose_warp.render import render
+
+    _, _, ckpt, _ = scene
+    model = pretrained.from_checkpoint(str(ckpt), TEST_DEVICE, str(LINEMOD))
+    ape = linemod_meshes(str(LINEMOD), ["ape"])[0]["ape"]
+    folder = tmp_path / "in"
+    folder.mkdir()
+    path = folder / "seq.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    m = UsdGeom.Mesh.Define(stage, "/World/ape")
+    m.CreatePointsAttr([Gf.Vec3f(*map(float, v)) for v in ape.vertices])
+    m.CreateFaceVertexCountsAttr([3] * ape.num_faces)
+    m.CreateFaceVertexIndicesAttr(ape.faces.ravel().tolist())
+    m.GetPrim().CreateAttribute(usd.OBJECT_ATTRIBUTE, Sdf.ValueTypeNames.String).Set("ape")
+    op = m.AddTransformOp()
+    cam = UsdGeom.Camera.Define(stage, "/World/camera")  # at the origin: USD camera axes = diag(1,-1,-1) OpenCV
+    cam.CreateFocalLengthAttr(float(LINEMOD_K[0, 0]) / 640 * 36.0)
+    cam.CreateHorizontalApertureAttr(36.0)
+    cam.CreateVerticalApertureAttr(27.0)
+    image_attr = cam.GetPrim().CreateAttribute(usd.IMAGE_ATTRIBUTE, Sdf.ValueTypeNames.Asset)
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    gen = torch.Generator().manual_seed(11)
+    times = [1.0, 2.0, 3.0]
+    for n, t in enumerate(times):
+        truth = G.look_at_pose([0.2 * math.cos(n / 4), 0.2 * math.sin(n / 4), 0.6], up=(0.0, 1.0, 0.0)).double()
+        truth[:3, 3] = torch.tensor([0.01 * n, 0.0, 0.7], dtype=torch.float64)
+        init = G.perturb_poses(truth[None], 3.0, 0.005, generator=gen)[0]
+        op.Set(Gf.Matrix4d((flip @ init.numpy()).T.tolist()), Usd.TimeCode(t))
+        image_attr.Set(Sdf.AssetPath(f"frame{n}.png"), Usd.TimeCode(t))
+        scene_t = usd.load_scene(str(path), time=t) if n == 0 else scene_t
+        r = render([ape], [torch.from_numpy(ape.colors.copy())], truth[None].float(), scene_t.K.float(), (480, 640))
+        img = torch.where(r.mask[0, ..., None], r.features[0], torch.tensor([0.4, 0.45, 0.5]))
+        write_png(str(folder / f"frame{n}.png"), (img.clamp(0, 1).numpy() * 255).astype(np.uint8))
+    stage.GetRootLayer().Save()
+    assert usd.sequence_times(str(path)) == times
+    before = path.read_bytes()
+
+    out = tmp_path / "track"
+    summary = scene_refine.refine_usd_stage(str(path), model, str(out), crop=128, track=True, lost_iou=0.0,
+                                            overlays=True, progress=False)
+    assert path.read_bytes() == before
+    assert [r["time"] for r in summary["results"]] == times and summary["times"] == times
+    assert [r["start"] for r in summary["results"]] == ["stage", "previous", "previous"]
+    assert sorted(p.name for p in (out / "overlays").iterdir()) == ["000000.png", "000001.png", "000002.png"]
+    layer = out / "seq_refined.usda"
+    for r in summary["results"]:
+        refined = usd.load_scene(str(layer), time=r["time"])
+        assert np.allclose(refined.poses[0].numpy(), r["pose_refined"], atol=1e-5)
+        assert np.allclose(usd.load_scene(str(path), time=r["time"]).poses[0].numpy(), r["pose_initial"], atol=1e-6)
+    # the tracked second frame started from the first frame's result, not from its own authored pose
+    untracked = scene_refine.refine_usd_stage(str(path), model, str(tmp_path / "plain"), crop=128, progress=False)
+    assert [r["start"] for r in untracked["results"]] == ["stage"] * 3
+    assert np.allclose(untracked["results"][0]["pose_refined"], summary["results"][0]["pose_refined"], atol=1e-6)
+    assert not np.allclose(untracked["results"][1]["pose_refined"], summary["results"][1]["pose_refined"], atol=1e-6)
+    lost = scene_refine.refine_usd_stage(str(path), model, str(tmp_path / "lost"), crop=128, track=True,
+                                         lost_iou=1.01, progress=False)
+    assert [r["start"] for r in lost["results"]] == ["stage", "stage (lost)", "stage (lost)"]
+    for a, b in zip(lost["results"], untracked["results"]):  # restarted from the stage: the untracked results
+        assert np.allclose(a["pose_refined"], b["pose_refined"], atol=1e-5)
+    (folder / "frame2.png").unlink()
+    with pytest.raises(FileNotFoundError, match="at time 3"):
+        scene_refine.refine_usd_stage(str(path), model, str(tmp_path / "missing"), crop=128, progress=False)
+    assert not (tmp_path / "missing").exists()
 
 
 def test_torchrun_shards_images_and_writes_the_single_process_outputs(scene, tmp_path):
