@@ -1,4 +1,4 @@
-"""Plots (matplotlib, off screen): training loss curves. Written as PNG atomically."""
+"""Plots (matplotlib, off screen): training loss curves and labelled line series. Written as PNG atomically."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 
 from .files import atomic_write_bytes
 
-__all__ = ["plot_loss_curve"]
+__all__ = ["plot_loss_curve", "plot_lines"]
 
 
 def plot_loss_curve(values, path: str | os.PathLike, title: str = "training loss", overwrite: bool = True) -> str:
@@ -33,6 +33,32 @@ def plot_loss_curve(values, path: str | os.PathLike, title: str = "training loss
     ax.set_ylabel("loss")
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return atomic_write_bytes(path, buf.getvalue(), overwrite=overwrite)
+
+
+def plot_lines(series: dict, path: str | os.PathLike, xlabel: str, ylabel: str, title: str = "",
+               hline: float | None = None, hline_label: str = "", overwrite: bool = False) -> str:
+    """A PNG of ``{label: (x values, y values)}`` as labelled lines (non-finite points left out), with an
+    optional horizontal reference line (e.g. a success threshold)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 3.6), dpi=100)
+    ax = fig.add_subplot()
+    for label, (x, y) in series.items():
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        keep = np.isfinite(x) & np.isfinite(y)
+        ax.plot(x[keep], y[keep], linewidth=1.4, label=label)
+    if hline is not None:
+        ax.axhline(hline, color="#777777", linestyle="--", linewidth=1.0, label=hline_label or None)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best")
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")

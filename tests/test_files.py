@@ -32,3 +32,21 @@ def test_failed_write_leaves_nothing_behind(tmp_path):
     atomic_write_bytes(target, b"old")
     atomic_write_bytes(target, b"new", overwrite=True)
     assert target.read_bytes() == b"new" and os.listdir(tmp_path) == ["out.bin"]
+
+
+def test_image_size_reads_the_header_and_line_plots_are_pngs(tmp_path):
+    from repose_warp.images import image_size
+    from repose_warp.plots import plot_lines
+
+    img = np.zeros((7, 5, 3), np.uint8)
+    assert image_size(write_png(tmp_path / "a.png", img)) == (7, 5)
+    (tmp_path / "b.png").write_bytes(b"not an image")
+    with pytest.raises(ValueError, match="not a readable image"):
+        image_size(tmp_path / "b.png")
+    with pytest.raises(FileNotFoundError):
+        image_size(tmp_path / "c.png")
+    path = plot_lines({"a": ([0, 1, 2], [0.1, float("nan"), 0.3]), "b": ([0, 1], [1.0, 2.0])}, tmp_path / "p.png",
+                      "frame", "error", hline=0.1, hline_label="threshold")
+    assert read_png(path).shape[2] == 3
+    with pytest.raises(FileExistsError):
+        plot_lines({"a": ([0], [1.0])}, path, "x", "y")
