@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     frames = np.arange(args.frames)
     plot_lines({label: (frames, row["add_over_d"]) for label, row in rows.items()},
                os.path.join(args.out, "tracking.png"), "frame", "ADD(-S) / diameter",
-               f"{args.object}: {args.frames} rendered frames", hline=0.1, hline_label="0.1 d")
+               f"{args.object}: {args.frames} rendered frames", hline=0.1, hline_label="0.1 d", log_y=True)
     logger.info("wrote tracking.json and tracking.png in %s", args.out)
     return 0
 

@@ -179,6 +179,7 @@ def solve_step(
     min_rcond: float,
     max_rotation: float,
     max_translation: float,
+    gain: float,
     poses_in: wp.array(dtype=wp.mat44),
     candidates: wp.array(dtype=wp.mat44),
     steps: wp.array(dtype=wp.spatial_vector),
@@ -189,6 +190,7 @@ def solve_step(
     b = wp.tid()
     T = poses_in[b]
     xi, code = damped_step(normal_eqs[b], wp.max(damping[b], 0.0), min_pixels, min_rcond)
+    xi = xi * gain
     omega = wp.vec3(xi[0], xi[1], xi[2])
     tau = wp.vec3(xi[3], xi[4], xi[5])
     shrink = float(1.0)

@@ -40,19 +40,22 @@ def plot_loss_curve(values, path: str | os.PathLike, title: str = "training loss
 
 
 def plot_lines(series: dict, path: str | os.PathLike, xlabel: str, ylabel: str, title: str = "",
-               hline: float | None = None, hline_label: str = "", overwrite: bool = False) -> str:
-    """A PNG of ``{label: (x values, y values)}`` as labelled lines (non-finite points left out), with an
-    optional horizontal reference line (e.g. a success threshold)."""
+               hline: float | None = None, hline_label: str = "", log_y: bool = False, overwrite: bool = False) -> str:
+    """A PNG of ``{label: (x values, y values)}`` as labelled lines (non-finite points left out; with ``log_y``
+    also non-positive ones, on a logarithmic y axis), with an optional horizontal reference line (e.g. a success
+    threshold)."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(6.4, 3.6), dpi=100)
     ax = fig.add_subplot()
     for label, (x, y) in series.items():
         x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-        keep = np.isfinite(x) & np.isfinite(y)
+        keep = np.isfinite(x) & np.isfinite(y) & ((y > 0) if log_y else True)
         ax.plot(x[keep], y[keep], linewidth=1.4, label=label)
     if hline is not None:
         ax.axhline(hline, color="#777777", linestyle="--", linewidth=1.0, label=hline_label or None)
+    if log_y:
+        ax.set_yscale("log")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     if title:

@@ -258,7 +258,7 @@ class _Level:
         for it in self.iterations_buffers:
             wp.launch(solve.solve_step, dim=B, device=dev,
                       inputs=[it.current_in, it.damping_in, float(opt.min_pixels), float(opt.min_rcond), float(opt.max_rotation),
-                              float(opt.max_translation), it.pose_in, it.candidate, it.steps, it.status])
+                              float(opt.max_translation), float(_GAIN if self.factor > 1 else _GAIN_FINE), it.pose_in, it.candidate, it.steps, it.status])
             self._render_and_reduce(it.work, it.candidate, it.reduced, use_mask)
             wp.launch(solve.accept_step, dim=B, device=dev,
                       inputs=[it.current_in, it.reduced, it.pose_in, it.candidate, it.damping_in, it.status,
@@ -266,6 +266,9 @@ class _Level:
                               DAMPING_MIN, DAMPING_MAX, it.pose_out, it.current_out, it.damping_out, it.accepted])
 
 
+import os as _os
+_GAIN = float(_os.environ.get("RW_GAIN", "1"))
+_GAIN_FINE = float(_os.environ.get("RW_GAIN_FINE", "1"))
 DAMPING_MIN, DAMPING_MAX = 1e-6, 1e6  # range of the adapted Marquardt factor
 MIN_LEVEL_SIZE = 16  # pixels: coarser pyramid levels are skipped
 

@@ -46,7 +46,7 @@ def test_image_size_reads_the_header_and_line_plots_are_pngs(tmp_path):
     with pytest.raises(FileNotFoundError):
         image_size(tmp_path / "c.png")
     path = plot_lines({"a": ([0, 1, 2], [0.1, float("nan"), 0.3]), "b": ([0, 1], [1.0, 2.0])}, tmp_path / "p.png",
-                      "frame", "error", hline=0.1, hline_label="threshold")
+                      "frame", "error", hline=0.1, hline_label="threshold", log_y=True)
     assert read_png(path).shape[2] == 3
     with pytest.raises(FileExistsError):
         plot_lines({"a": ([0], [1.0])}, path, "x", "y")
