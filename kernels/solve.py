@@ -9,7 +9,9 @@ Trust region: if ``|omega| > max_rotation`` (radians) or ``|tau| > max_translati
 object's current depth), the whole step is scaled down uniformly to fit, so that poorly constrained directions
 (depth, first of all) cannot overshoot.
 
-Candidate (left-multiplicative): ``R <- exp([omega]_x) R``, ``t <- t + tau``. :func:`solve_step` writes the
+Candidate (left-multiplicative): ``R <- exp([omega]_x) R``, ``t <- t + tau``, the damped step first multiplied by
+``gain`` (``LMOptions.coarse_gain`` on the coarser pyramid levels, 1 on the finest) until the level's first
+rejected step: from then on the level's steps are plain. :func:`solve_step` writes the
 candidate pose; :func:`accept_step` then compares the robust image cost at the candidate (its reduction) with the
 one at the current pose (Levenberg-Marquardt step control): an accepted step moves the pose and divides the
 damping by ``damping_factor``, a rejected one keeps the pose (and its normal equations) and multiplies it.
@@ -180,17 +182,26 @@ def solve_step(
     max_rotation: float,
     max_translation: float,
     gain: float,
+    gained_before: wp.array(dtype=wp.int32),
+    accepted_before: wp.array(dtype=wp.int32),
     poses_in: wp.array(dtype=wp.mat44),
     candidates: wp.array(dtype=wp.mat44),
     steps: wp.array(dtype=wp.spatial_vector),
     status: wp.array(dtype=wp.int32),
+    gained: wp.array(dtype=wp.int32),
 ):
     """One damped Gauss-Newton step per object into ``candidates`` (the current pose where no step is taken);
-    see the module docstring. Every output is written exactly once (Warp's adjoints of array writes need it)."""
+    see the module docstring. ``gained[b]`` = the step was lengthened by ``gain`` (!= 1): as long as every
+    earlier step of the level was (``gained_before``, ones at the level's first iteration) and was accepted
+    (``accepted_before``). Every output is written exactly once (Warp's adjoints of array writes need it)."""
     b = wp.tid()
     T = poses_in[b]
     xi, code = damped_step(normal_eqs[b], wp.max(damping[b], 0.0), min_pixels, min_rcond)
-    xi = xi * gain
+    lengthen = int(0)
+    if gain != 1.0 and gained_before[b] != 0 and accepted_before[b] != 0:
+        lengthen = 1
+        xi = xi * gain
+    gained[b] = lengthen
     omega = wp.vec3(xi[0], xi[1], xi[2])
     tau = wp.vec3(xi[3], xi[4], xi[5])
     shrink = float(1.0)

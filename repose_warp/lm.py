@@ -21,8 +21,8 @@ from .kernels import normal_eqs as _neq
 
 from .kernels import robust as _robust
 
-__all__ = ["Region", "REGIONS", "ROBUST_LOSSES", "LMOptions", "NormalEquations", "unpack_normal_equations",
-           "pyramid_levels"]
+__all__ = ["Region", "REGIONS", "ROBUST_LOSSES", "PYRAMID_SPLITS", "LMOptions", "NormalEquations",
+           "unpack_normal_equations", "pyramid_levels"]
 
 
 class Region(NamedTuple):
@@ -81,8 +81,19 @@ class LMOptions:
         damping_factor: the factor of ``step_control`` (> 1).
         pyramid: image scale factors of the coarse-to-fine levels, coarsest first and ending with 1 (default
             ``(8, 4, 2, 1)``, the measured best): each level refines against the average-pooled feature map (and
-            mask) at scaled intrinsics; the finest level gets half of the iterations, the coarser ones share the
-            rest (:func:`pyramid_levels`); levels whose image would be under 16 pixels are skipped.
+            mask) at scaled intrinsics; the iterations are split by ``pyramid_split`` (:func:`pyramid_levels`);
+            levels whose image would be under 16 pixels are skipped.
+        pyramid_split: how the iterations are shared out over the levels (:func:`pyramid_levels`):
+            ``"finest_double"`` (the default: the finest level gets twice the share of each coarser one; 10
+            iterations over (8, 4, 2, 1): 2, 2, 2, 4), ``"finest_half"`` (half on the finest level) or ``"even"``.
+        coarse_gain: the proposed step is multiplied by this on every level but the finest (before the trust
+            region clips it; > 0; 1: the plain LM step; default 3, measured with ``"finest_double"``), where the
+            pixel rule includes the silhouette (``"mask_ring"``, ``"mask"``; ``"auto"`` without a target mask).
+            Far from the optimum a Gauss-Newton step on silhouette residuals undershoots (a pixel's residual
+            stops growing once the edge has passed it, the linear model does not), so coarse levels crawl; step
+            control rejects a lengthened step that overshoots, and from a level's first rejection on its steps
+            are plain (``RefineResult.gained`` says which steps were lengthened). The finest level keeps the plain step (its precision), and so does ``"interior"`` (no
+            silhouette residuals: its steps do not undershoot, and lengthening them was measured to hurt).
         max_rotation: trust region on each step's rotation, radians (> 0).
         max_translation: trust region on each step's translation, as a fraction of the object's depth (> 0).
         min_pixels: objects with fewer selected (or informative) pixels keep their pose (>= 0).
@@ -110,6 +121,8 @@ class LMOptions:
     step_control: bool = True
     damping_factor: float = 10.0
     pyramid: tuple = (8, 4, 2, 1)
+    pyramid_split: str = "finest_double"
+    coarse_gain: float = 3.0
     max_rotation: float = 0.2
     max_translation: float = 0.03
     min_pixels: float = 16
@@ -142,6 +155,10 @@ class LMOptions:
             value = _number(name, getattr(self, name))
             if not (0 < value < math.inf):
                 raise ValueError(f"{name}: must be a positive finite number, got {getattr(self, name)!r}")
+        if not (0 < _number("coarse_gain", self.coarse_gain) < math.inf):
+            raise ValueError(f"coarse_gain: must be a positive finite number, got {self.coarse_gain!r}")
+        if self.pyramid_split not in PYRAMID_SPLITS:
+            raise ValueError(f"pyramid_split: expected one of {list(PYRAMID_SPLITS)}, got {self.pyramid_split!r}")
         if not (1 < _number("damping_factor", self.damping_factor) < math.inf):
             raise ValueError(f"damping_factor: must be a finite number > 1, got {self.damping_factor!r}")
         for name in ("min_pixels", "min_gradient", "min_rcond"):
@@ -183,20 +200,35 @@ class LMOptions:
     def published(cls, **changes) -> "LMOptions":
         """The published code's loop, for ablations: plain damped Gauss-Newton steps (no step control, plain least
         squares, no pyramid) over the mask and its ring."""
-        return cls(**{**dict(region="mask_ring", robust="none", step_control=False, pyramid=(1,), border="zero"),
-                      **changes})
+        return cls(**{**dict(region="mask_ring", robust="none", step_control=False, pyramid=(1,), border="zero",
+                             coarse_gain=1.0), **changes})
 
 
-def pyramid_levels(iterations: int, pyramid: tuple) -> list[tuple[int, int]]:
-    """``[(factor, iterations), ...]`` coarsest first: the finest level gets half of the iterations (rounded up),
-    the coarser levels share the rest evenly (a remainder going to the finer ones); levels left without an
-    iteration are dropped, coarsest first."""
-    if len(pyramid) == 1:
+PYRAMID_SPLITS = ("finest_half", "finest_double", "even")
+
+
+def pyramid_levels(iterations: int, pyramid: tuple, split: str = "finest_half") -> list[tuple[int, int]]:
+    """``[(factor, iterations), ...]`` coarsest first. ``split`` says how the iterations are shared out:
+    ``"finest_half"``: the finest level gets half of them (rounded up), the coarser levels share the rest
+    evenly; ``"finest_double"``: the finest level gets twice the share of each coarser level (10 over four
+    levels: 2, 2, 2, 4); ``"even"``: the same share for every level. Remainders go to the finer levels; levels
+    left without an iteration are dropped, coarsest first."""
+    if split not in PYRAMID_SPLITS:
+        raise ValueError(f"split: expected one of {list(PYRAMID_SPLITS)}, got {split!r}")
+    n = len(pyramid)
+    if n == 1:
         return [(pyramid[0], iterations)]
-    finest = (iterations + 1) // 2
-    base, extra = divmod(iterations - finest, len(pyramid) - 1)
-    coarse = [base + (1 if k >= len(pyramid) - 1 - extra else 0) for k in range(len(pyramid) - 1)]
-    return [(f, t) for f, t in zip(pyramid, coarse + [finest]) if t > 0]
+    if split == "finest_half":
+        finest = (iterations + 1) // 2
+        base, extra = divmod(iterations - finest, n - 1)
+        counts = [base + (1 if k >= n - 1 - extra else 0) for k in range(n - 1)] + [finest]
+    else:
+        weights = [1] * (n - 1) + [2 if split == "finest_double" else 1]
+        unit, extra = divmod(iterations, sum(weights))
+        counts = [unit * w for w in weights]
+        for k in range(extra):  # the remainder one by one, finest level first
+            counts[n - 1 - k % n] += 1
+    return [(f, t) for f, t in zip(pyramid, counts) if t > 0]
 
 
 class NormalEquations(NamedTuple):

@@ -63,6 +63,8 @@ class RefineResult:
             last accepted step changed the cost by less than ``converge_cost`` (see :class:`LMOptions`), or the
             last two steps were rejected (no nearby pose lowers the cost: a minimum).
         level: (T,) int, the pyramid scale factor of each iteration.
+        gained: (T, B) bool, the proposed step was lengthened by ``LMOptions.coarse_gain`` (a coarse level
+            before its first rejection, with a pixel rule that includes the silhouette).
     """
 
     poses: torch.Tensor
@@ -76,6 +78,7 @@ class RefineResult:
     costs: torch.Tensor = None
     converged: torch.Tensor = None
     level: torch.Tensor = None
+    gained: torch.Tensor = None
 
     @property
     def failed(self) -> torch.Tensor:
@@ -135,6 +138,9 @@ class IterationBuffers:
     steps: wp.array  # (B,) spatial_vector
     status: wp.array  # (B,) int32
     accepted: wp.array  # (B,) int32
+    gained_before: wp.array  # (B,) int32, the previous iteration's step was lengthened (ones at the first)
+    accepted_before: wp.array  # (B,) int32, the previous iteration's step was accepted (ones at the first)
+    gained: wp.array  # (B,) int32, this iteration's step was lengthened (LMOptions.coarse_gain)
 
 
 def scale_intrinsics(K: torch.Tensor, factor: int) -> torch.Tensor:
@@ -186,6 +192,8 @@ class _Level:
         self.steps = torch.zeros(T, B, 6, dtype=torch.float32, device=dev)
         self.status = torch.zeros(T, B, dtype=torch.int32, device=dev)
         self.accepted = torch.zeros(T, B, dtype=torch.int32, device=dev)
+        self.gained = torch.zeros(T, B, dtype=torch.int32, device=dev)
+        self._ones = torch.ones(B, dtype=torch.int32, device=dev)  # "before" the level's first iteration
         self.grads = {name: torch.zeros_like(getattr(self, name)) if diff else None
                       for name in ("history", "candidates", "reduced", "current", "damping")}
         self.pixels_padded = int(math.ceil(self.height * self.width / BLOCK_DIM) * BLOCK_DIM)
@@ -212,7 +220,9 @@ class _Level:
                 current_in=current_in[k], reduced=view("reduced", k + 1, normal_eqs.vec32), current_out=current_out[k],
                 damping_in=view("damping", k), damping_out=view("damping", k + 1),
                 steps=wp_view(self.steps[k], wp.spatial_vector), status=wp_view(self.status[k]),
-                accepted=wp_view(self.accepted[k]))
+                accepted=wp_view(self.accepted[k]),
+                gained_before=wp_view(self.gained[k - 1] if k else self._ones),
+                accepted_before=wp_view(self.accepted[k - 1] if k else self._ones), gained=wp_view(self.gained[k]))
             for k in range(T)]
 
     def arrays(self) -> list[DeviceArray]:
@@ -255,10 +265,14 @@ class _Level:
         r, opt = self.refiner, self.refiner.options
         dev, B = wp_device(r.batch.device), r.batch.batch
         self._render_and_reduce(self.initial_work, self.initial_pose, self.initial_reduced, use_mask)
+        silhouette = opt.resolved_region(use_mask) != "interior"
         for it in self.iterations_buffers:
+            # the finest level, and pixel rules without the silhouette, take the plain step (LMOptions.coarse_gain)
+            gain = float(opt.coarse_gain) if self.factor > 1 and silhouette else 1.0
             wp.launch(solve.solve_step, dim=B, device=dev,
-                      inputs=[it.current_in, it.damping_in, float(opt.min_pixels), float(opt.min_rcond), float(opt.max_rotation),
-                              float(opt.max_translation), float(_GAIN if self.factor > 1 else _GAIN_FINE), it.pose_in, it.candidate, it.steps, it.status])
+                      inputs=[it.current_in, it.damping_in, float(opt.min_pixels), float(opt.min_rcond),
+                              float(opt.max_rotation), float(opt.max_translation), gain, it.gained_before,
+                              it.accepted_before, it.pose_in, it.candidate, it.steps, it.status, it.gained])
             self._render_and_reduce(it.work, it.candidate, it.reduced, use_mask)
             wp.launch(solve.accept_step, dim=B, device=dev,
                       inputs=[it.current_in, it.reduced, it.pose_in, it.candidate, it.damping_in, it.status,
@@ -266,9 +280,6 @@ class _Level:
                               DAMPING_MIN, DAMPING_MAX, it.pose_out, it.current_out, it.damping_out, it.accepted])
 
 
-import os as _os
-_GAIN = float(_os.environ.get("RW_GAIN", "1"))
-_GAIN_FINE = float(_os.environ.get("RW_GAIN_FINE", "1"))
 DAMPING_MIN, DAMPING_MAX = 1e-6, 1e6  # range of the adapted Marquardt factor
 MIN_LEVEL_SIZE = 16  # pixels: coarser pyramid levels are skipped
 
@@ -319,7 +330,8 @@ class Refiner:
         self.accumulate = normal_eqs.make_normal_equations_kernel(channels)
         # levels whose image would be smaller than MIN_LEVEL_SIZE pixels are skipped (their iterations go to the others)
         factors = tuple(f for f in self.options.pyramid if min(H, W) // f >= MIN_LEVEL_SIZE) or (1,)
-        self.levels = [_Level(self, f, t) for f, t in pyramid_levels(self.options.iterations, factors)]
+        self.levels = [_Level(self, f, t) for f, t in pyramid_levels(self.options.iterations, factors,
+                                                                          self.options.pyramid_split)]
         self._graphs = {}  # use_target_mask -> captured graph
         self._stream = None
         self._generation = 0  # counts differentiable forwards, so a stale backward is detected
@@ -430,6 +442,7 @@ class Refiner:
             status = torch.cat([lv.status for lv in self.levels]).to(torch.int64)
             steps = torch.cat([lv.steps for lv in self.levels])
             accepted = torch.cat([lv.accepted for lv in self.levels]).bool()
+            gained = torch.cat([lv.gained for lv in self.levels]).bool()
             damping = torch.cat([lv.damping[:-1] for lv in self.levels])
             level = torch.cat([torch.full((lv.iterations,), lv.factor, dtype=torch.int64) for lv in self.levels])
             # convergence on the finest level: a small last proposed step, or a small relative cost change
@@ -446,7 +459,7 @@ class Refiner:
             converged = taken & (small_step | small_change | stuck)
         result = RefineResult(poses=history[-1], history=history, residuals=residuals.clone(), pixels=pixels,
                               status=status, steps=steps, accepted=accepted, damping=damping, costs=mean_costs,
-                              converged=converged, level=level.to(history.device))
+                              converged=converged, level=level.to(history.device), gained=gained)
         if logger.isEnabledFor(logging.INFO):
             failed = result.failed
             if bool(failed.any()):

@@ -35,12 +35,12 @@ def test_bench_quick_cpu(tmp_path):
 
 
 def test_bench_pipeline_smoke(tmp_path):
-    """--pipeline times the U-Net once per frame plus the objects' refinement; the frame call is the faster
-    way to refine several objects of one frame (here 3 objects: one U-Net run instead of three)."""
+    """--pipeline times the U-Net once per frame plus the objects' refinement and writes one row per
+    configuration (no timing is compared: a loaded machine may reorder them)."""
     path = tmp_path / "p.json"
     assert bench.main(["--device", TEST_DEVICE, "--pipeline", "--batches", "3", "--sizes", "128x160", "--crop", "64",
                        "--warmup", "1", "--repeats", "2", "--json", str(path),
                        "--data", str(linemod_path(1).parent)]) == 0
     row = json.loads(path.read_text())["rows"][0]
-    assert row["objects"] == 3 and row["crop"] == 64 and row["pipeline_ms"] > row["unet_ms"] > 0
+    assert row["objects"] == 3 and row["crop"] == 64 and row["pipeline_ms"] > 0 and row["unet_ms"] > 0
     assert row["frames_per_s"] == pytest.approx(1e3 / row["pipeline_ms"])

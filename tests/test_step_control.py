@@ -152,3 +152,73 @@ def test_pyramid_level_is_a_render_at_scaled_intrinsics(rwd, duck):
     ours = level.initial_work.render.features.t.view(3, SIZE[0] // 4, SIZE[1] // 4, 3).cpu()
     assert torch.allclose(ours, rwd.render(duck, feats, gt, scale_intrinsics(K, 4), (SIZE[0] // 4, SIZE[1] // 4)).features,
                           atol=1e-6)
+
+
+def test_pyramid_splits_share_out_every_iteration():
+    from repose_warp.lm import pyramid_levels
+
+    assert pyramid_levels(10, (8, 4, 2, 1)) == [(8, 1), (4, 2), (2, 2), (1, 5)]
+    assert pyramid_levels(10, (8, 4, 2, 1), "even") == [(8, 2), (4, 2), (2, 3), (1, 3)]
+    assert pyramid_levels(10, (8, 4, 2, 1), "finest_double") == [(8, 2), (4, 2), (2, 2), (1, 4)]
+    assert pyramid_levels(5, (8, 4, 2, 1), "finest_double") == [(8, 1), (4, 1), (2, 1), (1, 2)]
+    assert pyramid_levels(2, (8, 4, 2, 1), "even") == [(2, 1), (1, 1)]  # coarsest levels dropped first
+    for split in ("finest_half", "finest_double", "even"):
+        for n in range(1, 25):
+            levels = pyramid_levels(n, (8, 4, 2, 1), split)
+            assert sum(t for _, t in levels) == n and levels[-1][0] == 1
+            counts = [t for _, t in levels]
+            assert counts == sorted(counts)  # finer levels never get fewer
+    with pytest.raises(ValueError, match="split"):
+        pyramid_levels(4, (2, 1), "odd")
+    for bad in (dict(coarse_gain=0.0), dict(coarse_gain=float("nan")), dict(pyramid_split="odd")):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            rw.LMOptions(**bad)
+
+
+def test_coarse_gain_lengthens_the_coarse_steps_only(rwd, duck):
+    """With one iteration per level, the coarse level's step under ``coarse_gain`` g is exactly g times the plain
+    step from the same pose (where the trust region leaves both alone); the interior rule (also the default with
+    a target mask) and a single level do not use it."""
+    feats, target, gt, init = case(rwd, duck, 4, seed=6, rot_deg=2.0, trans=0.004)
+    plain = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=1.0)
+    gained = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=2.5)
+    assert plain.level.tolist() == [2, 1]
+    free = (plain.status[0] == rw.STEP_OK) & (gained.status[0] == rw.STEP_OK)
+    assert free.sum() >= 2
+    assert torch.allclose(gained.steps[0][free], 2.5 * plain.steps[0][free], rtol=1e-5, atol=1e-8)
+    for kw in (dict(region="interior"), dict(target_mask=target.mask)):  # no silhouette pixels: the plain step
+        a = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=1.0, **kw)
+        b = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=2.5, **kw)
+        assert torch.equal(a.history, b.history)
+    one = rwd.refine(target.features, duck, feats, init, K, iterations=3, pyramid=(1,), coarse_gain=1.0)
+    one_gained = rwd.refine(target.features, duck, feats, init, K, iterations=3, pyramid=(1,), coarse_gain=2.5)
+    assert torch.equal(one.history, one_gained.history)
+
+
+def test_a_rejection_turns_the_gain_off_for_the_rest_of_the_level(rwd, duck):
+    """On a coarse level each step is ``coarse_gain`` times the Marquardt step of the float64 normal equations
+    from ``linearize`` (pooled map, scaled K) until the level's first rejection, and the plain step from then
+    on; the finest level's steps are never lengthened."""
+    from repose_warp.lm import pyramid_levels
+
+    feats, target, gt, init = case(rwd, duck, 4, seed=7, rot_deg=6.0, trans=0.02)
+    gain = 3.0
+    res = rwd.refine(target.features, duck, feats, init, K, iterations=12, pyramid=(2, 1), coarse_gain=gain,
+                     damping=1e-3, max_rotation=10.0, max_translation=10.0)
+    coarse = dict(pyramid_levels(12, (2, 1), "finest_double"))[2]
+    assert not res.gained[coarse:].any()
+    pooled, _ = pool_level(target.features, target.mask, 2)
+    seen = set()
+    for k in range(coarse):
+        lin = rwd.linearize(pooled, duck, feats, res.history[k], scale_intrinsics(K, 2))
+        for b in range(4):
+            lengthened = bool(res.accepted[:k, b].all())  # no rejection yet on this level
+            assert bool(res.gained[k, b]) == lengthened
+            if res.status[k, b] != rw.STEP_OK:
+                continue
+            D = torch.diag(torch.diagonal(lin.H[b]))
+            plain = torch.linalg.solve(lin.H[b] + float(res.damping[k, b]) * D, lin.g[b])
+            expected = plain * (gain if lengthened else 1.0)
+            seen.add(lengthened)
+            assert torch.allclose(res.steps[k, b].double(), expected, rtol=2e-3, atol=1e-6), (k, b)
+    assert seen == {True, False}, "the case should see both a lengthened step and a plain one after a rejection"

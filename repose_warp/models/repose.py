@@ -49,7 +49,9 @@ class RePOSE(nn.Module):
             with :meth:`load_encoder_weights`).
         amp: on CUDA, run the U-Net in bf16 autocast with channels-last tensors (the refinement stays float32).
         refine_options: fields of :class:`repose_warp.LMOptions` (region, trust region, ...); by default the
-            robust loop of :class:`~repose_warp.LMOptions` with ``region="interior"``.
+            robust loop of :class:`~repose_warp.LMOptions` with ``region="interior"`` and
+            ``pyramid_split="finest_half"`` (the split the learned loop was trained and measured with; the
+            geometric default moved to ``"finest_double"`` later, measured on silhouette-driven refinement).
 
     Inside the LM, textures and F_inp are offset by ``OBJECT_LEVEL`` (1.0), so that every object pixel differs
     from the renderer's zero background, and F_inp is weighted by the mask head (see :meth:`forward`): a
@@ -76,6 +78,7 @@ class RePOSE(nn.Module):
         self.damping = LearnedDamping(initial=1.0)  # heavy at first: untrained features must not move poses far
         self.refine_options = dict(refine_options)
         self.refine_options.setdefault("region", "interior")
+        self.refine_options.setdefault("pyramid_split", "finest_half")
         self.lm_options = LMOptions(iterations=iterations, **self.refine_options)
         self._refiners = {}  # (names, H, W, d, iterations, device) -> Refiner
 
