@@ -1,4 +1,8 @@
-"""``repose-warp refine``: refine the pose estimates of a BOP scene with a learned RePOSE model.
+"""``repose-warp refine``: refine the pose estimates of a BOP scene or a USD stage with a learned RePOSE model.
+
+USD stages (:func:`refine_usd_stage`): the camera's ``repose:image`` names the image it saw (time-sampled for a
+sequence), ``repose:object`` on each mesh names the model's object; the refined poses go into a new layer over
+the stage. The rest of this docstring is about BOP scenes (:func:`refine_bop_scene`).
 
 Inputs: a BOP scene folder (``scene_camera.json``, ``rgb/``), a BOP results CSV of initial estimates
 (``scene_id,im_id,obj_id,score,R,t,time``), the objects' meshes (a BOP ``models/`` folder) and a model (a shipped
@@ -403,10 +407,12 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(
         prog="repose-warp refine", formatter_class=HelpFormatter,
-        description="Refine the initial pose estimates of a BOP scene (a BOP results CSV) with a learned RePOSE "
-                    "model; writes refined.csv (BOP results, measured time per image), refined.json (per-object "
-                    "status and cost) and, with --overlays, one PNG per image into --out. Inputs are never "
-                    "modified and no existing output is replaced.",
+        description="Refine the initial pose estimates of a BOP scene (a BOP results CSV) or of a USD stage (one "
+                    "view, or a sequence of time-sampled views) with a learned RePOSE model. BOP: writes "
+                    "refined.csv (BOP results, measured time per image), refined.json (per-object status and "
+                    "cost) and, with --overlays, one PNG per image into --out. USD: writes <stage>_refined.usda "
+                    "(a layer over the stage; time samples for a sequence), refined.json and overlays. Inputs "
+                    "are never modified and no existing output is replaced.",
         epilog="example: repose-warp refine --bop data/lm/test/000001 --estimates pvnet_lm-test.csv "
                "--model runs/ape/last.pt --out refined/ --overlays")
     source = ap.add_mutually_exclusive_group(required=True)
@@ -452,7 +458,7 @@ def main(argv=None) -> int:
         ap.error("--bop needs --estimates (the initial estimates as a BOP results CSV)")
     models_dir = args.models or default_models_dir()
     from . import pretrained
-    from .training.distributed import setup
+    from .training.distributed import setup, teardown
 
     ctx = setup(args.device)  # under torchrun: this rank's device (cuda:LOCAL_RANK) and the process group
     model = pretrained.load(args.model, ctx.device, models_dir)
@@ -465,6 +471,7 @@ def main(argv=None) -> int:
         return 0
     summary = refine_bop_scene(args.bop, args.estimates, model, models_dir, args.out, args.crop, args.batch_images,
                                args.iterations, args.overlays, track=args.track, lost_iou=args.lost_iou)
+    teardown(ctx)
     if ctx.is_main:
         logger.info("refined %d estimates in %d images (%.1f ms per image on %s, %d process%s); wrote %s",
                     summary["objects"], summary["images"], 1e3 * summary["mean_time_per_image_s"], summary["device"],

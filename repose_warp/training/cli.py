@@ -52,4 +52,7 @@ def main(argv=None) -> int:
     except ValueError as exc:
         ap.error(str(exc))
     train(config, resume=args.resume)
+    from .distributed import setup, teardown
+
+    teardown(setup(config.device))  # under torchrun: no rank exits while another still talks to it
     return 0

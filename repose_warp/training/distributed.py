@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["DistContext", "setup", "unwrap", "RANK_SEED_STRIDE"]
+__all__ = ["DistContext", "setup", "teardown", "unwrap", "RANK_SEED_STRIDE"]
 
 RANK_SEED_STRIDE = 7919
 
@@ -62,6 +62,15 @@ def setup(device: str) -> DistContext:
     if not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if cuda else "gloo")
     return DistContext(rank, world, device)
+
+
+def teardown(ctx: DistContext) -> None:
+    """End of a torchrun command: every rank waits for the others (rank 0 may still be writing outputs), then
+    leaves the process group. Without it a rank that is done first can exit while a peer's gloo connection is
+    still open, and the peer aborts. A no-op in a single process."""
+    if ctx.active and torch.distributed.is_initialized():
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
 
 
 def wrap(model: torch.nn.Module, ctx: DistContext):
