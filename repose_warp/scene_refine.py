@@ -147,20 +147,9 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
             row_names = [names[estimates[k].obj_id] for k in rows]
             t0 = _now(device)
             out, run = _refine_rows(model, stacked, row_frames, row_names, poses, K, side, iterations)
-            if track:
-                agreement = _mask_agreement(model, out, row_names, side)
-                lost = [j for j, (kind, _) in enumerate(starts) if kind == "previous"
-                        and not (agreement[j] >= lost_iou and np.isfinite(run["poses"][j]).all())]
-                if lost:  # lost objects start again from this frame's estimate
-                    fallback = torch.tensor(np.stack([estimates[rows[j]].pose for j in lost]), dtype=torch.float32,
-                                            device=device)
-                    _, again = _refine_rows(model, stacked, [row_frames[j] for j in lost],
-                                            [row_names[j] for j in lost], fallback, K, side, iterations)
-                    for n, j in enumerate(lost):
-                        for key in run:
-                            run[key][j] = again[key][n]
-                        starts[j] = ("estimate (lost)", estimates[rows[j]].pose)
-                run["agreement"] = agreement
+            if track:  # lost objects start again from this frame's estimate
+                _restart_lost(model, out, run, starts, stacked, row_frames, row_names, K, side, iterations, lost_iou,
+                              [estimates[k].pose for k in rows], "estimate (lost)")
             per_image = (_now(device) - t0) / len(ids)
             for j, k in enumerate(rows):
                 refined[k] = run["poses"][j]
@@ -237,6 +226,7 @@ def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = 
     ``out_dir``; nothing existing is replaced and nothing is written when an input is bad."""
     from . import usd
     from .files import atomic_write_bytes
+    from .images import image_size
     from .training.report import Progress
 
     times = usd.sequence_times(stage_path, camera)
@@ -261,8 +251,6 @@ def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = 
             if float(scene.poses[index[prim_path], 2, 3]) <= 0:
                 raise ValueError(f"{stage_path}: {prim_path} is behind the camera{at}")
         H, W = scene.image_size
-        from .images import image_size
-
         h, w = image_size(image)
         if (h, w) != (H, W):
             raise ValueError(f"{image} is {w}x{h} pixels, the camera's image{at} is {W}x{H} (--width and its "
@@ -291,19 +279,9 @@ def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = 
         side = min(crop, frame.shape[1] // 8 * 8, frame.shape[2] // 8 * 8)
         t0 = _now(device)
         out, run = _refine_rows(model, frame[None], [0] * len(rows), row_names, poses, K, side, iterations)
-        if track:
-            agreement = _mask_agreement(model, out, row_names, side)
-            lost = [j for j, (kind, _) in enumerate(starts) if kind == "previous"
-                    and not (agreement[j] >= lost_iou and np.isfinite(run["poses"][j]).all())]
-            if lost:  # lost objects start again from the stage's pose at this time
-                fallback = scene.poses[[rows[j] for j in lost]].float().to(device)
-                _, again = _refine_rows(model, frame[None], [0] * len(lost), [row_names[j] for j in lost],
-                                        fallback, K, side, iterations)
-                for m, j in enumerate(lost):
-                    for key in run:
-                        run[key][j] = again[key][m]
-                    starts[j] = ("stage (lost)", scene.poses[rows[j]].numpy())
-            run["agreement"] = agreement
+        if track:  # lost objects start again from the stage's pose at this time
+            _restart_lost(model, out, run, starts, frame[None], [0] * len(rows), row_names, K, side, iterations,
+                          lost_iou, [scene.poses[r].numpy() for r in rows], "stage (lost)")
         seconds = _now(device) - t0
         refined = {p: run["poses"][j] for j, p in enumerate(prims)}
         samples.append((scene, refined))
@@ -367,6 +345,26 @@ def _refine_rows(model, frames, row_frames, row_names, poses, K, side, iteration
            "cost_initial": res.costs[0].cpu().tolist() if res is not None else [0.0] * n,
            "cost_final": res.costs[-1].cpu().tolist() if res is not None else [0.0] * n}
     return out, run
+
+
+def _restart_lost(model, out, run, starts, frames, row_frames, row_names, K, side, iterations, lost_iou, fallbacks,
+                  label):
+    """Tracking: the objects that started from their previous pose (``starts[j][0] == "previous"``) and were
+    lost (mask agreement below ``lost_iou``, or a non-finite pose) are refined again from ``fallbacks[j]``; their
+    entries of ``run`` and ``starts`` (now ``(label, fallback)``) are replaced in place, and
+    ``run["agreement"]`` gets every object's agreement of the first attempt."""
+    agreement = _mask_agreement(model, out, row_names, side)
+    lost = [j for j, (kind, _) in enumerate(starts) if kind == "previous"
+            and not (agreement[j] >= lost_iou and np.isfinite(run["poses"][j]).all())]
+    if lost:
+        poses = torch.tensor(np.stack([fallbacks[j] for j in lost]), dtype=torch.float32, device=out.poses.device)
+        _, again = _refine_rows(model, frames, [row_frames[j] for j in lost], [row_names[j] for j in lost], poses, K,
+                                side, iterations)
+        for m, j in enumerate(lost):
+            for key in again:
+                run[key][j] = again[key][m]
+            starts[j] = (label, fallbacks[j])
+    run["agreement"] = agreement
 
 
 def _mask_agreement(model, out, row_names, side) -> list:

@@ -267,6 +267,23 @@ def load_scene(path: str | os.PathLike, camera: str | None = None, objects: list
                     meters_per_unit=mpu, camera_to_world=cam_to_world)
 
 
+def _local_transform(prim, pose, scene: UsdScene, tc) -> np.ndarray:
+    """The 4x4 column-vector local transform (stage units) that puts ``prim`` at the object-to-camera ``pose``
+    (metres, OpenCV) of ``scene``'s camera at time ``tc``, keeping the prim's current world scale."""
+    from pxr import UsdGeom
+
+    old = _column(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(tc))
+    scale = np.cbrt(abs(np.linalg.det(old[:3, :3])))
+    T = np.array(pose, dtype=np.float64)
+    T[:3, 3] = T[:3, 3] / scene.meters_per_unit
+    T[:3, :3] = T[:3, :3] * scale
+    world = scene.camera_to_world @ _FLIP @ T
+    parent = prim.GetParent()
+    parent_m = _column(UsdGeom.Xformable(parent).ComputeLocalToWorldTransform(tc)) \
+        if parent and parent.IsA(UsdGeom.Xformable) else np.eye(4)
+    return np.linalg.inv(parent_m) @ world
+
+
 def write_refined_poses(scene: UsdScene, poses: torch.Tensor, out_path: str | os.PathLike,
                         overwrite: bool = False) -> str:
     """Write a copy of ``scene.path`` with each object's transform set from refined object-to-camera poses.
@@ -295,15 +312,7 @@ def write_refined_poses(scene: UsdScene, poses: torch.Tensor, out_path: str | os
     for prim_path, pose in zip(scene.objects, poses):
         prim = flat.GetPrimAtPath(prim_path)
         xf = UsdGeom.Xformable(prim)
-        old = _column(xf.ComputeLocalToWorldTransform(tc))
-        scale = np.cbrt(abs(np.linalg.det(old[:3, :3])))
-        T = pose.copy()
-        T[:3, 3] = T[:3, 3] / scene.meters_per_unit
-        T[:3, :3] = T[:3, :3] * scale
-        world = scene.camera_to_world @ _FLIP @ T
-        parent = _column(UsdGeom.Xformable(prim.GetParent()).ComputeLocalToWorldTransform(tc)) \
-            if prim.GetParent() and prim.GetParent().IsA(UsdGeom.Xformable) else np.eye(4)
-        local = np.linalg.inv(parent) @ world
+        local = _local_transform(prim, pose, scene, tc)
         xf.ClearXformOpOrder()
         for attr in prim.GetAttributes():
             if attr.GetName().startswith("xformOp:"):
@@ -415,17 +424,7 @@ def write_pose_samples(frames: list, out_path: str | os.PathLike, overwrite: boo
     for scene, poses in frames:
         tc = _time_code(scene.time)
         for prim_path, pose in poses.items():
-            prim = stage.GetPrimAtPath(prim_path)
-            old = _column(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(tc))
-            scale = np.cbrt(abs(np.linalg.det(old[:3, :3])))
-            T = np.array(pose, dtype=np.float64)
-            T[:3, 3] = T[:3, 3] / scene.meters_per_unit
-            T[:3, :3] = T[:3, :3] * scale
-            world = scene.camera_to_world @ _FLIP @ T
-            parent = prim.GetParent()
-            parent_m = _column(UsdGeom.Xformable(parent).ComputeLocalToWorldTransform(tc)) \
-                if parent and parent.IsA(UsdGeom.Xformable) else np.eye(4)
-            local = np.linalg.inv(parent_m) @ world
+            local = _local_transform(stage.GetPrimAtPath(prim_path), pose, scene, tc)
             if prim_path not in ops:
                 over = UsdGeom.Xformable(out_stage.OverridePrim(prim_path))
                 ops[prim_path] = over.AddTransformOp(opSuffix="repose")
