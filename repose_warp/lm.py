@@ -21,7 +21,7 @@ from .kernels import normal_eqs as _neq
 
 from .kernels import robust as _robust
 
-__all__ = ["Region", "REGIONS", "ROBUST_LOSSES", "PYRAMID_SPLITS", "LMOptions", "NormalEquations",
+__all__ = ["Region", "REGIONS", "ROBUST_LOSSES", "PYRAMID_SPLITS", "LMOptions", "LevelRule", "NormalEquations",
            "unpack_normal_equations", "pyramid_levels"]
 
 
@@ -33,8 +33,8 @@ class Region(NamedTuple):
 
 
 REGIONS: dict[str, Region] = {
-    "auto": Region(-1, "'interior' with a target mask, 'mask_ring' without one (the default: measured best of "
-                       "each case)"),
+    "auto": Region(-1, "pyramid: 'mask_ring' on the coarser levels, 'interior' (Tukey weights) on the finest; "
+                       "one level: 'interior' with a target mask, 'mask_ring' without (the default: measured best)"),
     "interior": Region(int(_neq.REGION_INTERIOR), "pixels whose 5-point stencil lies inside the rendered mask"),
     "mask": Region(int(_neq.REGION_MASK), "every pixel of the rendered mask (the paper's wording)"),
     "mask_ring": Region(int(_neq.REGION_MASK_RING), "the rendered mask and its 1-px ring (the published code)"),
@@ -65,14 +65,16 @@ class LMOptions:
         iterations: LM iterations in all (int >= 1), split over the ``pyramid`` levels.
         damping: initial Marquardt factor ``lambda >= 0`` of ``(H + lambda diag(H)) xi = g`` (a call may pass
             a per-object tensor instead; with ``step_control`` it then adapts per object).
-        region: pixel rule, a key of :data:`REGIONS` (``"auto"``: ``"interior"`` with a target mask, whose pixels
-            are then clean object pixels, ``"mask_ring"`` without, where the silhouette's ring must do the
-            matching).
-        robust: M-estimator on each pixel's residual norm, a key of :data:`ROBUST_LOSSES` ("none": plain least
-            squares, the default); see :mod:`repose_warp.kernels.robust`. Measured on exact features without a
-            target mask (BENCHMARKS.md, "Robust loop"), every estimator loses to plain least squares: the
-            largest residuals there are the silhouette's, which is what moves the pose; they pay off against
-            real outliers (occluders, clutter), so the option stays.
+        region: pixel rule, a key of :data:`REGIONS`. ``"auto"`` (the default) on a pyramid: ``"mask_ring"`` on the
+            coarse levels (the silhouette's residuals pull the pose into the basin), ``"interior"`` on the
+            finest (the texture's interior then aligns exactly; see ``finest_region``); on a single level:
+            ``"interior"`` with a target mask, whose pixels are then clean object pixels, ``"mask_ring"``
+            without, where the silhouette's ring must do the matching. Measured: BENCHMARKS.md, "Robust loop".
+        robust: M-estimator on each pixel's residual norm on every level but the finest of a pyramid (see
+            ``finest_robust``), a key of :data:`ROBUST_LOSSES` ("none": plain least squares, the default); see
+            :mod:`repose_warp.kernels.robust`. Measured on exact features (BENCHMARKS.md, "Robust loop"), on
+            levels that see the silhouette every estimator lost to plain least squares: the largest residuals
+            there are the silhouette's, which is what moves the pose.
         robust_scale: its scale ``s`` in feature units (residual norms well below it count as plain least
             squares).
         step_control: Levenberg-Marquardt step acceptance: a step is taken only where it lowers the object's
@@ -88,12 +90,13 @@ class LMOptions:
             iterations over (8, 4, 2, 1): 2, 2, 2, 4), ``"finest_half"`` (half on the finest level) or ``"even"``.
         coarse_gain: the proposed step is multiplied by this on every level but the finest (before the trust
             region clips it; > 0; 1: the plain LM step; default 3, measured with ``"finest_double"``), where the
-            pixel rule includes the silhouette (``"mask_ring"``, ``"mask"``; ``"auto"`` without a target mask).
+            pixel rule includes the silhouette (``"mask_ring"``, ``"mask"``; ``"auto"``'s coarse levels).
             Far from the optimum a Gauss-Newton step on silhouette residuals undershoots (a pixel's residual
             stops growing once the edge has passed it, the linear model does not), so coarse levels crawl; step
             control rejects a lengthened step that overshoots, and from a level's first rejection on its steps
-            are plain (``RefineResult.gained`` says which steps were lengthened). The finest level keeps the plain step (its precision), and so does ``"interior"`` (no
-            silhouette residuals: its steps do not undershoot, and lengthening them was measured to hurt).
+            are plain (``RefineResult.gained`` says which steps were lengthened). The finest level keeps the
+            plain step (its precision), and so does ``"interior"`` (no silhouette residuals: its steps do not
+            undershoot, and lengthening them was measured to hurt).
         max_rotation: trust region on each step's rotation, radians (> 0).
         max_translation: trust region on each step's translation, as a fraction of the object's depth (> 0).
         min_pixels: objects with fewer selected (or informative) pixels keep their pose (>= 0).
@@ -108,6 +111,15 @@ class LMOptions:
         border: the image gradient at the image border: ``"replicate"`` (the border pixel repeats; a crop's edge
             is not the object's) or ``"zero"`` (zero padding, the published code's rule).
         near: near plane of the renderer, metres (finite, > 0).
+        finest_region: pixel rule of the finest level of a pyramid (more than one level): ``"auto"`` (the
+            default): ``"interior"`` where ``region`` is ``"auto"``, otherwise ``region``; ``"same"``: ``region``
+            as resolved for a single level; or a key of :data:`REGIONS` other than ``"auto"``. A single-level
+            loop (``pyramid=(1,)``) and :meth:`Refiner.linearize` use ``region``.
+        finest_robust: M-estimator of that level: ``"auto"`` (the default): ``"tukey"`` where ``finest_region``
+            ``"auto"`` chose ``"interior"`` (pixels whose texture disagrees by more than
+            ``finest_robust_scale`` stop counting: the silhouette's misfit once the coarse levels have matched
+            it, an occluder), otherwise ``robust``; ``"same"``: ``robust``; or a key of :data:`ROBUST_LOSSES`.
+        finest_robust_scale: the scale of ``finest_robust`` where it applies (> 0, feature units).
 
     Raises:
         TypeError / ValueError naming the field, for a wrong type or value.
@@ -133,6 +145,9 @@ class LMOptions:
     converge_cost: float = 1e-4
     border: str = "replicate"
     near: float = 0.01
+    finest_region: str = "auto"
+    finest_robust: str = "auto"
+    finest_robust_scale: float = 0.3
 
     def __post_init__(self):
         if isinstance(self.iterations, bool) or not isinstance(self.iterations, int):
@@ -143,6 +158,12 @@ class LMOptions:
             raise ValueError(f"region: expected one of {sorted(REGIONS)}, got {self.region!r}")
         if not isinstance(self.robust, str) or self.robust not in ROBUST_LOSSES:
             raise ValueError(f"robust: expected one of {sorted(ROBUST_LOSSES)}, got {self.robust!r}")
+        if not isinstance(self.finest_region, str) or self.finest_region not in FINEST_REGIONS:
+            raise ValueError(f"finest_region: expected one of {list(FINEST_REGIONS)}, got {self.finest_region!r}")
+        if not isinstance(self.finest_robust, str) or self.finest_robust not in FINEST_ROBUST:
+            raise ValueError(f"finest_robust: expected one of {list(FINEST_ROBUST)}, got {self.finest_robust!r}")
+        if not (0 < _number("finest_robust_scale", self.finest_robust_scale) < math.inf):
+            raise ValueError(f"finest_robust_scale: must be a positive finite number, got {self.finest_robust_scale!r}")
         if self.border not in ("replicate", "zero"):
             raise ValueError(f"border: expected 'replicate' or 'zero', got {self.border!r}")
         if not isinstance(self.step_control, bool):
@@ -188,6 +209,33 @@ class LMOptions:
     def robust_code(self) -> int:
         return ROBUST_LOSSES[self.robust]
 
+    def level_rule(self, use_target_mask: bool, position: str = "single") -> "LevelRule":
+        """The pixel rule and M-estimator of one level. ``position``: ``"single"`` (a loop of one level),
+        ``"coarse"`` (a pyramid level above the finest) or ``"finest"`` (the finest level of a pyramid).
+
+        ``region="auto"`` resolves to ``"mask_ring"`` on coarse levels, to ``finest_region`` (``"auto"``:
+        ``"interior"``) on the finest one, and on a single level to ``"interior"`` with a target mask,
+        ``"mask_ring"`` without. The finest level weighs its pixels by ``finest_robust`` (``"auto"``: Tukey where
+        ``"auto"`` chose its interior rule, otherwise ``robust``); every other level by ``robust``."""
+        if position not in ("single", "coarse", "finest"):
+            raise ValueError(f"position: expected 'single', 'coarse' or 'finest', got {position!r}")
+        plain = (self.robust, float(self.robust_scale))
+        if position == "single" or self.region != "auto" and position == "coarse":
+            return LevelRule(self.resolved_region(use_target_mask), *plain)
+        if position == "coarse":
+            return LevelRule("mask_ring", *plain)
+        switched = self.region == "auto" and self.finest_region == "auto"
+        if switched:
+            region = "interior"
+        elif self.finest_region in ("auto", "same"):
+            region = self.resolved_region(use_target_mask)
+        else:
+            region = self.finest_region
+        if self.finest_robust == "same" or (self.finest_robust == "auto" and not switched):
+            return LevelRule(region, *plain)
+        robust = "tukey" if self.finest_robust == "auto" else self.finest_robust
+        return LevelRule(region, robust, float(self.finest_robust_scale))
+
     def replace(self, **changes) -> "LMOptions":
         """A copy with ``changes`` applied (validated)."""
         return dataclasses.replace(self, **changes)
@@ -201,7 +249,32 @@ class LMOptions:
         """The published code's loop, for ablations: plain damped Gauss-Newton steps (no step control, plain least
         squares, no pyramid) over the mask and its ring."""
         return cls(**{**dict(region="mask_ring", robust="none", step_control=False, pyramid=(1,), border="zero",
-                             coarse_gain=1.0), **changes})
+                             coarse_gain=1.0, finest_region="same", finest_robust="same"), **changes})
+
+
+FINEST_REGIONS = ("auto", "same") + tuple(k for k in REGIONS if k != "auto")
+FINEST_ROBUST = ("auto", "same") + tuple(ROBUST_LOSSES)
+
+
+class LevelRule(NamedTuple):
+    """Which pixels one pyramid level uses and how it weighs them (:meth:`LMOptions.level_rule`)."""
+
+    region: str
+    robust: str
+    robust_scale: float
+
+    @property
+    def region_code(self) -> int:
+        return REGIONS[self.region].code
+
+    @property
+    def robust_code(self) -> int:
+        return ROBUST_LOSSES[self.robust]
+
+    @property
+    def silhouette(self) -> bool:
+        """The rule includes the silhouette's pixels (every rule but ``"interior"``)."""
+        return self.region != "interior"
 
 
 PYRAMID_SPLITS = ("finest_half", "finest_double", "even")

@@ -77,6 +77,9 @@ def refine(
     pyramid: tuple = LMOptions.pyramid,
     pyramid_split: str = LMOptions.pyramid_split,
     coarse_gain: float = LMOptions.coarse_gain,
+    finest_region: str = LMOptions.finest_region,
+    finest_robust: str = LMOptions.finest_robust,
+    finest_robust_scale: float = LMOptions.finest_robust_scale,
 ) -> RefineResult:
     """Refine B object poses so that their rendered features match ``feature_map`` (RePOSE's LM loop).
 
@@ -94,7 +97,8 @@ def refine(
         poses_init: (B, 4, 4) float32 initial object-to-camera poses (metres).
         K: (3, 3) or (B, 3, 3) float32 intrinsics of the feature map's pixels.
         iterations, region, max_rotation, max_translation, min_pixels, near, robust, robust_scale,
-            step_control, pyramid, pyramid_split, coarse_gain: see :class:`~repose_warp.LMOptions` (ignored when ``options`` is given).
+            step_control, pyramid, pyramid_split, coarse_gain, finest_region, finest_robust, finest_robust_scale:
+            see :class:`~repose_warp.LMOptions` (ignored when ``options`` is given).
         damping: Marquardt factor ``lambda >= 0``: a float or a (B,) tensor (a tensor that requires grad is
             learned through the refinement).
         target_mask: optional (B, H, W) bool mask of the object in ``feature_map``; selected pixels must lie
@@ -116,7 +120,8 @@ def refine(
                             region=region, max_rotation=max_rotation, max_translation=max_translation,
                             min_pixels=min_pixels, near=near, robust=robust, robust_scale=robust_scale,
                             step_control=step_control, pyramid=pyramid, pyramid_split=pyramid_split,
-                            coarse_gain=coarse_gain)
+                            coarse_gain=coarse_gain, finest_region=finest_region, finest_robust=finest_robust,
+                            finest_robust_scale=finest_robust_scale)
     elif not isinstance(options, LMOptions):
         raise TypeError(f"options: expected an LMOptions, got {type(options).__name__}")
     B, H, W, d = _feature_map_shape(feature_map)

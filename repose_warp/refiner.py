@@ -99,6 +99,8 @@ class Linearization:
         residual: (B, H, W, d) float32 ``e = F_inp - F_rend`` (zeros where not selected).
         weight: (B, H, W) float32 robust weight ``w(|e|)`` (0 where not selected).
         selected: (B, H, W) bool, the pixels the region rule selected.
+        image_cost: (B,) float64 mean robust cost over the whole image (inside the target mask if given): step
+            control's objective at this pose (``RefineResult.costs``).
     """
 
     H: torch.Tensor
@@ -110,6 +112,7 @@ class Linearization:
     residual: torch.Tensor
     weight: torch.Tensor
     selected: torch.Tensor
+    image_cost: torch.Tensor = None
 
 
 @dataclass
@@ -175,6 +178,7 @@ class _Level:
         r = self.refiner = weakref.proxy(refiner)
         batch, dev, d = r.batch, r.batch.device, r.channels
         self.factor, self.iterations = factor, iterations
+        self.position = "single"  # or "coarse" / "finest" of a pyramid (set by the refiner)
         self.height, self.width = r.height // factor, r.width // factor
         B, n, T, diff = batch.batch, batch.batch * self.height * self.width, iterations, r.differentiable
 
@@ -245,8 +249,13 @@ class _Level:
         return torch.cat([self.reduced[:1], self.current])
 
     # -------------------------------------------------------------------------------------------- launches
+    def rule(self, use_mask: bool):
+        """This level's pixel rule and M-estimator (:meth:`LMOptions.level_rule`)."""
+        return self.refiner.options.level_rule(use_mask, self.position)
+
     def _render_and_reduce(self, work: WorkBuffers, pose: wp.array, out: wp.array, use_mask: bool):
         r, opt = self.refiner, self.refiner.options
+        rule = self.rule(use_mask)
         dev = wp_device(r.batch.device)
         ren = work.render
         ren.launch(pose, self.intrinsics.w, r.vertex_features.w, float(opt.near), 0.0)
@@ -255,9 +264,9 @@ class _Level:
                           work.grad_v.w])
         out.zero_()
         wp.launch(r.accumulate, dim=r.batch.batch * self.pixels_padded, block_dim=BLOCK_DIM, device=dev,
-                  inputs=[ren.face_id.w, self.target_mask.w, int(use_mask), opt.region_code(use_mask), ren.points.w,
+                  inputs=[ren.face_id.w, self.target_mask.w, int(use_mask), rule.region_code, ren.points.w,
                           ren.features.w, self.target.w, work.grad_u.w, work.grad_v.w, pose, self.intrinsics.w,
-                          self.height, self.width, self.pixels_padded, opt.robust_code, float(opt.robust_scale),
+                          self.height, self.width, self.pixels_padded, rule.robust_code, rule.robust_scale,
                           float(opt.min_gradient), out])
 
     def launch(self, use_mask: bool):
@@ -265,7 +274,7 @@ class _Level:
         r, opt = self.refiner, self.refiner.options
         dev, B = wp_device(r.batch.device), r.batch.batch
         self._render_and_reduce(self.initial_work, self.initial_pose, self.initial_reduced, use_mask)
-        silhouette = opt.resolved_region(use_mask) != "interior"
+        silhouette = self.rule(use_mask).silhouette
         for it in self.iterations_buffers:
             # the finest level, and pixel rules without the silhouette, take the plain step (LMOptions.coarse_gain)
             gain = float(opt.coarse_gain) if self.factor > 1 and silhouette else 1.0
@@ -332,6 +341,10 @@ class Refiner:
         factors = tuple(f for f in self.options.pyramid if min(H, W) // f >= MIN_LEVEL_SIZE) or (1,)
         self.levels = [_Level(self, f, t) for f, t in pyramid_levels(self.options.iterations, factors,
                                                                           self.options.pyramid_split)]
+        if len(self.levels) > 1:  # LMOptions.level_rule: which pixels each level uses
+            for lv in self.levels[:-1]:
+                lv.position = "coarse"
+            self.levels[-1].position = "finest"
         self._graphs = {}  # use_target_mask -> captured graph
         self._stream = None
         self._generation = 0  # counts differentiable forwards, so a stale backward is detected
@@ -414,17 +427,18 @@ class Refiner:
         with warp_session(), on_stream(dev):
             lv._render_and_reduce(lv.initial_work, lv.initial_pose, lv.initial_reduced, use_mask)
             work = lv.initial_work
-            r = work.render
+            r, rule = work.render, lv.rule(use_mask)
             wp.launch(normal_eqs.pixel_jacobians, dim=B * H * W, device=wp_device(dev),
-                      inputs=[r.face_id.w, lv.target_mask.w, int(use_mask), opt.region_code(use_mask), r.points.w,
+                      inputs=[r.face_id.w, lv.target_mask.w, int(use_mask), rule.region_code, r.points.w,
                               r.features.w, lv.target.w, work.grad_u.w, work.grad_v.w, lv.initial_pose,
-                              lv.intrinsics.w, H, W, d, opt.robust_code, float(opt.robust_scale)],
+                              lv.intrinsics.w, H, W, d, rule.robust_code, rule.robust_scale],
                       outputs=[wp_view(jac), wp_view(resid), wp_view(weight)])
         neq: NormalEquations = unpack_normal_equations(lv.reduced[0])
         selected = weight.view(B, H, W) >= 0
         return Linearization(H=neq.H, g=neq.g, cost=neq.cost, pixels=neq.count, informative=neq.informative,
                              jacobian=jac.view(B, H, W, d, 6), residual=resid.view(B, H, W, d),
-                             weight=weight.view(B, H, W).clamp(min=0), selected=selected)
+                             weight=weight.view(B, H, W).clamp(min=0), selected=selected,
+                             image_cost=neq.image_cost)
 
     # ------------------------------------------------------------------------------------------ internals
     def _history(self) -> torch.Tensor:

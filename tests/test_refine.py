@@ -73,7 +73,10 @@ def test_off_screen_and_behind_camera_objects_keep_their_pose(rwd, duck):
     assert torch.equal(res.poses[1:], poses_init[1:])
     assert res.failed.tolist() == [False, True, True]
     assert (res.pixels[:, 1:] == 0).all()
-    assert errors(res.poses[:1], poses_gt[:1])[0] < errors(poses_init[:1], poses_gt[:1])[0]
+    # the visible object is refined exactly as it would be alone
+    alone = rwd.refine(target.features[:1], duck, feats, poses_init[:1], K, iterations=3, target_mask=target.mask[:1])
+    assert not torch.equal(alone.poses, poses_init[:1])
+    assert torch.allclose(res.history[:, 0], alone.history[:, 0], atol=1e-6)
 
 
 def test_empty_target_mask_is_reported(rwd, duck):

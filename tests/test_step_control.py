@@ -177,8 +177,8 @@ def test_pyramid_splits_share_out_every_iteration():
 
 def test_coarse_gain_lengthens_the_coarse_steps_only(rwd, duck):
     """With one iteration per level, the coarse level's step under ``coarse_gain`` g is exactly g times the plain
-    step from the same pose (where the trust region leaves both alone); the interior rule (also the default with
-    a target mask) and a single level do not use it."""
+    step from the same pose (where the trust region leaves both alone); the interior rule and a single level do
+    not use it."""
     feats, target, gt, init = case(rwd, duck, 4, seed=6, rot_deg=2.0, trans=0.004)
     plain = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=1.0)
     gained = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=2.5)
@@ -186,10 +186,15 @@ def test_coarse_gain_lengthens_the_coarse_steps_only(rwd, duck):
     free = (plain.status[0] == rw.STEP_OK) & (gained.status[0] == rw.STEP_OK)
     assert free.sum() >= 2
     assert torch.allclose(gained.steps[0][free], 2.5 * plain.steps[0][free], rtol=1e-5, atol=1e-8)
-    for kw in (dict(region="interior"), dict(target_mask=target.mask)):  # no silhouette pixels: the plain step
-        a = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=1.0, **kw)
-        b = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=2.5, **kw)
-        assert torch.equal(a.history, b.history)
+    a = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=1.0,
+                   region="interior")  # no silhouette pixels: the plain step
+    b = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=2.5,
+                   region="interior")
+    assert torch.equal(a.history, b.history) and not b.gained.any()
+    # "auto" matches the silhouette on the coarse level with a target mask too, so its steps are lengthened
+    masked = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=2.5,
+                        target_mask=target.mask)
+    assert masked.gained[0].any() and not masked.gained[1].any()
     one = rwd.refine(target.features, duck, feats, init, K, iterations=3, pyramid=(1,), coarse_gain=1.0)
     one_gained = rwd.refine(target.features, duck, feats, init, K, iterations=3, pyramid=(1,), coarse_gain=2.5)
     assert torch.equal(one.history, one_gained.history)
@@ -222,3 +227,60 @@ def test_a_rejection_turns_the_gain_off_for_the_rest_of_the_level(rwd, duck):
             seen.add(lengthened)
             assert torch.allclose(res.steps[k, b].double(), expected, rtol=2e-3, atol=1e-6), (k, b)
     assert seen == {True, False}, "the case should see both a lengthened step and a plain one after a rejection"
+
+
+def test_level_rule_resolution():
+    """Which pixels and which M-estimator each level uses (LMOptions.level_rule)."""
+    default = rw.LMOptions()
+    for mask in (False, True):
+        assert default.level_rule(mask, "coarse") == ("mask_ring", "none", 0.1)  # the silhouette
+        assert default.level_rule(mask, "finest") == ("interior", "tukey", 0.3)  # then the texture
+    assert default.level_rule(False, "single") == ("mask_ring", "none", 0.1)
+    assert default.level_rule(True, "single") == ("interior", "none", 0.1)
+    assert default.level_rule(False, "finest").silhouette is False and default.level_rule(False, "coarse").silhouette
+    same = rw.LMOptions(finest_region="same", finest_robust="same")
+    assert same.level_rule(False, "finest") == ("mask_ring", "none", 0.1)
+    assert same.level_rule(True, "finest") == ("interior", "none", 0.1)
+    ring = rw.LMOptions(region="mask_ring")  # an explicit region is not switched by "auto"
+    assert ring.level_rule(True, "finest") == ring.level_rule(True, "coarse") == ("mask_ring", "none", 0.1)
+    forced = rw.LMOptions(region="mask_ring", finest_region="mask", finest_robust="cauchy", finest_robust_scale=0.2)
+    assert forced.level_rule(True, "finest") == ("mask", "cauchy", 0.2)
+    assert forced.level_rule(True, "single") == ("mask_ring", "none", 0.1)
+    published = rw.LMOptions.published()
+    assert {published.level_rule(False, p) for p in ("single", "coarse", "finest")} == {("mask_ring", "none", 0.1)}
+    with pytest.raises(ValueError, match="position"):
+        default.level_rule(False, "middle")
+    for bad in (dict(finest_region="everything"), dict(finest_region="auto "), dict(finest_robust="l1"),
+                dict(finest_robust_scale=0.0), dict(finest_robust_scale=float("inf"))):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            rw.LMOptions(**bad)
+
+
+@pytest.mark.parametrize("finest", [dict(), dict(finest_region="same", finest_robust="same"),
+                                    dict(finest_region="mask", finest_robust="huber", finest_robust_scale=0.05)])
+def test_finest_level_steps_follow_its_rule(rwd, duck, finest):
+    """Each finest-level step of a pyramid is the Marquardt step of the float64 normal equations from
+    ``linearize`` with that level's rule (default without a target mask: interior pixels, Tukey 0.3), and the
+    recorded cost at the final pose is that rule's image cost; the coarse level keeps ``region`` / ``robust``."""
+    feats, target, gt, init = case(rwd, duck, 4, seed=8, rot_deg=3.0, trans=0.01)
+    opts = rw.LMOptions(iterations=5, pyramid=(2, 1), coarse_gain=1.0, **finest)
+    res = rwd.refine(target.features, duck, feats, init, K, options=opts)
+    rule, coarse_rule = opts.level_rule(False, "finest"), opts.level_rule(False, "coarse")
+    checked = 0
+    for k, factor in enumerate(res.level.tolist()):
+        r = rule if factor == 1 else coarse_rule
+        fmap, Kk = (target.features, K) if factor == 1 else (pool_level(target.features, target.mask, factor)[0],
+                                                             scale_intrinsics(K, factor))
+        lin = rwd.linearize(fmap, duck, feats, res.history[k], Kk, region=r.region, robust=r.robust,
+                            robust_scale=r.robust_scale)
+        for b in range(4):
+            if res.status[k, b] != rw.STEP_OK:
+                continue
+            D = torch.diag(torch.diagonal(lin.H[b]))
+            step = torch.linalg.solve(lin.H[b] + float(res.damping[k, b]) * D, lin.g[b])
+            assert torch.allclose(res.steps[k, b].double(), step, rtol=2e-3, atol=1e-6), (k, b, r)
+            checked += factor == 1
+    assert checked >= 4
+    final = rwd.linearize(target.features, duck, feats, res.poses, K, region=rule.region, robust=rule.robust,
+                          robust_scale=rule.robust_scale)
+    assert torch.allclose(res.costs[-1].double(), final.image_cost, rtol=1e-4, atol=1e-9)
