@@ -86,10 +86,12 @@ class LMOptions:
             mask) at scaled intrinsics; the iterations are split by ``pyramid_split`` (:func:`pyramid_levels`);
             levels whose image would be under 16 pixels are skipped.
         pyramid_split: how the iterations are shared out over the levels (:func:`pyramid_levels`):
-            ``"finest_double"`` (the default: the finest level gets twice the share of each coarser one; 10
-            iterations over (8, 4, 2, 1): 2, 2, 2, 4), ``"finest_half"`` (half on the finest level) or ``"even"``.
+            ``"finest_half"`` (the default: half of them, rounded up, on the finest level; 10 iterations over
+            (8, 4, 2, 1): 1, 2, 2, 5), ``"finest_double"`` (the finest level gets twice the share of each coarser
+            one: 2, 2, 2, 4) or ``"even"``. With the finest level's own rule (``finest_region``) half on the
+            finest level measured best (BENCHMARKS.md, "Robust loop").
         coarse_gain: the proposed step is multiplied by this on every level but the finest (before the trust
-            region clips it; > 0; 1: the plain LM step; default 3, measured with ``"finest_double"``), where the
+            region clips it; > 0; 1: the plain LM step; default 3, measured with both of those splits), where the
             pixel rule includes the silhouette (``"mask_ring"``, ``"mask"``; ``"auto"``'s coarse levels).
             Far from the optimum a Gauss-Newton step on silhouette residuals undershoots (a pixel's residual
             stops growing once the edge has passed it, the linear model does not), so coarse levels crawl; step
@@ -133,7 +135,7 @@ class LMOptions:
     step_control: bool = True
     damping_factor: float = 10.0
     pyramid: tuple = (8, 4, 2, 1)
-    pyramid_split: str = "finest_double"
+    pyramid_split: str = "finest_half"
     coarse_gain: float = 3.0
     max_rotation: float = 0.2
     max_translation: float = 0.03

@@ -210,7 +210,7 @@ def test_a_rejection_turns_the_gain_off_for_the_rest_of_the_level(rwd, duck):
     gain = 3.0
     res = rwd.refine(target.features, duck, feats, init, K, iterations=12, pyramid=(2, 1), coarse_gain=gain,
                      damping=1e-3, max_rotation=10.0, max_translation=10.0)
-    coarse = dict(pyramid_levels(12, (2, 1), "finest_double"))[2]
+    coarse = dict(pyramid_levels(12, (2, 1), rw.LMOptions().pyramid_split))[2]
     assert not res.gained[coarse:].any()
     pooled, _ = pool_level(target.features, target.mask, 2)
     seen = set()

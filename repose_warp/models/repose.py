@@ -49,9 +49,9 @@ class RePOSE(nn.Module):
             with :meth:`load_encoder_weights`).
         amp: on CUDA, run the U-Net in bf16 autocast with channels-last tensors (the refinement stays float32).
         refine_options: fields of :class:`repose_warp.LMOptions` (region, trust region, ...); by default the
-            robust loop of :class:`~repose_warp.LMOptions` with ``region="interior"`` and
-            ``pyramid_split="finest_half"`` (the split the learned loop was trained and measured with; the
-            geometric default moved to ``"finest_double"`` later, measured on silhouette-driven refinement).
+            robust loop of :class:`~repose_warp.LMOptions` with ``region="interior"`` on every level (the rule
+            the learned loop was trained and measured with; the geometric default's silhouette rules on the
+            coarse levels measured worse on a model trained this way) and ``pyramid_split="finest_half"``.
 
     Inside the LM, textures and F_inp are offset by ``OBJECT_LEVEL`` (1.0), so that every object pixel differs
     from the renderer's zero background, and F_inp is weighted by the mask head (see :meth:`forward`): a
