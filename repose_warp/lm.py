@@ -198,18 +198,11 @@ class LMOptions:
             raise ValueError(f"pyramid: expected decreasing integer scale factors ending with 1, e.g. (4, 2, 1); "
                              f"got {self.pyramid!r}")
 
-    def region_code(self, use_target_mask: bool) -> int:
-        """The kernel's region code (``"auto"`` resolved for a call with or without a target mask)."""
-        return REGIONS[self.resolved_region(use_target_mask)].code
-
     def resolved_region(self, use_target_mask: bool) -> str:
+        """``region`` on a single level (``"auto"``: ``"interior"`` with a target mask, ``"mask_ring"`` without)."""
         if self.region != "auto":
             return self.region
         return "interior" if use_target_mask else "mask_ring"
-
-    @property
-    def robust_code(self) -> int:
-        return ROBUST_LOSSES[self.robust]
 
     def level_rule(self, use_target_mask: bool, position: str = "single") -> "LevelRule":
         """The pixel rule and M-estimator of one level. ``position``: ``"single"`` (a loop of one level),
@@ -222,11 +215,11 @@ class LMOptions:
         if position not in ("single", "coarse", "finest"):
             raise ValueError(f"position: expected 'single', 'coarse' or 'finest', got {position!r}")
         plain = (self.robust, float(self.robust_scale))
-        if position == "single" or self.region != "auto" and position == "coarse":
+        if position == "single":
             return LevelRule(self.resolved_region(use_target_mask), *plain)
         if position == "coarse":
-            return LevelRule("mask_ring", *plain)
-        switched = self.region == "auto" and self.finest_region == "auto"
+            return LevelRule("mask_ring" if self.region == "auto" else self.region, *plain)
+        switched = self.region == "auto" and self.finest_region == "auto"  # the finest level: the texture
         if switched:
             region = "interior"
         elif self.finest_region in ("auto", "same"):
