@@ -5,7 +5,9 @@ from the LineMOD camera, features = normalised object coordinates rendered at th
 centred on the initial pose's projection (zero background), initial poses off by exactly ``ROT`` degrees and
 ``TRANS`` x diameter in random directions, ``--iterations`` iterations of ``repose_warp.refine``. Reports per
 mesh and in all: the share ending with ADD(-S) < 0.1 d, the median final ADD(-S) / d, and how many ended worse
-than they started; then the same with the target mask, and a constant (featureless) texture.
+than they started, in ADD(-S) and in the 2D error (mean distance in pixels of the model points projected with
+the estimate and with the truth; the nearest projected point for symmetric objects: what the image shows, unlike
+depth); then the same with the target mask, and a constant (featureless) texture.
 
     python benchmarks/robustness.py                          # default options (the CPU takes a few minutes)
     python benchmarks/robustness.py --options published      # the published loop (plain GN, mask_ring)
@@ -63,9 +65,12 @@ def run_mesh(mesh, symmetric: bool, count: int, setting, options: rw.LMOptions, 
     pts = torch.tensor(mesh.vertices)
     err0 = M.add_or_add_s(init.double(), gt.double(), pts.double(), symmetric)
     err1 = M.add_or_add_s(res.poses.double(), gt.double(), pts.double(), symmetric)
+    px0 = M.projection_error(init.double(), gt.double(), pts.double(), K.double(), symmetric)
+    px1 = M.projection_error(res.poses.double(), gt.double(), pts.double(), K.double(), symmetric)
     d = mesh.diameter
     return {"count": count, "ok": int((err1 < 0.1 * d).sum()), "ok_init": int((err0 < 0.1 * d).sum()),
-            "worse": int((err1 > err0).sum()), "median_add_d": float((err1 / d).median()),
+            "worse": int((err1 > err0).sum()), "worse_2d": int((px1 > px0).sum()),
+            "median_px": float(px1.median()), "median_px0": float(px0.median()), "median_add_d": float((err1 / d).median()),
             "median_add0_d": float((err0 / d).median()), "singular_all": int((res.status == rw.STEP_SINGULAR).all(0).sum()),
             "moved_max_mm": float((res.poses[:, :3, 3] - init[:, :3, 3]).norm(dim=-1).max()) * 1e3,
             "converged": int(res.converged.sum()), "rejected": int((~res.accepted).sum())}
@@ -111,12 +116,13 @@ def main(argv=None) -> int:
     rows, t0 = [], time.time()
     for setting in args.settings:
         for use_mask in ([False] if args.no_mask_only else [True] if args.mask_only else [False, True]):
-            total = {"count": 0, "ok": 0, "ok_init": 0, "worse": 0, "converged": 0}
+            total = {"count": 0, "ok": 0, "ok_init": 0, "worse": 0, "worse_2d": 0, "converged": 0}
             medians = []
             print(f"\n## {setting} ({SETTINGS[setting][0]} deg, {SETTINGS[setting][1]} d), "
                   f"{'with' if use_mask else 'no'} target mask, {args.iterations} iterations")
-            print("| mesh | ADD(-S) < 0.1 d (initial) | median ADD(-S) / d (initial) | ended worse | converged |")
-            print("|---|---|---|---|---|")
+            print("| mesh | ADD(-S) < 0.1 d (initial) | median ADD(-S) / d (initial) | ended worse | "
+                  "median 2D error px (initial) | ended worse in 2D | converged |")
+            print("|---|---|---|---|---|---|---|")
             for k, (name, (mesh, sym)) in enumerate(meshes.items()):
                 row = run_mesh(mesh, sym, args.poses, SETTINGS[setting], options, use_mask, seed=k)
                 row.update(mesh=name, setting=setting, mask=use_mask)
@@ -125,10 +131,12 @@ def main(argv=None) -> int:
                     total[key] += row[key]
                 medians.append(row["median_add_d"])
                 print(f"| {name} | {100 * row['ok'] / row['count']:.0f}% ({100 * row['ok_init'] / row['count']:.0f}%) | "
-                      f"{row['median_add_d']:.4f} ({row['median_add0_d']:.3f}) | {row['worse']} | {row['converged']} |",
+                      f"{row['median_add_d']:.4f} ({row['median_add0_d']:.3f}) | {row['worse']} | "
+                      f"{row['median_px']:.2f} ({row['median_px0']:.2f}) | {row['worse_2d']} | {row['converged']} |",
                       flush=True)
             print(f"| **all** | **{100 * total['ok'] / total['count']:.1f}%** ({100 * total['ok_init'] / total['count']:.0f}%) | "
-                  f"max of medians {max(medians):.4f} | **{total['worse']}** of {total['count']} | {total['converged']} |")
+                  f"max of medians {max(medians):.4f} | **{total['worse']}** of {total['count']} | | "
+                  f"**{total['worse_2d']}** | {total['converged']} |")
     if not args.skip_constant:
         print("\n## constant texture (0.5 everywhere), lm setting, no target mask")
         singular, moved, count = 0, 0.0, 0

@@ -71,9 +71,19 @@ def auc(errors: torch.Tensor, max_threshold: float = 0.1, steps: int = 1000) -> 
     return torch.trapezoid(acc, thresholds) / max_threshold
 
 
-def projection_error(poses_pred, poses_gt, points, K) -> torch.Tensor:
-    """(B,) mean 2D distance (pixels) between model points projected with the two poses."""
-    return (project_points(points, poses_pred, K) - project_points(points, poses_gt, K)).norm(dim=-1).mean(-1)
+def projection_error(poses_pred, poses_gt, points, K, symmetric=False, chunk: int = 2048) -> torch.Tensor:
+    """(B,) mean 2D distance (pixels) between model points projected with the two poses; ``K`` (3, 3) or
+    (B, 3, 3). Where ``symmetric`` (a bool or (B,) bool tensor): from each point projected with the predicted pose
+    to the nearest point projected with the true one (the 2D twin of ADD-S)."""
+    pred, gt = project_points(points, poses_pred, K), project_points(points, poses_gt, K)
+    out = (pred - gt).norm(dim=-1).mean(-1)
+    sym = torch.as_tensor(symmetric, device=poses_pred.device).expand(poses_pred.shape[0])
+    if bool(sym.any()):
+        out = out.clone()
+        for b in torch.nonzero(sym).flatten().tolist():
+            nearest = [torch.cdist(pred[b, s : s + chunk], gt[b]).amin(-1) for s in range(0, pred.shape[1], chunk)]
+            out[b] = torch.cat(nearest).mean()
+    return out
 
 
 def cm_deg(poses_pred, poses_gt, cm: float = 5.0, deg: float = 5.0) -> torch.Tensor:

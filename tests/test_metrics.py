@@ -51,6 +51,17 @@ def test_accuracy_auc_projection_and_cm_deg():
             return x[:, :2] / x[:, 2:]
         ref_px.append(np.linalg.norm(proj(pred[b].numpy()) - proj(gt[b].numpy()), axis=1).mean())
     assert np.allclose(M.projection_error(pred, gt, pts, K).numpy(), ref_px)
+    # symmetric: nearest projected ground-truth point, brute force; never above the plain error
+    ref_s = []
+    for b in range(6):
+        x_p = np_transform(pred[b].numpy(), pts.numpy()) @ K.numpy().T
+        x_g = np_transform(gt[b].numpy(), pts.numpy()) @ K.numpy().T
+        u_p, u_g = x_p[:, :2] / x_p[:, 2:], x_g[:, :2] / x_g[:, 2:]
+        ref_s.append(np.linalg.norm(u_p[:, None] - u_g[None], axis=2).min(1).mean())
+    sym = torch.tensor([True, False] * 3)
+    got = M.projection_error(pred, gt, pts, K, symmetric=sym, chunk=5).numpy()
+    assert np.allclose(got, [ref_s[b] if b % 2 == 0 else ref_px[b] for b in range(6)])
+    assert (np.array(ref_s) <= np.array(ref_px) + 1e-12).all() and not np.allclose(ref_s, ref_px)
     rot = G.rotation_error_deg(pred[:, :3, :3], gt[:, :3, :3]).numpy()
     trans = np.linalg.norm(pred[:, :3, 3].numpy() - gt[:, :3, 3].numpy(), axis=1)
     assert (M.cm_deg(pred, gt).numpy() == ((trans < 0.05) & (rot < 5))).all()
