@@ -33,7 +33,12 @@ def add_s(poses_pred: torch.Tensor, poses_gt: torch.Tensor, points: torch.Tensor
 
     The distance matrices are built in blocks of at most ``chunk`` predicted points and about ``max_elements``
     entries (samples x points x points), so that memory stays bounded for large batches and meshes."""
-    pred, gt = _transform(poses_pred, points), _transform(poses_gt, points)
+    return _mean_nearest(_transform(poses_pred, points), _transform(poses_gt, points), chunk, max_elements)
+
+
+def _mean_nearest(pred: torch.Tensor, gt: torch.Tensor, chunk: int, max_elements: int) -> torch.Tensor:
+    """(B, N, k), (B, M, k) -> (B,) mean over ``pred``'s points of the distance to the nearest ``gt`` point, in
+    blocks (see :func:`add_s`)."""
     B, N = pred.shape[:2]
     rows = max(1, max_elements // max(N, 1))  # (sample, point) rows per block
     per_sample = max(1, min(B, rows // N)) if rows >= N else 1
@@ -71,18 +76,18 @@ def auc(errors: torch.Tensor, max_threshold: float = 0.1, steps: int = 1000) -> 
     return torch.trapezoid(acc, thresholds) / max_threshold
 
 
-def projection_error(poses_pred, poses_gt, points, K, symmetric=False, chunk: int = 2048) -> torch.Tensor:
+def projection_error(poses_pred, poses_gt, points, K, symmetric=False, chunk: int = 2048,
+                     max_elements: int = 1 << 25) -> torch.Tensor:
     """(B,) mean 2D distance (pixels) between model points projected with the two poses; ``K`` (3, 3) or
     (B, 3, 3). Where ``symmetric`` (a bool or (B,) bool tensor): from each point projected with the predicted pose
-    to the nearest point projected with the true one (the 2D twin of ADD-S)."""
+    to the nearest point projected with the true one (the 2D twin of ADD-S, blocked as :func:`add_s`)."""
     pred, gt = project_points(points, poses_pred, K), project_points(points, poses_gt, K)
     out = (pred - gt).norm(dim=-1).mean(-1)
     sym = torch.as_tensor(symmetric, device=poses_pred.device).expand(poses_pred.shape[0])
     if bool(sym.any()):
+        idx = torch.nonzero(sym).flatten()
         out = out.clone()
-        for b in torch.nonzero(sym).flatten().tolist():
-            nearest = [torch.cdist(pred[b, s : s + chunk], gt[b]).amin(-1) for s in range(0, pred.shape[1], chunk)]
-            out[b] = torch.cat(nearest).mean()
+        out[idx] = _mean_nearest(pred[idx], gt[idx], chunk, max_elements)
     return out
 
 
