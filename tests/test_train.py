@@ -1,5 +1,6 @@
 """Training: config validation, a tiny CPU run whose loss falls, atomic checkpoints and resuming."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -97,6 +98,20 @@ def test_dense_stage_then_resume_into_the_refine_stage(tmp_path):
     assert torch.load(tmp_path / "run" / "last.pt", weights_only=True)["stage"] == "refine"
     assert T.TrainConfig(stage="both", feature_steps=3).stage_at(2) == "features"
     assert T.TrainConfig(stage="both", feature_steps=3).stage_at(3) == "refine"
+
+
+def test_resume_after_the_dense_stage_may_choose_the_refine_stage_options():
+    """A dense-stage checkpoint (no LM ran) continues with another pixel rule or loss weight; a checkpoint of the
+    end-to-end stage does not (its weights were trained through that loop); the architecture never changes."""
+    from repose_warp.training.checkpoint import resume_changes
+
+    saved = dataclasses.asdict(T.TrainConfig(region="interior", alpha=0.1, lr=3e-3))
+    new = dataclasses.asdict(T.TrainConfig(region="auto", alpha=1.0, lr=1e-3))
+    assert resume_changes(saved, new, "features") == {"lr": (3e-3, 1e-3)}
+    with pytest.raises(ValueError, match="--region 'interior'"):
+        resume_changes(saved, new, "refine")
+    with pytest.raises(ValueError, match="width"):
+        resume_changes(saved, dict(new, width=32), "features")
 
 
 def test_progress_writes_whole_lines_to_a_log():

@@ -13,7 +13,7 @@ import os
 import torch
 
 from ..files import atomic_write_bytes
-from .config import ARCHITECTURE_FIELDS, RUN_FIELDS, SCHEDULE_FIELDS
+from .config import ARCHITECTURE_FIELDS, REFINE_FIELDS, RUN_FIELDS, SCHEDULE_FIELDS
 
 logger = logging.getLogger("repose_warp.train")
 
@@ -48,11 +48,15 @@ def load_checkpoint(path: str | os.PathLike, map_location=None) -> dict:
     return state
 
 
-def resume_changes(saved: dict, config: dict) -> dict:
+def resume_changes(saved: dict, config: dict, saved_stage: str = "refine") -> dict:
     """Compare a checkpoint's config with the resuming run's; returns ``{field: (saved, new)}`` of honoured
     schedule changes. Raises ValueError for architecture or loss/data fields that differ (the run would not
-    be the one the checkpoint continues)."""
+    be the one the checkpoint continues). ``saved_stage``: the stage the checkpoint was written in; after the
+    dense stage ("features") the end-to-end stage's own options (``REFINE_FIELDS``: pixel rule, loss weights,
+    iterations) may still be chosen, since nothing trained so far depended on them."""
     diff = {k: (saved.get(k), v) for k, v in config.items() if k in saved and saved.get(k) != v}
+    if saved_stage == "features":
+        diff = {k: d for k, d in diff.items() if k not in REFINE_FIELDS}
     arch = {k: d for k, d in diff.items() if k in ARCHITECTURE_FIELDS}
     if arch:
         raise ValueError("resume: the checkpoint's model differs from this run's: " + ", ".join(

@@ -36,7 +36,9 @@ def parser() -> argparse.ArgumentParser:
                             help=FIELD_HELP[f.name])
     ap.add_argument("--resume", help="checkpoint (last.pt) to continue from; the run's options must match its "
                                      "own except how long and where it runs, and --lr / --lr-halve-every, which "
-                                     "are honoured from the checkpoint's step on")
+                                     "are honoured from the checkpoint's step on; after the dense stage, the end-to-end stage's "
+                                     "own options (--region, --alpha, --add-loss, --iterations, "
+                                     "--fixed-point-weight) may be chosen too")
     return ap
 
 

@@ -110,6 +110,8 @@ SCHEDULE_FIELDS = ("lr", "lr_halve_every")  # honoured: applied to the restored 
 RUN_FIELDS = ("steps", "max_minutes", "checkpoint_every", "eval_samples", "eval_seed", "out", "device", "data",
               "background", "stage", "feature_steps", "encoder_weights", "amp")  # how long, where, which stage
 # (a run resumes across stages: a dense-stage checkpoint continues with --stage refine), free to change
+REFINE_FIELDS = ("region", "alpha", "add_loss", "iterations", "fixed_point_weight")  # read by the end-to-end
+# stage alone: free to change where the checkpoint was written in the dense stage (no LM ran before it)
 
 
 # --help text of every TrainConfig field (the CLI is generated from the dataclass)

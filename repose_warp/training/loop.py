@@ -12,7 +12,7 @@ import torch
 
 from ..files import atomic_write_bytes
 from .checkpoint import load_checkpoint, resume_changes, save_checkpoint
-from .config import TrainConfig
+from .config import REFINE_FIELDS, TrainConfig
 from .loss import stage_loss
 from .report import Progress, evaluate, save_loss_curve, save_overlays
 
@@ -78,7 +78,7 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
     step, losses = 0, []
     if resume:
         state = load_checkpoint(resume, map_location=ctx.device)
-        changes = resume_changes(state.get("config", {}), dataclasses.asdict(config))
+        changes = resume_changes(state.get("config", {}), dataclasses.asdict(config), state.get("stage", "refine"))
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
@@ -87,6 +87,11 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
             _apply_schedule(opt, sched, config, step)
             logger.info("resume: honouring %s; learning rate now %.3g", ", ".join(
                 f"{k} {a!r} -> {b!r}" for k, (a, b) in changes.items()), opt.param_groups[0]["lr"])
+        chosen = {k: (state.get("config", {}).get(k), v) for k, v in dataclasses.asdict(config).items()
+                  if k in REFINE_FIELDS and k in state.get("config", {}) and state["config"][k] != v}
+        if chosen:
+            logger.info("resume: the end-to-end stage uses %s", ", ".join(
+                f"{k} {b!r} (the dense-stage checkpoint had {a!r})" for k, (a, b) in chosen.items()))
         logger.info("resumed from %s at step %d (%s stage)", resume, step, state.get("stage", "refine"))
     if ctx.is_main:
         os.makedirs(config.out, exist_ok=True)
