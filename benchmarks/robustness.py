@@ -78,16 +78,7 @@ def run_mesh(mesh, symmetric: bool, count: int, setting, options: rw.LMOptions, 
 
 def parse_options(args) -> rw.LMOptions:
     base = rw.LMOptions.published() if args.options == "published" else rw.LMOptions()
-    changes = {"iterations": args.iterations}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        current = getattr(base, key)
-        if isinstance(current, bool):
-            changes[key] = value.lower() in ("1", "true", "yes")
-        elif isinstance(current, tuple):
-            changes[key] = tuple(int(v) for v in value.split(","))
-        else:
-            changes[key] = type(current)(value)
+    changes = {"iterations": args.iterations, **base.parse_overrides(args.set)}
     return base.replace(**changes)
 
 

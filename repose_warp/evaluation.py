@@ -80,13 +80,32 @@ def _generator(meshes, name, preset, seed, crop, background, device, image_scale
                               LINEMOD_SYMMETRIC, crop, seed, device, image_scale)
 
 
+FEATURE_SOURCES = ("model", "truth")
+
+
+def truth_features(model, batch) -> torch.Tensor:
+    """(B,H,W,d) what a perfect U-Net would output for ``batch``: the model's textures rendered at the ground-truth
+    poses (the dense stage's regression target; zero off the object, as the renderer's background)."""
+    from .render import render
+
+    meshes = [model.meshes[n] for n in batch.names]
+    feats = [f.detach() for f in model.vertex_features(batch.names)]
+    return render(meshes, feats, batch.poses_gt, batch.K, tuple(batch.images.shape[2:])).features
+
+
 @torch.no_grad()
 def evaluate_model(model, objects, presets=("lm", "lmo"), samples: int = 200, iterations=(0, 1, 2, 3, 4, 5),
                    seed: int = 5000, crop: int = 256, batch_size: int = 16, background: str = "",
-                   mask: str = "soft", image_scale: float = 1.0, progress: bool = True) -> dict:
+                   mask: str = "soft", image_scale: float = 1.0, progress: bool = True,
+                   features: str = "model") -> dict:
     """``{preset: {object: {iterations k: metrics}}}`` for a :class:`~repose_warp.models.RePOSE` in eval mode.
-    ``mask="truth"`` gives the LM the ground-truth visible mask as its weights (an ablation)."""
+    ``mask="truth"`` gives the LM the ground-truth visible mask as its weights (an ablation).
+    ``features="truth"`` replaces F_inp by :func:`truth_features` (the mask head still runs): the accuracy the
+    model's loop reaches with a perfect U-Net, i.e. the ceiling that training the U-Net can approach."""
     from .training.report import Progress
+
+    if features not in FEATURE_SOURCES:
+        raise ValueError(f"features: expected one of {FEATURE_SOURCES}, got {features!r}")
 
     device = next(model.parameters()).device
     out = {}
@@ -102,10 +121,15 @@ def evaluate_model(model, objects, presets=("lm", "lmo"), samples: int = 200, it
                 n = min(batch_size, samples - done)
                 batch = gen.batch(index, n)
                 for k in iterations:
+                    target = dict(target_mask=batch.masks if mask == "truth" else None,
+                                  mask="soft" if mask == "truth" else mask)
                     with _Clock(device) as clock:
-                        res = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=k,
-                                    target_mask=batch.masks if mask == "truth" else None,
-                                    mask="soft" if mask == "truth" else mask)
+                        if features == "truth":
+                            _, logits = model.features(batch.images)
+                            res = model.refine_features(truth_features(model, batch), logits, batch.names,
+                                                        batch.poses_init, batch.K, k, **target)
+                        else:
+                            res = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=k, **target)
                     e, r, t = _errors(model.meshes, batch, res.poses)
                     for lst, v in zip(acc[k], (e, r, t, batch.diameters.cpu(), clock.ms)):
                         lst.append(v)
@@ -170,6 +194,9 @@ def write_report(results: dict, folder: str, meta: dict) -> list[str]:
              f"{meta.get('card', '')}, {meta.get('date', '')}; {meta.get('samples')} held-out synthetic samples per "
              f"object and preset (seed {meta.get('seed')}), {meta.get('crop')} px crops; command: "
              f"`{meta.get('command', '')}`", ""]
+    if meta.get("features") == "truth":
+        lines += ["F_inp: the model's textures rendered at the ground truth (a perfect U-Net), not the U-Net's "
+                  "output: what the model's loop reaches at best.", ""]
     learned = results.get("learned", {})
     for preset, per_object in learned.items():
         ks = sorted(next(iter(per_object.values())).keys(), key=int)
@@ -250,6 +277,12 @@ def main(argv=None) -> int:
     ap.add_argument("--image-scale", type=float, default=1.0, help="camera scale, as the model was trained with")
     ap.add_argument("--mask", default="soft", choices=["soft", "hard", "none", "truth"],
                     help="how the mask enters the LM (see RePOSE.forward); truth: ground-truth weights (ablation)")
+    ap.add_argument("--features", default="model", choices=list(FEATURE_SOURCES),
+                    help="F_inp of the LM: the model's U-Net, or truth: its textures rendered at the ground truth "
+                         "(a perfect U-Net; the accuracy its loop can reach at best)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a field of the model's loop options (repose_warp.LMOptions), e.g. region=auto; "
+                         "repeatable")
     ap.add_argument("--rgb-ablation", action="store_true", help="also run the LM on vertex colours vs the raw image")
     ap.add_argument("--data", default="", help="LineMOD models folder (default: the data folder)")
     ap.add_argument("--background", default="", help="a real frame for background crops (as in training)")
@@ -264,6 +297,12 @@ def main(argv=None) -> int:
 
     data = args.data or default_models_dir()
     model = pretrained.load(args.model, args.device, data)
+    try:
+        overrides = model.lm_options.parse_overrides(args.set)
+        if overrides:
+            model.set_refine_options(**overrides)
+    except (TypeError, ValueError) as exc:
+        ap.error(str(exc))
     wanted = args.objects or [LINEMOD_NAMES[k] for k in sorted(LINEMOD_NAMES)]
     objects = [o for o in wanted if o in model.meshes]
     results = {"missing": [o for o in wanted if o not in model.meshes]}
@@ -271,14 +310,15 @@ def main(argv=None) -> int:
         ap.error(f"the model knows none of {wanted} (it refines {sorted(model.meshes)})")
     results["learned"] = evaluate_model(model, objects, args.presets, args.samples, sorted(set(args.iterations)),
                                         args.seed, args.crop, args.batch_size, args.background, args.mask,
-                                        args.image_scale)
+                                        args.image_scale, features=args.features)
     if args.rgb_ablation:
         meshes, _ = linemod_meshes(data, objects)
         results["rgb"] = evaluate_rgb(meshes, objects, args.presets, args.samples, max(args.iterations), args.seed,
                                       args.crop, args.batch_size, args.background, args.device, args.image_scale)
     card = torch.cuda.get_device_name() if torch.device(args.device).type == "cuda" else "cpu"
     meta = {"model": args.model, "card": card, "date": date.today().isoformat(), "samples": args.samples,
-            "seed": args.seed, "crop": args.crop, "batch_size": args.batch_size,
+            "seed": args.seed, "crop": args.crop, "batch_size": args.batch_size, "features": args.features,
+            "refine_options": {k: list(v) if isinstance(v, tuple) else v for k, v in model.refine_options.items()},
             "command": "repose-warp eval " + " ".join(argv if argv is not None else sys.argv[1:])}
     paths = write_report(results, args.out, meta)
     for preset, per_object in results["learned"].items():

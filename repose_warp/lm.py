@@ -239,6 +239,33 @@ class LMOptions:
         """What a captured loop depends on (``damping`` is an input buffer, not part of the graph)."""
         return tuple(getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "damping")
 
+    def parse_overrides(self, items) -> dict:
+        """``{field: value}`` from ``"FIELD=VALUE"`` strings (command lines' ``--set``), each value read as the
+        type of this instance's field (tuples: comma-separated ints, booleans: 1/true/yes or 0/false/no).
+        Raises ValueError naming the item for an unknown field or an unreadable value."""
+        names = {f.name for f in dataclasses.fields(self)}
+        out = {}
+        for item in items:
+            key, sep, value = str(item).partition("=")
+            key = key.strip()
+            if not sep or key not in names:
+                raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {sorted(names)}")
+            current = getattr(self, key)
+            try:
+                if isinstance(current, bool):
+                    low = value.strip().lower()
+                    if low not in ("1", "true", "yes", "0", "false", "no"):
+                        raise ValueError(value)
+                    out[key] = low in ("1", "true", "yes")
+                elif isinstance(current, tuple):
+                    out[key] = tuple(int(v) for v in value.split(","))
+                else:
+                    out[key] = type(current)(value)
+            except ValueError:
+                raise ValueError(f"--set {item!r}: {value!r} is not a valid {type(current).__name__} "
+                                 f"(like {current!r})") from None
+        return out
+
     @classmethod
     def published(cls, **changes) -> "LMOptions":
         """The published code's loop, for ablations: plain damped Gauss-Newton steps (no step control, plain least

@@ -48,3 +48,31 @@ def test_eval_command_writes_the_report(checkpoint, tmp_path):
     text = (out / "eval.md").read_text()
     assert "| ape |" in text and "RGB ablation" in text and "without a model" in text
     assert (out / "accuracy_vs_iterations.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_truth_features_are_the_textures_rendered_at_the_ground_truth(checkpoint, tmp_path):
+    """--features truth hands the LM the dense stage's target (an independent render here), and --set changes the
+    model's loop options; a bad --set is a clear error."""
+    from repose_warp.data.linemod import LINEMOD_SYMMETRIC
+    from repose_warp.data.synthetic import SyntheticGenerator
+    from repose_warp.render import render
+
+    model = pretrained.from_checkpoint(str(checkpoint), TEST_DEVICE, str(LINEMOD))
+    gen = SyntheticGenerator({"ape": model.meshes["ape"]}, "lm", (), LINEMOD_SYMMETRIC, 64, 11, TEST_DEVICE, 0.5)
+    batch = gen.batch(0, 3)
+    direct = render([model.meshes["ape"]] * 3, [model.textures["ape"]().detach()] * 3, batch.poses_gt, batch.K,
+                    (64, 64))
+    truth = evaluation.truth_features(model, batch)
+    assert torch.allclose(truth, direct.features) and bool((truth.abs().sum(-1) > 0).any())
+    out = tmp_path / "ev"
+    args = ["--model", str(checkpoint), "--objects", "ape", "--presets", "lm", "--samples", "2", "--batch-size", "2",
+            "--crop", "64", "--image-scale", "0.5", "--iterations", "0", "2", "--data", str(LINEMOD),
+            "--device", TEST_DEVICE, "--out", str(out)]
+    assert evaluation.main(args + ["--features", "truth", "--set", "region=mask_ring"]) == 0
+    report = json.loads((out / "eval.json").read_text())
+    assert report["meta"]["features"] == "truth" and report["meta"]["refine_options"]["region"] == "mask_ring"
+    assert "perfect U-Net" in (out / "eval.md").read_text()
+    with pytest.raises(SystemExit):
+        evaluation.main(args + ["--set", "regoin=auto"])
+    with pytest.raises(ValueError, match="features"):
+        evaluation.evaluate_model(model, ["ape"], ["lm"], samples=1, features="oracle", progress=False)

@@ -159,8 +159,8 @@ def test_refine_frames_runs_the_unet_once_per_frame_and_refines_crops(rwd):
             assert torch.equal(out.feature_map[b], fmap[f, y0 : y0 + 32, x0 : x0 + 32])
             assert torch.allclose(out.crop_K[b], G.crop_intrinsics(K[f], torch.tensor([x0, y0], dtype=K.dtype,
                                                                                       device=dev)))
-        single = model._refine(out.feature_map[2:], out.mask_logits[2:], ["blob"], poses[2:], out.crop_K[2:],
-                               None, None, "soft")
+        single = model.refine_features(out.feature_map[2:], out.mask_logits[2:], ["blob"], poses[2:],
+                                       out.crop_K[2:], None, None, "soft")
     assert torch.allclose(single.poses, out.poses[2:], atol=1e-6)
     with pytest.raises(ValueError, match="frame_index"):
         model.refine_frames(frames, [0, 2, 1], ["blob"] * 3, poses, K, crop=32)

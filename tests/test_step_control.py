@@ -284,3 +284,18 @@ def test_finest_level_steps_follow_its_rule(rwd, duck, finest):
     final = rwd.linearize(target.features, duck, feats, res.poses, K, region=rule.region, robust=rule.robust,
                           robust_scale=rule.robust_scale)
     assert torch.allclose(res.costs[-1].double(), final.image_cost, rtol=1e-4, atol=1e-9)
+
+
+def test_option_overrides_are_read_as_the_fields_types():
+    from repose_warp import LMOptions
+
+    base = LMOptions()
+    got = base.parse_overrides(["region=mask_ring", "pyramid=4,2,1", "step_control=no", "coarse_gain=1.5",
+                                "iterations=7"])
+    assert got == {"region": "mask_ring", "pyramid": (4, 2, 1), "step_control": False, "coarse_gain": 1.5,
+                   "iterations": 7}
+    assert base.replace(**got).pyramid == (4, 2, 1)
+    for bad, match in (("regoin=auto", "FIELD one of"), ("region", "FIELD=VALUE"), ("iterations=five", "not a valid int"),
+                       ("step_control=maybe", "not a valid bool")):
+        with pytest.raises(ValueError, match=match):
+            base.parse_overrides([bad])

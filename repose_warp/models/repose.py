@@ -96,6 +96,16 @@ class RePOSE(nn.Module):
             self._refiners.pop(next(iter(self._refiners)))
         return hit
 
+    def set_refine_options(self, **changes) -> None:
+        """Change fields of the loop's :class:`~repose_warp.LMOptions` (e.g. ``region="auto"``) for the calls that
+        follow; validated, and the cached refiners are dropped. ``iterations`` is the model's own attribute."""
+        if "iterations" in changes:
+            raise ValueError("iterations: pass it to forward (or set model.iterations), not as a refine option")
+        options = {**self.refine_options, **changes}
+        self.lm_options = LMOptions(iterations=self.iterations, **options)
+        self.refine_options = options
+        self._refiners = {}
+
     def architecture(self) -> dict:
         """What building this model again takes (plain types): objects with their vertex counts, channels,
         iterations, width, refine options."""
@@ -147,7 +157,7 @@ class RePOSE(nn.Module):
         if features_only:
             return self.features(images)
         fmap, mask_logits = self.features(images)
-        return self._refine(fmap, mask_logits, names, poses_init, K, iterations, target_mask, mask)
+        return self.refine_features(fmap, mask_logits, names, poses_init, K, iterations, target_mask, mask)
 
     def refine_frames(self, frames: torch.Tensor, frame_index, names: list[str], poses_init: torch.Tensor,
                       K: torch.Tensor, crop: int = 256, iterations: int | None = None,
@@ -190,7 +200,7 @@ class RePOSE(nn.Module):
         fmap_c, logits_c = fmap[f, rows, cols], mask_logits[f, rows, cols]
         mask_c = target_mask[f, rows, cols] if target_mask is not None else None
         K_c = G.crop_intrinsics(Kb, offset.to(Kb.dtype))
-        out = self._refine(fmap_c, logits_c, names, poses_init, K_c, iterations, mask_c, mask)
+        out = self.refine_features(fmap_c, logits_c, names, poses_init, K_c, iterations, mask_c, mask)
         out.crop_K, out.crop_offsets = K_c, offset
         return out
 
@@ -199,7 +209,19 @@ class RePOSE(nn.Module):
         if unknown:
             raise ValueError(f"names: unknown object(s) {unknown}; this model knows {sorted(self.textures)}")
 
-    def _refine(self, fmap, mask_logits, names, poses_init, K, iterations, target_mask, mask) -> RePOSEOutput:
+    def refine_features(self, fmap: torch.Tensor, mask_logits: torch.Tensor, names: list[str],
+                        poses_init: torch.Tensor, K: torch.Tensor, iterations: int | None = None,
+                        target_mask: torch.Tensor | None = None, mask: str = "soft") -> RePOSEOutput:
+        """The refinement half of :meth:`forward`, from a given F_inp ``fmap`` (B,H,W,d) float32 and mask logits
+        (B,H,W) instead of the U-Net's: for features computed once and refined several times, or for ablations
+        (e.g. the textures rendered at the ground truth as a perfect U-Net's output: what the loop itself can
+        reach). ``names``, ``poses_init``, ``K``, ``iterations``, ``target_mask``, ``mask``: as in
+        :meth:`forward`, at the resolution of ``fmap``."""
+        if fmap.ndim != 4 or fmap.shape[-1] != self.channels:
+            raise ValueError(f"fmap: expected (B, H, W, {self.channels}), got {tuple(fmap.shape)}")
+        if mask_logits.shape != fmap.shape[:3]:
+            raise ValueError(f"mask_logits: expected {tuple(fmap.shape[:3])}, got {tuple(mask_logits.shape)}")
+        self._check_names(names)
         if mask not in MASK_MODES:
             raise ValueError(f"mask: expected one of {MASK_MODES}, got {mask!r}")
         target = fmap + OBJECT_LEVEL

@@ -130,8 +130,8 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     loss = l_add + alpha * l_diff.mean() + mask_weight * l_mask.mean()
     drift = None
     if fixed_point_weight > 0:
-        at_truth = model._refine(out.feature_map, out.mask_logits, batch.names, batch.poses_gt, batch.K, iterations,
-                                 None, "soft")
+        at_truth = model.refine_features(out.feature_map, out.mask_logits, batch.names, batch.poses_gt, batch.K,
+                                         iterations, None, "soft")
         drift = add_errors(model.meshes, batch.names, at_truth.poses, batch.poses_gt, batch.symmetric)
         drift = torch.where(torch.isfinite(drift), drift, 0.0)
         loss = loss + fixed_point_weight * drift.mean()
