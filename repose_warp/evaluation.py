@@ -81,6 +81,10 @@ def _generator(meshes, name, preset, seed, crop, background, device, image_scale
 
 
 FEATURE_SOURCES = ("model", "truth")
+# how the LM sees the object's mask: RePOSE.forward's modes with the mask head, or the ground-truth visible mask
+# as the soft weights ("truth") or as the hard target mask ("truth_hard"), for ablations
+EVAL_MASKS = ("soft", "hard", "none", "truth", "truth_hard")
+_TRUTH_MASKS = {"truth": "soft", "truth_hard": "hard"}
 
 
 def truth_features(model, batch) -> torch.Tensor:
@@ -99,11 +103,14 @@ def evaluate_model(model, objects, presets=("lm", "lmo"), samples: int = 200, it
                    mask: str = "soft", image_scale: float = 1.0, progress: bool = True,
                    features: str = "model") -> dict:
     """``{preset: {object: {iterations k: metrics}}}`` for a :class:`~repose_warp.models.RePOSE` in eval mode.
-    ``mask="truth"`` gives the LM the ground-truth visible mask as its weights (an ablation).
+    ``mask`` (:data:`EVAL_MASKS`): "soft" / "hard" / "none" as in ``RePOSE.forward``; "truth" gives the LM the
+    ground-truth visible mask as its soft weights, "truth_hard" as its target mask (ablations).
     ``features="truth"`` replaces F_inp by :func:`truth_features` (the mask head still runs): the accuracy the
     model's loop reaches with a perfect U-Net, i.e. the ceiling that training the U-Net can approach."""
     from .training.report import Progress
 
+    if mask not in EVAL_MASKS:
+        raise ValueError(f"mask: expected one of {EVAL_MASKS}, got {mask!r}")
     if features not in FEATURE_SOURCES:
         raise ValueError(f"features: expected one of {FEATURE_SOURCES}, got {features!r}")
 
@@ -121,8 +128,8 @@ def evaluate_model(model, objects, presets=("lm", "lmo"), samples: int = 200, it
                 n = min(batch_size, samples - done)
                 batch = gen.batch(index, n)
                 for k in iterations:
-                    target = dict(target_mask=batch.masks if mask == "truth" else None,
-                                  mask="soft" if mask == "truth" else mask)
+                    target = dict(target_mask=batch.masks if mask in _TRUTH_MASKS else None,
+                                  mask=_TRUTH_MASKS.get(mask, mask))
                     with _Clock(device) as clock:
                         if features == "truth":
                             _, logits = model.features(batch.images)
@@ -275,8 +282,9 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--crop", type=int, default=256)
     ap.add_argument("--image-scale", type=float, default=1.0, help="camera scale, as the model was trained with")
-    ap.add_argument("--mask", default="soft", choices=["soft", "hard", "none", "truth"],
-                    help="how the mask enters the LM (see RePOSE.forward); truth: ground-truth weights (ablation)")
+    ap.add_argument("--mask", default="soft", choices=list(EVAL_MASKS),
+                    help="how the mask enters the LM (see RePOSE.forward); truth / truth_hard: the ground-truth visible "
+                         "mask as the soft weights / as the target mask (ablations)")
     ap.add_argument("--features", default="model", choices=list(FEATURE_SOURCES),
                     help="F_inp of the LM: the model's U-Net, or truth: its textures rendered at the ground truth "
                          "(a perfect U-Net; the accuracy its loop can reach at best)")

@@ -68,11 +68,13 @@ def test_truth_features_are_the_textures_rendered_at_the_ground_truth(checkpoint
     args = ["--model", str(checkpoint), "--objects", "ape", "--presets", "lm", "--samples", "2", "--batch-size", "2",
             "--crop", "64", "--image-scale", "0.5", "--iterations", "0", "2", "--data", str(LINEMOD),
             "--device", TEST_DEVICE, "--out", str(out)]
-    assert evaluation.main(args + ["--features", "truth", "--set", "region=mask_ring"]) == 0
+    assert evaluation.main(args + ["--features", "truth", "--mask", "truth_hard", "--set", "region=mask_ring"]) == 0
     report = json.loads((out / "eval.json").read_text())
     assert report["meta"]["features"] == "truth" and report["meta"]["refine_options"]["region"] == "mask_ring"
     assert "perfect U-Net" in (out / "eval.md").read_text()
     with pytest.raises(SystemExit):
         evaluation.main(args + ["--set", "regoin=auto"])
+    with pytest.raises(ValueError, match="mask"):
+        evaluation.evaluate_model(model, ["ape"], ["lm"], samples=1, mask="gt", progress=False)
     with pytest.raises(ValueError, match="features"):
         evaluation.evaluate_model(model, ["ape"], ["lm"], samples=1, features="oracle", progress=False)
