@@ -49,9 +49,11 @@ class RePOSE(nn.Module):
             with :meth:`load_encoder_weights`).
         amp: on CUDA, run the U-Net in bf16 autocast with channels-last tensors (the refinement stays float32).
         refine_options: fields of :class:`repose_warp.LMOptions` (region, trust region, ...); by default the
-            robust loop of :class:`~repose_warp.LMOptions` with ``region="interior"`` on every level (the rule
-            the learned loop was trained and measured with; the geometric default's silhouette rules on the
-            coarse levels measured worse on a model trained this way) and ``pyramid_split="finest_half"``.
+            robust loop of :class:`~repose_warp.LMOptions` with ``region="interior"`` on every level and
+            ``pyramid_split="finest_half"``. ``interior`` measured best on the models trained so far (CPU), but
+            on *perfect* features (``repose-warp eval --features truth``) it lowers ADD(-S)@0.1d where
+            ``region="auto"`` raises it (BENCHMARKS.md, "What the learned loop reaches with a perfect U-Net"):
+            measure both on a model whose features are precise.
 
     Inside the LM, textures and F_inp are offset by ``OBJECT_LEVEL`` (1.0), so that every object pixel differs
     from the renderer's zero background, and F_inp is weighted by the mask head (see :meth:`forward`): a
