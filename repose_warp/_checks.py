@@ -70,7 +70,7 @@ def check_tensor(x, arg: str, ndim: int | tuple[int, ...], dtype=None, device=No
         raise ValueError(f"{arg}: expected dtype {dtype}, got {x.dtype}")
     if dtype is None and not x.is_floating_point():
         raise ValueError(f"{arg}: expected a floating-point tensor, got {x.dtype}")
-    if device is not None and x.device != device:
+    if device is not None and x.device != resolve_device(device):
         raise ValueError(f"{arg}: is on {x.device}, expected {device} (all tensors must share one device)")
     if finite and x.is_floating_point() and (pending is None or pending.enabled):
         ok = torch.isfinite(x).all()
@@ -157,6 +157,15 @@ def as_feature_list(vertex_features, meshes: list[Mesh], device, arg: str = "ver
         if f.shape[1] != d or d == 0:
             raise ValueError(f"{name}: feature width {f.shape[1]} differs from {d} (all objects share one width d >= 1)")
     return feats
+
+
+def resolve_device(device) -> torch.device:
+    """``device`` as a torch.device with its index: "cuda" means the current CUDA device ("cuda:0" unless the
+    caller chose another), so that a refiner built for "cuda" accepts tensors on "cuda:0"."""
+    device = torch.device(device)
+    if device.type == "cuda" and device.index is None and torch.cuda.is_available():
+        device = torch.device("cuda", torch.cuda.current_device())
+    return device
 
 
 def check_device(device: torch.device, arg: str) -> torch.device:

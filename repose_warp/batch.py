@@ -39,7 +39,9 @@ class MeshBatch:
             if not isinstance(m, Mesh):
                 raise ValueError(f"meshes[{k}]: expected a repose_warp.Mesh, got {type(m).__name__}")
         self.meshes = tuple(meshes)
-        self.device = device = torch.device(device)
+        from ._checks import resolve_device
+
+        self.device = device = resolve_device(device)
         counts = [m.num_vertices for m in meshes]
         face_counts = [m.num_faces for m in meshes]
         self.vertex_offsets = [0]
@@ -97,7 +99,7 @@ def as_mesh_batch(meshes, batch: int, device, cache: dict | None = None) -> Mesh
     if isinstance(meshes, MeshBatch):
         if meshes.batch != batch:
             raise ValueError(f"meshes: a MeshBatch of {meshes.batch} objects for a batch of {batch} poses")
-        if meshes.device != device:
+        if meshes.device != _checks.resolve_device(device):
             raise ValueError(f"meshes: MeshBatch is on {meshes.device}, expected {device}")
         return meshes
     meshes = _checks.as_mesh_list(meshes, batch)

@@ -318,7 +318,7 @@ class Refiner:
     def __init__(self, meshes, image_size, channels: int, options: LMOptions | None = None, device=None,
                  differentiable: bool = False, use_graph: bool | None = None):
         if isinstance(meshes, MeshBatch):
-            if device is not None and torch.device(device) != meshes.device:
+            if device is not None and _checks.resolve_device(device) != meshes.device:
                 raise ValueError(f"device: {device} differs from the MeshBatch's {meshes.device}")
             batch = meshes
         else:

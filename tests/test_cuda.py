@@ -36,3 +36,18 @@ def test_graph_replay_equals_direct_launches(duck):
     gt, init = poses_gt.cpu(), init.cpu()
     rot = G.rotation_error_deg(graphed.poses.cpu()[:, :3, :3], gt[:, :3, :3])
     assert rot.median() < G.rotation_error_deg(init[:, :3, :3], gt[:, :3, :3]).median()
+
+
+def test_a_refiner_built_for_cuda_takes_tensors_on_cuda_0(duck):
+    """Device "cuda" (no index) is the current device: tensors made with .cuda() (on "cuda:0") are accepted, as
+    `repose-warp bench --device cuda` needs; a mismatch that is real (the CPU) is still refused."""
+    gen = torch.Generator().manual_seed(3)
+    poses_gt = random_poses(2, gen).float().cuda()
+    feats = torch.from_numpy(duck.normalized_coordinates()).cuda()
+    target = rw.render(duck, feats, poses_gt, K.cuda(), SIZE)
+    refiner = rw.Refiner([duck, duck], SIZE, 3, rw.LMOptions(iterations=2), device="cuda")
+    assert refiner.batch.device == torch.device("cuda", torch.cuda.current_device())
+    res = refiner(target.features, [feats, feats], poses_gt, K.cuda().expand(2, 3, 3), target_mask=target.mask)
+    assert res.poses.device == target.features.device
+    with pytest.raises(ValueError, match="feature_map"):
+        refiner(target.features.cpu(), [feats, feats], poses_gt, K.cuda().expand(2, 3, 3))

@@ -241,7 +241,8 @@ def test_resume_refuses_other_options_and_honours_the_schedule(tmp_path):
 
     linemod_path(1)
     cfg = dict(objects=["ape"], data=str(LINEMOD), steps=2, batch_size=1, crop=64, image_scale=0.5, width=8,
-               iterations=1, eval_samples=0, checkpoint_every=1, device="cpu", out=str(tmp_path / "run"))
+               iterations=1, eval_samples=0, checkpoint_every=1, device="cpu", out=str(tmp_path / "run"),
+               stage="refine")  # an end-to-end checkpoint: its loss options are fixed (a dense one's are not)
     train(TrainConfig(**cfg), progress=False)
     last = str(tmp_path / "run" / "last.pt")
     with pytest.raises(ValueError, match="--alpha"):

@@ -88,3 +88,14 @@ def test_noncontiguous_and_broadcast_inputs_work(rwd, case):
     fm = fmap.permute(0, 2, 1, 3).contiguous().permute(0, 2, 1, 3)  # same values, non-contiguous
     res = call(rwd, case, feature_map=fm, K=K[None])
     assert torch.isfinite(res.poses).all()
+
+
+def test_cuda_without_an_index_means_the_current_cuda_device(monkeypatch):
+    """"cuda" and "cuda:0" name one device when device 0 is current (torch.device compares them unequal)."""
+    from repose_warp import _checks
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
+    assert _checks.resolve_device("cuda") == torch.device("cuda:0")
+    assert _checks.resolve_device("cuda:1") == torch.device("cuda:1")
+    assert _checks.resolve_device(torch.device("cpu")) == torch.device("cpu")
