@@ -35,7 +35,7 @@ def _vectors(costs):
 
 
 def test_accept_kernel_keeps_or_takes_and_passes_gradients_to_the_branch_taken():
-    dev = "cpu"
+    dev = TEST_DEVICE  # the kernel on the device under test (CPU by default, CUDA with REPOSE_WARP_TEST_DEVICE)
     # objects: lower cost (taken), higher cost (rejected), candidate off screen (rejected), singular (kept)
     current = wp.array(_vectors([(1.0, 500), (1.0, 500), (1.0, 500), (1.0, 500)]), dtype=NE.vec32, device=dev,
                        requires_grad=True)
@@ -190,14 +190,15 @@ def test_coarse_gain_lengthens_the_coarse_steps_only(rwd, duck):
                    region="interior")  # no silhouette pixels: the plain step
     b = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=2.5,
                    region="interior")
-    assert torch.equal(a.history, b.history) and not b.gained.any()
+    # equal up to the order of CUDA's atomic sums (a gain of 2.5 would move the poses by ~1e-3)
+    assert torch.allclose(a.history, b.history, rtol=0, atol=1e-5) and not b.gained.any()
     # "auto" matches the silhouette on the coarse level with a target mask too, so its steps are lengthened
     masked = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=2.5,
                         target_mask=target.mask)
     assert masked.gained[0].any() and not masked.gained[1].any()
     one = rwd.refine(target.features, duck, feats, init, K, iterations=3, pyramid=(1,), coarse_gain=1.0)
     one_gained = rwd.refine(target.features, duck, feats, init, K, iterations=3, pyramid=(1,), coarse_gain=2.5)
-    assert torch.equal(one.history, one_gained.history)
+    assert torch.allclose(one.history, one_gained.history, rtol=0, atol=1e-5)
 
 
 def test_a_rejection_turns_the_gain_off_for_the_rest_of_the_level(rwd, duck):
