@@ -186,26 +186,3 @@ def test_fixed_point_term_is_the_drift_from_the_truth(tmp_path):
     assert float((with_fp - base).detach()) == pytest.approx(2.0 * float(drift), rel=1e-4, abs=1e-9)
     with_fp.backward()
     assert model.unet.head.weight.grad is not None and torch.isfinite(model.unet.head.weight.grad).all()
-
-
-def test_contrast_loss_against_numpy():
-    """(1 - std(F) / std(target))^2 per channel, averaged, over each sample's mask; 0 for a faithful copy, 1 for a
-    constant prediction, ~(1 - s)^2 for a copy contracted by s about its mean; samples with too few pixels
-    count 0. Gradients reach the prediction only."""
-    gen = torch.Generator().manual_seed(0)
-    target = torch.rand(3, 8, 8, 3, generator=gen, dtype=torch.float64)
-    mask = torch.rand(3, 8, 8, generator=gen) > 0.3
-    mask[2] = False
-    mask[2, 0, :3] = True  # 3 pixels: below min_pixels
-    mean = torch.stack([target[b][mask[b]].mean(0) for b in range(3)])[:, None, None]
-    shrunk = (mean + 0.8 * (target - mean)).requires_grad_(True)
-    got = T.contrast_loss(shrunk, target, mask)
-    for b in range(2):
-        f, t = shrunk.detach()[b][mask[b]].numpy(), target[b][mask[b]].numpy()
-        ref = np.mean((1 - f.std(0) / t.std(0)) ** 2)
-        assert float(got[b].detach()) == pytest.approx(ref, rel=1e-9) and ref == pytest.approx(0.04, rel=1e-6)
-    assert float(got[2].detach()) == 0.0
-    assert float(T.contrast_loss(target, target, mask)[0]) == pytest.approx(0.0, abs=1e-12)
-    assert float(T.contrast_loss(torch.zeros_like(target), target, mask)[0]) == pytest.approx(1.0, rel=1e-4)
-    got.sum().backward()
-    assert shrunk.grad.abs().sum() > 0

@@ -12,9 +12,8 @@ curve), :mod:`.loop` (``build``, ``train``), :mod:`.cli` (``repose-warp train``)
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import FIELD_HELP, TrainConfig
 from .loop import build, train
-from .loss import (add_errors, add_loss_weights, compute_loss, contrast_loss, diff_mask, feature_stage_loss, mask_loss,
-                   stage_loss)
+from .loss import add_errors, add_loss_weights, compute_loss, diff_mask, feature_stage_loss, mask_loss, stage_loss
 from .report import Progress, evaluate, save_overlays
 
 __all__ = ["TrainConfig", "FIELD_HELP", "build", "train", "compute_loss", "add_errors", "add_loss_weights",
-           "diff_mask", "contrast_loss", "feature_stage_loss", "mask_loss", "stage_loss", "Progress", "evaluate", "save_overlays", "load_checkpoint", "save_checkpoint"]
+           "diff_mask", "feature_stage_loss", "mask_loss", "stage_loss", "Progress", "evaluate", "save_overlays", "load_checkpoint", "save_checkpoint"]

@@ -33,7 +33,6 @@ class TrainConfig:
     alpha: float = 0.1
     mask_weight: float = 1.0
     fixed_point_weight: float = 0.0  # weight of the drift of a refinement started at the ground truth
-    contrast_weight: float = 0.0  # weight of the contrast loss (F_inp's spread against its target's)
     iterations: int = 5
     crop: int = 256
     image_scale: float = 1.0  # scale of the LineMOD camera (0.5: objects half as large, for CPU runs)
@@ -83,7 +82,7 @@ class TrainConfig:
             raise ValueError(f"feature_steps: must be an integer >= 0, got {self.feature_steps!r}")
         if not isinstance(self.amp, bool):
             raise ValueError(f"amp: must be True or False, got {self.amp!r}")
-        for name in ("alpha", "max_minutes", "mask_weight", "fixed_point_weight", "contrast_weight"):
+        for name in ("alpha", "max_minutes", "mask_weight", "fixed_point_weight"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0 <= value < math.inf):
                 raise ValueError(f"{name}: must be a finite number >= 0, got {value!r}")
@@ -135,9 +134,6 @@ FIELD_HELP = {
     "fixed_point_weight": "end-to-end stage: weight of the mean ADD(-S) of a second refinement started at the "
                           "ground truth (its drift; zero where the true pose is a fixed point of the LM on the "
                           "learned features); 0: off",
-    "contrast_weight": "both stages: weight of the contrast loss, the mean over channels of (1 - std(F_inp) / "
-                       "std(target))^2 over L_diff's pixels of each sample, which penalises features regressed "
-                       "towards their mean (a contraction that biases the LM); 0: off",
     "alpha": "weight of L_diff (feature difference at the ground truth) in L = L_ADD(-S) + alpha * L_diff",
     "iterations": "unrolled Levenberg-Marquardt iterations per refinement",
     "crop": f"side of the square crops (pixels, a multiple of 8, >= {MIN_CROP}) around the initial pose's "

@@ -6,8 +6,8 @@ import torch
 
 from .config import ADD_LOSSES, DIFF_REGIONS
 
-__all__ = ["add_errors", "diff_mask", "add_loss_weights", "mask_loss", "contrast_loss", "feature_stage_loss",
-           "compute_loss", "stage_loss"]
+__all__ = ["add_errors", "diff_mask", "add_loss_weights", "mask_loss", "feature_stage_loss", "compute_loss",
+           "stage_loss"]
 
 
 def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.Tensor, symmetric: torch.Tensor):
@@ -64,23 +64,6 @@ def _masked_mean_sq(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> tor
     return (((a - b) ** 2) * m).sum((1, 2, 3)) / m.sum((1, 2, 3)).clamp(min=1)
 
 
-def contrast_loss(fmap: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, min_pixels: int = 16) -> torch.Tensor:
-    """(B,) mean over channels of ``(1 - std(fmap) / std(target))^2`` over the pixels of ``mask`` (B,H,W) of each
-    sample; ``fmap`` / ``target`` (B,H,W,d). Zero where the prediction spreads as much as its target; 1 for a
-    constant prediction. Features regressed towards their mean (what a squared loss learns under uncertainty)
-    contract the texture the LM matches, which moves its optimum off the truth (BENCHMARKS.md). Samples with
-    fewer than ``min_pixels`` pixels (or a constant target) count 0."""
-    m = mask.unsqueeze(-1).float()
-    n = m.sum((1, 2), keepdim=True)
-    def spread(x):
-        mu = (x * m).sum((1, 2), keepdim=True) / n.clamp(min=1)
-        return ((((x - mu) ** 2) * m).sum((1, 2), keepdim=True) / n.clamp(min=1)).clamp(min=1e-12).sqrt()
-    sf, st = spread(fmap), spread(target.detach())
-    ok = (n >= min_pixels) & (st > 1e-4)
-    per = torch.where(ok, (1 - sf / st.clamp(min=1e-4)) ** 2, torch.zeros_like(sf))
-    return per.flatten(1).mean(1)
-
-
 def _mask_iou(mask_logits: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
     pred = mask_logits.detach() > 0
     inter = (pred & visible).sum((1, 2)).float()
@@ -88,14 +71,12 @@ def _mask_iou(mask_logits: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
     return (inter / union).mean()
 
 
-def feature_stage_loss(model, batch, diff_region: str = "object", mask_weight: float = 1.0,
-                       contrast_weight: float = 0.0):
+def feature_stage_loss(model, batch, diff_region: str = "object", mask_weight: float = 1.0):
     """The dense stage's loss of one synthetic batch; returns (loss, stats: 0-d tensors, detached).
 
-    ``L = L_diff + mask_weight * L_mask + contrast_weight * L_contrast``: L_diff as in :func:`compute_loss`, with
-    the textures fixed (their current values, detached: at the start of training the normalised object
-    coordinates), so the U-Net learns to regress them; L_mask: :func:`mask_loss`; L_contrast:
-    :func:`contrast_loss` on L_diff's pixels. No refinement runs."""
+    ``L = L_diff + mask_weight * L_mask``: L_diff as in :func:`compute_loss`, with the textures fixed (their
+    current values, detached: at the start of training the normalised object coordinates), so the U-Net learns to
+    regress them; L_mask: :func:`mask_loss`. No refinement runs."""
     from ..render import render
     from .distributed import unwrap
 
@@ -105,29 +86,23 @@ def feature_stage_loss(model, batch, diff_region: str = "object", mask_weight: f
     with torch.no_grad():
         feats = [f.detach() for f in net.vertex_features(batch.names)]
         at_gt = render(meshes, feats, batch.poses_gt, batch.K, fmap.shape[1:3])
-    pixels = diff_mask(batch.masks, at_gt.mask, diff_region)
-    l_diff = _masked_mean_sq(fmap, at_gt.features, pixels)
+    l_diff = _masked_mean_sq(fmap, at_gt.features, diff_mask(batch.masks, at_gt.mask, diff_region))
     l_mask = mask_loss(logits, batch.masks)
     loss = l_diff.mean() + mask_weight * l_mask.mean()
     stats = {"loss": loss.detach(), "diff": l_diff.detach().mean(), "mask_bce": l_mask.detach().mean(),
              "mask_iou": _mask_iou(logits, batch.masks)}
-    if contrast_weight > 0:
-        l_contrast = contrast_loss(fmap, at_gt.features, pixels)
-        loss = loss + contrast_weight * l_contrast.mean()
-        stats["loss"], stats["contrast"] = loss.detach(), l_contrast.detach().mean()
     return loss, stats
 
 
 def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str = "object", add_loss: str = "final",
-                 mask_weight: float = 0.0, fixed_point_weight: float = 0.0, contrast_weight: float = 0.0):
+                 mask_weight: float = 0.0, fixed_point_weight: float = 0.0):
     """Training loss of one synthetic batch; returns (loss, stats: 0-d detached tensors, model output). Nothing
     here waits for the device (no host synchronisation).
 
     ``L = L_ADD(-S) [metres] + alpha * L_diff + mask_weight * L_mask``; ``L_ADD(-S)``: mean ADD(-S) of the
     refined poses against the ground truth, or a weighted sum over the iterates (:func:`add_loss_weights`);
     ``L_diff``: squared feature difference of F_inp and the textures rendered at the ground truth, summed over
-    channels, averaged over the pixels of :func:`diff_mask`; ``L_mask``: :func:`mask_loss` of the mask head;
-    ``contrast_weight`` > 0 adds that weight times :func:`contrast_loss` on L_diff's pixels.
+    channels, averaged over the pixels of :func:`diff_mask`; ``L_mask``: :func:`mask_loss` of the mask head.
     ``fixed_point_weight`` > 0 adds that weight times the mean ADD(-S) of a second refinement on the same
     features started *at the ground truth*: its drift, which is zero only where the true pose is a fixed point of
     the LM on the learned features."""
@@ -146,16 +121,13 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
         at_gt = render(meshes, [f.detach() for f in out.vertex_features], batch.poses_gt, batch.K,
                        out.feature_map.shape[1:3])
     f_gt = interpolate_features(at_gt, meshes, out.vertex_features)
-    pixels = diff_mask(batch.masks, at_gt.mask, diff_region)
-    l_diff = _masked_mean_sq(out.feature_map, f_gt, pixels)
+    l_diff = _masked_mean_sq(out.feature_map, f_gt, diff_mask(batch.masks, at_gt.mask, diff_region))
     l_mask = mask_loss(out.mask_logits, batch.masks)
     # non-finite refinements (diverged poses) must not poison the optimiser: they are skipped
     ok = torch.stack([torch.isfinite(a) for _, a in scored]).all(0)
     count = ok.sum().clamp(min=1)
     l_add = sum(w * torch.where(ok, a, 0.0).sum() / count for w, a in scored)
     loss = l_add + alpha * l_diff.mean() + mask_weight * l_mask.mean()
-    if contrast_weight > 0:
-        loss = loss + contrast_weight * contrast_loss(out.feature_map, f_gt, pixels).mean()
     drift = None
     if fixed_point_weight > 0:
         at_truth = model.refine_features(out.feature_map, out.mask_logits, batch.names, batch.poses_gt, batch.K,
@@ -176,7 +148,7 @@ def stage_loss(model, batch, config, stage: str):
     """(loss, stats) of one batch in ``stage`` ("features" or "refine") with ``config``'s loss options: the one
     loss a training step takes (the loop, the step benchmark and the distributed test all call this)."""
     if stage == "features":
-        return feature_stage_loss(model, batch, config.diff_region, config.mask_weight, config.contrast_weight)
+        return feature_stage_loss(model, batch, config.diff_region, config.mask_weight)
     loss, stats, _ = compute_loss(model, batch, config.alpha, config.iterations, config.diff_region, config.add_loss,
-                                  config.mask_weight, config.fixed_point_weight, config.contrast_weight)
+                                  config.mask_weight, config.fixed_point_weight)
     return loss, stats
