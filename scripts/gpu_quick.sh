@@ -2,11 +2,15 @@
 # On the GPU machine (after the Warp bundle is staged into /tmp/rw_site): the measurements that fit a few
 # minutes: CPU/CUDA agreement, the graph-capture test, `repose-warp bench` (the refinement loop at 256x256 and
 # 640x480), `bench --pipeline` (U-Net once per frame + 5 objects) and a training step's parts (both stages).
-# Usage: bash scripts/gpu_quick.sh DATA_DIR CPU_REFERENCE.pt    (results and logs in $OUT)
+# Usage: bash scripts/gpu_quick.sh DATA_DIR CPU_REFERENCE.pt
+# Results and full logs go into one archive, $OUT/gpu_quick.tgz (the device tool brings back at most 8 files);
+# the summaries are printed.
 set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 DATA="$1"; REF="$2"
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
+FINAL="$OUT"; OUT="$(mktemp -d)"  # everything is written here, then archived into $FINAL/gpu_quick.tgz
+trap 'tar czf "$FINAL/gpu_quick.tgz" -C "$OUT" . && rm -rf "$OUT"' EXIT
 source /tmp/rw_site/env.sh
 rm -rf /tmp/rw_proj
 pip install -q --no-deps --no-build-isolation --no-index --target /tmp/rw_proj "$REPO" 2>&1 | grep -v "root' user" || true
@@ -17,7 +21,8 @@ cd /tmp
 python "$REPO/scripts/cpu_cuda_agreement.py" check "$REF" --mesh "$DATA/linemod/models/obj_000009.ply" 2>&1 | quiet | tee "$OUT/agreement.log" | tail -3
 rm -rf /tmp/rw_tests && cp -r "$REPO/tests" /tmp/rw_tests
 (cd /tmp/rw_tests && REPOSE_WARP_TEST_DEVICE=cuda REPOSE_WARP_DATA="$DATA" timeout 90 python -m pytest -q -p no:cacheprovider \
-  test_cuda.py test_step_control.py 2>&1 | quiet | tail -3) | tee "$OUT/tests_cuda.log"
+  test_cuda.py test_step_control.py 2>&1 | quiet > "$OUT/tests_cuda.log")
+grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/tests_cuda.log" | tail -8
 python -m repose_warp.bench --device cuda --data "$DATA/linemod/models" --repeats 50 --json "$OUT/bench.json" 2>&1 | quiet | tee "$OUT/bench.log" | tail -9
 python -m repose_warp.bench --pipeline --device cuda --data "$DATA/linemod/models" --batches 1 5 --sizes 480x640 \
   --repeats 30 --json "$OUT/pipeline.json" 2>&1 | quiet | tee "$OUT/pipeline.log" | tail -4
