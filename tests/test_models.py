@@ -166,3 +166,15 @@ def test_refine_frames_runs_the_unet_once_per_frame_and_refines_crops(rwd):
         model.refine_frames(frames, [0, 2, 1], ["blob"] * 3, poses, K, crop=32)
     with pytest.raises(ValueError, match="crop"):
         model.refine_frames(frames, [0, 0, 1], ["blob"] * 3, poses, K, crop=128)
+    with pytest.raises(ValueError, match="fmap"):  # a feature map of another width than the model's d
+        model.refine_features(out.feature_map[2:, ..., :2], out.mask_logits[2:], ["blob"], poses[2:], out.crop_K[2:])
+    with pytest.raises(ValueError, match="mask_logits"):
+        model.refine_features(out.feature_map[2:], out.mask_logits[2:, :16], ["blob"], poses[2:], out.crop_K[2:])
+    with pytest.raises(ValueError, match="unknown object"):
+        model.refine_features(out.feature_map[2:], out.mask_logits[2:], ["cube"], poses[2:], out.crop_K[2:])
+    model.set_refine_options(region="mask_ring")
+    assert model.lm_options.region == "mask_ring" and model.lm_options.iterations == 2 and not model._refiners
+    with pytest.raises(ValueError, match="region"):
+        model.set_refine_options(region="ring")
+    with pytest.raises(ValueError, match="iterations"):
+        model.set_refine_options(iterations=3)
