@@ -78,3 +78,16 @@ def test_truth_features_are_the_textures_rendered_at_the_ground_truth(checkpoint
         evaluation.evaluate_model(model, ["ape"], ["lm"], samples=1, mask="gt", progress=False)
     with pytest.raises(ValueError, match="features"):
         evaluation.evaluate_model(model, ["ape"], ["lm"], samples=1, features="oracle", progress=False)
+
+
+def test_with_exact_features_the_auto_loop_refines_closer(checkpoint):
+    """The ceiling measurement of BENCHMARKS.md in small: with F_inp = the model's textures at the truth and the
+    true visible mask, the learned path's LM on region "auto" lowers the mean ADD(-S) and the median rotation
+    error of `lm`-preset starts (on these samples "interior" doubles the mean ADD instead; not asserted)."""
+    model = pretrained.from_checkpoint(str(checkpoint), TEST_DEVICE, str(LINEMOD))
+    model.set_refine_options(region="auto")
+    res = evaluation.evaluate_model(model, ["ape"], ["lm"], samples=32, iterations=(0, 5), seed=11, crop=64,
+                                    batch_size=16, image_scale=0.5, progress=False, features="truth",
+                                    mask="truth")["lm"]["ape"]
+    assert res[5]["mean_add_mm"] < 0.85 * res[0]["mean_add_mm"]
+    assert res[5]["median_rot_deg"] < 0.75 * res[0]["median_rot_deg"]
