@@ -70,7 +70,7 @@ def check_tensor(x, arg: str, ndim: int | tuple[int, ...], dtype=None, device=No
         raise ValueError(f"{arg}: expected dtype {dtype}, got {x.dtype}")
     if dtype is None and not x.is_floating_point():
         raise ValueError(f"{arg}: expected a floating-point tensor, got {x.dtype}")
-    if device is not None and x.device != resolve_device(device):
+    if device is not None and x.device != device:
         raise ValueError(f"{arg}: is on {x.device}, expected {device} (all tensors must share one device)")
     if finite and x.is_floating_point() and (pending is None or pending.enabled):
         ok = torch.isfinite(x).all()

@@ -99,7 +99,7 @@ def as_mesh_batch(meshes, batch: int, device, cache: dict | None = None) -> Mesh
     if isinstance(meshes, MeshBatch):
         if meshes.batch != batch:
             raise ValueError(f"meshes: a MeshBatch of {meshes.batch} objects for a batch of {batch} poses")
-        if meshes.device != _checks.resolve_device(device):
+        if meshes.device != device:
             raise ValueError(f"meshes: MeshBatch is on {meshes.device}, expected {device}")
         return meshes
     meshes = _checks.as_mesh_list(meshes, batch)

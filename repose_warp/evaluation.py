@@ -106,7 +106,8 @@ def evaluate_model(model, objects, presets=("lm", "lmo"), samples: int = 200, it
     ``mask`` (:data:`EVAL_MASKS`): "soft" / "hard" / "none" as in ``RePOSE.forward``; "truth" gives the LM the
     ground-truth visible mask as its soft weights, "truth_hard" as its target mask (ablations).
     ``features="truth"`` replaces F_inp by :func:`truth_features` (the mask head still runs): the accuracy the
-    model's loop reaches with a perfect U-Net, i.e. the ceiling that training the U-Net can approach."""
+    model's loop reaches with a perfect U-Net, i.e. the ceiling that training the U-Net can approach; its times
+    are then the refinement's alone (the U-Net and the render run once per batch, outside the clock)."""
     from .training.report import Progress
 
     if mask not in EVAL_MASKS:
@@ -127,14 +128,15 @@ def evaluate_model(model, objects, presets=("lm", "lmo"), samples: int = 200, it
             while done < samples:
                 n = min(batch_size, samples - done)
                 batch = gen.batch(index, n)
+                target = dict(target_mask=batch.masks if mask in _TRUTH_MASKS else None,
+                              mask=_TRUTH_MASKS.get(mask, mask))
+                if features == "truth":  # once per batch: the mask head's logits and the perfect F_inp
+                    logits, truth = model.features(batch.images)[1], truth_features(model, batch)
                 for k in iterations:
-                    target = dict(target_mask=batch.masks if mask in _TRUTH_MASKS else None,
-                                  mask=_TRUTH_MASKS.get(mask, mask))
                     with _Clock(device) as clock:
                         if features == "truth":
-                            _, logits = model.features(batch.images)
-                            res = model.refine_features(truth_features(model, batch), logits, batch.names,
-                                                        batch.poses_init, batch.K, k, **target)
+                            res = model.refine_features(truth, logits, batch.names, batch.poses_init, batch.K, k,
+                                                        **target)
                         else:
                             res = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=k, **target)
                     e, r, t = _errors(model.meshes, batch, res.poses)
