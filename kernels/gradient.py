@@ -12,19 +12,19 @@ against it. Which of these gradients enter the normal equations is decided by th
 import warp as wp
 
 
-@wp.kernel
-def central_differences(
+@wp.func
+def image_gradient(
     features: wp.array2d(dtype=float),
+    i: int,
+    c: int,
+    x: int,
+    y: int,
     height: int,
     width: int,
     replicate_border: int,
-    grad_u: wp.array2d(dtype=float),
-    grad_v: wp.array2d(dtype=float),
 ):
-    """Launch dim (pixels, d). Units: feature units per pixel."""
-    i, c = wp.tid()
-    x = i % width
-    y = (i // width) % height
+    """``(g_u, g_v)`` of channel ``c`` at flat pixel ``i`` (image column ``x``, row ``y``), the rule above;
+    feature units per pixel. The normal-equation kernels call it directly (no gradient images are stored)."""
     here = float(0.0)  # zero padding (the published code's rule)
     if replicate_border != 0:
         here = features[i, c]
@@ -40,5 +40,20 @@ def central_differences(
         down = features[i + width, c]
     if y > 0:
         up = features[i - width, c]
-    grad_u[i, c] = 0.5 * (right - left)
-    grad_v[i, c] = 0.5 * (down - up)
+    return 0.5 * (right - left), 0.5 * (down - up)
+
+
+@wp.kernel
+def central_differences(
+    features: wp.array2d(dtype=float),
+    height: int,
+    width: int,
+    replicate_border: int,
+    grad_u: wp.array2d(dtype=float),
+    grad_v: wp.array2d(dtype=float),
+):
+    """Launch dim (pixels, d): the gradient images (for inspection and tests). Units: feature units per pixel."""
+    i, c = wp.tid()
+    gu, gv = image_gradient(features, i, c, i % width, (i // width) % height, height, width, replicate_border)
+    grad_u[i, c] = gu
+    grad_v[i, c] = gv

@@ -37,6 +37,7 @@ import functools
 
 import warp as wp
 
+from .gradient import image_gradient
 from .camera import object_to_camera, pose_translation, projection_pose_jacobian, vec6
 from .robust import robust_weight_cost
 
@@ -155,14 +156,19 @@ def pixel_pose_jacobian(
 def channel_terms(
     rendered: wp.array2d(dtype=float),
     target: wp.array2d(dtype=float),
-    grad_u: wp.array2d(dtype=float),
-    grad_v: wp.array2d(dtype=float),
     i: int,
     c: int,
+    x: int,
+    y: int,
+    height: int,
+    width: int,
+    replicate_border: int,
 ):
-    """``(e, g_u, g_v)`` of channel ``c`` at flat pixel ``i``: residual ``F_inp - F_rend`` and image gradient;
-    the channel's Jacobian is ``-(g_u du/dxi + g_v dv/dxi)``."""
-    return target[i, c] - rendered[i, c], grad_u[i, c], grad_v[i, c]
+    """``(e, g_u, g_v)`` of channel ``c`` at flat pixel ``i`` (column ``x``, row ``y`` of its image): residual
+    ``F_inp - F_rend`` and the render's image gradient (:func:`.gradient.image_gradient`, computed here from the
+    render, not read from a gradient image); the channel's Jacobian is ``-(g_u du/dxi + g_v dv/dxi)``."""
+    gu, gv = image_gradient(rendered, i, c, x, y, height, width, replicate_border)
+    return target[i, c] - rendered[i, c], gu, gv
 
 
 @wp.kernel
@@ -174,12 +180,11 @@ def pixel_jacobians(
     points_obj: wp.array2d(dtype=float),
     rendered: wp.array2d(dtype=float),
     target: wp.array2d(dtype=float),
-    grad_u: wp.array2d(dtype=float),
-    grad_v: wp.array2d(dtype=float),
     poses: wp.array(dtype=wp.mat44),
     intrinsics: wp.array(dtype=wp.mat33),
     height: int,
     width: int,
+    replicate_border: int,
     channels: int,
     robust: int,
     robust_scale: float,
@@ -196,11 +201,12 @@ def pixel_jacobians(
     i = wp.tid()
     hw = height * width
     b = i // hw
+    p = i - b * hw
     ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, points_obj, poses, intrinsics,
-                                     b, i - b * hw, height, width)
+                                     b, p, height, width)
     r2 = float(0.0)
     for c in range(channels):
-        e, gu, gv = channel_terms(rendered, target, grad_u, grad_v, i, c)
+        e, gu, gv = channel_terms(rendered, target, i, c, p % width, p // width, height, width, replicate_border)
         j = -(gu * ju + gv * jv)
         if not ok:
             j = vec6()
@@ -234,12 +240,11 @@ def make_normal_equations_kernel(channels: int):
         points_obj: wp.array2d(dtype=float),
         rendered: wp.array2d(dtype=float),
         target: wp.array2d(dtype=float),
-        grad_u: wp.array2d(dtype=float),
-        grad_v: wp.array2d(dtype=float),
         poses: wp.array(dtype=wp.mat44),
         intrinsics: wp.array(dtype=wp.mat33),
         height: int,
         width: int,
+        replicate_border: int,
         pixels_padded: int,
         robust: int,
         robust_scale: float,
@@ -271,8 +276,10 @@ def make_normal_equations_kernel(channels: int):
                 r_u = float(0.0)
                 r_v = float(0.0)
                 r2 = float(0.0)
+                x = p % width
+                y = p // width
                 for c in range(wp.static(channels)):
-                    e, gu, gv = channel_terms(rendered, target, grad_u, grad_v, i, c)
+                    e, gu, gv = channel_terms(rendered, target, i, c, x, y, height, width, replicate_border)
                     s_uu += gu * gu
                     s_uv += gu * gv
                     s_vv += gv * gv

@@ -283,14 +283,36 @@ def accept_step(
 
 
 @wp.kernel
-def copy_poses(source: wp.array(dtype=wp.mat44), dest: wp.array(dtype=wp.mat44)):
-    """``dest[b] = source[b]`` (a level hand-off; differentiable, unlike a memcpy)."""
+def convergence_flags(
+    steps: wp.array(dtype=wp.spatial_vector),
+    status: wp.array(dtype=wp.int32),
+    accepted: wp.array(dtype=wp.int32),
+    accepted_before: wp.array(dtype=wp.int32),
+    has_before: int,
+    current_in: wp.array(dtype=vec32),
+    current_out: wp.array(dtype=vec32),
+    poses_in: wp.array(dtype=wp.mat44),
+    converge_rotation: float,
+    converge_translation: float,
+    converge_cost: float,
+    converged: wp.array(dtype=wp.int32),
+):
+    """Per object, from the last iteration (its step, status and acceptance, the normal equations at the pose it
+    started from and at the final pose): 1 where the step was taken (``STEP_OK`` / ``STEP_CLIPPED``) and either
+    it was small (rotation below ``converge_rotation`` radians, translation below ``converge_translation`` times
+    the depth), or it was accepted and changed the image cost by less than ``converge_cost`` (relative), or it
+    and the one before it (``has_before``: the level has one) were both rejected (no nearby pose is better)."""
     b = wp.tid()
-    dest[b] = source[b]
-
-
-@wp.kernel
-def copy_floats(source: wp.array(dtype=float), dest: wp.array(dtype=float)):
-    """``dest[b] = source[b]`` (differentiable)."""
-    b = wp.tid()
-    dest[b] = source[b]
+    code = status[b]
+    step = steps[b]
+    depth = wp.abs(poses_in[b][2, 3])
+    small_step = (wp.length(wp.vec3(step[0], step[1], step[2])) < converge_rotation
+                  and wp.length(wp.vec3(step[3], step[4], step[5])) < converge_translation * depth)
+    before = image_cost(current_in[b])
+    change = wp.abs(before - image_cost(current_out[b])) / wp.max(wp.abs(before), 1.0e-30)
+    small_change = accepted[b] != 0 and change < converge_cost
+    stuck = has_before != 0 and accepted[b] == 0 and accepted_before[b] == 0
+    flag = int(0)
+    if (code == STEP_OK or code == STEP_CLIPPED) and (small_step or small_change or stuck):
+        flag = 1
+    converged[b] = flag

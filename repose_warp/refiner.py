@@ -6,11 +6,14 @@ buffers stay allocated and on CUDA the whole loop is captured once as a CUDA gra
 copied into the graph's buffers first). A Refiner is not shared between threads or streams: build one per
 thread (its calls also hold a process-wide launch lock, see :mod:`repose_warp._warp`).
 
-Per iteration ``i`` (:class:`IterationBuffers`): render at ``history[i]`` (:class:`~repose_warp.render.RenderBuffers`),
-central-difference gradients (``grad_u``, ``grad_v``), reduced normal equations (``normal_eqs[i]``), then the
-damped solve and pose update into ``history[i + 1]``, ``steps[i]``, ``status[i]``.
+Per pyramid level (coarse levels pool the finest level's image inside the loop), a render and reduction at the
+level's initial pose, then per iteration ``i`` (:class:`IterationBuffers`): the damped solve for a candidate pose,
+its render (:class:`~repose_warp.render.RenderBuffers`) and reduced normal equations (the central-difference
+image gradient computed inside the reduction), then the accept / reject kernel into ``history[i + 1]``,
+``steps[i]``, ``status[i]``. The records of all levels share one set of buffers (:meth:`Refiner._allocate_records`),
+so a call reads its :class:`RefineResult` with a few tensor operations and no host synchronisation.
 
-``differentiable=True`` (training): every iteration gets its own render and gradient buffers, each float
+``differentiable=True`` (training): every iteration gets its own render buffers, each float
 buffer with a gradient buffer, so that Warp's tape replays the adjoints against the values each iteration
 really used; a call whose inputs require grad runs as a ``torch.autograd.Function``.
 """
@@ -28,7 +31,7 @@ import warp as wp
 from . import _checks
 from ._warp import DeviceArray, on_stream, torch_stream, warp_session, wp_device, wp_view
 from .batch import MeshBatch
-from .kernels import gradient, normal_eqs, solve
+from .kernels import normal_eqs, pyramid, solve
 from .kernels.solve import STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR
 from .lm import LMOptions, NormalEquations, image_cost, pyramid_levels, residual_and_count, unpack_normal_equations
 from .render import RenderBuffers
@@ -116,20 +119,11 @@ class Linearization:
 
 
 @dataclass
-class WorkBuffers:
-    """The images one render computes: the render and the central-difference gradients (pixels, d)."""
-
-    render: RenderBuffers
-    grad_u: DeviceArray
-    grad_v: DeviceArray
-
-
-@dataclass
 class IterationBuffers:
     """Warp views of what iteration ``i`` of a level reads and writes. ``work`` holds the candidate's render
     (shared by all iterations unless the refiner is differentiable)."""
 
-    work: WorkBuffers
+    work: RenderBuffers
     pose_in: wp.array  # (B,) mat44, history[i]
     candidate: wp.array  # (B,) mat44, the pose the step proposes
     pose_out: wp.array  # (B,) mat44, history[i + 1]
@@ -160,7 +154,8 @@ def scale_intrinsics(K: torch.Tensor, factor: int) -> torch.Tensor:
 
 def pool_level(feature_map: torch.Tensor, target_mask, factor: int):
     """(B, H, W, d) features and optional (B, H, W) bool mask averaged over ``factor x factor`` blocks (the mask
-    keeps the blocks that are at least half inside)."""
+    keeps the blocks that are at least half inside): what :mod:`repose_warp.kernels.pyramid` computes inside the
+    loop, in torch (for tests and inspection)."""
     if factor == 1:
         return feature_map, target_mask
     f = torch.nn.functional.avg_pool2d(feature_map.permute(0, 3, 1, 2), factor).permute(0, 2, 3, 1).contiguous()
@@ -171,13 +166,17 @@ def pool_level(feature_map: torch.Tensor, target_mask, factor: int):
 
 
 class _Level:
-    """Buffers and launches of one pyramid level (one image size, its iterations)."""
+    """Buffers and launches of one pyramid level (one image size, its iterations).
 
-    def __init__(self, refiner: "Refiner", factor: int, iterations: int):
+    The loop's per-iteration records (poses, normal equations, damping, steps, status) live in the refiner's
+    buffers, laid out over all levels (see :class:`Refiner`); a level holds views of its rows, its images (the
+    target, the mask, the renders) and its candidates."""
+
+    def __init__(self, refiner: "Refiner", index: int, factor: int, iterations: int, start: int):
         # a weak reference: a cycle level <-> refiner would keep the buffers alive until a full garbage collection
         r = self.refiner = weakref.proxy(refiner)
         batch, dev, d = r.batch, r.batch.device, r.channels
-        self.factor, self.iterations = factor, iterations
+        self.index, self.factor, self.iterations, self.start = index, factor, iterations, start
         self.position = "single"  # or "coarse" / "finest" of a pyramid (set by the refiner)
         self.height, self.width = r.height // factor, r.width // factor
         B, n, T, diff = batch.batch, batch.batch * self.height * self.width, iterations, r.differentiable
@@ -187,86 +186,78 @@ class _Level:
 
         self.target = array((n, d))
         self.target_mask = array((n,), dtype=torch.uint8, fill=1)
-        self.intrinsics = array((B, 3, 3), wp_dtype=wp.mat33)
-        self.history = torch.zeros(T + 1, B, 4, 4, dtype=torch.float32, device=dev)
+        self.intrinsics = wp_view(r.intrinsics[index], wp.mat33, r.intrinsics_grad[index] if diff else None)
         self.candidates = torch.zeros(T, B, 4, 4, dtype=torch.float32, device=dev)
-        self.reduced = torch.zeros(T + 1, B, normal_eqs.NORMAL_EQ_SIZE, dtype=torch.float32, device=dev)
-        self.current = torch.zeros(T, B, normal_eqs.NORMAL_EQ_SIZE, dtype=torch.float32, device=dev)
-        self.damping = torch.zeros(T + 1, B, dtype=torch.float32, device=dev)
-        self.steps = torch.zeros(T, B, 6, dtype=torch.float32, device=dev)
-        self.status = torch.zeros(T, B, dtype=torch.int32, device=dev)
-        self.accepted = torch.zeros(T, B, dtype=torch.int32, device=dev)
-        self.gained = torch.zeros(T, B, dtype=torch.int32, device=dev)
+        self.candidates_grad = torch.zeros_like(self.candidates) if diff else None
         self._ones = torch.ones(B, dtype=torch.int32, device=dev)  # "before" the level's first iteration
-        self.grads = {name: torch.zeros_like(getattr(self, name)) if diff else None
-                      for name in ("history", "candidates", "reduced", "current", "damping")}
         self.pixels_padded = int(math.ceil(self.height * self.width / BLOCK_DIM) * BLOCK_DIM)
 
-        def view(name, k, dtype=None):
-            g = self.grads[name]
-            return wp_view(getattr(self, name)[k], dtype, None if g is None else g[k])
+        def row(name, k, dtype=None):
+            t, g = getattr(r, name), getattr(r, name + "_grad", None)
+            return wp_view(t[k], dtype, None if g is None else g[k])
 
-        def work():
-            return WorkBuffers(RenderBuffers(batch, self.height, self.width, d, diff), array((n, d)), array((n, d)))
+        def candidate(k):
+            return wp_view(self.candidates[k], wp.mat44, None if self.candidates_grad is None else self.candidates_grad[k])
 
-        works = [work() for _ in range(T + 1 if diff else 1)]
+        works = [RenderBuffers(batch, self.height, self.width, d, diff) for _ in range(T + 1 if diff else 1)]
+        # rows of the refiner's buffers (Refiner: layout): accumulated normal equations at the level's initial pose
+        # and at each candidate, the kept ones after each iteration, the damping before and after each iteration
+        acc, kept, damp = start + index, r.kept_rows + start, start + index
         self.initial_work = works[0]
-        self.initial_pose = view("history", 0, wp.mat44)
-        self.initial_reduced = view("reduced", 0, normal_eqs.vec32)
-        self.initial_damping = view("damping", 0)
-        # normal equations at history[k]: the initial reduction for k = 0, then what each accept kernel kept
-        current_out = [view("current", k, normal_eqs.vec32) for k in range(T)]
+        self.initial_pose = row("history", start, wp.mat44)
+        self.initial_reduced = row("neq", acc, normal_eqs.vec32)
+        current_out = [row("neq", kept + k, normal_eqs.vec32) for k in range(T)]
         current_in = [self.initial_reduced] + current_out[:-1]
         self.iterations_buffers = [
             IterationBuffers(
-                work=works[k + 1 if diff else 0], pose_in=view("history", k, wp.mat44),
-                candidate=view("candidates", k, wp.mat44), pose_out=view("history", k + 1, wp.mat44),
-                current_in=current_in[k], reduced=view("reduced", k + 1, normal_eqs.vec32), current_out=current_out[k],
-                damping_in=view("damping", k), damping_out=view("damping", k + 1),
-                steps=wp_view(self.steps[k], wp.spatial_vector), status=wp_view(self.status[k]),
-                accepted=wp_view(self.accepted[k]),
-                gained_before=wp_view(self.gained[k - 1] if k else self._ones),
-                accepted_before=wp_view(self.accepted[k - 1] if k else self._ones), gained=wp_view(self.gained[k]))
+                work=works[k + 1 if diff else 0], pose_in=row("history", start + k, wp.mat44),
+                candidate=candidate(k), pose_out=row("history", start + k + 1, wp.mat44),
+                current_in=current_in[k], reduced=row("neq", acc + 1 + k, normal_eqs.vec32),
+                current_out=current_out[k], damping_in=row("damping_rows", damp + k),
+                damping_out=row("damping_rows", damp + k + 1),
+                steps=wp_view(r.steps[start + k], wp.spatial_vector), status=wp_view(r.status[start + k]),
+                accepted=wp_view(r.accepted[start + k]),
+                gained_before=wp_view(r.gained[start + k - 1] if k else self._ones),
+                accepted_before=wp_view(r.accepted[start + k - 1] if k else self._ones),
+                gained=wp_view(r.gained[start + k]))
             for k in range(T)]
+        self._works = works
 
     def arrays(self) -> list[DeviceArray]:
-        out = [self.target, self.target_mask, self.intrinsics]
-        works = {id(it.work): it.work for it in self.iterations_buffers}
-        works[id(self.initial_work)] = self.initial_work
-        for w in works.values():
-            out += w.render.arrays() + [w.grad_u, w.grad_v]
+        out = [self.target, self.target_mask]
+        for w in self._works:
+            out += w.arrays()
         return out
 
     def zero_grads(self):
         for a in self.arrays():
             a.zero_grad()
-        for g in self.grads.values():
-            if g is not None:
-                g.zero_()
-
-    def current_costs(self) -> torch.Tensor:
-        """(T + 1, B, NORMAL_EQ_SIZE): the normal equations at each pose of this level's history."""
-        return torch.cat([self.reduced[:1], self.current])
+        if self.candidates_grad is not None:
+            self.candidates_grad.zero_()
 
     # -------------------------------------------------------------------------------------------- launches
     def rule(self, use_mask: bool):
         """This level's pixel rule and M-estimator (:meth:`LMOptions.level_rule`)."""
         return self.refiner.options.level_rule(use_mask, self.position)
 
-    def _render_and_reduce(self, work: WorkBuffers, pose: wp.array, out: wp.array, use_mask: bool):
+    def pool_from(self, finest: "_Level", use_mask: bool):
+        """This level's target (and mask) average-pooled from the finest level's (a coarse level only)."""
+        r = self.refiner
+        wp.launch(pyramid.make_pool_kernel(self.factor, r.channels), dim=self.target.t.shape[0],
+                  device=wp_device(r.batch.device),
+                  inputs=[finest.target.w, finest.target_mask.w, int(use_mask), finest.height, finest.width,
+                          self.target.w, self.target_mask.w])
+
+    def _render_and_reduce(self, work: RenderBuffers, pose: wp.array, out: wp.array, use_mask: bool):
+        """Render at ``pose`` and add its normal equations into ``out`` (zeroed beforehand)."""
         r, opt = self.refiner, self.refiner.options
         rule = self.rule(use_mask)
-        dev = wp_device(r.batch.device)
-        ren = work.render
-        ren.launch(pose, self.intrinsics.w, r.vertex_features.w, float(opt.near), 0.0)
-        wp.launch(gradient.central_differences, dim=(ren.num_pixels, r.channels), device=dev,
-                  inputs=[ren.features.w, self.height, self.width, int(opt.border == "replicate"), work.grad_u.w,
-                          work.grad_v.w])
-        out.zero_()
-        wp.launch(r.accumulate, dim=r.batch.batch * self.pixels_padded, block_dim=BLOCK_DIM, device=dev,
-                  inputs=[ren.face_id.w, self.target_mask.w, int(use_mask), rule.region_code, ren.points.w,
-                          ren.features.w, self.target.w, work.grad_u.w, work.grad_v.w, pose, self.intrinsics.w,
-                          self.height, self.width, self.pixels_padded, rule.robust_code, rule.robust_scale,
+        work.launch(pose, self.intrinsics, r.vertex_features.w, float(opt.near), 0.0)
+        wp.launch(r.accumulate, dim=r.batch.batch * self.pixels_padded, block_dim=BLOCK_DIM,
+                  device=wp_device(r.batch.device),
+                  inputs=[work.face_id.w, self.target_mask.w, int(use_mask), rule.region_code, work.points.w,
+                          work.features.w, self.target.w, pose, self.intrinsics, self.height, self.width,
+                          int(opt.border == "replicate"), self.pixels_padded, rule.robust_code, rule.robust_scale,
                           float(opt.min_gradient), out])
 
     def launch(self, use_mask: bool):
@@ -335,12 +326,13 @@ class Refiner:
         self.differentiable = bool(differentiable)
         self.use_graph = dev.type == "cuda" if use_graph is None else bool(use_graph) and dev.type == "cuda"
         self.vertex_features = DeviceArray((batch.num_vertices, channels), dev, differentiable=self.differentiable)
-        self.damping = DeviceArray((batch.batch,), dev, differentiable=self.differentiable)
         self.accumulate = normal_eqs.make_normal_equations_kernel(channels)
         # levels whose image would be smaller than MIN_LEVEL_SIZE pixels are skipped (their iterations go to the others)
         factors = tuple(f for f in self.options.pyramid if min(H, W) // f >= MIN_LEVEL_SIZE) or (1,)
-        self.levels = [_Level(self, f, t) for f, t in pyramid_levels(self.options.iterations, factors,
-                                                                          self.options.pyramid_split)]
+        self.level_plan = pyramid_levels(self.options.iterations, factors, self.options.pyramid_split)
+        self._allocate_records()
+        starts = [sum(t for _, t in self.level_plan[:k]) for k in range(len(self.level_plan))]
+        self.levels = [_Level(self, k, f, t, start) for k, ((f, t), start) in enumerate(zip(self.level_plan, starts))]
         if len(self.levels) > 1:  # LMOptions.level_rule: which pixels each level uses
             for lv in self.levels[:-1]:
                 lv.position = "coarse"
@@ -349,6 +341,55 @@ class Refiner:
         self._stream = None
         self._generation = 0  # counts differentiable forwards, so a stale backward is detected
         self._awaiting_backward = False
+
+    def _allocate_records(self):
+        """The loop's records, laid out over all levels (T iterations in all, L levels, level k starting at
+        iteration s_k with T_k iterations), so that a call reads its results without gathering them:
+
+        * ``history`` (T + 1, B, 4, 4): row s_k is level k's initial pose, which is level k - 1's final pose;
+        * ``neq`` (2T + L, B, NORMAL_EQ_SIZE): rows s_k + k .. s_k + k + T_k are level k's accumulated normal
+          equations (at its initial pose, then at each candidate; zeroed once per call by one memset), rows
+          T + L + s_k + j the ones kept after its iteration j;
+        * ``damping_rows`` (T + L, B): rows s_k + k .. s_k + k + T_k, the damping before each of level k's
+          iterations and after its last (each level starts from the call's damping);
+        * ``steps``, ``status``, ``accepted``, ``gained`` (T, B, ...): one row per iteration;
+        * ``intrinsics`` (L, B, 3, 3): each level's K, written by one operation per call.
+        """
+        B, dev, diff = self.batch.batch, self.batch.device, self.differentiable
+        plan, T, L = self.level_plan, self.options.iterations, len(self.level_plan)
+        self.kept_rows = T + L
+
+        def zeros(*shape, dtype=torch.float32, grad=False):
+            t = torch.zeros(*shape, dtype=dtype, device=dev)
+            return t, (torch.zeros_like(t) if grad and diff else None)
+
+        self.history, self.history_grad = zeros(T + 1, B, 4, 4, grad=True)
+        self.neq, self.neq_grad = zeros(2 * T + L, B, normal_eqs.NORMAL_EQ_SIZE, grad=True)
+        self.damping_rows, self.damping_rows_grad = zeros(T + L, B, grad=True)
+        self.intrinsics, self.intrinsics_grad = zeros(L, B, 3, 3, grad=True)
+        self.steps = zeros(T, B, 6)[0]
+        self.status, self.accepted, self.gained = (zeros(T, B, dtype=torch.int32)[0] for _ in range(3))
+        self.converged = zeros(B, dtype=torch.int32)[0]
+        self._accumulated = wp_view(self.neq[: T + L])  # zeroed at the start of every loop
+        starts = [sum(t for _, t in plan[:k]) for k in range(L)]
+        # where the result reads its rows: the normal equations at the pose each iteration starts from (on its
+        # level), then at the final pose; the damping each iteration's solve used; each level's first damping row
+        rows = []
+        for k, (_, t) in enumerate(plan):
+            rows += [starts[k] + k] + [self.kept_rows + starts[k] + j - 1 for j in range(1, t)]
+        rows.append(self.kept_rows + T - 1)
+        self._result_rows = torch.tensor(rows, dtype=torch.int64, device=dev)
+        self._damping_used = torch.tensor([starts[k] + k + j for k, (_, t) in enumerate(plan) for j in range(t)],
+                                          dtype=torch.int64, device=dev)
+        self._damping_starts = torch.tensor([starts[k] + k for k in range(L)], dtype=torch.int64, device=dev)
+        self._level_factors = torch.tensor([f for f, t in plan for _ in range(t)], dtype=torch.int64, device=dev)
+        # K of level k = K * scale_k + shift_k (scale_intrinsics as one operation)
+        scale = torch.ones(L, 1, 3, 3, dtype=torch.float32)
+        shift = torch.zeros(L, 1, 3, 3, dtype=torch.float32)
+        for k, (f, _) in enumerate(plan):
+            scale[k, 0, :2] = 1.0 / f
+            shift[k, 0, :2, 2] = -(f - 1) / (2 * f)
+        self._k_scale, self._k_shift = scale.to(dev), shift.to(dev)
 
     @property
     def busy(self) -> bool:
@@ -372,13 +413,12 @@ class Refiner:
         differentiable = self.differentiable and torch.is_grad_enabled() and any(
             t.requires_grad for t in (feature_map, feats, damping, poses_init))
         if differentiable:
-            targets, masks = self._level_inputs(feature_map, target_mask)
-            history = _RefineFunction.apply(feats, damping, poses_init, masks, K, self, *targets)
+            history = _RefineFunction.apply(feats, damping, poses_init, target_mask, K, self, feature_map)
         else:
             with torch.no_grad():
-                self._copy_inputs(*self._level_inputs(feature_map, target_mask), feats, damping, poses_init, K)
+                self._copy_inputs(feature_map, target_mask, feats, damping, poses_init, K)
             self.run(use_mask)
-            history = self._history()
+            history = self.history.clone()
         return self._result(history)
 
     def check_inputs(self, feature_map, vertex_features, poses_init, K, damping=None, target_mask=None,
@@ -396,10 +436,12 @@ class Refiner:
         _checks.check_poses(poses_init, device=device, arg="poses_init", pending=pending)
         if poses_init.shape[0] != B:
             raise ValueError(f"poses_init: {poses_init.shape[0]} poses for a batch of {B}")
-        feats = _checks.as_feature_list(vertex_features, list(self.batch.meshes), device, pending=pending)
-        if feats[0].shape[1] != d:
-            raise ValueError(f"vertex_features: width {feats[0].shape[1]} does not match feature_map's d = {d}")
-        feats = torch.cat(list(feats)) if len(feats) > 1 else feats[0]
+        listed = _checks.as_feature_list(vertex_features, list(self.batch.meshes), device, finite=False)
+        if listed[0].shape[1] != d:
+            raise ValueError(f"vertex_features: width {listed[0].shape[1]} does not match feature_map's d = {d}")
+        feats = torch.cat(list(listed)) if len(listed) > 1 else listed[0]
+        if pending.enabled:  # one finiteness check of the concatenated textures; the message names the culprit
+            pending.add(torch.isfinite(feats).all(), lambda: _checks.first_nonfinite(listed, "vertex_features"))
         K = _checks.check_intrinsics(K, B, device=device, pending=pending).detach()
         damping = _checks.check_damping(self.options.damping if damping is None else damping, B, device, pending)
         if target_mask is not None:
@@ -423,17 +465,17 @@ class Refiner:
         weight = torch.zeros(B * H * W, dtype=torch.float32, device=dev)
         use_mask = target_mask is not None
         with torch.no_grad():
-            self._copy_inputs([feature_map], [target_mask], feats, damping, poses, K)
+            self._copy_inputs(feature_map, target_mask, feats, damping, poses, K)
         with warp_session(), on_stream(dev):
+            lv.initial_reduced.zero_()
             lv._render_and_reduce(lv.initial_work, lv.initial_pose, lv.initial_reduced, use_mask)
-            work = lv.initial_work
-            r, rule = work.render, lv.rule(use_mask)
+            r, rule = lv.initial_work, lv.rule(use_mask)
             wp.launch(normal_eqs.pixel_jacobians, dim=B * H * W, device=wp_device(dev),
                       inputs=[r.face_id.w, lv.target_mask.w, int(use_mask), rule.region_code, r.points.w,
-                              r.features.w, lv.target.w, work.grad_u.w, work.grad_v.w, lv.initial_pose,
-                              lv.intrinsics.w, H, W, d, rule.robust_code, rule.robust_scale],
+                              r.features.w, lv.target.w, lv.initial_pose, lv.intrinsics, H, W,
+                              int(opt.border == "replicate"), d, rule.robust_code, rule.robust_scale],
                       outputs=[wp_view(jac), wp_view(resid), wp_view(weight)])
-        neq: NormalEquations = unpack_normal_equations(lv.reduced[0])
+        neq: NormalEquations = unpack_normal_equations(self.neq[0])
         selected = weight.view(B, H, W) >= 0
         return Linearization(H=neq.H, g=neq.g, cost=neq.cost, pixels=neq.count, informative=neq.informative,
                              jacobian=jac.view(B, H, W, d, 6), residual=resid.view(B, H, W, d),
@@ -441,81 +483,54 @@ class Refiner:
                              image_cost=neq.image_cost)
 
     # ------------------------------------------------------------------------------------------ internals
-    def _history(self) -> torch.Tensor:
-        return torch.cat([self.levels[0].history[:1]] + [lv.history[1:] for lv in self.levels]).clone()
-
     def _result(self, history: torch.Tensor) -> RefineResult:
-        opt = self.options
+        """The call's :class:`RefineResult`, read from the records (fresh tensors; no host synchronisation)."""
+        poses = history[-1]  # outside no_grad: the poses carry the history's autograd graph
         with torch.no_grad():
-            per_level = [lv.current_costs() for lv in self.levels]
-            # at the pose each iteration started from, on that iteration's level; then the final pose
-            starts = torch.cat([c[:-1] for c in per_level])  # (T, B, NORMAL_EQ_SIZE)
-            costs = torch.cat([starts, per_level[-1][-1:]])  # (T + 1, B, NORMAL_EQ_SIZE)
-            residuals, pixels = residual_and_count(starts)
-            mean_costs = image_cost(costs)
-            status = torch.cat([lv.status for lv in self.levels]).to(torch.int64)
-            steps = torch.cat([lv.steps for lv in self.levels])
-            accepted = torch.cat([lv.accepted for lv in self.levels]).bool()
-            gained = torch.cat([lv.gained for lv in self.levels]).bool()
-            damping = torch.cat([lv.damping[:-1] for lv in self.levels])
-            level = torch.cat([torch.full((lv.iterations,), lv.factor, dtype=torch.int64) for lv in self.levels])
-            # convergence on the finest level: a small last proposed step, or a small relative cost change
-            last = self.levels[-1]
-            depth = last.history[-2, :, 2, 3].abs()
-            small_step = ((last.steps[-1, :, :3].norm(dim=-1) < opt.converge_rotation)
-                          & (last.steps[-1, :, 3:].norm(dim=-1) < opt.converge_translation * depth))
-            lc = image_cost(last.current_costs())
-            change = (lc[-2] - lc[-1]).abs() / lc[-2].abs().clamp(min=1e-30)
-            small_change = last.accepted[-1].bool() & (change < opt.converge_cost)
-            taken = (last.status[-1] == STEP_OK) | (last.status[-1] == STEP_CLIPPED)
-            # or no step near the pose lowers the cost: the last two were rejected (damping raised in between)
-            stuck = (~last.accepted[-2:].bool()).all(0) if last.iterations >= 2 else torch.zeros_like(taken)
-            converged = taken & (small_step | small_change | stuck)
-        result = RefineResult(poses=history[-1], history=history, residuals=residuals.clone(), pixels=pixels,
-                              status=status, steps=steps, accepted=accepted, damping=damping, costs=mean_costs,
-                              converged=converged, level=level.to(history.device), gained=gained)
-        if logger.isEnabledFor(logging.INFO):
-            failed = result.failed
-            if bool(failed.any()):
-                logger.info("refine: objects %s kept their initial pose (empty or singular system)",
-                            torch.nonzero(failed).flatten().tolist())
-        return result
+            rows = self.neq.index_select(0, self._result_rows)  # (T + 1, B, NORMAL_EQ_SIZE)
+            residuals, pixels = residual_and_count(rows[:-1])
+            return RefineResult(
+                poses=poses, history=history, residuals=residuals, pixels=pixels,
+                status=self.status.to(torch.int64), steps=self.steps.clone(), accepted=self.accepted.bool(),
+                damping=self.damping_rows.index_select(0, self._damping_used), costs=image_cost(rows),
+                converged=self.converged.bool(), level=self._level_factors.clone(), gained=self.gained.bool())
 
-    def _level_inputs(self, feature_map, target_mask) -> tuple[list, list]:
-        """The feature map and mask of every level (average-pooled; the finest level's are the inputs)."""
-        pooled = [pool_level(feature_map, target_mask, lv.factor) for lv in self.levels]
-        return [p[0] for p in pooled], [p[1] for p in pooled]
-
-    def _copy_inputs(self, targets, masks, vertex_features, damping, poses_init, K):
-        B = self.batch.batch
+    def _copy_inputs(self, feature_map, target_mask, vertex_features, damping, poses_init, K):
+        """Write a call's inputs into the loop's buffers (the finest level's; the coarser levels pool them inside
+        the loop): a handful of copies, whatever the number of levels."""
+        finest = self.levels[-1]
         self.vertex_features.t.copy_(vertex_features)
-        self.damping.t.copy_(damping)
-        self.levels[0].history[0].copy_(poses_init)
-        for lv, fmap, mask in zip(self.levels, targets, masks):
-            lv.target.t.copy_(fmap.reshape(-1, self.channels))
-            if mask is not None:
-                lv.target_mask.t.copy_(mask.reshape(-1))
-            lv.intrinsics.t.copy_(scale_intrinsics(K, lv.factor).expand(B, 3, 3))
-
-    def _arrays(self) -> list[DeviceArray]:
-        return [self.vertex_features, self.damping] + [a for lv in self.levels for a in lv.arrays()]
+        self.damping_rows.index_copy_(0, self._damping_starts, damping.expand(len(self.levels), -1))
+        self.history[0].copy_(poses_init)
+        finest.target.t.view(feature_map.shape).copy_(feature_map)
+        if target_mask is not None:
+            finest.target_mask.t.view(target_mask.shape).copy_(target_mask)
+        torch.addcmul(self._k_shift, K.unsqueeze(0), self._k_scale, out=self.intrinsics)
 
     def _zero_grads(self):
         self.vertex_features.zero_grad()
-        self.damping.zero_grad()
+        for g in (self.history_grad, self.neq_grad, self.damping_rows_grad, self.intrinsics_grad):
+            g.zero_()
         for lv in self.levels:
             lv.zero_grads()
 
     def _launch_all(self, use_mask: bool):
+        """The whole loop: one memset of the accumulated normal equations, the coarse levels' images pooled from
+        the finest level's, each level's iterations (level k starts where level k - 1 ended: the same row of
+        ``history``), then the convergence flags."""
         dev = wp_device(self.batch.device)
-        B = self.batch.batch
-        for k, lv in enumerate(self.levels):
-            # each level starts from the previous level's final pose and from the input damping
-            source = self.levels[k - 1].iterations_buffers[-1].pose_out if k else None
-            if source is not None:
-                wp.launch(solve.copy_poses, dim=B, device=dev, inputs=[source], outputs=[lv.initial_pose])
-            wp.launch(solve.copy_floats, dim=B, device=dev, inputs=[self.damping.w], outputs=[lv.initial_damping])
+        B, finest = self.batch.batch, self.levels[-1]
+        self._accumulated.zero_()
+        for lv in self.levels[:-1]:
+            lv.pool_from(finest, use_mask)
+        for lv in self.levels:
             lv.launch(use_mask)
+        last = finest.iterations_buffers
+        wp.launch(solve.convergence_flags, dim=B, device=dev, record_tape=False,
+                  inputs=[last[-1].steps, last[-1].status, last[-1].accepted, last[-2 if len(last) > 1 else -1].accepted,
+                          int(len(last) > 1), last[-1].current_in, last[-1].current_out, last[-1].pose_in,
+                          float(self.options.converge_rotation), float(self.options.converge_translation),
+                          float(self.options.converge_cost), wp_view(self.converged)])
 
     def run(self, use_mask: bool = False):
         """Launch the loop on the buffers as they are (inputs already copied): on the CPU directly, on CUDA
@@ -557,23 +572,23 @@ class Refiner:
 class _RefineFunction(torch.autograd.Function):
     """The unrolled refinement as a torch op: forward records Warp's tape, backward replays its adjoints.
 
-    Inputs: vertex_features (V,d) (all objects concatenated), damping (B,), poses_init (B,4,4), and the feature
-    map of every pyramid level (B,H_l,W_l,d) (average-pooled by torch, so their gradients reach the input
-    map); output: the pose history (T+1, B, 4, 4). Gradients flow to all of them: through each accepted step,
+    Inputs: vertex_features (V,d) (all objects concatenated), damping (B,), poses_init (B,4,4), the target mask
+    (or None), K and the feature map (B,H,W,d) (the coarse levels pool it inside the loop, under the tape, so
+    their gradients reach it); output: the pose history (T+1, B, 4, 4). Gradients flow to all of them: through each accepted step,
     and through the kept pose of each rejected one (a rejected candidate's render gets none).
     """
 
     @staticmethod
-    def forward(ctx, vertex_features, damping, poses_init, masks, K, refiner, *targets):
-        refiner._copy_inputs(targets, masks, vertex_features, damping, poses_init, K)
+    def forward(ctx, vertex_features, damping, poses_init, mask, K, refiner, feature_map):
+        refiner._copy_inputs(feature_map, mask, vertex_features, damping, poses_init, K)
         refiner._zero_grads()
         refiner._generation += 1
         refiner._awaiting_backward = True
         ctx.generation = refiner._generation
-        ctx.tape = refiner._run_recorded(masks[0] is not None)
+        ctx.tape = refiner._run_recorded(mask is not None)
         ctx.refiner = refiner
-        ctx.shapes = [t.shape for t in targets]
-        return refiner._history()
+        ctx.shape = feature_map.shape
+        return refiner.history.clone()
 
     @staticmethod
     def backward(ctx, grad_history):
@@ -582,14 +597,10 @@ class _RefineFunction(torch.autograd.Function):
             raise RuntimeError("Refiner: its buffers were reused by a later differentiable call before this "
                                "backward; use one Refiner per refinement in a graph (repose_warp.refine does)")
         r._zero_grads()
-        # the concatenated history: level 0's poses, then each level's iterates
-        r.levels[0].grads["history"][0].copy_(grad_history[0])
-        k = 1
-        for lv in r.levels:
-            lv.grads["history"][1:].add_(grad_history[k : k + lv.iterations])
-            k += lv.iterations
+        r.history_grad.copy_(grad_history)
         r._backward(ctx.tape)
         r._awaiting_backward = False
-        targets = [lv.target.grad.view(shape).clone() for lv, shape in zip(r.levels, ctx.shapes)]
-        return (r.vertex_features.grad.clone(), r.damping.grad.clone(), r.levels[0].grads["history"][0].clone(),
-                None, None, None, *targets)
+        # each level starts from the call's damping: its gradient is the sum over the levels' first rows
+        damping = r.damping_rows_grad.index_select(0, r._damping_starts).sum(0)
+        return (r.vertex_features.grad.clone(), damping, r.history_grad[0].clone(), None, None, None,
+                r.levels[-1].target.grad.view(ctx.shape).clone())

@@ -149,9 +149,45 @@ def test_pyramid_level_is_a_render_at_scaled_intrinsics(rwd, duck):
                          differentiable=True)
     refiner(target.features.to(TEST_DEVICE), feats.to(TEST_DEVICE), gt.to(TEST_DEVICE), K.to(TEST_DEVICE))
     level = refiner.levels[0]
-    ours = level.initial_work.render.features.t.view(3, SIZE[0] // 4, SIZE[1] // 4, 3).cpu()
+    ours = level.initial_work.features.t.view(3, SIZE[0] // 4, SIZE[1] // 4, 3).cpu()
     assert torch.allclose(ours, rwd.render(duck, feats, gt, scale_intrinsics(K, 4), (SIZE[0] // 4, SIZE[1] // 4)).features,
                           atol=1e-6)
+
+
+@pytest.mark.parametrize("factor,size", [(2, (17, 23)), (4, (32, 40)), (3, (20, 16))])
+def test_pool_kernel_matches_torch_avg_pool(factor, size):
+    """The in-loop pooling kernel against torch's avg_pool2d (values, the half-inside mask rule, a remainder
+    dropped), and its adjoint under Warp's tape against torch autograd."""
+    import warp as wp
+
+    from repose_warp._warp import on_stream, warp_session, wp_view
+    from repose_warp.kernels.pyramid import make_pool_kernel
+
+    gen = torch.Generator().manual_seed(factor)
+    B, (H, W), d = 2, size, 3
+    feats = torch.rand(B, H, W, d, generator=gen, dtype=torch.float32).to(TEST_DEVICE)
+    mask = (torch.rand(B, H, W, generator=gen) > 0.4).to(TEST_DEVICE)
+    h, w = H // factor, W // factor
+    ref_f, ref_m = pool_level(feats, mask, factor)
+    out_f = torch.zeros(B * h * w, d, device=TEST_DEVICE)
+    out_m = torch.zeros(B * h * w, dtype=torch.uint8, device=TEST_DEVICE)
+    grad_in, grad_out = torch.zeros_like(feats), torch.zeros_like(out_f)
+    src = wp_view(feats.reshape(-1, d), None, grad_in.reshape(-1, d))
+    dst = wp_view(out_f, None, grad_out)
+    with warp_session(), on_stream(feats.device):
+        tape = wp.Tape()
+        with tape:
+            wp.launch(make_pool_kernel(factor, d), dim=B * h * w, device=str(feats.device),
+                      inputs=[src, wp_view(mask.to(torch.uint8).reshape(-1)), 1, H, W, dst, wp_view(out_m)])
+        upstream = torch.rand(B * h * w, d, generator=gen).to(TEST_DEVICE)
+        grad_out.copy_(upstream)
+        tape.backward()
+    assert torch.allclose(out_f.view(B, h, w, d), ref_f, atol=1e-6)
+    assert torch.equal(out_m.view(B, h, w).bool(), ref_m)
+    x = feats.clone().requires_grad_(True)
+    (pool_level(x, None, factor)[0] * upstream.view(B, h, w, d)).sum().backward()
+    assert torch.allclose(grad_in, x.grad, atol=1e-6)
+    assert float(x.grad[:, h * factor:].abs().sum() + x.grad[:, :, w * factor:].abs().sum()) == 0.0
 
 
 def test_pyramid_splits_share_out_every_iteration():
