@@ -127,6 +127,91 @@ def bench_case(meshes, batch, size, iterations, device, warmup, repeats):
     return row
 
 
+def _trace_events(prof) -> list:
+    """The events of a finished ``torch.profiler`` run, from its Chrome trace (every CUDA kernel is there, those
+    that Warp launches through the driver API included)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "trace.json")
+        prof.export_chrome_trace(path)
+        with open(path) as f:
+            return [e for e in json.load(f).get("traceEvents", []) if e.get("ph") == "X"]
+
+
+def _summarise_trace(events: list, top: int) -> dict:
+    """Kernels (GPU time), host API calls (launches, copies, synchronisations) and the torch operators with the
+    most host time of a trace, each ``[(name, calls, total us), ...]`` sorted by total time."""
+    def table(cats, key=lambda e: e["name"]):
+        acc = {}
+        for e in events:
+            if e.get("cat") in cats:
+                n, t = acc.get(key(e), (0, 0.0))
+                acc[key(e)] = (n + 1, t + float(e.get("dur", 0.0)))
+        return sorted(([k, n, round(t, 1)] for k, (n, t) in acc.items()), key=lambda r: -r[2])
+
+    kernels = table(("kernel", "gpu_memset", "gpu_memcpy"),
+                    key=lambda e: e["name"].split("_cuda_kernel_forward")[0].split("(")[0][:60])
+    api = table(("cuda_runtime", "cuda_driver"))
+    ops = table(("cpu_op",))
+    return {"gpu": kernels[:top], "gpu_total_us": round(sum(r[2] for r in kernels), 1),
+            "gpu_launches": sum(r[1] for r in kernels), "api": api[:top],
+            "launch_calls": sum(r[1] for r in api if "Launch" in r[0]), "torch_ops": ops[:top],
+            "torch_op_calls": sum(r[1] for r in ops)}
+
+
+def profile_case(meshes, batch, size, iterations, device, top: int = 15) -> dict:
+    """Where one call's time goes: the loop launched without a graph (each kernel's GPU time), one ``refine()``
+    call and one ``Refiner`` call with ``validate=False`` (host API calls, torch operators, wall time)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    import repose_warp as rw
+
+    objs, feats, poses, K, target, init = make_case(meshes, batch, size, device=device)
+    fmap, mask = target.features.to(device), target.mask.to(device)
+    feats_d, init_d, K_d = [f.to(device) for f in feats], init.to(device), K.to(device)
+    options = rw.LMOptions(iterations=iterations)
+    mesh_batch = rw.MeshBatch(objs, device)
+    cuda = device.type == "cuda"
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    eager = rw.Refiner(mesh_batch, size, 3, options, use_graph=False)
+    graph = rw.Refiner(mesh_batch, size, 3, options)
+    calls = {
+        "loop_eager": lambda: eager.run(use_mask=True),
+        "refine_call": lambda: rw.refine(fmap, objs, feats_d, init_d, K_d, options=options, target_mask=mask),
+        "refiner_novalidate": lambda: graph(fmap, feats_d, init_d, K_d, target_mask=mask, validate=False),
+    }
+    eager(fmap, feats_d, init_d, K_d, target_mask=mask)
+    out = {"batch": batch, "height": size[0], "width": size[1], "iterations": iterations}
+    for name, fn in calls.items():
+        for _ in range(5):  # warm-up: modules loaded, graphs captured, caches filled
+            fn()
+        if cuda:
+            torch.cuda.synchronize()
+        with profile(activities=activities) as prof:
+            t0 = time.perf_counter()
+            fn()
+            if cuda:
+                torch.cuda.synchronize()
+            wall = (time.perf_counter() - t0) * 1e3
+        out[name] = {"wall_ms": round(wall, 3), **_summarise_trace(_trace_events(prof), top)}
+    return out
+
+
+def print_profile(prof: dict) -> None:
+    """Markdown tables of :func:`profile_case`'s result."""
+    print(f"# profile: {prof['batch']} objects, {prof['height']}x{prof['width']}, {prof['iterations']} iterations")
+    for name in ("loop_eager", "refine_call", "refiner_novalidate"):
+        p = prof[name]
+        print(f"\n## {name}: wall {p['wall_ms']:.3f} ms (profiled), GPU busy {p['gpu_total_us']:.1f} us in "
+              f"{p['gpu_launches']} kernels/copies, {p['launch_calls']} launch calls, {p['torch_op_calls']} torch ops")
+        for title, rows in (("GPU", p["gpu"]), ("host API", p["api"]), ("torch ops (host)", p["torch_ops"])):
+            if rows:
+                print(f"\n| {title} | calls | total us |\n|---|---|---|")
+                for r in rows:
+                    print(f"| {r[0]} | {r[1]} | {r[2]:.1f} |")
+
+
 def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, device, warmup, repeats, width=64):
     """The whole RePOSE inference on one frame: the U-Net once on a (H, W) frame (untrained weights, bf16 +
     channels-last on CUDA), then ``objects`` objects refined against windows of its features
@@ -182,6 +267,10 @@ def main(argv=None) -> int:
                     help="time the whole RePOSE inference instead (U-Net once per frame + the objects' refinement, "
                          "untrained weights): --batches objects per frame, --sizes frame sizes")
     ap.add_argument("--crop", type=int, default=256, help="--pipeline: window of features per object")
+    ap.add_argument("--profile", action="store_true",
+                    help="instead of timing, profile one call per --batches and --sizes (torch.profiler: each "
+                         "kernel's GPU time of the loop launched without a graph; host API calls and torch operators "
+                         "of a refine() call and of a Refiner call with validate=False); the JSON holds the tables")
     ap.add_argument("--json", default="bench_results.json", help="where to write the JSON results (replaced if it "
                     "exists, atomically)")
     args = ap.parse_args(argv)
@@ -202,7 +291,11 @@ def main(argv=None) -> int:
     meshes = [rw.load_mesh(p, scale=0.001) for p in paths]
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes]
     rows = []
-    for size in sizes:
+    if args.profile:
+        rows = [profile_case(meshes, b, s, args.iterations, device) for s in sizes for b in args.batches]
+        for r in rows:
+            print_profile(r)
+    for size in sizes if not args.profile else []:
         for batch in args.batches:
             logger.info("timing %s %d at %dx%d ...", "objects" if args.pipeline else "batch", batch, size[1], size[0])
             if args.pipeline:
@@ -217,6 +310,9 @@ def main(argv=None) -> int:
 
     replaced = os.path.exists(args.json)
     atomic_write_bytes(args.json, json.dumps({"meta": meta, "rows": rows}, indent=1).encode(), overwrite=True)
+    if args.profile:
+        print(f"wrote {args.json}{' (replaced)' if replaced else ''}")
+        return 0
     if args.pipeline:
         cols = ["objects", "height", "width", "crop", "unet_ms", "pipeline_ms", "frames_per_s", "per_object_crops_ms"]
     else:

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # On the GPU machine (after the Warp bundle is staged into /tmp/rw_site): the measurements that fit a few
-# minutes: CPU/CUDA agreement, the graph-capture test, `repose-warp bench` (the refinement loop at 256x256 and
-# 640x480), `bench --pipeline` (U-Net once per frame + 5 objects) and a training step's parts (both stages).
+# minutes: CPU/CUDA agreement, the CUDA tests (CUDA_TESTS, TEST_TIMEOUT), `repose-warp bench` (the refinement loop
+# at 256x256 and 640x480; REPEATS), `bench --profile` (where one call's time goes), `bench --pipeline` (U-Net once
+# per frame + 5 objects) and a training step's parts (both stages).
 # Usage: bash scripts/gpu_quick.sh DATA_DIR CPU_REFERENCE.pt
 # Results and full logs go into one archive, $OUT/gpu_quick.tgz (the device tool brings back at most 8 files);
 # the summaries are printed.
@@ -20,10 +21,14 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 cd /tmp
 python "$REPO/scripts/cpu_cuda_agreement.py" check "$REF" --mesh "$DATA/linemod/models/obj_000009.ply" 2>&1 | quiet | tee "$OUT/agreement.log" | tail -3
 rm -rf /tmp/rw_tests && cp -r "$REPO/tests" /tmp/rw_tests
-(cd /tmp/rw_tests && REPOSE_WARP_TEST_DEVICE=cuda REPOSE_WARP_DATA="$DATA" timeout 90 python -m pytest -q -p no:cacheprovider \
-  test_cuda.py test_step_control.py 2>&1 | quiet > "$OUT/tests_cuda.log")
+(cd /tmp/rw_tests && REPOSE_WARP_TEST_DEVICE=cuda REPOSE_WARP_DATA="$DATA" timeout "${TEST_TIMEOUT:-240}" python -m pytest -q \
+  -p no:cacheprovider ${CUDA_TESTS:-test_cuda.py test_step_control.py test_autograd.py test_refine.py test_jacobian.py} 2>&1 \
+  | quiet > "$OUT/tests_cuda.log")
 grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/tests_cuda.log" | tail -8
-python -m repose_warp.bench --device cuda --data "$DATA/linemod/models" --repeats 50 --json "$OUT/bench.json" 2>&1 | quiet | tee "$OUT/bench.log" | tail -9
+python -m repose_warp.bench --device cuda --data "$DATA/linemod/models" --repeats "${REPEATS:-50}" --json "$OUT/bench.json" 2>&1 | quiet | tee "$OUT/bench.log" | tail -9
+python -m repose_warp.bench --profile --device cuda --data "$DATA/linemod/models" --batches 1 5 --sizes 256x256 \
+  --json "$OUT/profile.json" 2>&1 | quiet > "$OUT/profile.log"
+grep "^## " "$OUT/profile.log"
 python -m repose_warp.bench --pipeline --device cuda --data "$DATA/linemod/models" --batches 1 5 --sizes 480x640 \
   --repeats 30 --json "$OUT/pipeline.json" 2>&1 | quiet | tee "$OUT/pipeline.log" | tail -4
 for stage in features refine; do

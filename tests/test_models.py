@@ -107,6 +107,26 @@ def test_texture_net():
     assert t.latent.grad.abs().sum() > 0 and t.mlp[2].weight.grad[:, 6:].abs().sum() > 0
 
 
+def test_textures_start_as_coordinates_or_vertex_colours():
+    import numpy as np
+
+    mesh = ellipsoid_mesh(rings=6, segments=8)
+    colours = np.random.default_rng(0).random((mesh.num_vertices, 3)).astype(np.float32)
+    coloured = rw.Mesh(mesh.vertices, mesh.faces, colors=colours, name="coloured")
+    plain = rw.Mesh(mesh.vertices, mesh.faces, name="plain")  # no colours: grey
+    model = RePOSE({"coloured": coloured, "plain": plain}, width=8, texture_init="colors")
+    feats = dict(zip(["coloured", "plain"], model.vertex_features(["coloured", "plain"])))
+    assert torch.allclose(feats["coloured"], torch.from_numpy(colours) - 0.5, atol=1e-6)
+    assert torch.allclose(feats["plain"], torch.full_like(feats["plain"], 0.1), atol=1e-6)
+    assert model.architecture()["texture_init"] == "colors"
+    default = RePOSE({"coloured": coloured}, width=8)
+    expected = torch.from_numpy(coloured.normalized_coordinates()) - 0.5
+    assert torch.allclose(default.vertex_features(["coloured"])[0], expected, atol=1e-6)
+    assert default.architecture()["texture_init"] == "coordinates"
+    with pytest.raises(ValueError, match="texture_init"):
+        RePOSE({"coloured": coloured}, width=8, texture_init="rgb")
+
+
 def test_repose_gradients_reach_every_learned_part(rwd):
     blob = ellipsoid_mesh(rings=8, segments=12)
     dev = torch.device(TEST_DEVICE)

@@ -40,6 +40,8 @@ def test_bad_configs_give_clear_errors(tmp_path):
         tiny(tmp_path, feature_steps=-1).validate()
     with pytest.raises(ValueError, match="mask_weight"):
         tiny(tmp_path, mask_weight=float("nan")).validate()
+    with pytest.raises(ValueError, match="texture_init"):
+        tiny(tmp_path, texture_init="rgb").validate()
     with pytest.raises(ValueError, match="unknown LineMOD object"):
         T.build(tiny(tmp_path, objects=["teapot"]))
     with pytest.raises(FileNotFoundError):

@@ -16,6 +16,23 @@ from .texture import TextureNet
 from .unet import UNet
 
 MASK_MODES = ("soft", "hard", "none")
+# what the textures start as (minus 0.5): the normalised object coordinates, or the meshes' vertex colours (the
+# U-Net then regresses the object's unshaded colour, a local task; BENCHMARKS.md, "Colour textures")
+TEXTURE_INITS = ("coordinates", "colors")
+
+
+def initial_texture(mesh: Mesh, texture_init: str) -> torch.Tensor:
+    """(N, 3) float32 starting texture of ``mesh`` for ``texture_init`` (a key of :data:`TEXTURE_INITS`), in
+    [-0.5, 0.5]: normalised coordinates or vertex colours (grey where the mesh has none), minus 0.5."""
+    import numpy as np
+
+    if texture_init == "coordinates":
+        base = mesh.normalized_coordinates()
+    elif texture_init == "colors":
+        base = mesh.colors if mesh.colors is not None else np.full((mesh.num_vertices, 3), 0.6, np.float32)
+    else:
+        raise ValueError(f"texture_init: expected one of {TEXTURE_INITS}, got {texture_init!r}")
+    return torch.from_numpy(np.array(base, dtype=np.float32)) - 0.5
 # The LM sees the object at this level above the renderer's zero background: textures and F_inp are offset by it
 # (textures start at the normalised coordinates - 0.5, so the object's centre would otherwise look like background)
 OBJECT_LEVEL = 1.0
@@ -47,6 +64,9 @@ class RePOSE(nn.Module):
         channels: feature width d. iterations: LM iterations unrolled in ``forward``.
         width: channel width of the ResNet-18 encoder (64: ResNet-18 itself, whose torchvision weights load
             with :meth:`load_encoder_weights`).
+        texture_init: what the textures start as, a key of :data:`TEXTURE_INITS` (:func:`initial_texture`):
+            ``"coordinates"`` (the normalised object coordinates, the default) or ``"colors"`` (the meshes' vertex
+            colours).
         amp: on CUDA, run the U-Net in bf16 autocast with channels-last tensors (the refinement stays float32).
         refine_options: fields of :class:`repose_warp.LMOptions` (region, trust region, ...); by default the
             robust loop of :class:`~repose_warp.LMOptions` with ``region="interior"`` on every level and
@@ -65,17 +85,20 @@ class RePOSE(nn.Module):
     """
 
     def __init__(self, meshes: dict[str, Mesh], channels: int = 3, iterations: int = 5, width: int = 64,
-                 amp: bool = False, **refine_options):
+                 amp: bool = False, texture_init: str = "coordinates", **refine_options):
         super().__init__()
         if not meshes:
             raise ValueError("meshes: at least one object is needed")
         self.meshes = dict(meshes)
+        if texture_init not in TEXTURE_INITS:
+            raise ValueError(f"texture_init: expected one of {TEXTURE_INITS}, got {texture_init!r}")
         self.channels, self.iterations, self.width, self.amp = channels, iterations, width, bool(amp)
+        self.texture_init = texture_init
         self.unet = UNet(channels, width=width)
-        # latents start as the normalised object coordinates: a smooth texture on which LM already converges
-        # geometrically (random latents work too, but train slower)
+        # latents start as a texture on which the LM already converges geometrically (random latents work too,
+        # but train slower)
         self.textures = nn.ModuleDict({
-            name: TextureNet(m.num_vertices, channels, init=torch.from_numpy(m.normalized_coordinates()) - 0.5)
+            name: TextureNet(m.num_vertices, channels, init=initial_texture(m, texture_init))
             for name, m in self.meshes.items()})
         self.damping = LearnedDamping(initial=1.0)  # heavy at first: untrained features must not move poses far
         self.refine_options = dict(refine_options)
@@ -110,9 +133,10 @@ class RePOSE(nn.Module):
 
     def architecture(self) -> dict:
         """What building this model again takes (plain types): objects with their vertex counts, channels,
-        iterations, width, refine options."""
+        iterations, width, texture initialisation, refine options."""
         return {"objects": {n: int(m.num_vertices) for n, m in self.meshes.items()}, "channels": self.channels,
-                "iterations": self.iterations, "width": self.width, "refine_options": dict(self.refine_options)}
+                "iterations": self.iterations, "width": self.width, "texture_init": self.texture_init,
+                "refine_options": dict(self.refine_options)}
 
     def load_encoder_weights(self, source) -> list:
         """Initialise the encoder from a torchvision-format ResNet-18 state dict (path or dict); returns the

@@ -38,6 +38,7 @@ class TrainConfig:
     image_scale: float = 1.0  # scale of the LineMOD camera (0.5: objects half as large, for CPU runs)
     width: int = 64
     channels: int = 3
+    texture_init: str = "coordinates"  # what the textures start as: "coordinates" or "colors" (RePOSE)
     encoder_weights: str = ""  # a torchvision-format ResNet-18 state dict to start the encoder from
     amp: bool = True  # bf16 autocast + channels-last for the U-Net on CUDA
     region: str = "interior"  # pixel rule of the LM normal equations (see repose_warp.REGIONS)
@@ -90,6 +91,10 @@ class TrainConfig:
             raise ValueError("objects: name at least one LineMOD object")
         if self.region not in REGIONS:
             raise ValueError(f"region: expected one of {sorted(REGIONS)}, got {self.region!r}")
+        from ..models.repose import TEXTURE_INITS
+
+        if self.texture_init not in TEXTURE_INITS:
+            raise ValueError(f"texture_init: expected one of {TEXTURE_INITS}, got {self.texture_init!r}")
         if self.diff_region not in DIFF_REGIONS:
             raise ValueError(f"diff_region: expected one of {DIFF_REGIONS}, got {self.diff_region!r}")
         add_loss_weights(self.add_loss, self.iterations)
@@ -105,7 +110,7 @@ class TrainConfig:
 
 
 # how a resumed run treats a field that differs from its checkpoint's
-ARCHITECTURE_FIELDS = ("objects", "channels", "width")  # shapes of the weights: must match
+ARCHITECTURE_FIELDS = ("objects", "channels", "width", "texture_init")  # shapes of the weights: must match
 SCHEDULE_FIELDS = ("lr", "lr_halve_every")  # honoured: applied to the restored optimiser, and logged
 RUN_FIELDS = ("steps", "max_minutes", "checkpoint_every", "eval_samples", "eval_seed", "out", "device", "data",
               "background", "stage", "feature_steps", "encoder_weights", "amp")  # how long, where, which stage
@@ -141,6 +146,9 @@ FIELD_HELP = {
     "image_scale": "scale of the LineMOD camera; 0.5 makes objects half as large (small CPU runs)",
     "width": "channel width of the U-Net decoder's first level",
     "channels": "feature channels d of F_inp and of the deep textures",
+    "texture_init": "what the textures start as (and the dense stage regresses): 'coordinates' (normalised object "
+                    "coordinates) or 'colors' (the meshes' vertex colours: the U-Net then predicts the object's "
+                    "unshaded colour)",
     "encoder_weights": "a torchvision-format ResNet-18 state dict (.pth; ImageNet or a pose estimator's backbone) "
                        "to start the encoder from; needs --width 64; default: random weights",
     "amp": "run the U-Net in bf16 autocast with channels-last tensors on CUDA (the LM stays float32); "
