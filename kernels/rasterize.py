@@ -5,8 +5,9 @@ Two passes:
 1. :func:`rasterize_faces` - one thread per face; every pixel centre inside the projected triangle gets an
    ``atomic_min`` of a packed 64-bit key ``(quantised depth << 32) | face``: nearest face wins, ties go to the
    lower face index, so the result is deterministic.
-2. :func:`resolve_pixels` - one thread per pixel; decodes the winning face and recomputes exact
-   perspective-correct barycentrics and depth in float32 from the projected vertices.
+2. :func:`resolve_pixels` - one thread per pixel; decodes the winning face, recomputes exact
+   perspective-correct barycentrics and depth in float32 from the projected vertices, and interpolates the
+   per-vertex features and object-frame points there (:mod:`.interpolate`), in the same launch.
 
 Near plane: a triangle with any vertex at ``z < near`` is discarded whole (not clipped). Objects behind the
 camera therefore render empty instead of wrapping around. A triangle's pixel bounding box is clamped to the image
@@ -15,6 +16,8 @@ cannot overflow it.
 """
 
 import warp as wp
+
+from .interpolate import background_pixel, interpolate_pixel
 
 EMPTY_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
 DEPTH_QUANTUM = wp.constant(1048576.0)  # key units per metre (~1 um); depths are clamped below 2000 m
@@ -93,17 +96,26 @@ def resolve_pixels(
     depth_keys: wp.array(dtype=wp.int64),
     faces: wp.array(dtype=wp.vec3i),
     vertices_px: wp.array(dtype=wp.vec3),
+    vertex_features: wp.array2d(dtype=float),
+    vertices: wp.array(dtype=wp.vec3),
     height: int,
     width: int,
     reset_keys: int,
+    channels: int,
+    background: float,
     face_id: wp.array(dtype=wp.int32),
     bary: wp.array(dtype=wp.vec3),
     depth: wp.array(dtype=float),
+    pixel_features: wp.array2d(dtype=float),
+    pixel_points: wp.array2d(dtype=float),
 ):
-    """Per pixel: winning face (``-1`` = background), perspective-correct barycentrics, depth (metres).
+    """Per pixel: winning face (``-1`` = background), perspective-correct barycentrics, depth (metres), and
+    the interpolated features (width ``channels``) and object-frame surface point.
 
     Barycentrics ``b_k = (l_k / z_k) / sum_j (l_j / z_j)`` from the screen-space weights ``l_k``; depth
-    ``z = sum_k b_k z_k``. Background pixels get ``bary = 0`` and ``depth = 0``. With ``reset_keys`` the
+    ``z = sum_k b_k z_k``. Background pixels get ``bary = 0``, ``depth = 0``, ``background`` features and a
+    zero point. Differentiable in the projected vertices (through the barycentrics) and in
+    ``vertex_features``. With ``reset_keys`` the
     z-buffer is cleared behind the read, ready for the next render (saves :func:`clear_depth_keys`; not under
     Warp's tape, whose adjoint replay reads the keys again).
     """
@@ -115,6 +127,7 @@ def resolve_pixels(
         face_id[i] = -1
         bary[i] = wp.vec3(0.0)
         depth[i] = 0.0
+        background_pixel(i, channels, background, pixel_features, pixel_points)
         return
     f = int(key & wp.int64(0xFFFFFFFF))
     tri = faces[f]
@@ -132,3 +145,4 @@ def resolve_pixels(
     face_id[i] = f
     bary[i] = w
     depth[i] = w[0] * p0[2] + w[1] * p1[2] + w[2] * p2[2]
+    interpolate_pixel(i, tri, w, vertex_features, vertices, channels, pixel_features, pixel_points)

@@ -1,7 +1,7 @@
 """``render``: rasterise per-vertex feature textures of a batch of posed meshes.
 
 :class:`RenderBuffers` holds one render's outputs on the device and launches the render stages (transform and
-project, z-buffer, resolve, interpolate); :func:`render` is the checked public call over it.
+project, z-buffer, resolve with interpolation); :func:`render` is the checked public call over it.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import warp as wp
 from . import _checks
 from ._warp import DeviceArray, on_stream, warp_session, wp_device, wp_view
 from .batch import MeshBatch, as_mesh_batch
-from .kernels import interpolate, project, rasterize
+from .kernels import project, rasterize
 
 __all__ = ["RenderResult", "RenderBuffers", "render", "interpolate_features"]
 
@@ -81,7 +81,7 @@ class RenderBuffers:
 
     def launch(self, poses: wp.array, intrinsics: wp.array, vertex_features: wp.array, near: float,
                background: float):
-        """Transform, rasterise, resolve and interpolate (features and object-frame points), on the current
+        """Transform, rasterise, then resolve and interpolate (features and object-frame points) in one pass, on the current
         stream of the device (call under :func:`~repose_warp._warp.warp_session`).
 
         The z-buffer starts empty and the resolve pass empties it again behind its read; under Warp's tape
@@ -99,11 +99,9 @@ class RenderBuffers:
                   inputs=[p.wp_faces, p.wp_face_object, self.vertices_px.w, near, self.height, self.width,
                           self.depth_keys.w])
         wp.launch(rasterize.resolve_pixels, dim=self.num_pixels, device=dev,
-                  inputs=[self.depth_keys.w, p.wp_faces, self.vertices_px.w, self.height, self.width,
-                          int(not self.differentiable), self.face_id.w, self.bary.w, self.depth.w])
-        wp.launch(interpolate.interpolate_features_and_points, dim=self.num_pixels, device=dev,
-                  inputs=[self.face_id.w, self.bary.w, p.wp_faces, vertex_features, p.wp_vertices, self.channels,
-                          background, self.features.w, self.points.w])
+                  inputs=[self.depth_keys.w, p.wp_faces, self.vertices_px.w, vertex_features, p.wp_vertices,
+                          self.height, self.width, int(not self.differentiable), self.channels, background,
+                          self.face_id.w, self.bary.w, self.depth.w, self.features.w, self.points.w])
 
     def result(self) -> RenderResult:
         """The outputs as a :class:`RenderResult` (views of these buffers; face ids made per object)."""
