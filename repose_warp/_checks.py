@@ -47,7 +47,8 @@ class Pending:
             return
         items, host = self.items, self.host
         self.items, self.host, self._seen = [], [], set()
-        parts = [ok.reshape(1).to(torch.float64) for ok, _ in items] + [t.reshape(-1).to(torch.float64) for t, _ in host]
+        parts = ([ok.reshape(1).to(torch.float64) for ok, _ in items]
+                 + [t.reshape(-1).to(torch.float64) for t, _ in host])
         values = (torch.cat(parts) if len(parts) > 1 else parts[0]).cpu().numpy()
         for k, (_, message) in enumerate(items):
             if values[k] == 0:

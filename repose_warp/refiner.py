@@ -197,7 +197,8 @@ class _Level:
             return wp_view(t[k], dtype, None if g is None else g[k])
 
         def candidate(k):
-            return wp_view(self.candidates[k], wp.mat44, None if self.candidates_grad is None else self.candidates_grad[k])
+            grad = None if self.candidates_grad is None else self.candidates_grad[k]
+            return wp_view(self.candidates[k], wp.mat44, grad)
 
         works = [RenderBuffers(batch, self.height, self.width, d, diff) for _ in range(T + 1 if diff else 1)]
         # rows of the refiner's buffers (Refiner: layout): accumulated normal equations at the level's initial pose
@@ -527,8 +528,8 @@ class Refiner:
             lv.launch(use_mask)
         last = finest.iterations_buffers
         wp.launch(solve.convergence_flags, dim=B, device=dev, record_tape=False,
-                  inputs=[last[-1].steps, last[-1].status, last[-1].accepted, last[-2 if len(last) > 1 else -1].accepted,
-                          int(len(last) > 1), last[-1].current_in, last[-1].current_out, last[-1].pose_in,
+                  inputs=[last[-1].steps, last[-1].status, last[-1].accepted,
+                          last[-2 if len(last) > 1 else -1].accepted, int(len(last) > 1), last[-1].current_in, last[-1].current_out, last[-1].pose_in,
                           float(self.options.converge_rotation), float(self.options.converge_translation),
                           float(self.options.converge_cost), wp_view(self.converged)])
 
@@ -574,8 +575,8 @@ class _RefineFunction(torch.autograd.Function):
 
     Inputs: vertex_features (V,d) (all objects concatenated), damping (B,), poses_init (B,4,4), the target mask
     (or None), K and the feature map (B,H,W,d) (the coarse levels pool it inside the loop, under the tape, so
-    their gradients reach it); output: the pose history (T+1, B, 4, 4). Gradients flow to all of them: through each accepted step,
-    and through the kept pose of each rejected one (a rejected candidate's render gets none).
+    their gradients reach it); output: the pose history (T+1, B, 4, 4). Gradients flow to all of them: through
+    each accepted step, and through the kept pose of each rejected one (a rejected candidate's render gets none).
     """
 
     @staticmethod

@@ -81,8 +81,8 @@ class RenderBuffers:
 
     def launch(self, poses: wp.array, intrinsics: wp.array, vertex_features: wp.array, near: float,
                background: float):
-        """Transform, rasterise, then resolve and interpolate (features and object-frame points) in one pass, on the current
-        stream of the device (call under :func:`~repose_warp._warp.warp_session`).
+        """Transform, rasterise, then resolve and interpolate (features and object-frame points) in one pass, on
+        the current stream of the device (call under :func:`~repose_warp._warp.warp_session`).
 
         The z-buffer starts empty and the resolve pass empties it again behind its read; under Warp's tape
         (``differentiable``), whose adjoint replay of the resolve pass reads the keys again, it is cleared by its
