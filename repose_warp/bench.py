@@ -7,6 +7,7 @@ without CUDA-graph capture. Prints a table and writes JSON. Run ``python -m repo
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import logging
 import os
@@ -29,8 +30,8 @@ DEFAULT_OBJECTS = (1, 5, 6, 8, 9)
 def make_case(meshes, batch: int, size: tuple[int, int], seed: int = 0, device="cpu"):
     """B objects at 0.5-1.0 m with features rendered at the true pose and perturbed initial poses.
 
-    ``size == (256, 256)``: a crop centred on each object's projection (K shifted, no zoom);
-    otherwise full 640x480 frames with the LineMOD intrinsics.
+    A square ``size`` (e.g. 256x256): a crop of that side centred on each object's projection (K shifted, no
+    zoom); otherwise full frames with the LineMOD intrinsics (640x480 for (480, 640)).
     """
     import repose_warp as rw
     from repose_warp import geometry as G
@@ -39,9 +40,9 @@ def make_case(meshes, batch: int, size: tuple[int, int], seed: int = 0, device="
     objs = [meshes[k % len(meshes)] for k in range(batch)]
     poses = G.sample_look_at_poses(batch, gen, lateral=0.2)  # off the optical axis by up to 10% of the distance
     K = LINEMOD_K.expand(batch, 3, 3).clone()
-    if tuple(size) == (256, 256):
+    if size[0] == size[1]:
         centre = G.project_points(torch.zeros(1, 3), poses, LINEMOD_K)[:, 0]
-        K = G.crop_intrinsics(K, (centre - 128).round())
+        K = G.crop_intrinsics(K, (centre - size[0] / 2).round())
     feats = [torch.from_numpy(m.normalized_coordinates()).to(device) for m in objs]
     target = rw.render(objs, feats, poses.to(device), K.to(device), size)
     init = G.perturb_poses(poses, 5.0, 0.01, generator=gen)
@@ -212,6 +213,96 @@ def print_profile(prof: dict) -> None:
                     print(f"| {r[0]} | {r[1]} | {r[2]:.1f} |")
 
 
+def sphere_mesh(faces: int, radius: float = 0.05):
+    """A UV sphere of about ``faces`` triangles (radius in metres; for the mesh-size sweep)."""
+    import numpy as np
+
+    from .mesh import make_mesh
+
+    rings = max(4, int(round((faces / 4) ** 0.5)))
+    segments = max(8, int(round(faces / (2 * rings))))
+    theta = np.linspace(0, np.pi, rings + 1)[1:-1]
+    phi = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    t, p = np.meshgrid(theta, phi, indexing="ij")
+    ring = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1).reshape(-1, 3)
+    verts = np.concatenate([[[0, 0, 1]], ring, [[0, 0, -1]]]) * radius
+    idx = (np.arange(rings - 1)[:, None] * segments + np.arange(segments)[None] + 1)
+    nxt = np.roll(idx, -1, axis=1)
+    tris = [np.stack([np.zeros(segments, int), nxt[0], idx[0]], 1)]
+    for r in range(rings - 2):
+        a, b, c, d = idx[r], nxt[r], idx[r + 1], nxt[r + 1]
+        tris += [np.stack([a, b, d], 1), np.stack([a, d, c], 1)]
+    last = len(verts) - 1
+    tris.append(np.stack([np.full(segments, last), idx[-1], nxt[-1]], 1))
+    return make_mesh(verts.astype(np.float32), np.concatenate(tris).astype(np.int32), name=f"sphere{faces}")
+
+
+def _loop_and_call(meshes, batch, size, iterations, device, warmup, repeats) -> dict:
+    """The captured loop alone and a ``Refiner`` call with ``validate=False`` (graph on CUDA), median ms."""
+    import repose_warp as rw
+
+    objs, feats, poses, K, target, init = make_case(meshes, batch, size, device=device)
+    fmap, mask = target.features.to(device), target.mask.to(device)
+    feats_d, init_d, K_d = [f.to(device) for f in feats], init.to(device), K.to(device)
+    refiner = rw.Refiner(rw.MeshBatch(objs, device), size, 3, rw.LMOptions(iterations=iterations))
+    refiner(fmap, feats_d, init_d, K_d, target_mask=mask)
+    timer = Timer(device)
+    return {"loop_ms": timer(lambda: refiner.run(use_mask=True), warmup, repeats),
+            "call_ms": timer(lambda: refiner(fmap, feats_d, init_d, K_d, target_mask=mask, validate=False),
+                             warmup, repeats),
+            "faces_per_object": int(sum(m.num_faces for m in objs) / batch)}
+
+
+def bench_scaling(meshes, device, iterations, warmup, repeats, objects=(1, 2, 4, 8, 16, 32, 64),
+                  sizes=(128, 256, 512, 1024), faces=(1000, 10000, 100000, 1000000)) -> list:
+    """Rows of the three sweeps: objects per call (LineMOD meshes, 256x256), square image size (5 objects; the
+    objects' crops grow with the image: the camera is the LineMOD one, so objects cover the same pixels) and
+    faces per mesh (5 UV spheres, 256x256)."""
+    rows = []
+    for n in objects:
+        logger.info("scaling: %d objects", n)
+        rows.append({"sweep": "objects", "value": n, **_loop_and_call(meshes, n, (256, 256), iterations, device,
+                                                                      warmup, repeats)})
+    for side in sizes:
+        logger.info("scaling: %dx%d", side, side)
+        rows.append({"sweep": "image", "value": side, **_loop_and_call(meshes, 5, (side, side), iterations, device,
+                                                                       warmup, repeats)})
+    for f in faces:
+        logger.info("scaling: %d faces", f)
+        rows.append({"sweep": "faces", "value": f, **_loop_and_call([sphere_mesh(f)], 5, (256, 256), iterations,
+                                                                    device, warmup, repeats)})
+    return rows
+
+
+def plot_scaling(rows: list, path: str, title: str) -> None:
+    """One PNG, three panels: time against objects, image side and faces per mesh (log-log)."""
+    from matplotlib.figure import Figure
+
+    from .files import atomic_write_bytes
+
+    fig = Figure(figsize=(12, 3.6), dpi=100)
+    for k, (sweep, label) in enumerate((("objects", "objects per call (256x256)"),
+                                        ("image", "image side, pixels (5 objects)"),
+                                        ("faces", "faces per mesh (5 objects, 256x256)"))):
+        ax = fig.add_subplot(1, 3, k + 1)
+        sel = [r for r in rows if r["sweep"] == sweep]
+        x = [r["value"] for r in sel]
+        ax.plot(x, [r["loop_ms"] for r in sel], "o-", label="captured loop")
+        ax.plot(x, [r["call_ms"] for r in sel], "s-", label="Refiner call, validate=False")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(label)
+        ax.set_ylabel("ms (median)")
+        ax.grid(True, which="both", alpha=0.3)
+        if k == 0:
+            ax.legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    atomic_write_bytes(path, buf.getvalue(), overwrite=True)
+
+
 def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, device, warmup, repeats, width=64):
     """The whole RePOSE inference on one frame: the U-Net once on a (H, W) frame (untrained weights, bf16 +
     channels-last on CUDA), then ``objects`` objects refined against windows of its features
@@ -267,6 +358,10 @@ def main(argv=None) -> int:
                     help="time the whole RePOSE inference instead (U-Net once per frame + the objects' refinement, "
                          "untrained weights): --batches objects per frame, --sizes frame sizes")
     ap.add_argument("--crop", type=int, default=256, help="--pipeline: window of features per object")
+    ap.add_argument("--scaling", action="store_true",
+                    help="instead, the scaling sweeps: objects per call 1..64 (256x256), image side 128..1024 (5 "
+                         "objects), faces per mesh 1k..1M (5 spheres); the captured loop and a Refiner call with "
+                         "validate=False; writes the JSON and a PNG beside it (--quick: small sweeps)")
     ap.add_argument("--profile", action="store_true",
                     help="instead of timing, profile one call per --batches and --sizes (torch.profiler: each "
                          "kernel's GPU time of the loop launched without a graph; host API calls and torch operators "
@@ -291,11 +386,14 @@ def main(argv=None) -> int:
     meshes = [rw.load_mesh(p, scale=0.001) for p in paths]
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes]
     rows = []
-    if args.profile:
+    if args.scaling:
+        kw = dict(objects=(1, 4), sizes=(64, 128), faces=(500, 2000)) if args.quick else {}
+        rows = bench_scaling(meshes, device, args.iterations, args.warmup, args.repeats, **kw)
+    elif args.profile:
         rows = [profile_case(meshes, b, s, args.iterations, device) for s in sizes for b in args.batches]
         for r in rows:
             print_profile(r)
-    for size in sizes if not args.profile else []:
+    for size in sizes if not (args.profile or args.scaling) else []:
         for batch in args.batches:
             logger.info("timing %s %d at %dx%d ...", "objects" if args.pipeline else "batch", batch, size[1], size[0])
             if args.pipeline:
@@ -310,7 +408,14 @@ def main(argv=None) -> int:
 
     replaced = os.path.exists(args.json)
     atomic_write_bytes(args.json, json.dumps({"meta": meta, "rows": rows}, indent=1).encode(), overwrite=True)
-    if args.profile:
+    if args.scaling:
+        png = os.path.splitext(args.json)[0] + ".png"
+        plot_scaling(rows, png, f"{card}, {meta['date']}, {args.iterations} iterations")
+        print(f"# {card}, {meta['date']}, torch {meta['torch']}, warp {meta['warp']}, {args.iterations} iterations")
+        print("| sweep | value | faces/object | captured loop ms | Refiner call ms |\n|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['sweep']} | {r['value']} | {r['faces_per_object']} | {r['loop_ms']:.3f} | {r['call_ms']:.3f} |")
+    if args.profile or args.scaling:
         print(f"wrote {args.json}{' (replaced)' if replaced else ''}")
         return 0
     if args.pipeline:

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # On the GPU machine (after the Warp bundle is staged into /tmp/rw_site): the measurements that fit a few
 # minutes: CPU/CUDA agreement, the CUDA tests (CUDA_TESTS, TEST_TIMEOUT), `repose-warp bench` (the refinement loop
-# at 256x256 and 640x480; REPEATS), `bench --profile` (where one call's time goes), `bench --pipeline` (U-Net once
+# at 256x256 and 640x480; REPEATS), `bench --profile` (where one call's time goes), `bench --scaling` (objects, image size, faces), `bench --pipeline` (U-Net once
 # per frame + 5 objects) and a training step's parts (both stages).
 # Usage: bash scripts/gpu_quick.sh DATA_DIR CPU_REFERENCE.pt
 # Results and full logs go into one archive, $OUT/gpu_quick.tgz (the device tool brings back at most 8 files);
@@ -29,6 +29,8 @@ python -m repose_warp.bench --device cuda --data "$DATA/linemod/models" --repeat
 python -m repose_warp.bench --profile --device cuda --data "$DATA/linemod/models" --batches 1 5 --sizes 256x256 \
   --json "$OUT/profile.json" 2>&1 | quiet > "$OUT/profile.log"
 grep "^## " "$OUT/profile.log"
+python -m repose_warp.bench --scaling --device cuda --data "$DATA/linemod/models" --repeats 20 --json "$OUT/scaling.json" \
+  2>&1 | quiet | grep -v "^scaling" | tee "$OUT/scaling.log" | tail -17
 python -m repose_warp.bench --pipeline --device cuda --data "$DATA/linemod/models" --batches 1 5 --sizes 480x640 \
   --repeats 30 --json "$OUT/pipeline.json" 2>&1 | quiet | tee "$OUT/pipeline.log" | tail -4
 for stage in features refine; do

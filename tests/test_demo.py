@@ -44,3 +44,27 @@ def test_bench_pipeline_smoke(tmp_path):
     row = json.loads(path.read_text())["rows"][0]
     assert row["objects"] == 3 and row["crop"] == 64 and row["pipeline_ms"] > 0 and row["unet_ms"] > 0
     assert row["frames_per_s"] == pytest.approx(1e3 / row["pipeline_ms"])
+
+
+def test_bench_scaling_and_profile_smoke(tmp_path):
+    """--scaling writes one row per sweep point (and the PNG), --profile the tables of one call; the sphere of the
+    mesh-size sweep is a closed triangle mesh of about the asked size."""
+    data = str(linemod_path(1).parent)
+    path = tmp_path / "s.json"
+    assert bench.main(["--device", TEST_DEVICE, "--scaling", "--quick", "--warmup", "0", "--repeats", "1",
+                       "--json", str(path), "--data", data]) == 0
+    rows = json.loads(path.read_text())["rows"]
+    assert [(r["sweep"], r["value"]) for r in rows] == [("objects", 1), ("objects", 4), ("image", 64),
+                                                        ("image", 128), ("faces", 500), ("faces", 2000)]
+    assert all(r["loop_ms"] > 0 and r["call_ms"] > 0 for r in rows)
+    assert (tmp_path / "s.png").stat().st_size > 1000
+    sphere = bench.sphere_mesh(2000)
+    assert 0.8 * 2000 < sphere.num_faces < 1.2 * 2000
+    edges = np.sort(np.concatenate([sphere.faces[:, [0, 1]], sphere.faces[:, [1, 2]], sphere.faces[:, [2, 0]]]), 1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert (counts == 2).all()  # closed: every edge shared by exactly two faces
+    prof = tmp_path / "p.json"
+    assert bench.main(["--device", TEST_DEVICE, "--profile", "--batches", "2", "--sizes", "64x64", "--json", str(prof),
+                       "--data", data]) == 0
+    row = json.loads(prof.read_text())["rows"][0]
+    assert row["refine_call"]["torch_op_calls"] > 0 and row["refiner_novalidate"]["wall_ms"] > 0
