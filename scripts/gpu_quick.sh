@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # On the GPU machine (after the Warp bundle is staged into /tmp/rw_site): the measurements that fit a few
 # minutes: CPU/CUDA agreement, the CUDA tests (CUDA_TESTS, TEST_TIMEOUT), `repose-warp bench` (the refinement loop
-# at 256x256 and 640x480; REPEATS), `bench --profile` (where one call's time goes), `bench --scaling` (objects, image size, faces), `bench --pipeline` (U-Net once
-# per frame + 5 objects) and a training step's parts (both stages).
+# at 256x256 and 640x480; REPEATS), `bench --profile` (where one call's time goes), `bench --scaling` (objects,
+# image size, faces), `bench --pipeline` (U-Net once per frame + 5 objects) and a training step's parts.
 # Usage: bash scripts/gpu_quick.sh DATA_DIR CPU_REFERENCE.pt
 # Results and full logs go into one archive, $OUT/gpu_quick.tgz (the device tool brings back at most 8 files);
 # the summaries are printed.
