@@ -303,10 +303,12 @@ def plot_scaling(rows: list, path: str, title: str) -> None:
     atomic_write_bytes(path, buf.getvalue(), overwrite=True)
 
 
-def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, device, warmup, repeats, width=64):
-    """The whole RePOSE inference on one frame: the U-Net once on a (H, W) frame (untrained weights, bf16 +
-    channels-last on CUDA), then ``objects`` objects refined against windows of its features
-    (:meth:`RePOSE.refine_frames`); also the U-Net alone and the old per-object call (the U-Net once per
+def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, device, warmup, repeats, width=64,
+                   frames: int = 1):
+    """The whole RePOSE inference on ``frames`` frames in one call: the U-Net once per (H, W) frame (untrained
+    weights, bf16 + channels-last on CUDA), then ``objects`` objects per frame refined against windows of its
+    features (:meth:`RePOSE.refine_frames`); eager and with the U-Net replayed as a CUDA graph
+    (``RePOSE.unet_graph``, CUDA only); also the U-Net alone and the old per-object call (the U-Net once per
     object on its own crop)."""
     from . import geometry as G
     from .models import RePOSE
@@ -316,24 +318,37 @@ def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, devic
     if device.type == "cuda":
         model.unet.to(memory_format=torch.channels_last)
     gen = torch.Generator().manual_seed(1)
-    names = [f"obj{k % len(meshes)}" for k in range(objects)]
-    poses = G.sample_look_at_poses(objects, gen, lateral=0.2).float().to(device)
+    count = objects * frames
+    names = [f"obj{k % len(meshes)}" for k in range(count)]
+    index = [k // objects for k in range(count)]
+    poses = G.sample_look_at_poses(count, gen, lateral=0.2).float().to(device)
     K = LINEMOD_K.clone()
     K[:2] *= size[1] / 640  # the LineMOD camera scaled to the frame width
     K = K.to(device)
-    frame = torch.rand(1, 3, *size, generator=gen).to(device)
+    Kf = K.expand(frames, 3, 3).contiguous()
+    frame = torch.rand(frames, 3, *size, generator=gen).to(device)
     side = min(crop, size[0], size[1])
     timer = Timer(device)
-    row = {"objects": objects, "height": size[0], "width": size[1], "crop": side, "iterations": iterations}
+    row = {"frames": frames, "objects": objects, "height": size[0], "width": size[1], "crop": side,
+           "iterations": iterations}
     with torch.no_grad():
         row["unet_ms"] = timer(lambda: model.features(frame), warmup, repeats)
-        row["pipeline_ms"] = timer(lambda: model.refine_frames(frame, [0] * objects, names, poses, K[None],
-                                                               crop=side), warmup, repeats)
-        centre = G.project_points(torch.zeros(1, 3, device=device), poses, K)[:, 0]
-        Kc = G.crop_intrinsics(K.expand(objects, 3, 3), (centre - side / 2).round())
-        crops = torch.rand(objects, 3, side, side, generator=gen).to(device)
-        row["per_object_crops_ms"] = timer(lambda: model(crops, names, poses, Kc), warmup, repeats)
-    row["frames_per_s"] = 1e3 / row["pipeline_ms"]
+        row["pipeline_ms"] = timer(lambda: model.refine_frames(frame, index, names, poses, Kf, crop=side),
+                                   warmup, repeats)
+        if device.type == "cuda":
+            model.unet_graph = True
+            row["unet_graph_ms"] = timer(lambda: model.features(frame), warmup, repeats)
+            row["pipeline_graph_ms"] = timer(lambda: model.refine_frames(frame, index, names, poses, Kf, crop=side),
+                                             warmup, repeats)
+            model.unet_graph = False
+        if frames == 1:
+            centre = G.project_points(torch.zeros(1, 3, device=device), poses, K)[:, 0]
+            Kc = G.crop_intrinsics(K.expand(objects, 3, 3), (centre - side / 2).round())
+            crops = torch.rand(objects, 3, side, side, generator=gen).to(device)
+            row["per_object_crops_ms"] = timer(lambda: model(crops, names, poses, Kc), warmup, repeats)
+    best = min(row.get("pipeline_graph_ms", row["pipeline_ms"]), row["pipeline_ms"])
+    row["frames_per_s"] = frames * 1e3 / best
+    row["objects_per_s"] = count * 1e3 / best
     return row
 
 
@@ -358,6 +373,8 @@ def main(argv=None) -> int:
                     help="time the whole RePOSE inference instead (U-Net once per frame + the objects' refinement, "
                          "untrained weights): --batches objects per frame, --sizes frame sizes")
     ap.add_argument("--crop", type=int, default=256, help="--pipeline: window of features per object")
+    ap.add_argument("--frames", type=int, nargs="+", default=[1],
+                    help="--pipeline: frames per call (throughput mode: several frames in one batched call)")
     ap.add_argument("--scaling", action="store_true",
                     help="instead, the scaling sweeps: objects per call 1..64 (256x256), image side 128..1024 (5 "
                          "objects), faces per mesh 1k..1M (5 spheres); the captured loop and a Refiner call with "
@@ -397,8 +414,8 @@ def main(argv=None) -> int:
         for batch in args.batches:
             logger.info("timing %s %d at %dx%d ...", "objects" if args.pipeline else "batch", batch, size[1], size[0])
             if args.pipeline:
-                rows.append(bench_pipeline(meshes, batch, size, args.iterations, args.crop, device, args.warmup,
-                                           args.repeats))
+                rows += [bench_pipeline(meshes, batch, size, args.iterations, args.crop, device, args.warmup,
+                                        args.repeats, frames=f) for f in args.frames]
             else:
                 rows.append(bench_case(meshes, batch, size, args.iterations, device, args.warmup, args.repeats))
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
@@ -419,7 +436,11 @@ def main(argv=None) -> int:
         print(f"wrote {args.json}{' (replaced)' if replaced else ''}")
         return 0
     if args.pipeline:
-        cols = ["objects", "height", "width", "crop", "unet_ms", "pipeline_ms", "frames_per_s", "per_object_crops_ms"]
+        cols = ["frames", "objects", "height", "width", "crop", "unet_ms", "pipeline_ms", "frames_per_s",
+                "objects_per_s"]
+        if device.type == "cuda":
+            cols[6:6] = ["unet_graph_ms", "pipeline_graph_ms"]
+        cols.append("per_object_crops_ms")
     else:
         cols = ["batch", "height", "width", "pixels_per_object", "render_ms", "iteration_nograph_ms",
                 "loop_nograph_ms", "refine_call_nograph_ms"]
@@ -430,7 +451,8 @@ def main(argv=None) -> int:
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for r in rows:
-        print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in cols) + " |")
+        print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r.get(c), float) else str(r.get(c, "")) for c in cols)
+              + " |")
     print(f"wrote {args.json}{' (replaced)' if replaced else ''}")
     return 0
 

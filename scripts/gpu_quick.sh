@@ -32,7 +32,7 @@ grep "^## " "$OUT/profile.log"
 python -m repose_warp.bench --scaling --device cuda --data "$DATA/linemod/models" --repeats 20 --json "$OUT/scaling.json" \
   2>&1 | quiet | grep -v "^scaling" | tee "$OUT/scaling.log" | tail -17
 python -m repose_warp.bench --pipeline --device cuda --data "$DATA/linemod/models" --batches 1 5 --sizes 480x640 \
-  --repeats 30 --json "$OUT/pipeline.json" 2>&1 | quiet | tee "$OUT/pipeline.log" | tail -4
+  --frames 1 4 --repeats 30 --json "$OUT/pipeline.json" 2>&1 | quiet | tee "$OUT/pipeline.log" | tail -4
 for stage in features refine; do
   python "$REPO/benchmarks/bench_train_step.py" --device cuda --batch-size 16 --stage $stage --data "$DATA/linemod/models" \
     --background "$DATA/000001-color.png" --json "$OUT/step_$stage.json" 2>&1 | quiet | tail -9

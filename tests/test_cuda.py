@@ -51,3 +51,29 @@ def test_a_refiner_built_for_cuda_takes_tensors_on_cuda_0(duck):
     assert res.poses.device == target.features.device
     with pytest.raises(ValueError, match="feature_map"):
         refiner(target.features.cpu(), [feats, feats], poses_gt, K.cuda().expand(2, 3, 3))
+
+
+def test_unet_graph_replays_the_eager_unet():
+    """RePOSE.unet_graph: an eval-mode call replays a captured U-Net whose outputs equal the eager ones (bf16
+    autocast both ways), follow new inputs, and are fresh tensors (a later call does not overwrite them)."""
+    from repose_warp.models import RePOSE
+
+    from conftest import ellipsoid_mesh
+
+    model = RePOSE({"blob": ellipsoid_mesh(rings=6, segments=8)}, width=16, amp=True).cuda().eval()
+    model.unet.to(memory_format=torch.channels_last)
+    gen = torch.Generator().manual_seed(0)
+    a, b = (torch.rand(2, 3, 64, 80, generator=gen).cuda() for _ in range(2))
+    with torch.no_grad():
+        eager_a, eager_b = model.features(a), model.features(b)
+        model.unet_graph = True
+        graph_a = model.features(a)
+        graph_b = model.features(b)
+    assert len(model._unet_graphs) == 1
+    for eager, graphed in ((eager_a, graph_a), (eager_b, graph_b)):
+        for e, g in zip(eager, graphed):
+            assert e.shape == g.shape and e.dtype == g.dtype == torch.float32
+            assert (e - g).abs().max() < 2e-2 * (1 + e.abs().max())
+    assert (graph_a[0] - graph_b[0]).abs().max() > 1e-3  # the replay read the new input; a's output kept
+    model.train()
+    assert model.features(a)[0].requires_grad  # training calls stay eager (autograd)

@@ -106,6 +106,8 @@ class RePOSE(nn.Module):
         self.refine_options.setdefault("pyramid_split", "finest_half")
         self.lm_options = LMOptions(iterations=iterations, **self.refine_options)
         self._refiners = {}  # (names, H, W, d, iterations, device) -> Refiner
+        self.unet_graph = False  # see features(): replay the U-Net as a CUDA graph in eval-mode inference
+        self._unet_graphs = {}  # (shape, dtype, device, weights) -> (graph, input buffer, outputs)
 
     def refiner(self, names: list[str], image_size, iterations: int, device) -> Refiner:
         """The model's :class:`~repose_warp.Refiner` for this batch layout (built on first use, reused while it
@@ -146,11 +148,43 @@ class RePOSE(nn.Module):
         return load_encoder_weights(self.unet.encoder, source)
 
     def features(self, images: torch.Tensor):
-        """(F_inp (B,H,W,d) float32, mask logits (B,H,W) float32) of images (B,3,H,W) in [0, 1]."""
+        """(F_inp (B,H,W,d) float32, mask logits (B,H,W) float32) of images (B,3,H,W) in [0, 1].
+
+        With ``unet_graph`` set (an attribute, False by default), an eval-mode call on CUDA without autograd replays
+        a CUDA graph of the U-Net captured for that image shape (fewer launches from the host); the outputs are
+        fresh tensors either way."""
+        if (self.unet_graph and images.is_cuda and not self.training and not torch.is_grad_enabled()):
+            return self._graphed_features(images)
+        return self._unet(images)
+
+    def _unet(self, images: torch.Tensor, cache: bool = True):
         if self.amp and images.is_cuda:
-            with torch.autocast("cuda", dtype=torch.bfloat16):
+            with torch.autocast("cuda", dtype=torch.bfloat16, cache_enabled=cache):
                 return self.unet(images.contiguous(memory_format=torch.channels_last))
         return self.unet(images)
+
+    def _graphed_features(self, images: torch.Tensor):
+        # keyed by the shape and by where the weights live: moving the model re-allocates them
+        key = (tuple(images.shape), images.dtype, images.device, next(self.unet.parameters()).data_ptr())
+        entry = self._unet_graphs.get(key)
+        if entry is None:
+            static = images.clone()
+            side = torch.cuda.Stream(images.device)
+            side.wait_stream(torch.cuda.current_stream(images.device))
+            with torch.cuda.stream(side):
+                for _ in range(2):  # warm-up outside the capture (cuDNN picks its algorithms)
+                    self._unet(static, cache=False)
+            torch.cuda.current_stream(images.device).wait_stream(side)
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph):
+                outputs = self._unet(static, cache=False)
+            entry = self._unet_graphs[key] = (graph, static, outputs)
+            while len(self._unet_graphs) > 4:
+                self._unet_graphs.pop(next(iter(self._unet_graphs)))
+        graph, static, outputs = entry
+        static.copy_(images)
+        graph.replay()
+        return outputs[0].clone(), outputs[1].clone()
 
     def vertex_features(self, names: list[str]) -> list[torch.Tensor]:
         cache = {n: self.textures[n]() for n in set(names)}
