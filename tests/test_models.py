@@ -198,3 +198,21 @@ def test_refine_frames_runs_the_unet_once_per_frame_and_refines_crops(rwd):
         model.set_refine_options(region="ring")
     with pytest.raises(ValueError, match="iterations"):
         model.set_refine_options(iterations=3)
+
+
+def test_inference_textures_are_reused_until_the_weights_change():
+    model = RePOSE({"blob": ellipsoid_mesh(rings=6, segments=8)}, width=8)
+    with torch.no_grad():
+        first = model.vertex_features(["blob", "blob"])
+        again = model.vertex_features(["blob"])
+    assert first[0] is first[1] is again[0]  # computed once
+    opt = torch.optim.SGD(model.textures.parameters(), lr=0.1)
+    model.vertex_features(["blob"])[0].sum().backward()  # with autograd: computed afresh, differentiable
+    opt.step()
+    with torch.no_grad():
+        moved = model.vertex_features(["blob"])[0]
+    assert moved is not first[0] and (moved - first[0]).abs().max() > 1e-4  # the step is seen
+    model.load_state_dict(RePOSE({"blob": ellipsoid_mesh(rings=6, segments=8)}, width=8).state_dict())
+    with torch.no_grad():
+        loaded = model.vertex_features(["blob"])[0]
+    assert torch.allclose(loaded, first[0]) and loaded is not moved

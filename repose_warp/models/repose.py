@@ -107,6 +107,7 @@ class RePOSE(nn.Module):
         self.lm_options = LMOptions(iterations=iterations, **self.refine_options)
         self._refiners = {}  # (names, H, W, d, iterations, device) -> Refiner
         self.unet_graph = False  # see features(): replay the U-Net as a CUDA graph in eval-mode inference
+        self._texture_cache = {}  # name -> (weights' versions, texture), for inference (see vertex_features)
         self._unet_graphs = {}  # (shape, dtype, device, weights) -> (graph, input buffer, outputs)
 
     def refiner(self, names: list[str], image_size, iterations: int, device) -> Refiner:
@@ -187,8 +188,21 @@ class RePOSE(nn.Module):
         return outputs[0].clone(), outputs[1].clone()
 
     def vertex_features(self, names: list[str]) -> list[torch.Tensor]:
-        cache = {n: self.textures[n]() for n in set(names)}
-        return [cache[n] for n in names]
+        """The textures (N_b, d) of ``names``. Without autograd (inference) each object's texture is kept until
+        its weights change (an optimiser step or a load bumps their version), so that repeated calls skip the
+        texture networks."""
+        if torch.is_grad_enabled():
+            cache = {n: self.textures[n]() for n in set(names)}
+            return [cache[n] for n in names]
+        out = {}
+        for n in set(names):
+            params = list(self.textures[n].parameters())
+            key = tuple((p.data_ptr(), p._version) for p in params)
+            hit = self._texture_cache.get(n)
+            if hit is None or hit[0] != key:
+                hit = self._texture_cache[n] = (key, self.textures[n]())
+            out[n] = hit[1]
+        return [out[k] for k in names]
 
     def forward(self, images: torch.Tensor, names: list[str], poses_init: torch.Tensor, K: torch.Tensor,
                 iterations: int | None = None, target_mask: torch.Tensor | None = None,
