@@ -2,7 +2,8 @@
 # On the GPU machine (after the Warp bundle is staged into /tmp/rw_site): the measurements that fit a few
 # minutes: CPU/CUDA agreement, the CUDA tests (CUDA_TESTS, TEST_TIMEOUT), `repose-warp bench` (the refinement loop
 # at 256x256 and 640x480; REPEATS), `bench --profile` (where one call's time goes), `bench --scaling` (objects,
-# image size, faces), `bench --pipeline` (U-Net once per frame + 5 objects) and a training step's parts.
+# image size, faces), `bench --pipeline` (U-Net once per frame + 5 objects) and a training step's parts
+# (STEP_STAGES="" skips them).
 # Usage: bash scripts/gpu_quick.sh DATA_DIR CPU_REFERENCE.pt
 # Results and full logs go into one archive, $OUT/gpu_quick.tgz (the device tool brings back at most 8 files);
 # the summaries are printed.
@@ -33,7 +34,7 @@ python -m repose_warp.bench --scaling --device cuda --data "$DATA/linemod/models
   2>&1 | quiet | grep -v "^scaling" | tee "$OUT/scaling.log" | tail -17
 python -m repose_warp.bench --pipeline --device cuda --data "$DATA/linemod/models" --batches 1 5 --sizes 480x640 \
   --frames 1 4 --repeats 30 --json "$OUT/pipeline.json" 2>&1 | quiet | tee "$OUT/pipeline.log" | tail -4
-for stage in features refine; do
+for stage in ${STEP_STAGES-features refine}; do
   python "$REPO/benchmarks/bench_train_step.py" --device cuda --batch-size 16 --stage $stage --data "$DATA/linemod/models" \
     --background "$DATA/000001-color.png" --json "$OUT/step_$stage.json" 2>&1 | quiet | tail -9
 done
