@@ -25,6 +25,7 @@ logger = logging.getLogger("repose_warp.bench")
 
 # ape, can, cat, driller, duck: the five LineMOD objects cycled through the batch
 DEFAULT_OBJECTS = (1, 5, 6, 8, 9)
+WINDOW = 384  # refine()'s window on full frames: holds the driller at 0.5 m (about 290 px) with its initial error
 
 
 def make_case(meshes, batch: int, size: tuple[int, int], seed: int = 0, device="cpu"):
@@ -120,6 +121,11 @@ def bench_case(meshes, batch, size, iterations, device, warmup, repeats):
         call = rw.Refiner(mesh_batch, size, 3, options, use_graph=graph)
         row[f"refiner_novalidate_{tag}_ms"] = timer(
             lambda c=call: c(fmap, feats_d, init_d, K_d, target_mask=mask, validate=False), warmup, repeats)
+    if size[0] != size[1]:  # full frames: refine() on a 384 x 384 window per object (refine's window=)
+        row["refine_window_ms"] = timer(lambda: rw.refine(fmap, objs, feats_d, init_d, K_d, options=options,
+                                                          target_mask=mask, window=WINDOW), warmup, repeats)
+        res_w = rw.refine(fmap, objs, feats_d, init_d, K_d, options=options, target_mask=mask, window=WINDOW)
+        row["rot_err_window_deg"] = float(G.rotation_error_deg(res_w.poses.cpu()[:, :3, :3], poses[:, :3, :3]).median())
     res = rw.refine(fmap, objs, feats_d, init_d, K_d, options=options, target_mask=mask)
     rot = G.rotation_error_deg(res.poses.cpu()[:, :3, :3], poses[:, :3, :3])
     rot0 = G.rotation_error_deg(init[:, :3, :3], poses[:, :3, :3])
@@ -446,6 +452,8 @@ def main(argv=None) -> int:
                 "loop_nograph_ms", "refine_call_nograph_ms"]
         if device.type == "cuda":
             cols += ["iteration_graph_ms", "loop_graph_ms", "refine_call_graph_ms", "refiner_novalidate_graph_ms"]
+        if any("refine_window_ms" in r for r in rows):
+            cols += ["refine_window_ms", "rot_err_window_deg"]
         cols += ["rot_err_init_deg", "rot_err_final_deg"]
     print(f"# {card}, {meta['date']}, torch {meta['torch']}, warp {meta['warp']}, {args.iterations} iterations")
     print("| " + " | ".join(cols) + " |")

@@ -59,6 +59,13 @@ class Mesh:
             self._device_cache["diameter"] = _max_pairwise_distance(self.vertices)
         return self._device_cache["diameter"]
 
+    @property
+    def radius(self) -> float:
+        """Largest distance of a vertex from the object frame's origin (metres)."""
+        if "radius" not in self._device_cache:
+            self._device_cache["radius"] = float(np.sqrt((self.vertices.astype(np.float64) ** 2).sum(1).max()))
+        return self._device_cache["radius"]
+
     def vertices_on(self, device) -> "torch.Tensor":
         """(N, 3) float32 torch tensor of the vertices on ``device``, uploaded once and then cached."""
         import torch

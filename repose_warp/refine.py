@@ -80,6 +80,7 @@ def refine(
     finest_region: str = LMOptions.finest_region,
     finest_robust: str = LMOptions.finest_robust,
     finest_robust_scale: float = LMOptions.finest_robust_scale,
+    window: int | str | None = None,
 ) -> RefineResult:
     """Refine B object poses so that their rendered features match ``feature_map`` (RePOSE's LM loop).
 
@@ -105,10 +106,19 @@ def refine(
             inside it too (e.g. a segmentation, or the mask of a rendered target).
         use_graph: capture the iterations as a CUDA graph and replay it (default: True on CUDA).
         options: an :class:`~repose_warp.LMOptions` instead of the individual options.
+        window: refine each object on a ``window`` x ``window`` part of its image instead of the whole image
+            (full frames, where an object covers a few per cent of the pixels): the part around the projection
+            of the initial pose's object origin, kept inside the image, its corner on a multiple of the
+            pyramid's coarsest factor (so the coarse levels pool the same blocks as on the whole image), with
+            ``K`` shifted to it. The poses do not depend on the window as long as it holds each object's render
+            (pick it larger than the objects' projected size plus their initial error); ``residuals`` and
+            ``costs`` then cover the window. ``"auto"``: the smallest multiple of 32 pixels that holds every
+            object's bounding sphere (``Mesh.radius``) at its initial pose 1.5 times over (one host
+            synchronisation). None (the default), or a window not smaller than the image: the whole image.
 
     Returns:
         :class:`RefineResult`. Objects off screen, behind the camera or with an empty mask keep their pose
-        and are reported in ``status`` (and logged). Differentiable when any of ``feature_map``,
+        and are reported in ``status`` (``RefineResult.failed``). Differentiable when any of ``feature_map``,
         ``vertex_features``, ``damping`` or ``poses_init`` requires grad.
 
     Raises:
@@ -127,6 +137,15 @@ def refine(
     B, H, W, d = _feature_map_shape(feature_map)
     device = feature_map.device
     _checks.check_device(device, "feature_map")
+    if window is not None:
+        if window == "auto":
+            window = _auto_window(as_mesh_batch(meshes, B, device, _caches()[0]), poses_init, K, B)
+        if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+            raise ValueError(f"window: expected an int >= 1 (pixels), 'auto' or None, got {window!r}")
+        if window < min(H, W):
+            feature_map, target_mask, K = _windows(feature_map, target_mask, poses_init, K, window,
+                                                   max(options.pyramid))
+            H = W = window
     batches, _ = _caches()
     batch = as_mesh_batch(meshes, B, device, batches)
     # the per-call damping: a tensor as given, else the options' factor (a cached refiner may have been built
@@ -142,6 +161,39 @@ def refine(
     else:
         refiner = _cached_refiner(batch, H, W, d, options, use_graph)
     return refiner(feature_map, vertex_features, poses_init, K, damping=damping, target_mask=target_mask)
+
+
+def _auto_window(batch, poses_init, K, B: int) -> int:
+    """The ``window="auto"`` size (see :func:`refine`)."""
+    _checks.check_poses(poses_init, arg="poses_init")
+    Kb = _checks.check_intrinsics(K, B, device=poses_init.device)
+    depth = poses_init[:, 2, 3].detach().double().cpu().clamp(min=1e-6)
+    focal = Kb[:, :2].diagonal(dim1=1, dim2=2).detach().double().cpu().amax(1)
+    radius = torch.tensor([m.radius for m in batch.meshes], dtype=torch.float64)
+    side = float((3.0 * radius * focal / depth).max())
+    return int(-(-side // 32) * 32) if side < 1e9 else 1 << 30
+
+
+def _windows(feature_map, target_mask, poses_init, K, window: int, align: int):
+    """Each object's ``window`` x ``window`` part of ``feature_map`` (and of ``target_mask``) and its K (see
+    :func:`refine`); no host synchronisation."""
+    from . import geometry as G
+
+    B, H, W, _ = feature_map.shape
+    _checks.check_poses(poses_init, device=feature_map.device, arg="poses_init")
+    Kb = _checks.check_intrinsics(K, B, device=feature_map.device)
+    with torch.no_grad():
+        centre = G.project_points(poses_init.new_zeros(B, 1, 3), poses_init.detach(), Kb.to(poses_init.dtype))[:, 0]
+        limit = torch.tensor([(W - window) // align * align, (H - window) // align * align], device=centre.device,
+                             dtype=centre.dtype)
+        corner = torch.nan_to_num((centre - window / 2) / align).round() * align
+        offset = corner.clamp(min=torch.zeros_like(limit), max=limit).long()
+    ar = torch.arange(window, device=feature_map.device)
+    rows = (offset[:, 1:2] + ar)[:, :, None]
+    cols = (offset[:, 0:1] + ar)[:, None, :]
+    b = torch.arange(B, device=feature_map.device)[:, None, None]
+    mask = target_mask[b, rows, cols] if target_mask is not None else None
+    return feature_map[b, rows, cols], mask, G.crop_intrinsics(Kb, offset.to(Kb.dtype))
 
 
 def linearize(feature_map, meshes, vertex_features, poses, K, region: str = LMOptions.region, target_mask=None,

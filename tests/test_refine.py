@@ -122,3 +122,32 @@ def test_every_region_rule_runs(rwd, duck, region):
         assert (lin.selected <= mask).all() and lin.selected.sum() < mask.sum()
     else:
         assert (lin.selected >= mask).all() and lin.selected.sum() > mask.sum()
+
+
+@pytest.mark.parametrize("with_mask", [True, False])
+def test_a_window_that_holds_the_objects_refines_as_the_whole_frame(rwd, duck, with_mask):
+    """refine(window=...) on full frames: each object refined on its window (aligned to the pyramid's coarsest
+    factor, K shifted) ends where the whole-frame refinement ends; "auto" picks a multiple of 32 that holds the
+    objects; a window that cuts an object does not (the test would notice the window being ignored)."""
+    size = (240, 320)
+    Kf = G.pinhole_intrinsics(*size, 560.0)
+    gen = torch.Generator().manual_seed(3)
+    # objects away from the centre (the window moves), far enough to fit in 96 px
+    poses_gt = torch.stack([G.look_at_pose([0.35 * (k - 1.5) / 1.5, 0.2 * (-1) ** k, 0.75], up=(0, 1, 0))
+                            for k in range(4)])
+    poses_gt[:, 0, 3] += torch.tensor([-0.08, -0.03, 0.03, 0.08])
+    feats = torch.from_numpy(duck.normalized_coordinates())
+    target = rwd.render(duck, feats, poses_gt, Kf, size)
+    init = G.perturb_poses(poses_gt, 4.0, 0.008, generator=gen)
+    mask = target.mask if with_mask else None
+    full = rwd.refine(target.features, duck, feats, init, Kf, target_mask=mask)
+    win = rwd.refine(target.features, duck, feats, init, Kf, target_mask=mask, window=96)
+    auto = rwd.refine(target.features, duck, feats, init, Kf, target_mask=mask, window="auto")
+    assert (full.poses - win.poses).abs().max() < 1e-5
+    assert (full.poses - auto.poses).abs().max() < 1e-5
+    assert torch.equal(full.accepted, win.accepted)
+    cut = rwd.refine(target.features, duck, feats, init, Kf, target_mask=mask, window=24)
+    assert (full.poses - cut.poses).abs().max() > 1e-4
+    for bad in (0, 2.5, True, "big"):
+        with pytest.raises(ValueError, match="window"):
+            rw.refine(target.features, duck, feats, init, Kf, window=bad)
