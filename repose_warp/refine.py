@@ -180,8 +180,9 @@ def _windows(feature_map, target_mask, poses_init, K, window: int, align: int):
     from . import geometry as G
 
     B, H, W, _ = feature_map.shape
-    _checks.check_poses(poses_init, device=feature_map.device, arg="poses_init")
-    Kb = _checks.check_intrinsics(K, B, device=feature_map.device)
+    shapes_only = _checks.Pending(enabled=False)  # the values are checked by the refiner's call, in one transfer
+    _checks.check_poses(poses_init, device=feature_map.device, arg="poses_init", pending=shapes_only)
+    Kb = _checks.check_intrinsics(K, B, device=feature_map.device, pending=shapes_only)
     with torch.no_grad():
         centre = G.project_points(poses_init.new_zeros(B, 1, 3), poses_init.detach(), Kb.to(poses_init.dtype))[:, 0]
         limit = torch.tensor([(W - window) // align * align, (H - window) // align * align], device=centre.device,
