@@ -147,3 +147,25 @@ def test_pixel_jacobian_and_normal_equations_match_finite_differences(rwd, smoot
     assert j_err < 0.1 and cos > 0.99, (j_err, cos)
     assert h_err < 0.06, h_err
     assert g_err < 0.05, g_err
+
+
+@pytest.mark.parametrize("replicate", [1, 0])
+def test_central_differences_kernel_matches_numpy(replicate):
+    """The gradient images (the rule the reduction applies inside itself, gradient.image_gradient) against numpy:
+    half differences of the neighbours, the border pixel repeated (replicate) or zero padding."""
+    from repose_warp._warp import on_stream, warp_session, wp_view
+    from repose_warp.kernels.gradient import central_differences
+
+    B, H, W, d = 2, 7, 9, 3
+    f = np.random.default_rng(replicate).random((B, H, W, d)).astype(np.float32)
+    mode = "edge" if replicate else "constant"
+    p = np.pad(f, ((0, 0), (1, 1), (1, 1), (0, 0)), mode=mode)
+    ref_u = 0.5 * (p[:, 1:-1, 2:] - p[:, 1:-1, :-2])
+    ref_v = 0.5 * (p[:, 2:, 1:-1] - p[:, :-2, 1:-1])
+    feats = torch.from_numpy(f).to(TEST_DEVICE).reshape(-1, d)
+    gu, gv = torch.zeros_like(feats), torch.zeros_like(feats)
+    with warp_session(), on_stream(feats.device):
+        wp.launch(central_differences, dim=(B * H * W, d), device=str(feats.device),
+                  inputs=[wp_view(feats), H, W, replicate, wp_view(gu), wp_view(gv)])
+    assert np.allclose(gu.cpu().numpy().reshape(B, H, W, d), ref_u, atol=1e-6)
+    assert np.allclose(gv.cpu().numpy().reshape(B, H, W, d), ref_v, atol=1e-6)
