@@ -127,6 +127,37 @@ def test_converged_tells_a_good_refinement_from_a_lost_object(rwd, duck):
     assert (rot < 0.5).all()
 
 
+@pytest.mark.parametrize("iterations,pyramid,at_truth", [(1, (1,), False), (3, (1,), False), (6, (4, 2, 1), False),
+                                                       (10, (8, 4, 2, 1), False), (6, (1,), True)])
+def test_convergence_kernel_follows_its_rule(rwd, duck, iterations, pyramid, at_truth):
+    """RefineResult.converged (the in-loop kernel) against the rule recomputed in torch from the result's own
+    records: the last step taken and small, or accepted with a small cost change, or the last two rejected
+    (``at_truth``: noisy features from the true pose with tiny thresholds, where steps get rejected)."""
+    feats, target, gt, init = case(rwd, duck, 8, seed=6, rot_deg=6.0, trans=0.02)
+    fmap = target.features
+    opt = rw.LMOptions(iterations=iterations, pyramid=pyramid, converge_cost=1e-3)
+    if at_truth:
+        fmap = fmap + 0.05 * torch.randn(fmap.shape, generator=torch.Generator().manual_seed(0))
+        opt = opt.replace(converge_cost=1e-6, converge_rotation=1e-6, converge_translation=1e-6)
+        init = gt
+    res = rwd.refine(fmap, duck, feats, init, K, options=opt)
+    T = iterations
+    step, depth = res.steps[T - 1], res.history[T - 1][:, 2, 3].abs()
+    small_step = (step[:, :3].norm(dim=1) < opt.converge_rotation) & (step[:, 3:].norm(dim=1)
+                                                                      < opt.converge_translation * depth)
+    before, after = res.costs[T - 1], res.costs[T]
+    small_change = res.accepted[T - 1] & ((before - after).abs() / before.abs().clamp(min=1e-30) < opt.converge_cost)
+    finest = int((res.level == 1).sum())
+    stuck = (~res.accepted[T - 2:]).all(0) if finest >= 2 else torch.zeros(8, dtype=torch.bool)
+    taken = (res.status[T - 1] == rw.STEP_OK) | (res.status[T - 1] == rw.STEP_CLIPPED)
+    expected = taken & (small_step | small_change | stuck)
+    assert torch.equal(res.converged, expected)
+    if iterations == 10 or at_truth:  # both outcomes occur, so a constant flag would fail
+        assert expected.any() and not expected.all()
+    if at_truth:
+        assert (stuck & taken).any()
+
+
 def test_pyramid_level_is_a_render_at_scaled_intrinsics(rwd, duck):
     feats, target, gt, init = case(rwd, duck, 3, seed=5)
     for f in (2, 4):
