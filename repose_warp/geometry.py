@@ -8,7 +8,8 @@ import torch
 
 __all__ = [
     "so3_exp", "so3_log", "rotation_error_deg", "translation_error", "perturb_poses", "look_at_pose",
-    "crop_intrinsics", "project_points", "pinhole_intrinsics", "sample_look_at_poses",
+    "crop_intrinsics", "window_offsets", "gather_windows", "project_points", "pinhole_intrinsics",
+    "sample_look_at_poses",
 ]
 
 
@@ -138,6 +139,28 @@ def crop_intrinsics(K: torch.Tensor, offset_xy) -> torch.Tensor:
     K[..., 0, 2] -= off[..., 0]
     K[..., 1, 2] -= off[..., 1]
     return K
+
+
+def window_offsets(poses: torch.Tensor, K: torch.Tensor, window: int, height: int, width: int,
+                   align: int = 1) -> torch.Tensor:
+    """(B, 2) int64 top-left corners ``(x0, y0)`` of ``window`` x ``window`` parts of ``height`` x ``width``
+    images, centred on the projection of each pose's object origin (poses (B, 4, 4), K (B, 3, 3)), kept inside
+    the image and on multiples of ``align`` pixels. No host synchronisation."""
+    with torch.no_grad():
+        centre = project_points(poses.new_zeros(poses.shape[0], 1, 3), poses.detach(), K.to(poses.dtype))[:, 0]
+        limit = torch.tensor([(width - window) // align * align, (height - window) // align * align],
+                             device=centre.device, dtype=centre.dtype)
+        corner = torch.nan_to_num((centre - window / 2) / align).round() * align
+        return corner.clamp(min=torch.zeros_like(limit), max=limit).long()
+
+
+def gather_windows(images: torch.Tensor, index: torch.Tensor, offset: torch.Tensor, window: int) -> torch.Tensor:
+    """(B, window, window, ...) parts of ``images`` (F, H, W, ...): part b of image ``index[b]`` with its top-left
+    pixel at ``offset[b] = (x0, y0)`` (differentiable in ``images``)."""
+    ar = torch.arange(window, device=images.device)
+    rows = (offset[:, 1:2] + ar)[:, :, None]
+    cols = (offset[:, 0:1] + ar)[:, None, :]
+    return images[index[:, None, None], rows, cols]
 
 
 def project_points(points_obj: torch.Tensor, poses: torch.Tensor, K: torch.Tensor) -> torch.Tensor:

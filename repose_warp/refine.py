@@ -137,17 +137,17 @@ def refine(
     B, H, W, d = _feature_map_shape(feature_map)
     device = feature_map.device
     _checks.check_device(device, "feature_map")
+    batches, _ = _caches()
+    batch = as_mesh_batch(meshes, B, device, batches)
     if window is not None:
-        if window == "auto":
-            window = _auto_window(as_mesh_batch(meshes, B, device, _caches()[0]), poses_init, K, B)
+        if isinstance(window, str) and window == "auto":
+            window = _auto_window(batch, poses_init, K, B)
         if isinstance(window, bool) or not isinstance(window, int) or window < 1:
             raise ValueError(f"window: expected an int >= 1 (pixels), 'auto' or None, got {window!r}")
         if window < min(H, W):
             feature_map, target_mask, K = _windows(feature_map, target_mask, poses_init, K, window,
                                                    max(options.pyramid))
             H = W = window
-    batches, _ = _caches()
-    batch = as_mesh_batch(meshes, B, device, batches)
     # the per-call damping: a tensor as given, else the options' factor (a cached refiner may have been built
     # with another default: its graph does not depend on the damping, its input buffer does)
     damping = damping if isinstance(damping, torch.Tensor) else options.damping
@@ -164,11 +164,11 @@ def refine(
 
 
 def _auto_window(batch, poses_init, K, B: int) -> int:
-    """The ``window="auto"`` size (see :func:`refine`)."""
-    _checks.check_poses(poses_init, arg="poses_init")
-    Kb = _checks.check_intrinsics(K, B, device=poses_init.device)
-    depth = poses_init[:, 2, 3].detach().double().cpu().clamp(min=1e-6)
-    focal = Kb[:, :2].diagonal(dim1=1, dim2=2).detach().double().cpu().amax(1)
+    """The ``window="auto"`` size (see :func:`refine`; one transfer to the host)."""
+    poses, Kb = _shapes_checked(poses_init, K, B, batch.device)
+    depth_focal = torch.stack([poses[:, 2, 3].to(Kb.dtype), Kb[:, 0, 0], Kb[:, 1, 1]]).detach().double().cpu()
+    depth = depth_focal[0].clamp(min=1e-6)
+    focal = depth_focal[1:].amax(0)
     radius = torch.tensor([m.radius for m in batch.meshes], dtype=torch.float64)
     side = float((3.0 * radius * focal / depth).max())
     return int(-(-side // 32) * 32) if side < 1e9 else 1 << 30
@@ -180,21 +180,18 @@ def _windows(feature_map, target_mask, poses_init, K, window: int, align: int):
     from . import geometry as G
 
     B, H, W, _ = feature_map.shape
-    shapes_only = _checks.Pending(enabled=False)  # the values are checked by the refiner's call, in one transfer
-    _checks.check_poses(poses_init, device=feature_map.device, arg="poses_init", pending=shapes_only)
-    Kb = _checks.check_intrinsics(K, B, device=feature_map.device, pending=shapes_only)
-    with torch.no_grad():
-        centre = G.project_points(poses_init.new_zeros(B, 1, 3), poses_init.detach(), Kb.to(poses_init.dtype))[:, 0]
-        limit = torch.tensor([(W - window) // align * align, (H - window) // align * align], device=centre.device,
-                             dtype=centre.dtype)
-        corner = torch.nan_to_num((centre - window / 2) / align).round() * align
-        offset = corner.clamp(min=torch.zeros_like(limit), max=limit).long()
-    ar = torch.arange(window, device=feature_map.device)
-    rows = (offset[:, 1:2] + ar)[:, :, None]
-    cols = (offset[:, 0:1] + ar)[:, None, :]
-    b = torch.arange(B, device=feature_map.device)[:, None, None]
-    mask = target_mask[b, rows, cols] if target_mask is not None else None
-    return feature_map[b, rows, cols], mask, G.crop_intrinsics(Kb, offset.to(Kb.dtype))
+    poses, Kb = _shapes_checked(poses_init, K, B, feature_map.device)
+    offset = G.window_offsets(poses, Kb, window, H, W, align)
+    index = torch.arange(B, device=feature_map.device)
+    mask = G.gather_windows(target_mask, index, offset, window) if target_mask is not None else None
+    return G.gather_windows(feature_map, index, offset, window), mask, G.crop_intrinsics(Kb, offset.to(Kb.dtype))
+
+
+def _shapes_checked(poses_init, K, B: int, device):
+    """Poses and (B, 3, 3) K with their shapes checked; their values are checked once, by the refiner's call."""
+    shapes_only = _checks.Pending(enabled=False)
+    _checks.check_poses(poses_init, device=device, arg="poses_init", pending=shapes_only)
+    return poses_init, _checks.check_intrinsics(K, B, device=device, pending=shapes_only)
 
 
 def linearize(feature_map, meshes, vertex_features, poses, K, region: str = LMOptions.region, target_mask=None,

@@ -263,16 +263,9 @@ class RePOSE(nn.Module):
 
         fmap, mask_logits = self.features(frames)
         Kb = K[index].to(poses_init.dtype)
-        with torch.no_grad():
-            centre = G.project_points(poses_init.new_zeros(len(names), 1, 3), poses_init.detach(), Kb)[:, 0]
-            limit = torch.tensor([W - crop, H - crop], device=centre.device, dtype=centre.dtype)
-            offset = (centre - crop / 2).round().clamp(min=torch.zeros_like(limit), max=limit).long()
-        ar = torch.arange(crop, device=frames.device)
-        rows = (offset[:, 1:2] + ar)[:, :, None]
-        cols = (offset[:, 0:1] + ar)[:, None, :]
-        f = index[:, None, None]
-        fmap_c, logits_c = fmap[f, rows, cols], mask_logits[f, rows, cols]
-        mask_c = target_mask[f, rows, cols] if target_mask is not None else None
+        offset = G.window_offsets(poses_init, Kb, crop, H, W)
+        fmap_c, logits_c = (G.gather_windows(t, index, offset, crop) for t in (fmap, mask_logits))
+        mask_c = G.gather_windows(target_mask, index, offset, crop) if target_mask is not None else None
         K_c = G.crop_intrinsics(Kb, offset.to(Kb.dtype))
         out = self.refine_features(fmap_c, logits_c, names, poses_init, K_c, iterations, mask_c, mask)
         out.crop_K, out.crop_offsets = K_c, offset
