@@ -201,9 +201,11 @@ class _Level:
             return wp_view(self.candidates[k], wp.mat44, grad)
 
         works = [RenderBuffers(batch, self.height, self.width, d, diff) for _ in range(T + 1 if diff else 1)]
-        # rows of the refiner's buffers (Refiner: layout): accumulated normal equations at the level's initial pose
-        # and at each candidate, the kept ones after each iteration, the damping before and after each iteration
-        acc, kept, damp = start + index, r.kept_rows + start, start + index
+        # rows of the refiner's buffers (Refiner._allocate_records): the level's first row of accumulated normal
+        # equations (at its initial pose, then one per candidate) and of damping (before each iteration, then
+        # after the last) is start + index; the kept normal equations after each iteration start at kept
+        acc = damp = start + index
+        kept = r.kept_rows + start
         self.initial_work = works[0]
         self.initial_pose = row("history", start, wp.mat44)
         self.initial_reduced = row("neq", acc, normal_eqs.vec32)
@@ -332,8 +334,8 @@ class Refiner:
         factors = tuple(f for f in self.options.pyramid if min(H, W) // f >= MIN_LEVEL_SIZE) or (1,)
         self.level_plan = pyramid_levels(self.options.iterations, factors, self.options.pyramid_split)
         self._allocate_records()
-        starts = [sum(t for _, t in self.level_plan[:k]) for k in range(len(self.level_plan))]
-        self.levels = [_Level(self, k, f, t, start) for k, ((f, t), start) in enumerate(zip(self.level_plan, starts))]
+        self.levels = [_Level(self, k, f, t, start)
+                       for k, ((f, t), start) in enumerate(zip(self.level_plan, self._level_starts))]
         if len(self.levels) > 1:  # LMOptions.level_rule: which pixels each level uses
             for lv in self.levels[:-1]:
                 lv.position = "coarse"
@@ -372,7 +374,7 @@ class Refiner:
         self.status, self.accepted, self.gained = (zeros(T, B, dtype=torch.int32)[0] for _ in range(3))
         self.converged = zeros(B, dtype=torch.int32)[0]
         self._accumulated = wp_view(self.neq[: T + L])  # zeroed at the start of every loop
-        starts = [sum(t for _, t in plan[:k]) for k in range(L)]
+        starts = self._level_starts = [sum(t for _, t in plan[:k]) for k in range(L)]
         # where the result reads its rows: the normal equations at the pose each iteration starts from (on its
         # level), then at the final pose; the damping each iteration's solve used; each level's first damping row
         rows = []
@@ -384,12 +386,9 @@ class Refiner:
                                           dtype=torch.int64, device=dev)
         self._damping_starts = torch.tensor([starts[k] + k for k in range(L)], dtype=torch.int64, device=dev)
         self._level_factors = torch.tensor([f for f, t in plan for _ in range(t)], dtype=torch.int64, device=dev)
-        # K of level k = K * scale_k + shift_k (scale_intrinsics as one operation)
-        scale = torch.ones(L, 1, 3, 3, dtype=torch.float32)
-        shift = torch.zeros(L, 1, 3, 3, dtype=torch.float32)
-        for k, (f, _) in enumerate(plan):
-            scale[k, 0, :2] = 1.0 / f
-            shift[k, 0, :2, 2] = -(f - 1) / (2 * f)
+        # K of level k = K * scale_k + shift_k: scale_intrinsics (affine in K) as one operation for all levels
+        shift = torch.stack([scale_intrinsics(torch.zeros(3, 3), f) for f, _ in plan])[:, None]
+        scale = torch.stack([scale_intrinsics(torch.ones(3, 3), f) for f, _ in plan])[:, None] - shift
         self._k_scale, self._k_shift = scale.to(dev), shift.to(dev)
 
     @property
@@ -526,12 +525,12 @@ class Refiner:
             lv.pool_from(finest, use_mask)
         for lv in self.levels:
             lv.launch(use_mask)
-        last = finest.iterations_buffers
+        last, before = finest.iterations_buffers[-1], finest.iterations_buffers[-2:][0]
+        opt = self.options
         wp.launch(solve.convergence_flags, dim=B, device=dev, record_tape=False,
-                  inputs=[last[-1].steps, last[-1].status, last[-1].accepted,
-                          last[-2 if len(last) > 1 else -1].accepted, int(len(last) > 1), last[-1].current_in, last[-1].current_out, last[-1].pose_in,
-                          float(self.options.converge_rotation), float(self.options.converge_translation),
-                          float(self.options.converge_cost), wp_view(self.converged)])
+                  inputs=[last.steps, last.status, last.accepted, before.accepted, int(finest.iterations > 1),
+                          last.current_in, last.current_out, last.pose_in, float(opt.converge_rotation),
+                          float(opt.converge_translation), float(opt.converge_cost), wp_view(self.converged)])
 
     def run(self, use_mask: bool = False):
         """Launch the loop on the buffers as they are (inputs already copied): on the CPU directly, on CUDA
