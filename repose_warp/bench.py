@@ -50,6 +50,13 @@ def make_case(meshes, batch: int, size: tuple[int, int], seed: int = 0, device="
     return objs, feats, poses, K, target, init
 
 
+def case_inputs(target, feats, init, K, device):
+    """A :func:`make_case` case's refinement inputs on ``device``: (feature map, mask, textures, initial poses,
+    K)."""
+    return (target.features.to(device), target.mask.to(device), [f.to(device) for f in feats], init.to(device),
+            K.to(device))
+
+
 class Timer:
     def __init__(self, device: torch.device):
         self.device = device
@@ -86,9 +93,7 @@ def bench_case(meshes, batch, size, iterations, device, warmup, repeats):
 
     objs, feats, poses, K, target, init = make_case(meshes, batch, size, device=device)
     dev = device
-    fmap, mask = target.features.to(dev), target.mask.to(dev)
-    feats_d = [f.to(dev) for f in feats]
-    init_d, K_d = init.to(dev), K.to(dev)
+    fmap, mask, feats_d, init_d, K_d = case_inputs(target, feats, init, K, dev)
     timer = Timer(dev)
     row = {"batch": batch, "height": size[0], "width": size[1], "iterations": iterations,
            "pixels_per_object": int(target.mask.sum()) // batch}
@@ -175,8 +180,7 @@ def profile_case(meshes, batch, size, iterations, device, top: int = 15) -> dict
     import repose_warp as rw
 
     objs, feats, poses, K, target, init = make_case(meshes, batch, size, device=device)
-    fmap, mask = target.features.to(device), target.mask.to(device)
-    feats_d, init_d, K_d = [f.to(device) for f in feats], init.to(device), K.to(device)
+    fmap, mask, feats_d, init_d, K_d = case_inputs(target, feats, init, K, device)
     options = rw.LMOptions(iterations=iterations)
     mesh_batch = rw.MeshBatch(objs, device)
     cuda = device.type == "cuda"
@@ -248,8 +252,7 @@ def _loop_and_call(meshes, batch, size, iterations, device, warmup, repeats) -> 
     import repose_warp as rw
 
     objs, feats, poses, K, target, init = make_case(meshes, batch, size, device=device)
-    fmap, mask = target.features.to(device), target.mask.to(device)
-    feats_d, init_d, K_d = [f.to(device) for f in feats], init.to(device), K.to(device)
+    fmap, mask, feats_d, init_d, K_d = case_inputs(target, feats, init, K, device)
     refiner = rw.Refiner(rw.MeshBatch(objs, device), size, 3, rw.LMOptions(iterations=iterations))
     refiner(fmap, feats_d, init_d, K_d, target_mask=mask)
     timer = Timer(device)
