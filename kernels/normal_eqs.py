@@ -58,7 +58,8 @@ vec32 = wp.types.vector(length=NORMAL_EQ_SIZE, dtype=wp.float32)
 
 __all__ = ["REGION_MASK", "REGION_MASK_RING", "REGION_INTERIOR", "HESSIAN_SIZE", "GRADIENT_OFFSET", "COST_INDEX",
            "COUNT_INDEX", "INFORMATIVE_INDEX", "IMAGE_COST_INDEX", "IMAGE_COUNT_INDEX", "NORMAL_EQ_SIZE", "vec32", "vec6", "hessian_slot", "select_pixel", "pixel_pose_jacobian",
-           "channel_terms", "pixel_jacobians", "make_normal_equations_kernel"]
+           "channel_terms", "pixel_jacobians", "reduction_threads",
+           "make_normal_equations_kernel"]
 
 
 @wp.func
@@ -221,14 +222,24 @@ def pixel_jacobians(
     weight[i] = w
 
 
+def reduction_threads(pixels: int, block: int, pixels_per_thread: int) -> int:
+    """Threads per object of the reduction: ``pixels`` split into blocks of ``block * pixels_per_thread``
+    pixels, rounded up to whole blocks (so that no thread block straddles two objects)."""
+    span = block * pixels_per_thread
+    return -(-pixels // span) * block
+
+
 @functools.lru_cache(maxsize=None)
-def make_normal_equations_kernel(channels: int):
+def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1):
     """Kernel reducing per-object normal equations for feature width ``channels`` (unrolled at compile time).
 
-    Launch with ``dim = B * pixels_padded`` and ``block_dim = block``, where ``pixels_padded`` is ``H * W``
-    rounded up to a multiple of ``block`` so that no thread block straddles two objects; each block sums its
-    vectors in shared memory (``wp.tile_sum``) and adds them to ``normal_eqs[b]`` with one atomic per entry.
-    ``normal_eqs`` must be zeroed first.
+    Launch with ``dim = B * threads`` and ``block_dim = block``, where ``threads`` is
+    :func:`reduction_threads` ``(H * W, block, pixels_per_thread)``. Block ``k`` of an object covers its pixels
+    ``[k * block * pixels_per_thread, (k + 1) * block * pixels_per_thread)``; each thread adds
+    ``pixels_per_thread`` pixels, ``block`` apart (neighbouring threads read neighbouring pixels), in registers,
+    then the block sums its vectors in shared memory (``wp.tile_sum``) and adds them to ``normal_eqs[b]`` with
+    one atomic per entry: the shared-memory reduction, the costly part, runs once per ``pixels_per_thread``
+    pixels. ``normal_eqs`` must be zeroed first.
     """
 
     @wp.kernel(module="unique")
@@ -245,62 +256,67 @@ def make_normal_equations_kernel(channels: int):
         height: int,
         width: int,
         replicate_border: int,
-        pixels_padded: int,
+        threads_per_object: int,
+        block: int,
         robust: int,
         robust_scale: float,
         min_gradient: float,
         normal_eqs: wp.array(dtype=vec32),
     ):
         tid = wp.tid()
-        b = tid // pixels_padded
-        p = tid - b * pixels_padded
+        b = tid // threads_per_object
+        t = tid - b * threads_per_object
+        lane = t % block
+        first = (t - lane) * wp.static(pixels_per_thread) + lane
         out = vec32()
-        if p < height * width:
-            i = b * height * width + p
-            if use_target_mask == 0 or target_mask[i] != wp.uint8(0):
-                r2_image = float(0.0)
-                for c in range(wp.static(channels)):
-                    e_image = target[i, c] - rendered[i, c]
-                    r2_image += e_image * e_image
-                w_image, cost_image = robust_weight_cost(r2_image, robust, robust_scale)
-                out[IMAGE_COST_INDEX] = cost_image
-                out[IMAGE_COUNT_INDEX] = 1.0
-            ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, points_obj, poses,
-                                             intrinsics, b, p, height, width)
-            if ok:
-                # sum over channels of the 2x2 gradient products, then one outer product per pixel:
-                # sum_c J_c^T J_c = s_uu ju ju^T + s_uv (ju jv^T + jv ju^T) + s_vv jv jv^T
-                s_uu = float(0.0)
-                s_uv = float(0.0)
-                s_vv = float(0.0)
-                r_u = float(0.0)
-                r_v = float(0.0)
-                r2 = float(0.0)
-                x = p % width
-                y = p // width
-                for c in range(wp.static(channels)):
-                    e, gu, gv = channel_terms(rendered, target, i, c, x, y, height, width, replicate_border)
-                    s_uu += gu * gu
-                    s_uv += gu * gv
-                    s_vv += gv * gv
-                    r_u += gu * e
-                    r_v += gv * e
-                    r2 += e * e
-                w, cost = robust_weight_cost(r2, robust, robust_scale)
-                for r in range(6):
-                    for q in range(6):
-                        if q >= r:
-                            h = s_uu * ju[r] * ju[q] + s_uv * (ju[r] * jv[q] + jv[r] * ju[q]) + s_vv * jv[r] * jv[q]
-                            out[hessian_slot(r, q)] = w * h
-                for r in range(6):
-                    out[GRADIENT_OFFSET + r] = -w * (r_u * ju[r] + r_v * jv[r])
-                out[COST_INDEX] = cost
-                out[COUNT_INDEX] = 1.0
-                # texture information: a non-vanishing gradient away from the silhouette (a featureless texture
-                # has none, whatever its silhouette shows)
-                if s_uu + s_vv > min_gradient * min_gradient:
-                    if interior_pixel(face_id, b * height * width, p % width, p // width, height, width):
-                        out[INFORMATIVE_INDEX] = 1.0
+        for k in range(wp.static(pixels_per_thread)):
+            p = first + k * block
+            if p < height * width:
+                i = b * height * width + p
+                if use_target_mask == 0 or target_mask[i] != wp.uint8(0):
+                    r2_image = float(0.0)
+                    for c in range(wp.static(channels)):
+                        e_image = target[i, c] - rendered[i, c]
+                        r2_image += e_image * e_image
+                    w_image, cost_image = robust_weight_cost(r2_image, robust, robust_scale)
+                    out[IMAGE_COST_INDEX] += cost_image
+                    out[IMAGE_COUNT_INDEX] += 1.0
+                ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, points_obj, poses,
+                                                 intrinsics, b, p, height, width)
+                if ok:
+                    # sum over channels of the 2x2 gradient products, then one outer product per pixel:
+                    # sum_c J_c^T J_c = s_uu ju ju^T + s_uv (ju jv^T + jv ju^T) + s_vv jv jv^T
+                    s_uu = float(0.0)
+                    s_uv = float(0.0)
+                    s_vv = float(0.0)
+                    r_u = float(0.0)
+                    r_v = float(0.0)
+                    r2 = float(0.0)
+                    x = p % width
+                    y = p // width
+                    for c in range(wp.static(channels)):
+                        e, gu, gv = channel_terms(rendered, target, i, c, x, y, height, width, replicate_border)
+                        s_uu += gu * gu
+                        s_uv += gu * gv
+                        s_vv += gv * gv
+                        r_u += gu * e
+                        r_v += gv * e
+                        r2 += e * e
+                    w, cost = robust_weight_cost(r2, robust, robust_scale)
+                    for r in range(6):
+                        for q in range(6):
+                            if q >= r:
+                                h = s_uu * ju[r] * ju[q] + s_uv * (ju[r] * jv[q] + jv[r] * ju[q]) + s_vv * jv[r] * jv[q]
+                                out[hessian_slot(r, q)] += w * h
+                    for r in range(6):
+                        out[GRADIENT_OFFSET + r] += -w * (r_u * ju[r] + r_v * jv[r])
+                    out[COST_INDEX] += cost
+                    out[COUNT_INDEX] += 1.0
+                    # texture information: a non-vanishing gradient away from the silhouette (a featureless
+                    # texture has none, whatever its silhouette shows)
+                    if s_uu + s_vv > min_gradient * min_gradient:
+                        if interior_pixel(face_id, b * height * width, x, y, height, width):
+                            out[INFORMATIVE_INDEX] += 1.0
         block_sum = wp.tile_sum(wp.tile(out, preserve_type=True))
         wp.tile_atomic_add(normal_eqs, block_sum, offset=b)
 

@@ -262,6 +262,26 @@ def _loop_and_call(meshes, batch, size, iterations, device, warmup, repeats) -> 
             "faces_per_object": int(sum(m.num_faces for m in objs) / batch)}
 
 
+def bench_reduction(meshes, device, iterations, warmup, repeats, batches, sizes, pixels_per_thread) -> list:
+    """The captured loop and a ``validate=False`` call for each number of pixels per thread of the
+    normal-equation reduction (``refiner.PIXELS_PER_THREAD``, restored afterwards): how that constant was chosen."""
+    from repose_warp import refiner as refiner_module
+
+    saved, rows = refiner_module.PIXELS_PER_THREAD, []
+    try:
+        for n in pixels_per_thread:
+            refiner_module.PIXELS_PER_THREAD = int(n)
+            for size in sizes:
+                for batch in batches:
+                    logger.info("timing %d pixels per thread, batch %d at %dx%d ...", n, batch, size[1], size[0])
+                    row = _loop_and_call(meshes, batch, size, iterations, device, warmup, repeats)
+                    rows.append({"pixels_per_thread": int(n), "batch": batch, "height": size[0], "width": size[1],
+                                 **row})
+    finally:
+        refiner_module.PIXELS_PER_THREAD = saved
+    return rows
+
+
 def bench_scaling(meshes, device, iterations, warmup, repeats, objects=(1, 2, 4, 8, 16, 32, 64),
                   sizes=(128, 256, 512, 1024), faces=(1000, 10000, 100000, 1000000)) -> list:
     """Rows of the three sweeps: objects per call (LineMOD meshes, 256x256), square image size (5 objects; the
@@ -392,6 +412,9 @@ def main(argv=None) -> int:
                     help="instead of timing, profile one call per --batches and --sizes (torch.profiler: each "
                          "kernel's GPU time of the loop launched without a graph; host API calls and torch operators "
                          "of a refine() call and of a Refiner call with validate=False); the JSON holds the tables")
+    ap.add_argument("--pixels-per-thread", type=int, nargs="+", metavar="N",
+                    help="instead of the tables: time the loop with each number of pixels per thread of the "
+                    "normal-equation reduction (how its default was chosen)")
     ap.add_argument("--json", default="bench_results.json", help="where to write the JSON results (replaced if it "
                     "exists, atomically)")
     args = ap.parse_args(argv)
@@ -415,11 +438,15 @@ def main(argv=None) -> int:
     if args.scaling:
         kw = dict(objects=(1, 4), sizes=(64, 128), faces=(500, 2000)) if args.quick else {}
         rows = bench_scaling(meshes, device, args.iterations, args.warmup, args.repeats, **kw)
+    elif args.pixels_per_thread:
+        rows = bench_reduction(meshes, device, args.iterations, args.warmup, args.repeats, args.batches, sizes,
+                               args.pixels_per_thread)
     elif args.profile:
         rows = [profile_case(meshes, b, s, args.iterations, device) for s in sizes for b in args.batches]
         for r in rows:
             print_profile(r)
-    for size in sizes if not (args.profile or args.scaling) else []:
+    special = args.profile or args.scaling or bool(args.pixels_per_thread)
+    for size in sizes if not special else []:
         for batch in args.batches:
             logger.info("timing %s %d at %dx%d ...", "objects" if args.pipeline else "batch", batch, size[1], size[0])
             if args.pipeline:
@@ -441,7 +468,13 @@ def main(argv=None) -> int:
         print("| sweep | value | faces/object | captured loop ms | Refiner call ms |\n|---|---|---|---|---|")
         for r in rows:
             print(f"| {r['sweep']} | {r['value']} | {r['faces_per_object']} | {r['loop_ms']:.3f} | {r['call_ms']:.3f} |")
-    if args.profile or args.scaling:
+    if args.pixels_per_thread:
+        print(f"# {card}, {meta['date']}, torch {meta['torch']}, warp {meta['warp']}, {args.iterations} iterations")
+        print("| pixels per thread | objects | image | captured loop ms | Refiner call ms |\n|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['pixels_per_thread']} | {r['batch']} | {r['height']}x{r['width']} | {r['loop_ms']:.3f} | "
+                  f"{r['call_ms']:.3f} |")
+    if special:
         print(f"wrote {args.json}{' (replaced)' if replaced else ''}")
         return 0
     if args.pipeline:

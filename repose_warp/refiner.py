@@ -21,7 +21,6 @@ really used; a call whose inputs require grad runs as a ``torch.autograd.Functio
 from __future__ import annotations
 
 import logging
-import math
 import weakref
 from dataclasses import dataclass
 
@@ -42,6 +41,9 @@ __all__ = ["Refiner", "RefineResult", "Linearization", "IterationBuffers", "STEP
            "STEP_SINGULAR", "STEP_CLIPPED"]
 
 BLOCK_DIM = 256  # threads per block of the normal-equation reduction
+# pixels each thread of the reduction adds in registers before the block's shared-memory sum
+# (normal_eqs.make_normal_equations_kernel); chosen by `repose-warp bench --reduction` on an H100
+PIXELS_PER_THREAD = 4
 
 
 @dataclass
@@ -190,7 +192,8 @@ class _Level:
         self.candidates = torch.zeros(T, B, 4, 4, dtype=torch.float32, device=dev)
         self.candidates_grad = torch.zeros_like(self.candidates) if diff else None
         self._ones = torch.ones(B, dtype=torch.int32, device=dev)  # "before" the level's first iteration
-        self.pixels_padded = int(math.ceil(self.height * self.width / BLOCK_DIM) * BLOCK_DIM)
+        self.reduce_threads = normal_eqs.reduction_threads(self.height * self.width, BLOCK_DIM,
+                                                           r.pixels_per_thread)
 
         def row(name, k, dtype=None):
             t, g = getattr(r, name), getattr(r, name + "_grad", None)
@@ -256,12 +259,12 @@ class _Level:
         r, opt = self.refiner, self.refiner.options
         rule = self.rule(use_mask)
         work.launch(pose, self.intrinsics, r.vertex_features.w, float(opt.near), 0.0)
-        wp.launch(r.accumulate, dim=r.batch.batch * self.pixels_padded, block_dim=BLOCK_DIM,
+        wp.launch(r.accumulate, dim=r.batch.batch * self.reduce_threads, block_dim=BLOCK_DIM,
                   device=wp_device(r.batch.device),
                   inputs=[work.face_id.w, self.target_mask.w, int(use_mask), rule.region_code, work.points.w,
                           work.features.w, self.target.w, pose, self.intrinsics, self.height, self.width,
-                          int(opt.border == "replicate"), self.pixels_padded, rule.robust_code, rule.robust_scale,
-                          float(opt.min_gradient), out])
+                          int(opt.border == "replicate"), self.reduce_threads, BLOCK_DIM, rule.robust_code,
+                          rule.robust_scale, float(opt.min_gradient), out])
 
     def launch(self, use_mask: bool):
         """Initial reduction, then per iteration: solve, render and reduce the candidate, accept or reject."""
@@ -329,7 +332,8 @@ class Refiner:
         self.differentiable = bool(differentiable)
         self.use_graph = dev.type == "cuda" if use_graph is None else bool(use_graph) and dev.type == "cuda"
         self.vertex_features = DeviceArray((batch.num_vertices, channels), dev, differentiable=self.differentiable)
-        self.accumulate = normal_eqs.make_normal_equations_kernel(channels)
+        self.pixels_per_thread = PIXELS_PER_THREAD
+        self.accumulate = normal_eqs.make_normal_equations_kernel(channels, self.pixels_per_thread)
         # levels whose image would be smaller than MIN_LEVEL_SIZE pixels are skipped (their iterations go to the others)
         factors = tuple(f for f in self.options.pyramid if min(H, W) // f >= MIN_LEVEL_SIZE) or (1,)
         self.level_plan = pyramid_levels(self.options.iterations, factors, self.options.pyramid_split)
