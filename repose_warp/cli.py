@@ -1,4 +1,4 @@
-"""``repose-warp`` command line: ``repose-warp {demo,bench,eval,refine,train} --help``.
+"""``repose-warp`` command line: ``repose-warp {bench,calibrate,demo,eval,refine,train} --help``.
 
 Errors a user can fix (a missing file, a bad option, an output that exists, no CUDA device) end in one line on
 stderr and exit status 2; ``--traceback`` shows the whole traceback instead.
@@ -10,6 +10,8 @@ import argparse
 import sys
 
 COMMANDS = {
+    "calibrate": ("repose_warp.training.calibrate", "fit a checkpoint's step gains (how far the LM's step is "
+                  "followed, per axis) on synthetic samples; writes a new checkpoint"),
     "demo": ("repose_warp.demo", "refine perturbed poses against rendered features, write an overlay PNG"),
     "bench": ("repose_warp.bench", "time render / LM iteration / refinement on LineMOD meshes"),
     "eval": ("repose_warp.evaluation", "the evaluation protocol (held-out synthetic LineMOD, ADD(-S), AUC, iterations)"),

@@ -206,6 +206,13 @@ def write_report(results: dict, folder: str, meta: dict) -> list[str]:
     if meta.get("features") == "truth":
         lines += ["F_inp: the model's textures rendered at the ground truth (a perfect U-Net), not the U-Net's "
                   "output: what the model's loop reaches at best.", ""]
+    gains = {n: g for n, g in (meta.get("step_gain") or {}).items() if any(v != 1 for v in g)}
+    if gains:
+        lines += ["Step gains (rotation x, y, z, translation x, y, z; camera frame): "
+                  + "; ".join(f"{n} {g}" for n, g in gains.items()) + ". Refined poses are the initial ones moved "
+                  "by the gains times the LM's step (`--no-step-gain`: the LM's own).", ""]
+    elif meta.get("step_gain"):
+        lines += ["Step gains: 1 (the LM's own poses).", ""]
     learned = results.get("learned", {})
     for preset, per_object in learned.items():
         ks = sorted(next(iter(per_object.values())).keys(), key=int)
@@ -293,6 +300,8 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a field of the model's loop options (repose_warp.LMOptions), e.g. region=auto; "
                          "repeatable")
+    ap.add_argument("--no-step-gain", action="store_true",
+                    help="evaluate the LM's own poses: the model's step gains set to 1 (see repose-warp calibrate)")
     ap.add_argument("--rgb-ablation", action="store_true", help="also run the LM on vertex colours vs the raw image")
     ap.add_argument("--data", default="", help="LineMOD models folder (default: the data folder)")
     ap.add_argument("--background", default="", help="a real frame for background crops (as in training)")
@@ -313,6 +322,9 @@ def main(argv=None) -> int:
             model.set_refine_options(**overrides)
     except (TypeError, ValueError) as exc:
         ap.error(str(exc))
+    if args.no_step_gain:
+        for name in model.object_names:
+            model.set_step_gain(name, [1.0] * 6)
     wanted = args.objects or [LINEMOD_NAMES[k] for k in sorted(LINEMOD_NAMES)]
     objects = [o for o in wanted if o in model.meshes]
     results = {"missing": [o for o in wanted if o not in model.meshes]}
@@ -328,6 +340,7 @@ def main(argv=None) -> int:
     card = torch.cuda.get_device_name() if torch.device(args.device).type == "cuda" else "cpu"
     meta = {"model": args.model, "card": card, "date": date.today().isoformat(), "samples": args.samples,
             "seed": args.seed, "crop": args.crop, "batch_size": args.batch_size, "features": args.features,
+            "step_gain": model.step_gains(),
             "refine_options": {k: list(v) if isinstance(v, tuple) else v for k, v in model.refine_options.items()},
             "command": "repose-warp eval " + " ".join(argv if argv is not None else sys.argv[1:])}
     paths = write_report(results, args.out, meta)

@@ -12,6 +12,7 @@ from ..lm import LMOptions
 from ..mesh import Mesh
 from ..refiner import Refiner
 from .damping import LearnedDamping
+from .step_gain import apply_step_gain
 from .texture import TextureNet
 from .unet import UNet
 
@@ -40,7 +41,9 @@ OBJECT_LEVEL = 1.0
 
 @dataclass
 class RePOSEOutput:
-    """poses (B,4,4) refined; history (iterations+1,B,4,4); feature_map (B,H,W,d) F_inp; mask_logits (B,H,W)
+    """poses (B,4,4) refined (the LM's poses fused with the initial ones by the model's step gains, see
+    :meth:`RePOSE.set_step_gain`; the LM's own where the gains are 1); lm_poses (B,4,4) the LM's refined poses;
+    history (iterations+1,B,4,4) the LM's iterates; feature_map (B,H,W,d) F_inp; mask_logits (B,H,W)
     of the mask head (> 0: the object); target_mask (B,H,W) bool, the LM's target mask ("hard" mode; None
     otherwise); vertex_features: list of B (N_b, d) textures used; damping (B,); refine: the RefineResult."""
 
@@ -52,6 +55,7 @@ class RePOSEOutput:
     vertex_features: list
     damping: torch.Tensor
     refine: object
+    lm_poses: torch.Tensor | None = None
     crop_K: torch.Tensor | None = None  # (B,3,3) intrinsics of the crops refined (refine_frames only)
     crop_offsets: torch.Tensor | None = None  # (B,2) int64 (x0, y0) of each crop in its frame (refine_frames only)
 
@@ -74,6 +78,13 @@ class RePOSE(nn.Module):
             on *perfect* features (``repose-warp eval --features truth``) it lowers ADD(-S)@0.1d where
             ``region="auto"`` raises it (BENCHMARKS.md, "What the learned loop reaches with a perfect U-Net"):
             measure both on a model whose features are precise.
+
+    **Step gains.** ``step_gain`` (a buffer, (objects, 6), ones by default: the LM's pose as it is) holds per object
+    and axis how far the LM's step is followed (:mod:`.step_gain`): ``forward`` returns the initial pose moved by
+    the gains times the LM's step, axis by axis in the camera frame. ``repose-warp train`` fits them at the end of
+    a run on samples of its own error preset (:func:`repose_warp.training.calibrate`); they describe how the
+    refined poses' errors compare with the initial ones' of that preset, so a user whose initial poses come from
+    another estimator refits them on their own data (:meth:`set_step_gain`).
 
     Inside the LM, textures and F_inp are offset by ``OBJECT_LEVEL`` (1.0), so that every object pixel differs
     from the renderer's zero background, and F_inp is weighted by the mask head (see :meth:`forward`): a
@@ -109,6 +120,35 @@ class RePOSE(nn.Module):
         self.unet_graph = False  # see features(): replay the U-Net as a CUDA graph in eval-mode inference
         self._texture_cache = {}  # name -> (weights' versions, texture), for inference (see vertex_features)
         self._unet_graphs = {}  # (shape, dtype, device, weights) -> (graph, input buffer, outputs)
+        self.object_names = list(self.meshes)  # row order of step_gain
+        self.register_buffer("step_gain", torch.ones(len(self.object_names), 6))
+        self._gain_state = None  # (buffer version, any gain != 1), so that forward skips the fusion without a sync
+        self._gain_rows = {}  # (names, device) -> rows of step_gain
+
+    def set_step_gain(self, name: str, gain) -> None:
+        """Set the six step gains (rotation x, y, z, translation x, y, z; camera frame) of object ``name``; ones
+        restore the LM's own poses."""
+        self._check_names([name])
+        gain = torch.as_tensor(gain, dtype=torch.float32).flatten()
+        if gain.numel() != 6 or not bool(torch.isfinite(gain).all()) or bool((gain < 0).any()):
+            raise ValueError(f"gain: expected 6 finite values >= 0, got {gain.tolist()}")
+        with torch.no_grad():
+            self.step_gain[self.object_names.index(name)] = gain.to(self.step_gain.device)
+
+    def step_gains(self) -> dict:
+        """``{name: [6 gains]}`` (plain floats)."""
+        return {n: [round(float(v), 4) for v in row] for n, row in zip(self.object_names, self.step_gain.cpu())}
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # checkpoints written before the step gains existed load with gains of 1 (the LM's poses)
+        state_dict.setdefault(prefix + "step_gain", torch.ones_like(self.step_gain))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def _gains_active(self) -> bool:
+        key = (self.step_gain.data_ptr(), self.step_gain._version)
+        if self._gain_state is None or self._gain_state[0] != key:
+            self._gain_state = (key, bool((self.step_gain != 1).any()))
+        return self._gain_state[1]
 
     def refiner(self, names: list[str], image_size, iterations: int, device) -> Refiner:
         """The model's :class:`~repose_warp.Refiner` for this batch layout (built on first use, reused while it
@@ -303,7 +343,16 @@ class RePOSE(nn.Module):
         damping = self.damping(fmap.shape[0])
         iterations = self.iterations if iterations is None else int(iterations)
         if iterations == 0:  # the initial poses, for accuracy-against-iterations tables
-            return RePOSEOutput(poses_init, poses_init[None], fmap, mask_logits, lm_mask, feats, damping, None)
+            return RePOSEOutput(poses_init, poses_init[None], fmap, mask_logits, lm_mask, feats, damping, None,
+                                lm_poses=poses_init)
         refiner = self.refiner(names, fmap.shape[1:3], iterations, fmap.device)
         res = refiner(target.contiguous(), lm_feats, poses_init, K, damping=damping, target_mask=lm_mask)
-        return RePOSEOutput(res.poses, res.history, fmap, mask_logits, lm_mask, feats, damping, res)
+        poses = res.poses
+        if self._gains_active():
+            key = (tuple(names), self.step_gain.device)
+            rows = self._gain_rows.get(key)
+            if rows is None:
+                rows = self._gain_rows[key] = torch.tensor([self.object_names.index(n) for n in names],
+                                                           device=self.step_gain.device)
+            poses = apply_step_gain(poses_init.to(poses.dtype), poses, self.step_gain.index_select(0, rows))
+        return RePOSEOutput(poses, res.history, fmap, mask_logits, lm_mask, feats, damping, res, lm_poses=res.poses)

@@ -47,6 +47,7 @@ class TrainConfig:
     seed: int = 0
     eval_seed: int = 1000
     eval_samples: int = 100
+    calibration_samples: int = 256  # per object, for the step gains fitted when a training call ends; 0: none
     checkpoint_every: int = 250
     max_minutes: float = 0.0  # stop (and checkpoint) after this much training time; 0 = no limit
     device: str = "cuda" if torch.cuda.is_available() else "cpu"
@@ -83,6 +84,9 @@ class TrainConfig:
             raise ValueError(f"feature_steps: must be an integer >= 0, got {self.feature_steps!r}")
         if not isinstance(self.amp, bool):
             raise ValueError(f"amp: must be True or False, got {self.amp!r}")
+        if isinstance(self.calibration_samples, bool) or not isinstance(self.calibration_samples, int) \
+                or self.calibration_samples < 0:
+            raise ValueError(f"calibration_samples: must be an integer >= 0, got {self.calibration_samples!r}")
         for name in ("alpha", "max_minutes", "mask_weight", "fixed_point_weight"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0 <= value < math.inf):
@@ -112,7 +116,7 @@ class TrainConfig:
 # how a resumed run treats a field that differs from its checkpoint's
 ARCHITECTURE_FIELDS = ("objects", "channels", "width", "texture_init")  # shapes of the weights: must match
 SCHEDULE_FIELDS = ("lr", "lr_halve_every")  # honoured: applied to the restored optimiser, and logged
-RUN_FIELDS = ("steps", "max_minutes", "checkpoint_every", "eval_samples", "eval_seed", "out", "device", "data",
+RUN_FIELDS = ("steps", "max_minutes", "checkpoint_every", "eval_samples", "eval_seed", "calibration_samples", "out", "device", "data",
               "background", "stage", "feature_steps", "encoder_weights", "amp")  # how long, where, which stage
 # (a run resumes across stages: a dense-stage checkpoint continues with --stage refine), free to change
 REFINE_FIELDS = ("region", "alpha", "add_loss", "iterations", "fixed_point_weight")  # read by the end-to-end
@@ -160,6 +164,9 @@ FIELD_HELP = {
     "seed": "seed of the training stream (samples and initialisation)",
     "eval_seed": "seed of the held-out stream used for evaluation",
     "eval_samples": "held-out samples evaluated after training (0: skip)",
+    "calibration_samples": "samples per object (preset --preset, a seed of their own) on which the step gains are "
+                           "fitted when the call ends: how far the LM's step is followed per axis (0: none, the "
+                           "LM's poses as they are); training itself runs with gains of 1",
     "checkpoint_every": "write last.pt every this many steps",
     "max_minutes": "stop (and checkpoint) after this much training time; 0: no limit",
     "device": "torch device: cpu or cuda[:N]",

@@ -93,6 +93,8 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
             logger.info("resume: the end-to-end stage uses %s", ", ".join(
                 f"{k} {b!r} (the dense-stage checkpoint had {a!r})" for k, (a, b) in chosen.items()))
         logger.info("resumed from %s at step %d (%s stage)", resume, step, state.get("stage", "refine"))
+    with torch.no_grad():  # the step gains are refitted at the end; the losses see the LM's own poses
+        model.step_gain.fill_(1.0)
     if ctx.is_main:
         os.makedirs(config.out, exist_ok=True)
         atomic_write_bytes(os.path.join(config.out, "config.json"),
@@ -157,6 +159,14 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
     if bar:
         bar.close()
     summary = {"steps": step, "losses": losses}
+    if config.calibration_samples > 0 and ctx.is_main:
+        from .calibrate import calibrate
+
+        summary["step_gain"] = calibrate(model, None, config.preset, config.calibration_samples, crop=config.crop,
+                                         background=config.background, image_scale=config.image_scale,
+                                         batch_size=config.batch_size, progress=progress)
+        save("last")
+        model.train()
     if config.eval_samples > 0 and ctx.is_main:
         summary["eval"] = evaluate(model, eval_gen, config.eval_samples, config.batch_size, config.iterations)
         atomic_write_bytes(os.path.join(config.out, "eval.json"), json.dumps(summary["eval"], indent=1).encode(),
