@@ -89,7 +89,8 @@ def run_learned(model_spec: str = "", obj: str = "", count: int = 6, preset: str
     obj = obj or sorted(model.meshes)[0]
     if obj not in model.meshes:
         raise ValueError(f"--object {obj}: the model refines {sorted(model.meshes)}")
-    gen = SyntheticGenerator({obj: model.meshes[obj]}, preset, (), LINEMOD_SYMMETRIC, 256, seed, device)
+    gen = SyntheticGenerator({obj: model.meshes[obj]}, preset, (), LINEMOD_SYMMETRIC, model.input_crop, seed, device,
+                             model.input_image_scale)
     batch = gen.batch(0, count)
     with torch.no_grad():
         result = model(batch.images, batch.names, batch.poses_init, batch.K)

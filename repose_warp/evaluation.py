@@ -107,7 +107,8 @@ def evaluate_model(model, objects, presets=("lm", "lmo"), samples: int = 200, it
     ground-truth visible mask as its soft weights, "truth_hard" as its target mask (ablations).
     ``features="truth"`` replaces F_inp by :func:`truth_features` (the mask head still runs): the accuracy the
     model's loop reaches with a perfect U-Net, i.e. the ceiling that training the U-Net can approach; its times
-    are then the refinement's alone (the U-Net and the render run once per batch, outside the clock)."""
+    are then the refinement's alone (the U-Net and the render run once per batch, outside the clock), and its
+    poses the LM's own (the model's step gains, fitted to the U-Net's errors, are not applied)."""
     from .training.report import Progress
 
     if mask not in EVAL_MASKS:
@@ -139,7 +140,8 @@ def evaluate_model(model, objects, presets=("lm", "lmo"), samples: int = 200, it
                                                         **target)
                         else:
                             res = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=k, **target)
-                    e, r, t = _errors(model.meshes, batch, res.poses)
+                    # with perfect features the LM's own poses: the step gains describe the U-Net's errors
+                    e, r, t = _errors(model.meshes, batch, res.lm_poses if features == "truth" else res.poses)
                     for lst, v in zip(acc[k], (e, r, t, batch.diameters.cpu(), clock.ms)):
                         lst.append(v)
                 index, done = index + 1, done + n
@@ -289,8 +291,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=5000, help="held-out stream seed (training uses 0 and 1000)")
     ap.add_argument("--iterations", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5], help="iteration counts")
     ap.add_argument("--batch-size", type=int, default=16)
-    ap.add_argument("--crop", type=int, default=256)
-    ap.add_argument("--image-scale", type=float, default=1.0, help="camera scale, as the model was trained with")
+    ap.add_argument("--crop", type=int, default=None, help="crop side in pixels (default: the model's training crop)")
+    ap.add_argument("--image-scale", type=float, default=None,
+                    help="LineMOD camera scale (default: the model's training scale)")
     ap.add_argument("--mask", default="soft", choices=list(EVAL_MASKS),
                     help="how the mask enters the LM (see RePOSE.forward); truth / truth_hard: the ground-truth visible "
                          "mask as the soft weights / as the target mask (ablations)")
@@ -322,6 +325,8 @@ def main(argv=None) -> int:
             model.set_refine_options(**overrides)
     except (TypeError, ValueError) as exc:
         ap.error(str(exc))
+    args.crop = model.input_crop if args.crop is None else args.crop
+    args.image_scale = model.input_image_scale if args.image_scale is None else args.image_scale
     if args.no_step_gain:
         for name in model.object_names:
             model.set_step_gain(name, [1.0] * 6)

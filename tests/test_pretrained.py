@@ -78,7 +78,8 @@ def test_shipped_model_refines_closer_than_its_input(name):
     linemod_path(1)
     model = pretrained.load(name, device=TEST_DEVICE, models_dir=str(LINEMOD))
     for obj in sorted(model.meshes):
-        gen = SyntheticGenerator({obj: model.meshes[obj]}, "lm", (), LINEMOD_SYMMETRIC, 256, 777, TEST_DEVICE)
+        gen = SyntheticGenerator({obj: model.meshes[obj]}, "lm", (), LINEMOD_SYMMETRIC, model.input_crop, 777,
+                                 TEST_DEVICE, model.input_image_scale)
         batch = gen.batch(0, 8)
         with torch.no_grad():
             out = model(batch.images, batch.names, batch.poses_init, batch.K)

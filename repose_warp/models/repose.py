@@ -120,6 +120,9 @@ class RePOSE(nn.Module):
         self.unet_graph = False  # see features(): replay the U-Net as a CUDA graph in eval-mode inference
         self._texture_cache = {}  # name -> (weights' versions, texture), for inference (see vertex_features)
         self._unet_graphs = {}  # (shape, dtype, device, weights) -> (graph, input buffer, outputs)
+        # the crops the model was trained on (side in pixels, scale of the LineMOD camera): set from the training
+        # config by repose_warp.pretrained and read by the demo, eval and calibrate; refine any size you like
+        self.input_crop, self.input_image_scale = 256, 1.0
         self.object_names = list(self.meshes)  # row order of step_gain
         self.register_buffer("step_gain", torch.ones(len(self.object_names), 6))
         self._gain_state = None  # (buffer version, any gain != 1), so that forward skips the fusion without a sync

@@ -93,10 +93,10 @@ def load(name: str, device=None, models_dir: str | None = None, folder: str = HE
     except Exception as exc:
         raise ValueError(f"pretrained {entry['name']}: not a plain state dict (refused without running it): "
                          f"{str(exc).splitlines()[0][:200]}") from None
-    return _build(arch, state, device, models_dir, f"pretrained {entry['name']}")
+    return _build(arch, state, device, models_dir, f"pretrained {entry['name']}", entry.get("config", {}))
 
 
-def _build(arch: dict, state: dict, device, models_dir, what: str):
+def _build(arch: dict, state: dict, device, models_dir, what: str, config: dict):
     from ..data.linemod import default_models_dir, linemod_meshes
     from ..models import RePOSE
 
@@ -113,6 +113,8 @@ def _build(arch: dict, state: dict, device, models_dir, what: str):
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
     except RuntimeError as exc:
         raise ValueError(f"{what}: weights do not fit the model: {str(exc).splitlines()[0][:300]}") from None
+    model.input_crop = int(config.get("crop", model.input_crop))
+    model.input_image_scale = float(config.get("image_scale", model.input_image_scale))
     return model.to(device).eval()
 
 
@@ -124,7 +126,7 @@ def from_checkpoint(path: str, device=None, models_dir: str | None = None):
     state = load_checkpoint(path, map_location="cpu")
     if "architecture" not in state:
         raise ValueError(f"{path}: a checkpoint without the model's architecture (written before 0.3)")
-    return _build(state["architecture"], state["model"], device, models_dir, str(path))
+    return _build(state["architecture"], state["model"], device, models_dir, str(path), state.get("config", {}))
 
 
 def export(checkpoint: str, name: str, folder: str = HERE, training: dict | None = None,

@@ -126,8 +126,8 @@ def main(argv=None) -> int:
         logger.warning("the training background %s is not here: procedural backgrounds only (pass --background)",
                        background)
         background = ""
-    gains = calibrate(model, args.objects, args.preset, args.samples, args.seed, config.get("crop", 256),
-                      background, config.get("image_scale", 1.0), args.batch_size)
+    gains = calibrate(model, args.objects, args.preset, args.samples, args.seed, model.input_crop, background,
+                      model.input_image_scale, args.batch_size)
     state["model"] = {k: v.cpu() for k, v in model.state_dict().items()}
     state["architecture"] = model.architecture()
     state["step_gain"] = {"preset": args.preset, "samples": args.samples, "seed": args.seed, "gains": gains}

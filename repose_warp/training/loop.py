@@ -38,6 +38,7 @@ def build(config: TrainConfig, rank: int = 0, device: str | None = None):
     device = device or config.device
     model = RePOSE(meshes, channels=config.channels, iterations=config.iterations, width=config.width,
                    amp=config.amp, texture_init=config.texture_init, region=config.region).to(device)
+    model.input_crop, model.input_image_scale = config.crop, config.image_scale
     if config.encoder_weights:
         ignored = model.load_encoder_weights(config.encoder_weights)
         logger.info("encoder initialised from %s (ignored: %s)", config.encoder_weights, ", ".join(ignored) or "none")
