@@ -208,11 +208,12 @@ def write_report(results: dict, folder: str, meta: dict) -> list[str]:
     if meta.get("features") == "truth":
         lines += ["F_inp: the model's textures rendered at the ground truth (a perfect U-Net), not the U-Net's "
                   "output: what the model's loop reaches at best.", ""]
-    gains = {n: g for n, g in (meta.get("step_gain") or {}).items() if any(v != 1 for v in g)}
+    gains = {n: g[-1] for n, g in (meta.get("step_gain") or {}).items() if any(v != 1 for row in g for v in row)}
     if gains:
-        lines += ["Step gains (rotation x, y, z, translation x, y, z; camera frame): "
-                  + "; ".join(f"{n} {g}" for n, g in gains.items()) + ". Refined poses are the initial ones moved "
-                  "by the gains times the LM's step (`--no-step-gain`: the LM's own).", ""]
+        lines += [f"Step gains at {len(next(iter(meta['step_gain'].values())))} iterations (rotation x, y, z, "
+                  "translation x, y, z; camera frame): " + "; ".join(f"{n} {g}" for n, g in gains.items())
+                  + ". Refined poses are the initial ones moved by the gains times the LM's step, with the gains "
+                  "fitted for each iteration count (eval.json has them all; `--no-step-gain`: the LM's own).", ""]
     elif meta.get("step_gain"):
         lines += ["Step gains: 1 (the LM's own poses).", ""]
     learned = results.get("learned", {})

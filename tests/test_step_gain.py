@@ -116,13 +116,20 @@ def test_model_applies_its_gains_and_old_checkpoints_load_with_ones():
                                torch.tensor([[0.5, 0.5, 0.5, 1.0, 1.0, 0.0]], dtype=torch.float64, device=dev))
     assert torch.allclose(fused.poses[1:].double(), expected, atol=1e-6)
     assert torch.allclose(fused.poses[1, 2, 3], init[1, 2, 3])  # depth gain 0: the initial depth
-    assert model.step_gains()["other"] == [0.5, 0.5, 0.5, 1.0, 1.0, 0.0]
+    assert model.step_gains()["other"] == [[0.5, 0.5, 0.5, 1.0, 1.0, 0.0]] * 2
+    with torch.no_grad():  # gains of their own for one iteration: the two-iteration call is unchanged
+        model.set_step_gain("other", [0.0] * 6, iterations=1)
+        one = model(images, ["blob", "other"], init, K, iterations=1)
+        two = model(images, ["blob", "other"], init, K)
+    assert torch.equal(one.poses[1], init[1]) and torch.allclose(two.poses, fused.poses)
     state = {k: v for k, v in model.state_dict().items() if k != "step_gain"}  # written before the gains existed
     again = RePOSE({"blob": blob, "other": blob}, channels=3, iterations=2, width=8)
     again.load_state_dict(state)
-    assert torch.equal(again.step_gain, torch.ones(2, 6))
+    assert torch.equal(again.step_gain, torch.ones(2, 2, 6))
     with pytest.raises(ValueError, match="gain"):
         model.set_step_gain("blob", [1.0] * 5)
+    with pytest.raises(ValueError, match="iterations"):
+        model.set_step_gain("blob", [1.0] * 6, iterations=3)
     with pytest.raises(ValueError, match="unknown"):
         model.set_step_gain("nope", [1.0] * 6)
 
@@ -136,8 +143,8 @@ def test_training_fits_gains_and_calibrate_writes_a_new_checkpoint(tmp_path):
     linemod_path(1)
     ckpt = train_tiny_checkpoint(tmp_path / "run")
     model = pretrained.from_checkpoint(str(ckpt), TEST_DEVICE)
-    gains = model.step_gains()["ape"]
-    assert len(gains) == 6 and all(0.0 <= g <= 2.0 for g in gains)
+    gains = model.step_gains()["ape"]  # one row per iteration count (the tiny run unrolls 2)
+    assert len(gains) == 2 and all(len(row) == 6 and all(0.0 <= g <= 2.0 for g in row) for row in gains)
     out = tmp_path / "calibrated.pt"
     before = ckpt.read_bytes()
     assert calibrate_main([str(ckpt), "--out", str(out), "--samples", "8", "--batch-size", "4",
@@ -145,6 +152,6 @@ def test_training_fits_gains_and_calibrate_writes_a_new_checkpoint(tmp_path):
     assert ckpt.read_bytes() == before
     again = pretrained.from_checkpoint(str(out), TEST_DEVICE)
     assert again.refine_options["region"] == "auto"
-    assert len(again.step_gains()["ape"]) == 6
+    assert len(again.step_gains()["ape"]) == 2
     with pytest.raises(SystemExit):
         calibrate_main([str(ckpt), "--out", str(out), "--device", TEST_DEVICE])

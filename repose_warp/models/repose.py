@@ -79,9 +79,10 @@ class RePOSE(nn.Module):
             ``region="auto"`` raises it (BENCHMARKS.md, "What the learned loop reaches with a perfect U-Net"):
             measure both on a model whose features are precise.
 
-    **Step gains.** ``step_gain`` (a buffer, (objects, 6), ones by default: the LM's pose as it is) holds per object
-    and axis how far the LM's step is followed (:mod:`.step_gain`): ``forward`` returns the initial pose moved by
-    the gains times the LM's step, axis by axis in the camera frame. ``repose-warp train`` fits them at the end of
+    **Step gains.** ``step_gain`` (a buffer, (objects, iterations, 6), ones by default: the LM's pose as it is) holds
+    per object, iteration count (row ``k - 1`` for ``k`` iterations; counts beyond the model's use its last row) and
+    axis how far the LM's step is followed (:mod:`.step_gain`): ``forward`` returns the initial pose moved by the
+    gains times the LM's step, axis by axis in the camera frame. ``repose-warp train`` fits them at the end of
     a run on samples of its own error preset (:func:`repose_warp.training.calibrate`); they describe how the
     refined poses' errors compare with the initial ones' of that preset, so a user whose initial poses come from
     another estimator refits them on their own data (:meth:`set_step_gain`).
@@ -124,23 +125,29 @@ class RePOSE(nn.Module):
         # config by repose_warp.pretrained and read by the demo, eval and calibrate; refine any size you like
         self.input_crop, self.input_image_scale = 256, 1.0
         self.object_names = list(self.meshes)  # row order of step_gain
-        self.register_buffer("step_gain", torch.ones(len(self.object_names), 6))
+        self.register_buffer("step_gain", torch.ones(len(self.object_names), max(int(iterations), 1), 6))
         self._gain_state = None  # (buffer version, any gain != 1), so that forward skips the fusion without a sync
         self._gain_rows = {}  # (names, device) -> rows of step_gain
 
-    def set_step_gain(self, name: str, gain) -> None:
-        """Set the six step gains (rotation x, y, z, translation x, y, z; camera frame) of object ``name``; ones
-        restore the LM's own poses."""
+    def set_step_gain(self, name: str, gain, iterations: int | None = None) -> None:
+        """Set the six step gains (rotation x, y, z, translation x, y, z; camera frame) of object ``name`` for
+        refinements of ``iterations`` iterations (1 .. ``self.iterations``; None: every count); ones restore the
+        LM's own poses."""
         self._check_names([name])
         gain = torch.as_tensor(gain, dtype=torch.float32).flatten()
         if gain.numel() != 6 or not bool(torch.isfinite(gain).all()) or bool((gain < 0).any()):
             raise ValueError(f"gain: expected 6 finite values >= 0, got {gain.tolist()}")
+        rows = self.step_gain.shape[1]
+        if iterations is not None and not (isinstance(iterations, int) and 1 <= iterations <= rows):
+            raise ValueError(f"iterations: expected an int in [1, {rows}] or None, got {iterations!r}")
         with torch.no_grad():
-            self.step_gain[self.object_names.index(name)] = gain.to(self.step_gain.device)
+            target = self.step_gain[self.object_names.index(name)]
+            target[slice(None) if iterations is None else iterations - 1] = gain.to(self.step_gain.device)
 
     def step_gains(self) -> dict:
-        """``{name: [6 gains]}`` (plain floats)."""
-        return {n: [round(float(v), 4) for v in row] for n, row in zip(self.object_names, self.step_gain.cpu())}
+        """``{name: [[6 gains] for 1 .. iterations iterations]}`` (plain floats)."""
+        return {n: [[round(float(v), 4) for v in row] for row in rows]
+                for n, rows in zip(self.object_names, self.step_gain.cpu())}
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # checkpoints written before the step gains existed load with gains of 1 (the LM's poses)
@@ -357,5 +364,6 @@ class RePOSE(nn.Module):
             if rows is None:
                 rows = self._gain_rows[key] = torch.tensor([self.object_names.index(n) for n in names],
                                                            device=self.step_gain.device)
-            poses = apply_step_gain(poses_init.to(poses.dtype), poses, self.step_gain.index_select(0, rows))
+            gains = self.step_gain[:, min(iterations, self.step_gain.shape[1]) - 1].index_select(0, rows)
+            poses = apply_step_gain(poses_init.to(poses.dtype), poses, gains)
         return RePOSEOutput(poses, res.history, fmap, mask_logits, lm_mask, feats, damping, res, lm_poses=res.poses)

@@ -2,8 +2,9 @@
 ``repose-warp calibrate`` for an existing checkpoint.
 
 Per object: ``samples`` synthetic samples of an error preset on a seed of their own (neither training's nor the
-held-out evaluation's), refined by the model with its gains at 1 (the LM's poses), then six gains fitted by
-:func:`~repose_warp.models.step_gain.fit_step_gain` and written into the model's ``step_gain``.
+held-out evaluation's), refined by the model with its gains at 1 (the LM's poses) for each iteration count, then
+six gains per count fitted by :func:`~repose_warp.models.step_gain.fit_step_gain` and written into the model's
+``step_gain``.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ def calibrate(model, objects=None, preset: str = "lm", samples: int = 256, seed:
               crop: int = 256, background: str = "", image_scale: float = 1.0, batch_size: int = 16,
               progress: bool = True) -> dict:
     """Fit and set the step gains of ``objects`` (default: all the model's) of a
-    :class:`~repose_warp.models.RePOSE`; returns ``{name: [6 gains]}``. ``crop`` and ``image_scale`` must be
+    :class:`~repose_warp.models.RePOSE`, for every iteration count 1 .. ``model.iterations`` (the same samples
+    refined with each); returns ``{name: [[6 gains] per count]}``. ``crop`` and ``image_scale`` must be
     those the model was trained with; ``background`` as in training. The model's mode is restored."""
     from ..data.linemod import LINEMOD_SYMMETRIC
     from ..data.synthetic import SyntheticGenerator
@@ -46,18 +48,21 @@ def calibrate(model, objects=None, preset: str = "lm", samples: int = 256, seed:
     bar = Progress(len(objects) * -(-samples // batch_size)) if progress else None
     fitted = {}
     try:
+        counts = list(range(1, model.step_gain.shape[1] + 1))
         for name in objects:
             model.set_step_gain(name, [1.0] * 6)  # the LM's own poses are the measurements
             gen = SyntheticGenerator({name: model.meshes[name]}, preset, backgrounds, LINEMOD_SYMMETRIC, crop, seed,
                                      device, image_scale)
-            init, refined, truth, diameters = [], [], [], []
+            init, truth, diameters = [], [], []
+            refined = {k: [] for k in counts}
             done, index = 0, 0
             while done < samples:
                 n = min(batch_size, samples - done)
                 batch = gen.batch(index, n)
-                out = model(batch.images, batch.names, batch.poses_init, batch.K)
+                for k in counts:
+                    refined[k].append(model(batch.images, batch.names, batch.poses_init, batch.K,
+                                            iterations=k).lm_poses.double())
                 init.append(batch.poses_init.double())
-                refined.append(out.lm_poses.double())
                 truth.append(batch.poses_gt.double())
                 diameters.append(batch.diameters.double())
                 index, done = index + 1, done + n
@@ -65,11 +70,14 @@ def calibrate(model, objects=None, preset: str = "lm", samples: int = 256, seed:
                     bar.update(calibrate=name)
             vertices = model.meshes[name].vertices_on(device)
             points = vertices[:: max(1, vertices.shape[0] // FIT_POINTS)]
-            gain = fit_step_gain(torch.cat(init), torch.cat(refined), torch.cat(truth), points,
-                                 name in LINEMOD_SYMMETRIC, float(torch.cat(diameters)[0]))
-            model.set_step_gain(name, gain)
-            fitted[name] = [round(float(v), 4) for v in gain]
-            logger.info("step gains of %s (rotation x y z, translation x y z): %s", name, fitted[name])
+            fitted[name] = []
+            for k in counts:
+                gain = fit_step_gain(torch.cat(init), torch.cat(refined[k]), torch.cat(truth), points,
+                                     name in LINEMOD_SYMMETRIC, float(torch.cat(diameters)[0]))
+                model.set_step_gain(name, gain, k)
+                fitted[name].append([round(float(v), 4) for v in gain])
+            logger.info("step gains of %s at %d iterations (rotation x y z, translation x y z): %s", name,
+                        counts[-1], fitted[name][-1])
     finally:
         if bar:
             bar.close()
