@@ -221,17 +221,19 @@ def write_report(results: dict, folder: str, meta: dict) -> list[str]:
         ks = sorted(next(iter(per_object.values())).keys(), key=int)
         final, first = ks[-1], ks[0]
         lines += [f"## {preset}: initial ({first} iterations) -> refined ({final})", "",
-                  "| object | ADD(-S)@0.1d | AUC | mean ADD(-S) mm | median rot deg | median trans mm |",
-                  "| --- | --- | --- | --- | --- | --- |"]
+                  "| object | ADD(-S)@0.1d | AUC | mean ADD(-S) mm | median ADD(-S) mm | median rot deg | median trans mm |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
         for name, rows in per_object.items():
             a, b = rows[first], rows[final]
             lines.append(f"| {name} | {100 * a['acc']:.1f}% -> {100 * b['acc']:.1f}% | {a['auc']:.3f} -> {b['auc']:.3f} "
-                         f"| {a['mean_add_mm']:.2f} -> {b['mean_add_mm']:.2f} | {a['median_rot_deg']:.2f} -> "
+                         f"| {a['mean_add_mm']:.2f} -> {b['mean_add_mm']:.2f} | {a['median_add_mm']:.2f} -> "
+                         f"{b['median_add_mm']:.2f} | {a['median_rot_deg']:.2f} -> "
                          f"{b['median_rot_deg']:.2f} | {a['median_trans_mm']:.2f} -> {b['median_trans_mm']:.2f} |")
         rows_f, rows_0 = [r[final] for r in per_object.values()], [r[first] for r in per_object.values()]
         lines += [f"| **mean** | {100 * _mean(rows_0, 'acc'):.1f}% -> {100 * _mean(rows_f, 'acc'):.1f}% | "
                   f"{_mean(rows_0, 'auc'):.3f} -> {_mean(rows_f, 'auc'):.3f} | {_mean(rows_0, 'mean_add_mm'):.2f} -> "
-                  f"{_mean(rows_f, 'mean_add_mm'):.2f} | | |", "",
+                  f"{_mean(rows_f, 'mean_add_mm'):.2f} | {_mean(rows_0, 'median_add_mm'):.2f} -> "
+                  f"{_mean(rows_f, 'median_add_mm'):.2f} | | |", "",
                   "| iterations | " + " | ".join(str(k) for k in ks) + " |", "|---" * (len(ks) + 1) + "|",
                   "| ADD(-S)@0.1d | " + " | ".join(f"{100 * _mean([r[k] for r in per_object.values()], 'acc'):.1f}%"
                                                    for k in ks) + " |",
