@@ -125,13 +125,14 @@ def plane_mesh(size=(0.1, 0.08), cells=(8, 6), tilt=(0.0, 0.0)) -> rw.Mesh:
     return rw.make_mesh(v, faces, name="plane")
 
 
-def train_tiny_checkpoint(out, objects=("ape",)) -> Path:
+def train_tiny_checkpoint(out, objects=("ape",), **changes) -> Path:
     """A 3-step training run (dense then end-to-end, width-8 U-Net, 64 px crops) for tests that need a
-    checkpoint of the current format; returns ``out / "last.pt"``."""
+    checkpoint of the current format; ``changes``: other TrainConfig fields; returns ``out / "last.pt"``."""
     from repose_warp import training as T
 
     linemod_path(1)
     cfg = T.TrainConfig(objects=list(objects), data=str(LINEMOD), steps=3, feature_steps=2, batch_size=2, crop=64,
-                        image_scale=0.5, width=8, iterations=2, eval_samples=0, device=TEST_DEVICE, out=str(out))
+                        image_scale=0.5, width=8, iterations=2, eval_samples=0, device=TEST_DEVICE, out=str(out),
+                        **changes)
     T.train(cfg, progress=False)
     return Path(out) / "last.pt"

@@ -13,7 +13,8 @@ from conftest import LINEMOD, TEST_DEVICE, train_tiny_checkpoint
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    return train_tiny_checkpoint(tmp_path_factory.mktemp("run"))
+    # coordinate textures: the ceiling test below measures the loop on the features it converges best on
+    return train_tiny_checkpoint(tmp_path_factory.mktemp("run"), texture_init="coordinates")
 
 
 def test_protocol_matches_a_direct_computation(checkpoint):

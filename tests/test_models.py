@@ -114,15 +114,15 @@ def test_textures_start_as_coordinates_or_vertex_colours():
     colours = np.random.default_rng(0).random((mesh.num_vertices, 3)).astype(np.float32)
     coloured = rw.Mesh(mesh.vertices, mesh.faces, colors=colours, name="coloured")
     plain = rw.Mesh(mesh.vertices, mesh.faces, name="plain")  # no colours: grey
-    model = RePOSE({"coloured": coloured, "plain": plain}, width=8, texture_init="colors")
+    model = RePOSE({"coloured": coloured, "plain": plain}, width=8)  # colours: the default
     feats = dict(zip(["coloured", "plain"], model.vertex_features(["coloured", "plain"])))
     assert torch.allclose(feats["coloured"], torch.from_numpy(colours) - 0.5, atol=1e-6)
     assert torch.allclose(feats["plain"], torch.full_like(feats["plain"], 0.1), atol=1e-6)
     assert model.architecture()["texture_init"] == "colors"
-    default = RePOSE({"coloured": coloured}, width=8)
+    coords = RePOSE({"coloured": coloured}, width=8, texture_init="coordinates")
     expected = torch.from_numpy(coloured.normalized_coordinates()) - 0.5
-    assert torch.allclose(default.vertex_features(["coloured"])[0], expected, atol=1e-6)
-    assert default.architecture()["texture_init"] == "coordinates"
+    assert torch.allclose(coords.vertex_features(["coloured"])[0], expected, atol=1e-6)
+    assert coords.architecture()["texture_init"] == "coordinates"
     with pytest.raises(ValueError, match="texture_init"):
         RePOSE({"coloured": coloured}, width=8, texture_init="rgb")
 

@@ -69,15 +69,15 @@ class RePOSE(nn.Module):
         width: channel width of the ResNet-18 encoder (64: ResNet-18 itself, whose torchvision weights load
             with :meth:`load_encoder_weights`).
         texture_init: what the textures start as, a key of :data:`TEXTURE_INITS` (:func:`initial_texture`):
-            ``"coordinates"`` (the normalised object coordinates, the default) or ``"colors"`` (the meshes' vertex
-            colours).
+            ``"colors"`` (the meshes' vertex colours, the default: the U-Net's task is then local, and with step
+            gains it measured best, BENCHMARKS.md "Step gains") or ``"coordinates"`` (the normalised object
+            coordinates).
         amp: on CUDA, run the U-Net in bf16 autocast with channels-last tensors (the refinement stays float32).
         refine_options: fields of :class:`repose_warp.LMOptions` (region, trust region, ...); by default the
-            robust loop of :class:`~repose_warp.LMOptions` with ``region="interior"`` on every level and
-            ``pyramid_split="finest_half"``. ``interior`` measured best on the models trained so far (CPU), but
-            on *perfect* features (``repose-warp eval --features truth``) it lowers ADD(-S)@0.1d where
-            ``region="auto"`` raises it (BENCHMARKS.md, "What the learned loop reaches with a perfect U-Net"):
-            measure both on a model whose features are precise.
+            robust loop of :class:`~repose_warp.LMOptions` (``region="auto"``: silhouette on the coarse levels,
+            texture on the finest) with ``pyramid_split="finest_half"``. With step gains ``auto`` measured better
+            than ``interior`` (BENCHMARKS.md, "Step gains"), as it does on perfect features ("What the learned loop
+            reaches with a perfect U-Net"); without them ``interior`` did on the models trained so far.
 
     **Step gains.** ``step_gain`` (a buffer, (objects, iterations, 6), ones by default: the LM's pose as it is) holds
     per object, iteration count (row ``k - 1`` for ``k`` iterations; counts beyond the model's use its last row) and
@@ -97,7 +97,7 @@ class RePOSE(nn.Module):
     """
 
     def __init__(self, meshes: dict[str, Mesh], channels: int = 3, iterations: int = 5, width: int = 64,
-                 amp: bool = False, texture_init: str = "coordinates", **refine_options):
+                 amp: bool = False, texture_init: str = "colors", **refine_options):
         super().__init__()
         if not meshes:
             raise ValueError("meshes: at least one object is needed")
@@ -114,7 +114,7 @@ class RePOSE(nn.Module):
             for name, m in self.meshes.items()})
         self.damping = LearnedDamping(initial=1.0)  # heavy at first: untrained features must not move poses far
         self.refine_options = dict(refine_options)
-        self.refine_options.setdefault("region", "interior")
+        self.refine_options.setdefault("region", "auto")
         self.refine_options.setdefault("pyramid_split", "finest_half")
         self.lm_options = LMOptions(iterations=iterations, **self.refine_options)
         self._refiners = {}  # (names, H, W, d, iterations, device) -> Refiner

@@ -38,10 +38,10 @@ class TrainConfig:
     image_scale: float = 1.0  # scale of the LineMOD camera (0.5: objects half as large, for CPU runs)
     width: int = 64
     channels: int = 3
-    texture_init: str = "coordinates"  # what the textures start as: "coordinates" or "colors" (RePOSE)
+    texture_init: str = "colors"  # what the textures start as: "colors" (vertex colours) or "coordinates"
     encoder_weights: str = ""  # a torchvision-format ResNet-18 state dict to start the encoder from
     amp: bool = True  # bf16 autocast + channels-last for the U-Net on CUDA
-    region: str = "interior"  # pixel rule of the LM normal equations (see repose_warp.REGIONS)
+    region: str = "auto"  # pixel rule of the LM normal equations (see repose_warp.REGIONS)
     diff_region: str = "object"  # pixels of L_diff: "object" (visible object, published) or "crop" (+ background)
     add_loss: str = "final"  # L_ADD(-S) of the final pose (published) or "ramp": of every iterate, weighted k
     seed: int = 0
