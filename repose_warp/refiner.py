@@ -42,8 +42,10 @@ __all__ = ["Refiner", "RefineResult", "Linearization", "IterationBuffers", "STEP
 
 BLOCK_DIM = 256  # threads per block of the normal-equation reduction
 # pixels each thread of the reduction adds in registers before the block's shared-memory sum
-# (normal_eqs.make_normal_equations_kernel); chosen by `repose-warp bench --reduction` on an H100
-PIXELS_PER_THREAD = 4
+# (normal_eqs.make_normal_equations_kernel). 1 is the configuration the GPU timings of BENCHMARKS.md measured;
+# larger values run fewer shared-memory sums and are tested on the CPU, but were not yet timed on a GPU:
+# `repose-warp bench --pixels-per-thread 1 2 4 8` does that, and decides this default.
+PIXELS_PER_THREAD = 1
 
 
 @dataclass

@@ -169,3 +169,70 @@ def test_central_differences_kernel_matches_numpy(replicate):
                   inputs=[wp_view(feats), H, W, replicate, wp_view(gu), wp_view(gv)])
     assert np.allclose(gu.cpu().numpy().reshape(B, H, W, d), ref_u, atol=1e-6)
     assert np.allclose(gv.cpu().numpy().reshape(B, H, W, d), ref_v, atol=1e-6)
+
+
+@pytest.mark.parametrize("pixels_per_thread", [2, 3, 8])
+def test_reduction_is_the_same_whatever_the_pixels_per_thread(rwd, duck, ape, pixels_per_thread):
+    """Two objects of different meshes, 72x96 images (not a multiple of any block span): each thread adding several
+    pixels before the block sum gives the normal equations of one pixel per thread, to float32 rounding."""
+    from repose_warp import refiner as refiner_module
+
+    gen = torch.Generator().manual_seed(3)
+    poses_gt = random_poses(2, gen, dist=(0.55, 0.6))
+    poses = torch.stack([perturbed(p, torch.tensor([0.01, -0.02, 0.015, 0.002, -0.001, 0.003])) for p in poses_gt])
+    size = (72, 96)
+    K = G.pinhole_intrinsics(*size, 560.0)
+    meshes = [duck, ape]
+    feats = [torch.from_numpy(m.normalized_coordinates()) for m in meshes]
+    target = rwd.render(meshes, feats, poses_gt.float(), K, size)
+    dev = torch.device(TEST_DEVICE)
+    batch = rw.MeshBatch(meshes, dev)
+    options = rw.LMOptions(iterations=1, region="interior", robust="huber", robust_scale=0.05, pyramid=(1,))
+    systems = []
+    for n in (1, pixels_per_thread):
+        saved = refiner_module.PIXELS_PER_THREAD
+        refiner_module.PIXELS_PER_THREAD = n
+        try:
+            refiner = rw.Refiner(batch, size, 3, options)
+        finally:
+            refiner_module.PIXELS_PER_THREAD = saved
+        systems.append(refiner.linearize(target.features.to(dev), [f.float().to(dev) for f in feats],
+                                         poses.float().to(dev), K[None].expand(2, 3, 3).to(dev)))
+    one, many = systems
+    assert int(one.pixels.min()) > 300 and torch.equal(one.pixels, many.pixels)
+    assert torch.allclose(many.H, one.H, rtol=1e-4, atol=1e-6 * float(one.H.abs().max()))
+    assert torch.allclose(many.g, one.g, rtol=1e-4, atol=1e-6 * float(one.g.abs().max()))
+    assert torch.allclose(many.cost, one.cost, rtol=1e-5) and torch.allclose(many.image_cost, one.image_cost, rtol=1e-5)
+
+
+def test_reduction_gradients_are_the_same_whatever_the_pixels_per_thread(rwd, duck):
+    """The reduction's adjoint under Warp's tape: the gradient of the refined pose w.r.t. the feature map and the
+    texture with 4 pixels per thread equals the one-pixel-per-thread gradient."""
+    from repose_warp import refiner as refiner_module
+
+    gen = torch.Generator().manual_seed(4)
+    pose_gt = random_poses(1, gen, dist=(0.55, 0.6))
+    init = perturbed(pose_gt[0], torch.tensor([0.01, -0.02, 0.015, 0.002, -0.001, 0.003]))[None].float()
+    size = (48, 64)
+    K = G.pinhole_intrinsics(*size, 420.0)
+    feats = torch.from_numpy(duck.normalized_coordinates())
+    target = rwd.render(duck, feats, pose_gt.float(), K, size)
+    dev = torch.device(TEST_DEVICE)
+    batch = rw.MeshBatch([duck], dev)
+    grads = []
+    for n in (1, 4):
+        saved = refiner_module.PIXELS_PER_THREAD
+        refiner_module.PIXELS_PER_THREAD = n
+        try:
+            refiner = rw.Refiner(batch, size, 3, rw.LMOptions(iterations=2, pyramid=(1,)), differentiable=True)
+        finally:
+            refiner_module.PIXELS_PER_THREAD = saved
+        fmap = target.features.to(dev).clone().requires_grad_(True)
+        tex = feats.float().to(dev).clone().requires_grad_(True)
+        res = refiner(fmap, tex, init.to(dev), K[None].to(dev))
+        res.poses[:, :3, 3].sum().backward()
+        grads.append((fmap.grad.clone(), tex.grad.clone()))
+    (f1, t1), (f4, t4) = grads
+    assert float(f1.abs().max()) > 0 and float(t1.abs().max()) > 0
+    assert torch.allclose(f4, f1, rtol=1e-3, atol=1e-5 * float(f1.abs().max()))
+    assert torch.allclose(t4, t1, rtol=1e-3, atol=1e-5 * float(t1.abs().max()))

@@ -70,8 +70,9 @@ def test_damaged_or_crafted_weights_are_refused(tiny_checkpoint, tmp_path):
 @pytest.mark.parametrize("name", pretrained.available() or [pytest.param("none", marks=pytest.mark.skip(
     reason="this checkout ships no pretrained weights (repose_warp/pretrained/manifest.json)"))])
 def test_shipped_model_refines_closer_than_its_input(name):
-    """Each object of each shipped model: 8 held-out synthetic crops (a seed training never used, 'lm' preset);
-    the refined mean ADD(-S) is below the initial one."""
+    """Each object of each shipped model: 32 held-out synthetic crops of the model's size (a seed neither training
+    nor calibration used, 'lm' preset); the refined mean and median ADD(-S) are below the initial ones (8 crops
+    are too few: one unlucky batch of the ape's ends worse on average, BENCHMARKS.md "Step gains")."""
     from repose_warp.data.linemod import LINEMOD_SYMMETRIC
     from repose_warp.data.synthetic import SyntheticGenerator
 
@@ -80,12 +81,13 @@ def test_shipped_model_refines_closer_than_its_input(name):
     for obj in sorted(model.meshes):
         gen = SyntheticGenerator({obj: model.meshes[obj]}, "lm", (), LINEMOD_SYMMETRIC, model.input_crop, 777,
                                  TEST_DEVICE, model.input_image_scale)
-        batch = gen.batch(0, 8)
+        batch = gen.batch(0, 32)
         with torch.no_grad():
             out = model(batch.images, batch.names, batch.poses_init, batch.K)
         before = T.add_errors(model.meshes, batch.names, batch.poses_init, batch.poses_gt, batch.symmetric)
         after = T.add_errors(model.meshes, batch.names, out.poses, batch.poses_gt, batch.symmetric)
         assert float(after.mean()) < float(before.mean()), (obj, before.tolist(), after.tolist())
+        assert float(after.median()) < float(before.median()), (obj, before.tolist(), after.tolist())
 
 
 def test_demo_learned_writes_an_overlay(tiny_checkpoint, tmp_path):
@@ -101,3 +103,15 @@ def test_demo_learned_writes_an_overlay(tiny_checkpoint, tmp_path):
     code = demo.main(["--learned", "--model", str(path), "--batch", "1", "--device", TEST_DEVICE, "--data",
                       str(LINEMOD), "--out", str(tmp_path / "cli.png")])
     assert code == 0 and (tmp_path / "cli.png").is_file()
+
+
+def test_module_command_lists_the_shipped_models():
+    """``python -m repose_warp.pretrained list`` (the command the README gives) runs and names every shipped model."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "repose_warp.pretrained", "list"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    for name in pretrained.available():
+        assert name in out.stderr + out.stdout

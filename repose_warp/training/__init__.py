@@ -1,7 +1,7 @@
 """Training RePOSE on synthetic renders of real meshes (the published code has no training), in two stages.
 
 The dense stage (``--stage features``) trains the U-Net alone: ``L = L_diff + mask_weight * L_mask``, F_inp
-regressing the textures rendered at the ground-truth pose (fixed at their normalised-coordinate start) over the
+regressing the textures rendered at the ground-truth pose (fixed at their start: vertex colours by default) over the
 visible object, and the mask head the visible mask. The end-to-end stage (``--stage refine``) unrolls the LM on
 the predicted mask: ``L = L_ADD(-S) + alpha * L_diff + mask_weight * L_mask`` (:mod:`.loss`), textures
 learnable. ``--stage both`` (default) runs the first, then the second. Adam, learning rate halved on a schedule. Modules: :mod:`.config` (the run's options), :mod:`.loss`,
