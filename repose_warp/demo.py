@@ -146,6 +146,9 @@ def main(argv=None) -> int:
         logger.info("%s: ADD(-S) before -> after (mm; < 0.1 d = %.1f mm is correct)", res["object"], 100 * d)
         for b, a in zip(res["before"].tolist(), res["after"].tolist()):
             logger.info("  %7.2f -> %7.2f %s", 1e3 * b, 1e3 * a, "better" if a < b else "worse")
+        logger.info("  mean %.2f -> %.2f mm over %d samples (a few samples decide little: BENCHMARKS.md has the "
+                    "held-out evaluation)", 1e3 * float(res["before"].mean()), 1e3 * float(res["after"].mean()),
+                    len(res["before"]))
         logger.info("wrote %s (blue: truth, red: initial, green: refined)", out_path)
         return 0
     args.out = args.out or "out/repose_demo.png"
