@@ -247,13 +247,14 @@ def sphere_mesh(faces: int, radius: float = 0.05):
     return make_mesh(verts.astype(np.float32), np.concatenate(tris).astype(np.int32), name=f"sphere{faces}")
 
 
-def _loop_and_call(meshes, batch, size, iterations, device, warmup, repeats) -> dict:
+def _loop_and_call(meshes, batch, size, iterations, device, warmup, repeats, pixels_per_thread=None) -> dict:
     """The captured loop alone and a ``Refiner`` call with ``validate=False`` (graph on CUDA), median ms."""
     import repose_warp as rw
 
     objs, feats, poses, K, target, init = make_case(meshes, batch, size, device=device)
     fmap, mask, feats_d, init_d, K_d = case_inputs(target, feats, init, K, device)
-    refiner = rw.Refiner(rw.MeshBatch(objs, device), size, 3, rw.LMOptions(iterations=iterations))
+    refiner = rw.Refiner(rw.MeshBatch(objs, device), size, 3, rw.LMOptions(iterations=iterations),
+                         pixels_per_thread=pixels_per_thread)
     refiner(fmap, feats_d, init_d, K_d, target_mask=mask)
     timer = Timer(device)
     return {"loop_ms": timer(lambda: refiner.run(use_mask=True), warmup, repeats),
@@ -264,21 +265,15 @@ def _loop_and_call(meshes, batch, size, iterations, device, warmup, repeats) -> 
 
 def bench_reduction(meshes, device, iterations, warmup, repeats, batches, sizes, pixels_per_thread) -> list:
     """The captured loop and a ``validate=False`` call for each number of pixels per thread of the
-    normal-equation reduction (``refiner.PIXELS_PER_THREAD``, restored afterwards): how that constant was chosen."""
-    from repose_warp import refiner as refiner_module
-
-    saved, rows = refiner_module.PIXELS_PER_THREAD, []
-    try:
-        for n in pixels_per_thread:
-            refiner_module.PIXELS_PER_THREAD = int(n)
-            for size in sizes:
-                for batch in batches:
-                    logger.info("timing %d pixels per thread, batch %d at %dx%d ...", n, batch, size[1], size[0])
-                    row = _loop_and_call(meshes, batch, size, iterations, device, warmup, repeats)
-                    rows.append({"pixels_per_thread": int(n), "batch": batch, "height": size[0], "width": size[1],
-                                 **row})
-    finally:
-        refiner_module.PIXELS_PER_THREAD = saved
+    normal-equation reduction (``Refiner(pixels_per_thread=)``): how its default was chosen."""
+    rows = []
+    for n in pixels_per_thread:
+        for size in sizes:
+            for batch in batches:
+                logger.info("timing %d pixels per thread, batch %d at %dx%d ...", n, batch, size[1], size[0])
+                row = _loop_and_call(meshes, batch, size, iterations, device, warmup, repeats, int(n))
+                rows.append({"pixels_per_thread": int(n), "batch": batch, "height": size[0], "width": size[1],
+                             **row})
     return rows
 
 

@@ -323,9 +323,7 @@ def main(argv=None) -> int:
     data = args.data or default_models_dir()
     model = pretrained.load(args.model, args.device, data)
     try:
-        overrides = model.lm_options.parse_overrides(args.set)
-        if overrides:
-            model.set_refine_options(**overrides)
+        model.set_refine_options_from(args.set)
     except (TypeError, ValueError) as exc:
         ap.error(str(exc))
     args.crop = model.input_crop if args.crop is None else args.crop

@@ -304,6 +304,9 @@ class Refiner:
         device: torch device when ``meshes`` is not a MeshBatch (default: cpu).
         differentiable: keep per-iteration buffers and gradients for autograd (training).
         use_graph: capture and replay the loop as a CUDA graph (default: True on CUDA; ignored on the CPU).
+        pixels_per_thread: pixels each thread of the normal-equation reduction adds before the block's sum
+            (default :data:`PIXELS_PER_THREAD`); the results are the same to float rounding, only the speed
+            differs (``repose-warp bench --pixels-per-thread`` times it).
 
     Call: ``refiner(feature_map, vertex_features, poses_init, K, damping=None, target_mask=None)`` with the
     shapes of :func:`repose_warp.refine`; returns a :class:`RefineResult` whose tensors are fresh copies.
@@ -315,7 +318,8 @@ class Refiner:
     """
 
     def __init__(self, meshes, image_size, channels: int, options: LMOptions | None = None, device=None,
-                 differentiable: bool = False, use_graph: bool | None = None):
+                 differentiable: bool = False, use_graph: bool | None = None,
+                 pixels_per_thread: int | None = None):
         if isinstance(meshes, MeshBatch):
             if device is not None and _checks.resolve_device(device) != meshes.device:
                 raise ValueError(f"device: {device} differs from the MeshBatch's {meshes.device}")
@@ -334,7 +338,10 @@ class Refiner:
         self.differentiable = bool(differentiable)
         self.use_graph = dev.type == "cuda" if use_graph is None else bool(use_graph) and dev.type == "cuda"
         self.vertex_features = DeviceArray((batch.num_vertices, channels), dev, differentiable=self.differentiable)
-        self.pixels_per_thread = PIXELS_PER_THREAD
+        self.pixels_per_thread = PIXELS_PER_THREAD if pixels_per_thread is None else pixels_per_thread
+        if isinstance(self.pixels_per_thread, bool) or not isinstance(self.pixels_per_thread, int) \
+                or self.pixels_per_thread < 1:
+            raise ValueError(f"pixels_per_thread: expected an int >= 1, got {self.pixels_per_thread!r}")
         self.accumulate = normal_eqs.make_normal_equations_kernel(channels, self.pixels_per_thread)
         # levels whose image would be smaller than MIN_LEVEL_SIZE pixels are skipped (their iterations go to the others)
         factors = tuple(f for f in self.options.pyramid if min(H, W) // f >= MIN_LEVEL_SIZE) or (1,)

@@ -175,8 +175,6 @@ def test_central_differences_kernel_matches_numpy(replicate):
 def test_reduction_is_the_same_whatever_the_pixels_per_thread(rwd, duck, ape, pixels_per_thread):
     """Two objects of different meshes, 72x96 images (not a multiple of any block span): each thread adding several
     pixels before the block sum gives the normal equations of one pixel per thread, to float32 rounding."""
-    from repose_warp import refiner as refiner_module
-
     gen = torch.Generator().manual_seed(3)
     poses_gt = random_poses(2, gen, dist=(0.55, 0.6))
     poses = torch.stack([perturbed(p, torch.tensor([0.01, -0.02, 0.015, 0.002, -0.001, 0.003])) for p in poses_gt])
@@ -190,12 +188,7 @@ def test_reduction_is_the_same_whatever_the_pixels_per_thread(rwd, duck, ape, pi
     options = rw.LMOptions(iterations=1, region="interior", robust="huber", robust_scale=0.05, pyramid=(1,))
     systems = []
     for n in (1, pixels_per_thread):
-        saved = refiner_module.PIXELS_PER_THREAD
-        refiner_module.PIXELS_PER_THREAD = n
-        try:
-            refiner = rw.Refiner(batch, size, 3, options)
-        finally:
-            refiner_module.PIXELS_PER_THREAD = saved
+        refiner = rw.Refiner(batch, size, 3, options, pixels_per_thread=n)
         systems.append(refiner.linearize(target.features.to(dev), [f.float().to(dev) for f in feats],
                                          poses.float().to(dev), K[None].expand(2, 3, 3).to(dev)))
     one, many = systems
@@ -208,8 +201,6 @@ def test_reduction_is_the_same_whatever_the_pixels_per_thread(rwd, duck, ape, pi
 def test_reduction_gradients_are_the_same_whatever_the_pixels_per_thread(rwd, duck):
     """The reduction's adjoint under Warp's tape: the gradient of the refined pose w.r.t. the feature map and the
     texture with 4 pixels per thread equals the one-pixel-per-thread gradient."""
-    from repose_warp import refiner as refiner_module
-
     gen = torch.Generator().manual_seed(4)
     pose_gt = random_poses(1, gen, dist=(0.55, 0.6))
     init = perturbed(pose_gt[0], torch.tensor([0.01, -0.02, 0.015, 0.002, -0.001, 0.003]))[None].float()
@@ -221,12 +212,8 @@ def test_reduction_gradients_are_the_same_whatever_the_pixels_per_thread(rwd, du
     batch = rw.MeshBatch([duck], dev)
     grads = []
     for n in (1, 4):
-        saved = refiner_module.PIXELS_PER_THREAD
-        refiner_module.PIXELS_PER_THREAD = n
-        try:
-            refiner = rw.Refiner(batch, size, 3, rw.LMOptions(iterations=2, pyramid=(1,)), differentiable=True)
-        finally:
-            refiner_module.PIXELS_PER_THREAD = saved
+        refiner = rw.Refiner(batch, size, 3, rw.LMOptions(iterations=2, pyramid=(1,)), differentiable=True,
+                             pixels_per_thread=n)
         fmap = target.features.to(dev).clone().requires_grad_(True)
         tex = feats.float().to(dev).clone().requires_grad_(True)
         res = refiner(fmap, tex, init.to(dev), K[None].to(dev))

@@ -174,6 +174,13 @@ class RePOSE(nn.Module):
             self._refiners.pop(next(iter(self._refiners)))
         return hit
 
+    def set_refine_options_from(self, items) -> None:
+        """:meth:`set_refine_options` from command-line ``"FIELD=VALUE"`` strings (``--set``), each read as the
+        field's type (:meth:`repose_warp.LMOptions.parse_overrides`); ValueError or TypeError for a bad item."""
+        overrides = self.lm_options.parse_overrides(items)
+        if overrides:
+            self.set_refine_options(**overrides)
+
     def set_refine_options(self, **changes) -> None:
         """Change fields of the loop's :class:`~repose_warp.LMOptions` (e.g. ``region="auto"``) for the calls that
         follow; validated, and the cached refiners are dropped. ``iterations`` is the model's own attribute."""
@@ -364,6 +371,8 @@ class RePOSE(nn.Module):
             if rows is None:
                 rows = self._gain_rows[key] = torch.tensor([self.object_names.index(n) for n in names],
                                                            device=self.step_gain.device)
+                while len(self._gain_rows) > 8:  # batch layouts, as for the refiners
+                    self._gain_rows.pop(next(iter(self._gain_rows)))
             gains = self.step_gain[:, min(iterations, self.step_gain.shape[1]) - 1].index_select(0, rows)
             poses = apply_step_gain(poses_init.to(poses.dtype), poses, gains)
         return RePOSEOutput(poses, res.history, fmap, mask_logits, lm_mask, feats, damping, res, lm_poses=res.poses)

@@ -121,9 +121,7 @@ def main(argv=None) -> int:
     model = from_checkpoint(args.checkpoint, args.device, args.data or default_models_dir())
     config = state.get("config", {})
     try:
-        overrides = model.lm_options.parse_overrides(args.set)
-        if overrides:
-            model.set_refine_options(**overrides)
+        model.set_refine_options_from(args.set)
     except (TypeError, ValueError) as exc:
         ap.error(str(exc))
     unknown = [o for o in (args.objects or []) if o not in model.meshes]
