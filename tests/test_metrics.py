@@ -1,6 +1,7 @@
 """Metrics against brute-force numpy."""
 
 import numpy as np
+import pytest
 import torch
 
 from repose_warp import geometry as G
@@ -68,3 +69,41 @@ def test_accuracy_auc_projection_and_cm_deg():
     # rotation error against the angle of the relative rotation computed by hand
     Rrel = gt[0, :3, :3].numpy().T @ pred[0, :3, :3].numpy()
     assert abs(rot[0] - np.degrees(np.arccos((np.trace(Rrel) - 1) / 2))) < 1e-8
+
+
+def test_nearest_points_match_brute_force():
+    """The clustered search returns a nearest point of the set for queries near it and far from it, in 2D and
+    3D (distances compared in float64: ties between equidistant points may pick either)."""
+    gen = torch.Generator().manual_seed(3)
+    for k, M_pts in ((3, 3000), (2, 1500), (3, 1)):
+        pts = torch.rand(M_pts, k, generator=gen, dtype=torch.float64)
+        pts[: M_pts // 2] *= 0.1  # uneven density: a dense corner and a sparse rest
+        near = pts[torch.randint(M_pts, (700,), generator=gen)] + 0.01 * torch.randn(700, k, generator=gen,
+                                                                                    dtype=torch.float64)
+        far = 3 * torch.randn(300, k, generator=gen, dtype=torch.float64)
+        queries = torch.cat([near, far])
+        found = M.NearestPoints(pts).indices(queries.view(2, 500, k))
+        assert found.shape == (2, 500)
+        d_found = (queries - pts[found.flatten()]).norm(dim=1)
+        d_brute = torch.cdist(queries, pts).amin(1)
+        assert torch.allclose(d_found, d_brute, rtol=0, atol=1e-12)
+
+
+def test_add_s_clustered_path_equals_brute_force_and_gradients():
+    """ADD-S on a set large enough for the clustered search equals the blocked brute force, with the same
+    gradients with respect to both poses."""
+    gen = torch.Generator().manual_seed(4)
+    pts = torch.rand(M.CLUSTERED_MIN_POINTS + 500, 3, generator=gen, dtype=torch.float64) * 0.1 - 0.05
+    _, gt, pred = case(5)
+    ref = M._mean_nearest(M._transform(pred, pts), M._transform(gt, pts), 2048, 1 << 25)
+    assert torch.allclose(M.add_s(pred, gt, pts), ref, rtol=1e-12, atol=0)
+    grads = []
+    for fn in (lambda p, g: M.add_s(p, g, pts),
+               lambda p, g: M._mean_nearest(M._transform(p, pts), M._transform(g, pts), 2048, 1 << 25)):
+        p, g = pred.clone().requires_grad_(), gt.clone().requires_grad_()
+        fn(p, g).sum().backward()
+        grads.append((p.grad, g.grad))
+    assert torch.allclose(grads[0][0], grads[1][0], atol=1e-12) and torch.allclose(grads[0][1], grads[1][1], atol=1e-12)
+    assert grads[0][0].abs().sum() > 0
+    with pytest.raises(ValueError, match="non-empty"):
+        M.NearestPoints(torch.zeros(0, 3))
