@@ -208,7 +208,7 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
 
 def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = None, width: int = 640,
                      crop: int = 256, iterations: int | None = None, overlays: bool = False, track: bool = False,
-                     lost_iou: float = 0.5, progress: bool = True) -> dict:
+                     lost_iou: float = 0.5, progress: bool = True, layer_name: str | None = None) -> dict:
     """Refine the objects of a USD stage from the image(s) its camera saw; write a layer over the stage.
 
     The stage carries repose-warp's attributes (:data:`repose_warp.usd.IMAGE_ATTRIBUTE` on the camera: the
@@ -220,8 +220,8 @@ def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = 
     silhouette and the mask head's mask below ``lost_iou``, or a non-finite pose); then from the stage's pose at
     the time (``start`` in the JSON says which).
 
-    Writes ``<stage name>_refined.usda`` (a layer that sublayers the input and overrides the refined objects'
-    transforms; the input is not modified), ``refined.json`` (per object and time: status, convergence, cost,
+    Writes ``<stage name>_refined.usda`` (or ``layer_name``: a layer that sublayers the input and overrides the
+    refined objects' transforms; the input is not modified), ``refined.json`` (per object and time: status, convergence, cost,
     initial and refined pose) and with ``overlays`` ``overlay.png`` (a sequence: ``overlays/<frame>.png``) into
     ``out_dir``; nothing existing is replaced and nothing is written when an input is bad."""
     from . import usd
@@ -257,7 +257,10 @@ def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = 
                              "apertures)")
         frames.append((scene, image, names, sorted(names, key=index.get)))
     stem = os.path.splitext(os.path.basename(stage_path))[0]
-    outputs = [os.path.join(out_dir, f"{stem}_refined.usda"), os.path.join(out_dir, "refined.json")]
+    if layer_name is not None and (os.path.basename(layer_name) != layer_name
+                                   or os.path.splitext(layer_name)[1] not in (".usda", ".usdc", ".usd")):
+        raise ValueError(f"layer_name {layer_name!r}: expected a file name ending in .usda, .usdc or .usd")
+    outputs = [os.path.join(out_dir, layer_name or f"{stem}_refined.usda"), os.path.join(out_dir, "refined.json")]
     if overlays:
         outputs.append(os.path.join(out_dir, "overlays" if sequence else "overlay.png"))
     taken = [p for p in outputs if os.path.exists(p)]

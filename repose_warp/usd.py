@@ -430,6 +430,7 @@ def write_pose_samples(frames: list, out_path: str | os.PathLike, overwrite: boo
                 ops[prim_path] = over.AddTransformOp(opSuffix="repose")
                 over.SetXformOpOrder([ops[prim_path]])
             ops[prim_path].Set(Gf.Matrix4d(local.T.tolist()), tc)
+    del out_stage  # no stage may recompose the anonymous layer once it names its input by a relative path
     layer.subLayerPaths.append(os.path.relpath(os.path.abspath(first.path), folder))  # after authoring: relative
     text = layer.ExportToString()
     with atomic_output(out_path, overwrite, suffix=os.path.splitext(out_path)[1] or ".usda") as tmp:

@@ -222,6 +222,10 @@ def test_refine_usd_stage_writes_a_layer_over_the_input(scene, tmp_path):
     assert np.allclose(usd.load_scene(str(path)).poses.numpy(), truth.poses.numpy())
     with pytest.raises(FileExistsError):
         scene_refine.refine_usd_stage(str(path), model, str(out))
+    with pytest.raises(ValueError, match="layer_name"):
+        scene_refine.refine_usd_stage(str(path), model, str(tmp_path / "z"), layer_name="../up.usda")
+    named = scene_refine.refine_usd_stage(str(path), model, str(tmp_path / "z"), layer_name="mine.usda")
+    assert named["layer"].endswith("mine.usda") and (tmp_path / "z" / "mine.usda").is_file()
     with pytest.raises(ValueError, match="--track needs a sequence"):
         scene_refine.refine_usd_stage(str(path), model, str(tmp_path / "y"), track=True)
     assert not (tmp_path / "y").exists()

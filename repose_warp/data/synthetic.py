@@ -85,6 +85,35 @@ def vertex_normals(mesh: Mesh) -> np.ndarray:
     return n.astype(np.float32)
 
 
+def shading_attributes(mesh: Mesh) -> torch.Tensor:
+    """(N, 6) float32 per-vertex albedo (the mesh's colours; grey 0.6 where it has none) and object-frame
+    normal, the attributes :func:`render_shaded` interpolates."""
+    colors = mesh.colors if mesh.colors is not None else np.full((mesh.num_vertices, 3), 0.6, np.float32)
+    return torch.from_numpy(np.concatenate([colors, vertex_normals(mesh)], 1).astype(np.float32))
+
+
+def render_shaded(meshes: list, attributes: list, poses: torch.Tensor, K: torch.Tensor, size, light: torch.Tensor,
+                  ambient: torch.Tensor, diffuse: torch.Tensor):
+    """The training images' shading: albedo x (ambient + diffuse x Lambert) under a directional light.
+
+    Args:
+        meshes: B meshes; attributes: their :func:`shading_attributes` on the poses' device.
+        poses: (B, 4, 4) float32 object-to-camera (OpenCV camera, metres); K: (B, 3, 3) or (3, 3) pixels.
+        size: (H, W) or an int for square images.
+        light: (B, 3) unit direction the light travels, camera frame; ambient, diffuse: (B,) factors.
+    Returns:
+        ``(image (B, H, W, 3) float in [0, 1], mask (B, H, W) bool, depth (B, H, W) metres, 0 outside)``;
+        the image is 0 outside the mask."""
+    from ..render import render
+
+    r = render(meshes, attributes, poses, K, size)
+    albedo, normal = r.features[..., :3], torch.nn.functional.normalize(r.features[..., 3:], dim=-1)
+    n_cam = torch.einsum("bij,bhwj->bhwi", poses[:, :3, :3], normal)
+    lambert = (-(n_cam * light[:, None, None, :]).sum(-1, keepdim=True)).clamp(min=0)
+    shade = ambient.view(-1, 1, 1, 1) + diffuse.view(-1, 1, 1, 1) * lambert
+    return (albedo * shade).clamp(0, 1) * r.mask[..., None], r.mask, r.depth
+
+
 @dataclass
 class SyntheticBatch:
     """images (B,3,S,S) float in [0,1]; names (B); poses_gt, poses_init (B,4,4); K (B,3,3) of the crops;
@@ -130,15 +159,9 @@ class SyntheticGenerator:
         self.symmetric = set(symmetric)
         self.crop, self.seed, self.device = crop, seed, torch.device(device)
         self._background_tensors = [torch.from_numpy(np.ascontiguousarray(b)).to(self.device) for b in self.backgrounds]
-        self._attrs = {}
-        for n in self.names:
-            m = meshes[n]
-            colors = m.colors if m.colors is not None else np.full((m.num_vertices, 3), 0.6, np.float32)
-            self._attrs[n] = torch.from_numpy(np.concatenate([colors, vertex_normals(m)], 1)).to(self.device)
+        self._attrs = {n: shading_attributes(meshes[n]).to(self.device) for n in self.names}
 
     def batch(self, index: int, size: int) -> SyntheticBatch:
-        from ..render import render
-
         gen = torch.Generator().manual_seed(self.seed * 1_000_003 + index)
         names = [self.names[int(torch.randint(len(self.names), (1,), generator=gen))] for _ in range(size)]
         meshes = [self.meshes[n] for n in names]
@@ -164,18 +187,13 @@ class SyntheticGenerator:
         K = G.crop_intrinsics(self.camera.expand(size, 3, 3), offset)
         S = (self.crop, self.crop)
         dev = self.device
-        feats = [self._attrs[n] for n in names]
-        r = render(meshes, feats, poses_gt.float().to(dev), K.float().to(dev), S)
-        albedo, normal = r.features[..., :3], torch.nn.functional.normalize(r.features[..., 3:], dim=-1)
-        n_cam = torch.einsum("bij,bhwj->bhwi", poses_gt[:, :3, :3].float().to(dev), normal)
         light = torch.nn.functional.normalize(torch.randn(size, 3, generator=gen) * torch.tensor([1.0, 1.0, 0.3])
                                               - torch.tensor([0.0, 0.0, 1.0]), dim=1).to(dev)
-        ambient = (0.3 + 0.4 * torch.rand(size, 1, 1, 1, generator=gen)).to(dev)
-        diffuse = (0.4 + 0.6 * torch.rand(size, 1, 1, 1, generator=gen)).to(dev)
-        lambert = (-(n_cam * light[:, None, None, :]).sum(-1, keepdim=True)).clamp(min=0)
-        obj = (albedo * (ambient + diffuse * lambert)).clamp(0, 1)
+        ambient = (0.3 + 0.4 * torch.rand(size, generator=gen)).to(dev)
+        diffuse = (0.4 + 0.6 * torch.rand(size, generator=gen)).to(dev)
+        obj, mask, _ = render_shaded(meshes, [self._attrs[n] for n in names], poses_gt.float().to(dev),
+                                     K.float().to(dev), S, light, ambient, diffuse)
         bg = self._backgrounds(size, gen)
-        mask = r.mask
         img = torch.where(mask[..., None], obj, bg)
         img, mask = self._occlude(img, mask, gen)
         img = self._jitter(img, gen, self._device_generator(index))
