@@ -31,12 +31,13 @@ def add_s(poses_pred: torch.Tensor, poses_gt: torch.Tensor, points: torch.Tensor
           max_elements: int = 1 << 25) -> torch.Tensor:
     """(B,) mean over predicted points of the distance to the nearest ground-truth point (symmetric objects).
 
-    Exact. With one point set for all samples ((N, 3), N >= :data:`CLUSTERED_MIN_POINTS`), the nearest points
-    are found by :class:`NearestPoints` in the model frame (a pruned search over clusters of the points), and
-    the distances are then computed from the two poses, so gradients flow to both as through a brute-force
-    minimum. Otherwise the distance matrices are built in blocks of at most ``chunk`` predicted points and
-    about ``max_elements`` entries (samples x points x points), so that memory stays bounded."""
-    if points.ndim == 2 and points.shape[0] >= CLUSTERED_MIN_POINTS:
+    Exact. On the CPU, with one point set for all samples ((N, 3), N >= :data:`CLUSTERED_MIN_POINTS`), the
+    nearest points are found by :class:`NearestPoints` in the model frame (a pruned search over clusters of the
+    points), and the distances are then computed from the two poses, so gradients flow to both as through a
+    brute-force minimum. Otherwise (and on a GPU, where the brute force is fast and the pruned search would
+    synchronise with the host) the distance matrices are built in blocks of at most ``chunk`` predicted points
+    and about ``max_elements`` entries (samples x points x points), so that memory stays bounded."""
+    if points.ndim == 2 and points.shape[0] >= CLUSTERED_MIN_POINTS and points.device.type == "cpu":
         with torch.no_grad():  # predicted point i in the true pose's model frame: T_gt^-1 T_pred X_i
             rel = torch.linalg.solve(poses_gt.detach(), poses_pred.detach())
             nearest = NearestPoints(points.detach(), max_elements).indices(_transform(rel, points.detach()))
