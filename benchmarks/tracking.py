@@ -12,7 +12,7 @@ setting ADD(-S)@0.1d over the frames, the mean ADD(-S), the ADD(-S) of the last 
 of restarts of the tracker and the time per frame; writes ``tracking.json`` and ``tracking.png`` (ADD(-S) / d
 against the frame) into ``--out`` (a new folder).
 
-The camera is the LineMOD camera scaled by ``--image-scale`` (default: the checkpoint's training scale), so a
+The camera is the LineMOD camera scaled by ``--image-scale`` (default: the model's training scale), so a
 model trained on small CPU crops sees objects at the size it learned.
 """
 
@@ -77,7 +77,6 @@ def main(argv=None) -> int:
     from repose_warp.data.synthetic import perturb_with_preset
     from repose_warp.images import read_image, write_png
     from repose_warp.plots import plot_lines
-    from repose_warp.training.checkpoint import load_checkpoint
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     ap.add_argument("--model", required=True, help="a repose-warp train checkpoint or a shipped model name")
@@ -85,9 +84,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=100, help="length of the sequence")
     ap.add_argument("--preset", default="lm", help="error preset of the per-frame initial estimates")
     ap.add_argument("--image-scale", type=float, default=None,
-                    help="LineMOD camera scale (default: the checkpoint's training image scale, else 1)")
-    ap.add_argument("--crop", type=int, default=None, help="refinement window (default: the checkpoint's crop, "
-                                                           "else 256)")
+                    help="LineMOD camera scale (default: the model's training image scale)")
+    ap.add_argument("--crop", type=int, default=None, help="refinement window (default: the model's training crop)")
     ap.add_argument("--background", default="", help="image file for the background (resized); default grey")
     ap.add_argument("--lost-iou", type=float, default=0.5, help="tracker: restart below this mask IoU")
     ap.add_argument("--models", default="", help="BOP LineMOD models folder (default: the data folder's)")
@@ -99,13 +97,10 @@ def main(argv=None) -> int:
     if os.path.exists(args.out):
         ap.error(f"--out {args.out} exists; choose a new folder (nothing is overwritten)")
     models_dir = args.models or default_models_dir()
-    config = {}
-    if os.path.isfile(args.model):
-        config = load_checkpoint(args.model, map_location="cpu").get("config", {})
-    scale = args.image_scale or float(config.get("image_scale", 1.0))
-    crop = args.crop or int(config.get("crop", 256))
     device = torch.device(args.device)
     model = pretrained.load(args.model, device, models_dir)
+    scale = args.image_scale or model.input_image_scale  # the training camera of a checkpoint or shipped model
+    crop = args.crop or model.input_crop
     if args.object not in model.meshes:
         ap.error(f"--object {args.object}: the model knows {sorted(model.meshes)}")
     mesh = model.meshes[args.object]
