@@ -432,7 +432,8 @@ def main(argv=None) -> int:
     ap.add_argument("--models", default="", help="BOP models folder with the objects' meshes (obj_NNNNNN.ply, mm, "
                                                  "and models_info.yml); default: the LineMOD models of the data folder")
     ap.add_argument("--out", required=True, help="output folder (created; existing outputs are never replaced)")
-    ap.add_argument("--crop", type=int, default=256, help="side of the window of features each object is refined in")
+    ap.add_argument("--crop", type=int, default=None, help="side of the window of features each object is refined in "
+                                                       "(default: the crop the model was trained on)")
     ap.add_argument("--batch-images", type=int, default=4, help="images per U-Net call")
     ap.add_argument("--iterations", type=int, default=None, help="LM iterations (default: the model's)")
     ap.add_argument("--track", action="store_true",
@@ -449,7 +450,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     check_device_arg(ap, args.device)
-    if args.crop < 32 or args.crop % 8:
+    if args.crop is not None and (args.crop < 32 or args.crop % 8):
         ap.error(f"--crop {args.crop}: must be a multiple of 8 and at least 32")
     if args.batch_images < 1:
         ap.error("--batch-images: must be at least 1")
@@ -463,6 +464,8 @@ def main(argv=None) -> int:
 
     ctx = setup(args.device)  # under torchrun: this rank's device (cuda:LOCAL_RANK) and the process group
     model = pretrained.load(args.model, ctx.device, models_dir)
+    if args.crop is None:
+        args.crop = model.input_crop
     if args.usd:
         summary = refine_usd_stage(args.usd, model, args.out, args.camera, args.width, args.crop, args.iterations,
                                    args.overlays, track=args.track, lost_iou=args.lost_iou)

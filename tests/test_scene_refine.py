@@ -11,6 +11,7 @@ import torch
 
 from repose_warp import bop
 from repose_warp import geometry as G
+from repose_warp.training.checkpoint import load_checkpoint
 
 from conftest import LINEMOD, TEST_DEVICE, linemod_path, train_tiny_checkpoint
 
@@ -74,11 +75,12 @@ def test_refine_bop_scene_writes_new_outputs_and_leaves_inputs(scene, tmp_path):
     before = digest(folder.parent)
     out = tmp_path / "out"
     code = scene_refine.main(["--bop", str(folder), "--estimates", str(csv_path), "--model", str(ckpt),
-                              "--models", str(LINEMOD), "--out", str(out), "--overlays", "--device", TEST_DEVICE,
-                              "--crop", "128"])
+                              "--models", str(LINEMOD), "--out", str(out), "--overlays", "--device", TEST_DEVICE])
     assert code == 0
     assert digest(folder.parent) == before  # inputs byte for byte unchanged
     refined = bop.read_results(out / "refined.csv")
+    trained_crop = load_checkpoint(str(ckpt), map_location="cpu")["config"]["crop"]
+    assert json.loads((out / "refined.json").read_text())["crop"] == trained_crop  # --crop defaults to it
     assert [(e.im_id, e.obj_id) for e in refined] == [(e.im_id, e.obj_id) for e in rows]
     summary = json.loads((out / "refined.json").read_text())
     by_obj = {(r["im_id"], r["obj_id"]): r for r in summary["results"]}
