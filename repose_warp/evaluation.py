@@ -278,7 +278,7 @@ def main(argv=None) -> int:
     from datetime import date
 
     from .cli import HelpFormatter, check_device_arg
-    from .data.linemod import LINEMOD_NAMES, default_models_dir, linemod_meshes
+    from .data.linemod import LINEMOD_NAMES, default_models_dir, linemod_meshes, linemod_objects
 
     ap = argparse.ArgumentParser(
         prog="repose-warp eval", formatter_class=HelpFormatter,
@@ -287,8 +287,9 @@ def main(argv=None) -> int:
                     "against iterations, optionally the RGB ablation; writes eval.json, eval.md and "
                     "accuracy_vs_iterations.png into --out.")
     ap.add_argument("--model", required=True, help="shipped model name or repose-warp train checkpoint")
-    ap.add_argument("--objects", nargs="+", help="objects to evaluate (default: the 13 LineMOD objects; those the "
-                                                 "model does not know are reported as missing)")
+    ap.add_argument("--objects", nargs="+", help="objects to evaluate (default: every LineMOD object whose mesh is "
+                                                 "in --data, 13 in the project's data; those the model does not "
+                                                 "know are reported as missing)")
     ap.add_argument("--presets", nargs="+", default=["lm", "lmo"], choices=["lm", "lmo"])
     ap.add_argument("--samples", type=int, default=200, help="held-out samples per object and preset")
     ap.add_argument("--seed", type=int, default=5000, help="held-out stream seed (training uses 0 and 1000)")
@@ -331,7 +332,13 @@ def main(argv=None) -> int:
     if args.no_step_gain:
         for name in model.object_names:
             model.set_step_gain(name, [1.0] * 6)
-    wanted = args.objects or [LINEMOD_NAMES[k] for k in sorted(LINEMOD_NAMES)]
+    if args.objects:
+        wanted = args.objects
+    elif os.path.isfile(os.path.join(data, "models_info.yml")) or os.path.isfile(os.path.join(data, "models_info.json")):
+        present = linemod_objects(data)
+        wanted = sorted(present, key=lambda n: present[n][0])
+    else:
+        wanted = [LINEMOD_NAMES[k] for k in sorted(LINEMOD_NAMES)]
     objects = [o for o in wanted if o in model.meshes]
     results = {"missing": [o for o in wanted if o not in model.meshes]}
     if not objects:

@@ -49,6 +49,14 @@ def test_eval_command_writes_the_report(checkpoint, tmp_path):
     text = (out / "eval.md").read_text()
     assert "| ape |" in text and "RGB ablation" in text and "without a model" in text
     assert (out / "accuracy_vs_iterations.png").read_bytes().startswith(b"\x89PNG")
+    # without --objects: every object whose mesh is in --data, the unknown ones listed as missing
+    assert evaluation.main(["--model", str(checkpoint), "--presets", "lm", "--samples", "1", "--batch-size", "1",
+                            "--iterations", "0", "--data", str(LINEMOD), "--device", TEST_DEVICE,
+                            "--out", str(tmp_path / "all")]) == 0
+    everything = json.loads((tmp_path / "all" / "eval.json").read_text())["results"]
+    from repose_warp.data.linemod import linemod_objects
+
+    assert sorted(everything["missing"] + ["ape"]) == sorted(linemod_objects(str(LINEMOD)))
 
 
 def test_truth_features_are_the_textures_rendered_at_the_ground_truth(checkpoint, tmp_path):
