@@ -108,22 +108,24 @@ def build_table_stage(path: str, meshes: dict, focal_mm: float, seed: int = 0) -
     return path
 
 
-def render_camera_image(meshes: list, poses: torch.Tensor, K: torch.Tensor, size, seed: int = 0) -> np.ndarray:
+def render_camera_image(meshes: list, poses: torch.Tensor, K: torch.Tensor, size, seed: int = 0,
+                        device="cpu") -> np.ndarray:
     """(H, W, 3) uint8: the objects' vertex colours shaded as in training (one directional light), the
-    nearest surface in front where they overlap, over smooth colour noise."""
+    nearest surface in front where they overlap, over smooth colour noise; rendered on ``device``."""
     from repose_warp.data.synthetic import render_shaded, shading_attributes
 
     H, W = size
-    B = len(meshes)
-    light = torch.nn.functional.normalize(torch.tensor([[0.35, -0.45, -1.0]]), dim=1).expand(B, 3)
-    shaded, mask, depth = render_shaded(meshes, [shading_attributes(m) for m in meshes], poses.float(),
-                                        K.float(), (H, W), light, torch.full((B,), 0.5), torch.full((B,), 0.7))
+    B, dev = len(meshes), torch.device(device)
+    light = torch.nn.functional.normalize(torch.tensor([[0.35, -0.45, -1.0]]), dim=1).expand(B, 3).to(dev)
+    shaded, mask, depth = render_shaded(meshes, [shading_attributes(m).to(dev) for m in meshes],
+                                        poses.float().to(dev), K.float().to(dev), (H, W), light,
+                                        torch.full((B,), 0.5, device=dev), torch.full((B,), 0.7, device=dev))
     front = torch.where(mask, depth, torch.inf).argmin(0)  # (H, W) nearest object
-    obj = torch.gather(shaded, 0, front[None, ..., None].expand(1, H, W, 3))[0]
+    obj = torch.gather(shaded, 0, front[None, ..., None].expand(1, H, W, 3))[0].cpu()
     gen = torch.Generator().manual_seed(seed)
     noise = torch.nn.functional.interpolate(torch.rand(1, 3, 6, 8, generator=gen), size=(H, W), mode="bicubic",
                                             align_corners=False)[0].permute(1, 2, 0).clamp(0, 1)
-    img = torch.where(mask.any(0)[..., None], obj, 0.3 + 0.35 * noise)
+    img = torch.where(mask.any(0)[..., None].cpu(), obj, 0.3 + 0.35 * noise)
     return (img.clamp(0, 1).numpy() * 255).round().astype(np.uint8)
 
 
@@ -166,7 +168,7 @@ def run_learned(args, model, paths: dict) -> dict:
     meshes = [model.meshes[n] for n in names]
     logger.info("%s: %s on a table, camera %s, %dx%d px; model %s (%d px windows)", paths["true"], ", ".join(names),
                 truth.camera, W, H, args.model or "shipped", model.input_crop)
-    write_png(paths["image"], render_camera_image(meshes, truth.poses, truth.K, (H, W), args.seed))
+    write_png(paths["image"], render_camera_image(meshes, truth.poses, truth.K, (H, W), args.seed, args.device))
     gen = torch.Generator().manual_seed(args.seed)
     initial = perturb_with_preset(truth.poses, [m.diameter for m in meshes], args.preset, gen)
     usd.write_refined_poses(truth, initial, paths["initial"])  # what a coarse estimator would hand over

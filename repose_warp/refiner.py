@@ -42,10 +42,10 @@ __all__ = ["Refiner", "RefineResult", "Linearization", "IterationBuffers", "STEP
 
 BLOCK_DIM = 256  # threads per block of the normal-equation reduction
 # pixels each thread of the reduction adds in registers before the block's shared-memory sum
-# (normal_eqs.make_normal_equations_kernel). 1 is the configuration the GPU timings of BENCHMARKS.md measured;
-# larger values run fewer shared-memory sums and are tested on the CPU, but were not yet timed on a GPU:
-# `repose-warp bench --pixels-per-thread 1 2 4 8` does that, and decides this default.
-PIXELS_PER_THREAD = 1
+# (normal_eqs.make_normal_equations_kernel). 2, from `repose-warp bench --pixels-per-thread 1 2 4 8` on an H200
+# (BENCHMARKS.md, seventh session): best or within 2% at 256x256 crops, 23-25% faster than 1 on 640x480 frames
+# with 5-10 objects; 4 and 8 help full frames a little more and cost 20-80% on crops.
+PIXELS_PER_THREAD = 2
 
 
 @dataclass
