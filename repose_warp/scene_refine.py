@@ -53,13 +53,15 @@ def _frame_tensor(path: str, device) -> torch.Tensor:
 
 def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str, out_dir: str, crop: int = 256,
                      batch_images: int = 4, iterations: int | None = None, overlays: bool = False,
-                     progress: bool = True, track: bool = False, lost_iou: float = 0.5) -> dict:
+                     progress: bool = True, track: bool = False, lost_iou: float = 0.5,
+                     lost_cost: float | None = None) -> dict:
     """Refine every estimate of ``estimates_csv`` that belongs to the scene in ``scene_dir``; write the outputs
     into ``out_dir``; returns the summary written to ``refined.json``. ``model``: a :class:`RePOSE` (eval mode).
 
     ``track``: the images form a sequence (in image-id order): each object starts from its refined pose of the
     previous image (one instance per object id), unless that result was lost: the intersection over union of
-    its rendered silhouette and the mask head's mask in its window is below ``lost_iou`` (or the pose is not
+    its rendered silhouette and the mask head's mask in its window is below ``lost_iou``, its final LM cost
+    (``cost_final``) is above ``lost_cost`` when that is given (the residual's say), or the pose is not
     finite), and then it starts again from the image's own estimate (``start`` in the JSON says which).
 
     Everything is checked before the first output is written: a scene without ``scene_camera.json``, an
@@ -148,7 +150,8 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
             t0 = _now(device)
             out, run = _refine_rows(model, stacked, row_frames, row_names, poses, K, side, iterations)
             if track:  # lost objects start again from this frame's estimate
-                _restart_lost(model, out, run, starts, stacked, row_frames, row_names, K, side, iterations, lost_iou,
+                _restart_lost(model, out, run, starts, stacked, row_frames, row_names, K, side, iterations,
+                              (lost_iou, lost_cost),
                               [estimates[k].pose for k in rows], "estimate (lost)")
             per_image = (_now(device) - t0) / len(ids)
             for j, k in enumerate(rows):
@@ -208,7 +211,8 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
 
 def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = None, width: int = 640,
                      crop: int = 256, iterations: int | None = None, overlays: bool = False, track: bool = False,
-                     lost_iou: float = 0.5, progress: bool = True, layer_name: str | None = None) -> dict:
+                     lost_iou: float = 0.5, progress: bool = True, layer_name: str | None = None,
+                     lost_cost: float | None = None) -> dict:
     """Refine the objects of a USD stage from the image(s) its camera saw; write a layer over the stage.
 
     The stage carries repose-warp's attributes (:data:`repose_warp.usd.IMAGE_ATTRIBUTE` on the camera: the
@@ -217,7 +221,8 @@ def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = 
     time samples the stage is a sequence: every sampled time is refined (camera, intrinsics and initial poses
     read at that time) and the refined poses are written as time samples. ``track`` (a sequence only): each
     object starts from its refined pose of the previous time unless that result was lost (IoU of its rendered
-    silhouette and the mask head's mask below ``lost_iou``, or a non-finite pose); then from the stage's pose at
+    silhouette and the mask head's mask below ``lost_iou``, a final LM cost above ``lost_cost`` when given, or a
+    non-finite pose); then from the stage's pose at
     the time (``start`` in the JSON says which).
 
     Writes ``<stage name>_refined.usda`` (or ``layer_name``: a layer that sublayers the input and overrides the
@@ -284,7 +289,7 @@ def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = 
         out, run = _refine_rows(model, frame[None], [0] * len(rows), row_names, poses, K, side, iterations)
         if track:  # lost objects start again from the stage's pose at this time
             _restart_lost(model, out, run, starts, frame[None], [0] * len(rows), row_names, K, side, iterations,
-                          lost_iou, [scene.poses[r].numpy() for r in rows], "stage (lost)")
+                          (lost_iou, lost_cost), [scene.poses[r].numpy() for r in rows], "stage (lost)")
         seconds = _now(device) - t0
         refined = {p: run["poses"][j] for j, p in enumerate(prims)}
         samples.append((scene, refined))
@@ -350,15 +355,18 @@ def _refine_rows(model, frames, row_frames, row_names, poses, K, side, iteration
     return out, run
 
 
-def _restart_lost(model, out, run, starts, frames, row_frames, row_names, K, side, iterations, lost_iou, fallbacks,
+def _restart_lost(model, out, run, starts, frames, row_frames, row_names, K, side, iterations, lost_rule, fallbacks,
                   label):
     """Tracking: the objects that started from their previous pose (``starts[j][0] == "previous"``) and were
-    lost (mask agreement below ``lost_iou``, or a non-finite pose) are refined again from ``fallbacks[j]``; their
+    lost (``lost_rule = (lost_iou, lost_cost)``: mask agreement below ``lost_iou``, a final cost above
+    ``lost_cost`` unless it is None, or a non-finite pose) are refined again from ``fallbacks[j]``; their
     entries of ``run`` and ``starts`` (now ``(label, fallback)``) are replaced in place, and
     ``run["agreement"]`` gets every object's agreement of the first attempt."""
+    lost_iou, lost_cost = lost_rule
     agreement = _mask_agreement(model, out, row_names, side)
     lost = [j for j, (kind, _) in enumerate(starts) if kind == "previous"
-            and not (agreement[j] >= lost_iou and np.isfinite(run["poses"][j]).all())]
+            and not (agreement[j] >= lost_iou and np.isfinite(run["poses"][j]).all()
+                     and (lost_cost is None or run["cost_final"][j] <= lost_cost))]
     if lost:
         poses = torch.tensor(np.stack([fallbacks[j] for j in lost]), dtype=torch.float32, device=out.poses.device)
         _, again = _refine_rows(model, frames, [row_frames[j] for j in lost], [row_names[j] for j in lost], poses, K,
@@ -444,6 +452,9 @@ def main(argv=None) -> int:
     ap.add_argument("--lost-iou", type=float, default=0.5,
                     help="with --track: an object is lost when the IoU of its refined silhouette and the predicted "
                          "mask falls below this")
+    ap.add_argument("--lost-cost", type=float, default=None,
+                    help="with --track: an object is also lost when its final LM cost (cost_final in refined.json) "
+                         "is above this (default: the mask rule alone)")
     ap.add_argument("--overlays", action="store_true", help="write one PNG per image: initial (red) and refined "
                                                             "(green) contours")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda[:N]")
@@ -468,13 +479,14 @@ def main(argv=None) -> int:
         args.crop = model.input_crop
     if args.usd:
         summary = refine_usd_stage(args.usd, model, args.out, args.camera, args.width, args.crop, args.iterations,
-                                   args.overlays, track=args.track, lost_iou=args.lost_iou)
+                                   args.overlays, track=args.track, lost_iou=args.lost_iou, lost_cost=args.lost_cost)
         logger.info("refined %d objects at %d time%s of %s in %.1f ms on %s; wrote %s", len(summary["results"]),
                     len(summary["frames"]), "s" if len(summary["frames"]) > 1 else "", args.usd,
                     1e3 * summary["seconds"], summary["device"], summary["layer"])
         return 0
     summary = refine_bop_scene(args.bop, args.estimates, model, models_dir, args.out, args.crop, args.batch_images,
-                               args.iterations, args.overlays, track=args.track, lost_iou=args.lost_iou)
+                               args.iterations, args.overlays, track=args.track, lost_iou=args.lost_iou,
+                               lost_cost=args.lost_cost)
     teardown(ctx)
     if ctx.is_main:
         logger.info("refined %d estimates in %d images (%.1f ms per image on %s, %d process%s); wrote %s",

@@ -161,6 +161,13 @@ def test_tracking_starts_from_the_previous_pose_unless_lost(scene, tmp_path):
                                          crop=128, progress=False, track=True, lost_iou=1.01)
     ape_lost = [r for r in lost["results"] if r["obj_id"] == 1]
     assert [r["start"] for r in ape_lost] == ["estimate", "estimate (lost)"]
+    # the residual rule: a final cost above lost_cost also restarts (every cost is above 0); a loose one does not
+    by_cost = scene_refine.refine_bop_scene(str(folder), str(csv_path), model, str(LINEMOD), str(tmp_path / "d"),
+                                            crop=128, progress=False, track=True, lost_iou=0.0, lost_cost=0.0)
+    assert [r["start"] for r in by_cost["results"] if r["obj_id"] == 1] == ["estimate", "estimate (lost)"]
+    loose = scene_refine.refine_bop_scene(str(folder), str(csv_path), model, str(LINEMOD), str(tmp_path / "e"),
+                                          crop=128, progress=False, track=True, lost_iou=0.0, lost_cost=1e30)
+    assert [r["start"] for r in loose["results"] if r["obj_id"] == 1] == ["estimate", "previous"]
     # restarted from the estimate, the second image's result is the untracked run's
     plain = scene_refine.refine_bop_scene(str(folder), str(csv_path), model, str(LINEMOD), str(tmp_path / "c"),
                                           crop=128, progress=False, batch_images=1)
