@@ -72,6 +72,7 @@ def test_example_help_shows_defaults():
                          capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert out.returncode == 0, out.stderr
     text = " ".join(out.stdout.split())
-    for option in ("--width WIDTH image width in pixels (default: 640)", "--iterations ITERATIONS LM iterations "
-                   "(default: 10)", "--intrinsics FX FY CX CY"):
+    for option in ("--out OUT folder for the stages, the image and the overlay (default: out/scene)",
+                   "--rotation ROTATION exact: max initial rotation error, degrees (default: 6.0)",
+                   "--intrinsics FX FY CX CY", "(default: auto)", "--mode {auto,learned,exact}"):
         assert option in text, option
