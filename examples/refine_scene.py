@@ -132,23 +132,21 @@ def render_camera_image(meshes: list, poses: torch.Tensor, K: torch.Tensor, size
 def log_errors(names, meshes, truth, before, after, symmetric=()) -> dict:
     """Log ADD(-S) (mm and diameters), rotation and translation errors per object; returns the ADD(-S) lists
     in metres."""
-    from repose_warp import metrics
+    from repose_warp.training import add_errors
 
-    out = {"before": [], "after": []}
+    by_name, sym = dict(zip(names, meshes)), torch.tensor([n in symmetric for n in names])
+    adds = {k: add_errors(by_name, names, p.float().cpu(), truth.float().cpu(), sym).tolist()
+            for k, p in (("before", before), ("after", after))}
     for b, name in enumerate(names):
-        pts = torch.tensor(meshes[b].vertices, dtype=torch.float64)
-        adds = [float(metrics.add_or_add_s(p[b : b + 1].double(), truth[b : b + 1].double(), pts,
-                                           name in symmetric)) for p in (before, after)]
         d = meshes[b].diameter
         r = [float(G.rotation_error_deg(p[b, :3, :3].double(), truth[b, :3, :3].double())) for p in (before, after)]
         t = [float(G.translation_error(p[b].double(), truth[b].double())) * 1e3 for p in (before, after)]
+        a0, a1 = adds["before"][b], adds["after"][b]
         logger.info("%-8s %-5s %6.2f -> %6.2f mm (%.3f -> %.3f d)   rotation %5.2f -> %5.2f deg   translation "
-                    "%6.2f -> %6.2f mm", name, "ADD-S" if name in symmetric else "ADD", 1e3 * adds[0], 1e3 * adds[1],
-                    adds[0] / d, adds[1] / d, r[0], r[1], t[0], t[1])
-        out["before"].append(adds[0])
-        out["after"].append(adds[1])
-    logger.info("mean ADD(-S) %.2f -> %.2f mm", 1e3 * np.mean(out["before"]), 1e3 * np.mean(out["after"]))
-    return out
+                    "%6.2f -> %6.2f mm", name, "ADD-S" if name in symmetric else "ADD", 1e3 * a0, 1e3 * a1,
+                    a0 / d, a1 / d, r[0], r[1], t[0], t[1])
+    logger.info("mean ADD(-S) %.2f -> %.2f mm", 1e3 * np.mean(adds["before"]), 1e3 * np.mean(adds["after"]))
+    return adds
 
 
 def run_learned(args, model, paths: dict) -> dict:

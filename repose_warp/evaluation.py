@@ -278,7 +278,7 @@ def main(argv=None) -> int:
     from datetime import date
 
     from .cli import HelpFormatter, check_device_arg
-    from .data.linemod import LINEMOD_NAMES, default_models_dir, linemod_meshes, linemod_objects
+    from .data.linemod import default_models_dir, linemod_meshes, linemod_objects
 
     ap = argparse.ArgumentParser(
         prog="repose-warp eval", formatter_class=HelpFormatter,
@@ -332,13 +332,8 @@ def main(argv=None) -> int:
     if args.no_step_gain:
         for name in model.object_names:
             model.set_step_gain(name, [1.0] * 6)
-    if args.objects:
-        wanted = args.objects
-    elif os.path.isfile(os.path.join(data, "models_info.yml")) or os.path.isfile(os.path.join(data, "models_info.json")):
-        present = linemod_objects(data)
-        wanted = sorted(present, key=lambda n: present[n][0])
-    else:
-        wanted = [LINEMOD_NAMES[k] for k in sorted(LINEMOD_NAMES)]
+    present = linemod_objects(data)  # the model loaded its meshes from here, so the folder is a models folder
+    wanted = args.objects or sorted(present, key=lambda n: present[n][0])
     objects = [o for o in wanted if o in model.meshes]
     results = {"missing": [o for o in wanted if o not in model.meshes]}
     if not objects:

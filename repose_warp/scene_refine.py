@@ -222,12 +222,11 @@ def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = 
     read at that time) and the refined poses are written as time samples. ``track`` (a sequence only): each
     object starts from its refined pose of the previous time unless that result was lost (IoU of its rendered
     silhouette and the mask head's mask below ``lost_iou``, a final LM cost above ``lost_cost`` when given, or a
-    non-finite pose); then from the stage's pose at
-    the time (``start`` in the JSON says which).
+    non-finite pose); then from the stage's pose at the time (``start`` in the JSON says which).
 
-    Writes ``<stage name>_refined.usda`` (or ``layer_name``: a layer that sublayers the input and overrides the
-    refined objects' transforms; the input is not modified), ``refined.json`` (per object and time: status, convergence, cost,
-    initial and refined pose) and with ``overlays`` ``overlay.png`` (a sequence: ``overlays/<frame>.png``) into
+    Writes ``<stage name>_refined.usda`` (or ``layer_name``, a ``.usda`` file name: a text layer that sublayers
+    the input and overrides the refined objects' transforms; the input is not modified), ``refined.json`` (per
+    object and time: status, convergence, cost, initial and refined pose) and with ``overlays`` ``overlay.png`` (a sequence: ``overlays/<frame>.png``) into
     ``out_dir``; nothing existing is replaced and nothing is written when an input is bad."""
     from . import usd
     from .files import atomic_write_bytes
@@ -262,9 +261,8 @@ def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = 
                              "apertures)")
         frames.append((scene, image, names, sorted(names, key=index.get)))
     stem = os.path.splitext(os.path.basename(stage_path))[0]
-    if layer_name is not None and (os.path.basename(layer_name) != layer_name
-                                   or os.path.splitext(layer_name)[1] not in (".usda", ".usdc", ".usd")):
-        raise ValueError(f"layer_name {layer_name!r}: expected a file name ending in .usda, .usdc or .usd")
+    if layer_name is not None and (os.path.basename(layer_name) != layer_name or not layer_name.endswith(".usda")):
+        raise ValueError(f"layer_name {layer_name!r}: expected a file name ending in .usda (the layer is text)")
     outputs = [os.path.join(out_dir, layer_name or f"{stem}_refined.usda"), os.path.join(out_dir, "refined.json")]
     if overlays:
         outputs.append(os.path.join(out_dir, "overlays" if sequence else "overlay.png"))
