@@ -84,7 +84,7 @@ def main(argv=None) -> int:
                         eval_samples=0, amp=args.amp, stage=args.stage)
     model, gen, _ = T.build(cfg)
     model.train()
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = T.make_optimizer(model, cfg.lr, args.device)
     for i in range(args.warmup):
         one_step(model, opt, gen, cfg, args.stage, i)
     parts = {"data": [], "forward": [], "backward": [], "optimizer": [], "step": []}

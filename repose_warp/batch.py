@@ -10,6 +10,23 @@ from .mesh import Mesh
 
 __all__ = ["MeshBatch", "as_mesh_batch"]
 
+def _on_device(mesh: Mesh, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mesh's vertices (N, 3) float32 and faces (F, 3) int32 on ``device``, uploaded once (cached with the
+    immutable mesh), so that packing a new combination of known meshes is device work only."""
+    key = ("packed", str(device))
+    if key not in mesh._device_cache:
+        mesh._device_cache[key] = (mesh.vertices_on(device), torch.from_numpy(mesh.faces.copy()).to(device))
+    return mesh._device_cache[key]
+
+
+def host_to_device(values, dtype, device: torch.device) -> torch.Tensor:
+    """A small host list/array as a tensor on ``device``; to a GPU through pinned memory without blocking the
+    host (a pageable copy would wait for the stream's earlier work)."""
+    t = torch.as_tensor(values, dtype=dtype)
+    if device.type != "cuda":
+        return t.to(device)
+    return t.pin_memory().to(device, non_blocking=True)
+
 
 class MeshBatch:
     """B meshes concatenated on one device, as the kernels read them.
@@ -50,13 +67,15 @@ class MeshBatch:
         self.face_offsets_host = [0]
         for c in face_counts[:-1]:
             self.face_offsets_host.append(self.face_offsets_host[-1] + c)
-        self.vertices = torch.cat([torch.tensor(m.vertices) for m in meshes]).to(device).contiguous()
-        self.faces = torch.cat([torch.tensor(m.faces, dtype=torch.int32) + off
-                                for m, off in zip(meshes, self.vertex_offsets[:-1])]).to(device).contiguous()
-        index = torch.arange(len(meshes), dtype=torch.int32)
-        self.vertex_object = torch.repeat_interleave(index, torch.tensor(counts)).to(device)
-        self.face_object = torch.repeat_interleave(index, torch.tensor(face_counts)).to(device)
-        self.face_offsets = torch.tensor(self.face_offsets_host, dtype=torch.int32, device=device)
+        # packed on the device from per-mesh device copies (new tensors: the batch owns its snapshot)
+        copies = [_on_device(m, device) for m in meshes]
+        self.vertices = torch.cat([v for v, _ in copies]).contiguous()
+        self.faces = torch.cat([f + off for (_, f), off in zip(copies, self.vertex_offsets[:-1])]).contiguous()
+        self.vertex_object = torch.cat([torch.full((c,), k, dtype=torch.int32, device=device)
+                                        for k, c in enumerate(counts)])
+        self.face_object = torch.cat([torch.full((c,), k, dtype=torch.int32, device=device)
+                                      for k, c in enumerate(face_counts)])
+        self.face_offsets = host_to_device(self.face_offsets_host, torch.int32, device)
         self.wp_vertices = wp_view(self.vertices, wp.vec3)
         self.wp_vertices_2d = wp_view(self.vertices)
         self.wp_faces = wp_view(self.faces, wp.vec3i)

@@ -114,7 +114,8 @@ class RenderBuffers:
                             points=self.points.t.view(B, H, W, 3))
 
 
-def render(meshes, vertex_features, poses, K, image_size, near: float = 0.01, background: float = 0.0) -> RenderResult:
+def render(meshes, vertex_features, poses, K, image_size, near: float = 0.01, background: float = 0.0,
+           validate: bool = True) -> RenderResult:
     """Render per-vertex features of B posed meshes (one launch per stage for the whole batch).
 
     Args:
@@ -126,6 +127,10 @@ def render(meshes, vertex_features, poses, K, image_size, near: float = 0.01, ba
         image_size: (H, W) in pixels.
         near: near plane in metres (finite, > 0); triangles with a vertex closer than this are discarded.
         background: feature value of uncovered pixels (finite).
+        validate: check the values of ``poses``, ``K`` and ``vertex_features`` (finite, rigid, a camera
+            matrix), which waits for the device once; ``False`` keeps only the checks of shapes, dtypes and
+            devices, so that a call in a loop (e.g. training data) never blocks the host. Bad values then give
+            garbage pixels instead of an error.
 
     Returns:
         :class:`RenderResult`. Not differentiable (see :func:`repose_warp.refine` for the optimisation).
@@ -133,12 +138,14 @@ def render(meshes, vertex_features, poses, K, image_size, near: float = 0.01, ba
     Raises:
         ValueError / TypeError: wrong shapes, dtypes, devices, non-finite values or mismatched feature widths.
     """
-    _checks.check_poses(poses)
+    pending = _checks.Pending(enabled=bool(validate))
+    _checks.check_poses(poses, pending=pending)
     device = poses.device
     B = poses.shape[0]
     batch = as_mesh_batch(meshes, B, device, _batch_cache())
-    feats = _checks.as_feature_list(vertex_features, list(batch.meshes), device)
-    K = _checks.check_intrinsics(K, B, device=device)
+    feats = _checks.as_feature_list(vertex_features, list(batch.meshes), device, pending=pending)
+    K = _checks.check_intrinsics(K, B, device=device, pending=pending)
+    pending.flush()  # one synchronisation for all value checks (none when validate is False)
     H, W = _checks.check_image_size(image_size)
     near = _checks.positive_number(near, "near")
     background = _checks.finite_number(background, "background")
@@ -173,19 +180,19 @@ def interpolate_features(result: RenderResult, meshes, vertex_features) -> torch
     device = result.face_id.device
     batch = as_mesh_batch(meshes, B, device, _batch_cache())
     feats = _checks.as_feature_list(vertex_features, list(batch.meshes), device)
-    faces_global = batch.faces.long()  # global vertex ids
-    rows = []
-    for b in range(B):
-        # per object, so that each object's gradient is accumulated on its own (the same rounding for a
-        # texture shared by several objects as for separate ones); only covered pixels are gathered, with
-        # index_select, whose backward is an atomic index_add (a gather over the whole crop sends every
-        # background pixel's zero gradient to one face, and torch's sort-based index backward then
-        # serialises on those duplicates)
-        pixels = torch.nonzero(result.mask[b].reshape(-1)).squeeze(1)
-        faces = result.face_id[b].reshape(-1).index_select(0, pixels).long() + int(batch.face_offsets_host[b])
-        corner_ids = faces_global.index_select(0, faces) - batch.vertex_offsets[b]  # (P, 3) local vertex ids
-        corners = feats[b].index_select(0, corner_ids.reshape(-1)).view(-1, 3, feats[b].shape[1])
-        bary = result.bary[b].reshape(H * W, 3).index_select(0, pixels)
-        values = (bary.unsqueeze(-1) * corners).sum(1)
-        rows.append(feats[b].new_zeros(H * W, values.shape[1]).index_copy(0, pixels, values))
-    return torch.stack(rows).view(B, H, W, -1)
+    d = feats[0].shape[1]
+    # every pixel of every object at once, with no host synchronisation: the objects' features concatenated in
+    # batch order (rows numbered as the batch's vertices), so that each object's gradient is accumulated in rows
+    # of its own (the same rounding for a texture shared by several objects as for separate ones) and then summed
+    # into the texture by the concatenation's backward. Uncovered pixels read some face (their pixel index
+    # modulo the face count: spread, so that their zero gradients do not all land on one row, which would
+    # serialise index_select's atomic backward) and are multiplied by 0.
+    table = torch.cat(feats) if len(feats) > 1 else feats[0]
+    mask = result.mask.reshape(B * H * W)
+    local = result.face_id.reshape(B, H * W).long() + batch.face_offsets.view(B, 1).long()
+    spread = torch.arange(B * H * W, device=device) % batch.num_faces
+    faces = torch.where(mask, local.reshape(-1), spread)
+    corner_ids = batch.faces.long().index_select(0, faces)  # (BHW, 3) global vertex ids
+    corners = table.index_select(0, corner_ids.reshape(-1)).view(B * H * W, 3, d)
+    values = (result.bary.reshape(B * H * W, 3, 1) * corners).sum(1) * mask[:, None].to(corners.dtype)
+    return values.view(B, H, W, d)

@@ -93,7 +93,7 @@ def shading_attributes(mesh: Mesh) -> torch.Tensor:
 
 
 def render_shaded(meshes: list, attributes: list, poses: torch.Tensor, K: torch.Tensor, size, light: torch.Tensor,
-                  ambient: torch.Tensor, diffuse: torch.Tensor):
+                  ambient: torch.Tensor, diffuse: torch.Tensor, validate: bool = True):
     """The training images' shading: albedo x (ambient + diffuse x Lambert) under a directional light.
 
     Args:
@@ -101,12 +101,13 @@ def render_shaded(meshes: list, attributes: list, poses: torch.Tensor, K: torch.
         poses: (B, 4, 4) float32 object-to-camera (OpenCV camera, metres); K: (B, 3, 3) or (3, 3) pixels.
         size: (H, W) or an int for square images.
         light: (B, 3) unit direction the light travels, camera frame; ambient, diffuse: (B,) factors.
+        validate: passed to :func:`~repose_warp.render.render` (False: no value checks, no synchronisation).
     Returns:
         ``(image (B, H, W, 3) float in [0, 1], mask (B, H, W) bool, depth (B, H, W) metres, 0 outside)``;
         the image is 0 outside the mask."""
     from ..render import render
 
-    r = render(meshes, attributes, poses, K, size)
+    r = render(meshes, attributes, poses, K, size, validate=validate)
     albedo, normal = r.features[..., :3], torch.nn.functional.normalize(r.features[..., 3:], dim=-1)
     n_cam = torch.einsum("bij,bhwj->bhwi", poses[:, :3, :3], normal)
     lambert = (-(n_cam * light[:, None, None, :]).sum(-1, keepdim=True)).clamp(min=0)
@@ -163,6 +164,7 @@ class SyntheticGenerator:
 
     def batch(self, index: int, size: int) -> SyntheticBatch:
         gen = torch.Generator().manual_seed(self.seed * 1_000_003 + index)
+        # every random draw first, on the host, in one fixed order (the batch's generator) ...
         names = [self.names[int(torch.randint(len(self.names), (1,), generator=gen))] for _ in range(size)]
         meshes = [self.meshes[n] for n in names]
         poses = []
@@ -185,23 +187,28 @@ class SyntheticGenerator:
         centre = G.project_points(torch.zeros(size, 1, 3, dtype=torch.float64), poses_init, self.camera)[:, 0]
         offset = (centre - self.crop / 2).round()
         K = G.crop_intrinsics(self.camera.expand(size, 3, 3), offset)
-        S = (self.crop, self.crop)
-        dev = self.device
-        light = torch.nn.functional.normalize(torch.randn(size, 3, generator=gen) * torch.tensor([1.0, 1.0, 0.3])
-                                              - torch.tensor([0.0, 0.0, 1.0]), dim=1).to(dev)
-        ambient = (0.3 + 0.4 * torch.rand(size, generator=gen)).to(dev)
-        diffuse = (0.4 + 0.6 * torch.rand(size, generator=gen)).to(dev)
-        obj, mask, _ = render_shaded(meshes, [self._attrs[n] for n in names], poses_gt.float().to(dev),
-                                     K.float().to(dev), S, light, ambient, diffuse)
-        bg = self._backgrounds(size, gen)
-        img = torch.where(mask[..., None], obj, bg)
-        img, mask = self._occlude(img, mask, gen)
-        img = self._jitter(img, gen, self._device_generator(index))
+        draws = {
+            "poses_gt": poses_gt.float(), "poses_init": poses_init.float(), "K": K.float(),
+            "diameters": diameters.float(),
+            "symmetric": torch.tensor([n in self.symmetric for n in names]),
+            "light": torch.nn.functional.normalize(torch.randn(size, 3, generator=gen) * torch.tensor([1.0, 1.0, 0.3])
+                                                   - torch.tensor([0.0, 0.0, 1.0]), dim=1),
+            "ambient": 0.3 + 0.4 * torch.rand(size, generator=gen),
+            "diffuse": 0.4 + 0.6 * torch.rand(size, generator=gen),
+        }
+        draws.update(self._draw_backgrounds(size, gen))
+        draws.update(self._draw_occluders(size, gen))
+        draws.update(self._draw_jitter(size, gen))
+        # ... then one transfer of all of them, and the images built on the device without waiting for it
+        d = upload(draws, self.device)
+        obj, mask, _ = render_shaded(meshes, [self._attrs[n] for n in names], d["poses_gt"], d["K"],
+                                     (self.crop, self.crop), d["light"], d["ambient"], d["diffuse"], validate=False)
+        img = torch.where(mask[..., None], obj, self._backgrounds(d))
+        img, mask = self._occlude(img, mask, d)
+        img = self._jitter(img, d, self._device_generator(index))
         return SyntheticBatch(
-            images=img.permute(0, 3, 1, 2).contiguous(), names=names, poses_gt=poses_gt.float().to(dev),
-            poses_init=poses_init.float().to(dev), K=K.float().to(dev), masks=mask,
-            diameters=diameters.float().to(dev),
-            symmetric=torch.tensor([n in self.symmetric for n in names], device=dev))
+            images=img.permute(0, 3, 1, 2).contiguous(), names=names, poses_gt=d["poses_gt"],
+            poses_init=d["poses_init"], K=d["K"], masks=mask, diameters=d["diameters"], symmetric=d["symmetric"])
 
     def _device_generator(self, index: int) -> torch.Generator:
         """The generator for full-image random tensors: the batch's own (CPU) generator on the CPU; on
@@ -211,53 +218,63 @@ class SyntheticGenerator:
             return None
         return torch.Generator(device=self.device).manual_seed(self.seed * 1_000_003 + index + 7_777_777)
 
-    # --- image synthesis helpers: the small random draws come from the batch's (CPU) generator, all of them
-    # up front and batched; the images are built on self.device with batched tensor operations (no per-sample
-    # loop over image-sized work, no host synchronisation) ---
-    def _backgrounds(self, size, gen):
-        S, dev, B = self.crop, self.device, size
-        kinds = torch.randint(3 if self.backgrounds else 2, (B,), generator=gen)
-        # stripes / checker of two random colours
-        c0, c1 = torch.rand(B, 3, generator=gen), torch.rand(B, 3, generator=gen)
-        period = (4 + torch.randint(40, (B,), generator=gen)).float()
+    # --- image synthesis: the small random draws come from the batch's (CPU) generator (``_draw_*``, in a fixed
+    # order); the images are built from their device copies with batched tensor operations (no per-sample loop
+    # over image-sized work, no host synchronisation) ---
+    def _draw_backgrounds(self, size, gen) -> dict:
+        B = size
+        out = {"bg_kind": torch.randint(3 if self.backgrounds else 2, (B,), generator=gen),
+               # stripes / checker of two random colours
+               "bg_c0": torch.rand(B, 3, generator=gen), "bg_c1": torch.rand(B, 3, generator=gen),
+               "bg_period": (4 + torch.randint(40, (B,), generator=gen)).float()}
         angle = torch.rand(B, generator=gen) * math.pi
-        checker = torch.rand(B, generator=gen) >= 0.5
-        # smooth colour noise
-        low = torch.rand(B, 3, 8, 8, generator=gen)
-        yy, xx = torch.meshgrid(torch.arange(S, device=dev, dtype=torch.float32),
-                                torch.arange(S, device=dev, dtype=torch.float32), indexing="ij")
-        per = period.to(dev)[:, None, None]
-        stripes = torch.floor((xx * angle.cos().to(dev)[:, None, None] + yy * angle.sin().to(dev)[:, None, None]) / per) % 2
-        squares = (torch.floor(xx / per) + torch.floor(yy / per)) % 2
-        pattern = torch.where(checker.to(dev)[:, None, None], squares, stripes)[..., None]
-        out = c0.to(dev)[:, None, None] * (1 - pattern) + c1.to(dev)[:, None, None] * pattern
-        noise = torch.nn.functional.interpolate(low.to(dev), size=(S, S), mode="bicubic", align_corners=False)
-        out = torch.where((kinds == 1).to(dev)[:, None, None, None], noise.permute(0, 2, 3, 1).clamp(0, 1), out)
-        if self.backgrounds:  # crops of real frames
+        out.update(bg_cos=angle.cos(), bg_sin=angle.sin(), bg_checker=torch.rand(B, generator=gen) >= 0.5,
+                   bg_low=torch.rand(B, 3, 8, 8, generator=gen))  # smooth colour noise
+        if self.backgrounds:  # crops of real frames: source frame and corner
             source = torch.randint(len(self.backgrounds), (B,), generator=gen)
             corner = torch.rand(B, 2, generator=gen)
+            rows = torch.nonzero(out["bg_kind"] == 2).flatten()
+            out["bg_crops"] = (source, corner)  # host values (crop offsets), not uploaded
+            out["bg_rows"] = rows
+        return out
+
+    def _backgrounds(self, d) -> torch.Tensor:
+        S, dev = self.crop, self.device
+        yy, xx = torch.meshgrid(torch.arange(S, device=dev, dtype=torch.float32),
+                                torch.arange(S, device=dev, dtype=torch.float32), indexing="ij")
+        per = d["bg_period"][:, None, None]
+        stripes = torch.floor((xx * d["bg_cos"][:, None, None] + yy * d["bg_sin"][:, None, None]) / per) % 2
+        squares = (torch.floor(xx / per) + torch.floor(yy / per)) % 2
+        pattern = torch.where(d["bg_checker"][:, None, None], squares, stripes)[..., None]
+        out = d["bg_c0"][:, None, None] * (1 - pattern) + d["bg_c1"][:, None, None] * pattern
+        noise = torch.nn.functional.interpolate(d["bg_low"], size=(S, S), mode="bicubic", align_corners=False)
+        out = torch.where((d["bg_kind"] == 1)[:, None, None, None], noise.permute(0, 2, 3, 1).clamp(0, 1), out)
+        if "bg_crops" in d and d["bg_rows_host"]:
+            source, corner = d["bg_crops"]
             crops = []
-            for b in torch.nonzero(kinds == 2).flatten().tolist():
+            for b in d["bg_rows_host"]:
                 src = self._background_tensors[int(source[b])]
                 h, w = src.shape[:2]
                 y, x = int(corner[b, 0] * (max(h - S, 0) + 1)), int(corner[b, 1] * (max(w - S, 0) + 1))
                 crop = src[y : y + S, x : x + S].permute(2, 0, 1).float() / 255
-                crops.append((b, torch.nn.functional.pad(crop[None], (0, S - crop.shape[2], 0, S - crop.shape[1]),
-                                                         mode="replicate")[0].permute(1, 2, 0)))
-            if crops:
-                index = torch.tensor([b for b, _ in crops], device=dev)
-                out = out.index_copy(0, index, torch.stack([c for _, c in crops]))
+                crops.append(torch.nn.functional.pad(crop[None], (0, S - crop.shape[2], 0, S - crop.shape[1]),
+                                                     mode="replicate")[0].permute(1, 2, 0))
+            out = out.index_copy(0, d["bg_rows"], torch.stack(crops))
         return out
 
-    def _occlude(self, img, mask, gen):
+    def _draw_occluders(self, size, gen) -> dict:
+        lo, hi = self.preset.occlusion
+        B = size
+        return {"occ_frac": lo + (hi - lo) * torch.rand(B, generator=gen),
+                "occ_side": torch.randint(4, (B,), generator=gen),
+                "occ_r1": torch.rand(B, generator=gen), "occ_r2": torch.rand(B, generator=gen),
+                "occ_colour": torch.rand(B, 3, generator=gen)}
+
+    def _occlude(self, img, mask, d):
         """An elliptic occluder of a random colour entering the object's box from one side, covering a fraction
         of it drawn from the preset's range (batched)."""
-        lo, hi = self.preset.occlusion
-        B, S, dev = img.shape[0], self.crop, img.device
-        frac = (lo + (hi - lo) * torch.rand(B, generator=gen)).to(dev)
-        side = torch.randint(4, (B,), generator=gen).to(dev)
-        r1, r2 = torch.rand(B, generator=gen).to(dev), torch.rand(B, generator=gen).to(dev)
-        colour = torch.rand(B, 3, generator=gen).to(dev)
+        S, dev = self.crop, img.device
+        frac, side, r1, r2 = d["occ_frac"], d["occ_side"], d["occ_r1"], d["occ_r2"]
         idx = torch.arange(S, device=dev, dtype=torch.float32)
         rows, cols = mask.any(2), mask.any(1)  # (B, S)
         y0 = torch.where(rows, idx, float(S)).amin(1)
@@ -274,31 +291,64 @@ class SyntheticGenerator:
         v = lambda t: t[:, None, None]  # noqa: E731
         occ = ((idx[None, :, None] - v(cy)) / v(ry)) ** 2 + ((idx[None, None, :] - v(cx)) / v(rx)) ** 2 <= 1
         occ &= v((frac > 0) & rows.any(1))
-        return torch.where(occ[..., None], colour[:, None, None], img), mask & ~occ
+        return torch.where(occ[..., None], d["occ_colour"][:, None, None], img), mask & ~occ
 
-    def _jitter(self, img, gen, device_gen=None):
-        B, S, dev = img.shape[0], img.shape[1], img.device
-        bright = (1 + 0.4 * (torch.rand(B, 1, 1, 1, generator=gen) - 0.5)).to(dev)
-        contrast = (1 + 0.4 * (torch.rand(B, 1, 1, 1, generator=gen) - 0.5)).to(dev)
-        sat = (1 + 0.4 * (torch.rand(B, 1, 1, 1, generator=gen) - 0.5)).to(dev)
-        grey = img.mean(-1, keepdim=True)
-        img = grey + (img - grey) * sat
-        img = (img - 0.5) * contrast + 0.5
-        img = img * bright
-        # Gaussian blur of sigma in [0, 1.2) (none below 0.3), separable 7 taps, one grouped convolution each way
+    def _draw_jitter(self, size, gen) -> dict:
+        B = size
+        out = {key: 1 + 0.4 * (torch.rand(B, 1, 1, 1, generator=gen) - 0.5) for key in ("bright", "contrast", "sat")}
+        # Gaussian blur of sigma in [0, 1.2) (none below 0.3), separable 7 taps
         sigma = torch.rand(B, generator=gen) * 1.2
         k = torch.arange(-3, 4, dtype=torch.float32)
         taps = torch.exp(-k**2 / (2 * sigma.clamp(min=0.3)[:, None] ** 2))
         taps = torch.where((sigma > 0.3)[:, None], taps / taps.sum(1, keepdim=True), (k == 0).float())
-        taps = taps.repeat_interleave(3, 0).to(dev)  # (B*3, 7)
+        out["taps"] = taps.repeat_interleave(3, 0)  # (B*3, 7)
+        if self.device.type == "cpu":  # the CPU stream: noise first (drawn here), then its amplitude
+            out["noise"] = torch.randn(B, 3, self.crop, self.crop, generator=gen)
+        out["noise_amplitude"] = 0.03 * torch.rand(B, 1, 1, 1, generator=gen)
+        return out
+
+    def _jitter(self, img, d, device_gen=None):
+        B, S, dev = img.shape[0], img.shape[1], img.device
+        grey = img.mean(-1, keepdim=True)
+        img = grey + (img - grey) * d["sat"]
+        img = (img - 0.5) * d["contrast"] + 0.5
+        img = img * d["bright"]
+        # one grouped convolution each way
+        taps = d["taps"]
         x = img.permute(0, 3, 1, 2).reshape(1, B * 3, S, S)
         x = torch.nn.functional.conv2d(x, taps.view(B * 3, 1, 1, 7), padding=(0, 3), groups=B * 3)
         x = torch.nn.functional.conv2d(x, taps.view(B * 3, 1, 7, 1), padding=(3, 0), groups=B * 3)
         x = x.view(B, 3, S, S)
-        if device_gen is None:  # the CPU stream: noise first, then its amplitude
-            noise = torch.randn(x.shape, generator=gen)
-            noise = (noise * (0.03 * torch.rand(B, 1, 1, 1, generator=gen))).to(dev)
+        if device_gen is None:
+            noise = d["noise"] * d["noise_amplitude"]
         else:
-            noise = torch.randn(x.shape, generator=device_gen, device=dev)
-            noise = noise * (0.03 * torch.rand(B, 1, 1, 1, generator=gen)).to(dev)
+            noise = torch.randn(x.shape, generator=device_gen, device=dev) * d["noise_amplitude"]
         return (x + noise).clamp(0, 1).permute(0, 2, 3, 1)
+
+
+def upload(tensors: dict, device: torch.device) -> dict:
+    """``{name: CPU tensor}`` on ``device``: the same dict on the CPU; to a GPU one pinned, non-blocking copy per
+    dtype (the host goes on at once instead of waiting for the stream's earlier work, as one pageable copy per
+    tensor would). Values that are not tensors (e.g. ``bg_crops``) pass through; ``bg_rows`` also stays on the
+    host as ``bg_rows_host`` (a list)."""
+    out = dict(tensors)
+    if "bg_rows" in out:
+        out["bg_rows_host"] = out["bg_rows"].tolist()
+    if device.type == "cpu":
+        return out
+    groups: dict = {}
+    for name, t in tensors.items():
+        if isinstance(t, torch.Tensor):
+            groups.setdefault(t.dtype, []).append(name)
+    for dtype, names in groups.items():
+        flat = torch.cat([tensors[n].reshape(-1) for n in names])
+        if device.type == "cuda":
+            flat = flat.pin_memory().to(device, non_blocking=True)
+        else:
+            flat = flat.to(device)
+        at = 0
+        for n in names:
+            t = tensors[n]
+            out[n] = flat[at: at + t.numel()].view(t.shape)
+            at += t.numel()
+    return out

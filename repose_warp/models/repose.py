@@ -263,7 +263,7 @@ class RePOSE(nn.Module):
 
     def forward(self, images: torch.Tensor, names: list[str], poses_init: torch.Tensor, K: torch.Tensor,
                 iterations: int | None = None, target_mask: torch.Tensor | None = None,
-                mask: str = "soft", features_only: bool = False):
+                mask: str = "soft", features_only: bool = False, validate: bool = True):
         """Refine ``poses_init`` (B,4,4, object to camera, metres) of the objects ``names`` (B) seen in
         ``images`` (B,3,H,W) float in [0,1] with intrinsics ``K`` (B,3,3, pixels).
 
@@ -281,14 +281,18 @@ class RePOSE(nn.Module):
         mask: as the soft weights' 0/1 in ``"soft"``, as the target mask otherwise.
 
         ``features_only=True`` returns ``(F_inp, mask_logits)`` without refining (the dense training stage, through
-        the same ``forward`` so that DistributedDataParallel sees it)."""
+        the same ``forward`` so that DistributedDataParallel sees it).
+
+        ``validate=False`` skips the refiner's value checks of ``poses_init`` and ``K`` (finite, rigid), which
+        wait for the device once per call: for training on the generator's own batches."""
         self._check_names(names)
         if len(names) != images.shape[0]:
             raise ValueError(f"names: {len(names)} names for {images.shape[0]} images")
         if features_only:
             return self.features(images)
         fmap, mask_logits = self.features(images)
-        return self.refine_features(fmap, mask_logits, names, poses_init, K, iterations, target_mask, mask)
+        return self.refine_features(fmap, mask_logits, names, poses_init, K, iterations, target_mask, mask,
+                                    validate)
 
     def refine_frames(self, frames: torch.Tensor, frame_index, names: list[str], poses_init: torch.Tensor,
                       K: torch.Tensor, crop: int = 256, iterations: int | None = None,
@@ -335,11 +339,12 @@ class RePOSE(nn.Module):
 
     def refine_features(self, fmap: torch.Tensor, mask_logits: torch.Tensor, names: list[str],
                         poses_init: torch.Tensor, K: torch.Tensor, iterations: int | None = None,
-                        target_mask: torch.Tensor | None = None, mask: str = "soft") -> RePOSEOutput:
+                        target_mask: torch.Tensor | None = None, mask: str = "soft",
+                        validate: bool = True) -> RePOSEOutput:
         """The refinement half of :meth:`forward`, from a given F_inp ``fmap`` (B,H,W,d) float32 and mask logits
         (B,H,W) instead of the U-Net's: for features computed once and refined several times, or for ablations
         (e.g. the textures rendered at the ground truth as a perfect U-Net's output: what the loop itself can
-        reach). ``names``, ``poses_init``, ``K``, ``iterations``, ``target_mask``, ``mask``: as in
+        reach). ``names``, ``poses_init``, ``K``, ``iterations``, ``target_mask``, ``mask``, ``validate``: as in
         :meth:`forward`, at the resolution of ``fmap``."""
         if fmap.ndim != 4 or fmap.shape[-1] != self.channels:
             raise ValueError(f"fmap: expected (B, H, W, {self.channels}), got {tuple(fmap.shape)}")
@@ -363,7 +368,8 @@ class RePOSE(nn.Module):
             return RePOSEOutput(poses_init, poses_init[None], fmap, mask_logits, lm_mask, feats, damping, None,
                                 lm_poses=poses_init)
         refiner = self.refiner(names, fmap.shape[1:3], iterations, fmap.device)
-        res = refiner(target.contiguous(), lm_feats, poses_init, K, damping=damping, target_mask=lm_mask)
+        res = refiner(target.contiguous(), lm_feats, poses_init, K, damping=damping, target_mask=lm_mask,
+                      validate=validate)
         poses = res.poses
         if self._gains_active():
             key = (tuple(names), self.step_gain.device)

@@ -18,7 +18,7 @@ from .report import Progress, evaluate, save_loss_curve, save_overlays
 
 logger = logging.getLogger("repose_warp.train")
 
-__all__ = ["build", "train"]
+__all__ = ["build", "make_optimizer", "train"]
 
 
 def build(config: TrainConfig, rank: int = 0, device: str | None = None):
@@ -51,6 +51,14 @@ def build(config: TrainConfig, rank: int = 0, device: str | None = None):
     return model, train_gen, eval_gen
 
 
+def make_optimizer(model, lr: float, device) -> torch.optim.Adam:
+    """Adam over the model's parameters; on CUDA the fused implementation (one kernel for all parameters
+    instead of several per tensor; the same update and the same state dict, so checkpoints move between the
+    two)."""
+    fused = torch.device(device).type == "cuda"
+    return torch.optim.Adam(model.parameters(), lr=lr, fused=fused)
+
+
 def _apply_schedule(opt, sched, config: TrainConfig, step: int):
     """Make a restored optimiser and scheduler follow ``config``'s lr and halving period from ``step`` on."""
     sched.step_size = config.lr_halve_every
@@ -74,7 +82,7 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
     torch.manual_seed(config.seed)
     model, train_gen, eval_gen = build(config, ctx.rank, ctx.device)
     progress = progress and ctx.is_main
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    opt = make_optimizer(model, config.lr, ctx.device)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=config.lr_halve_every, gamma=0.5)
     step, losses = 0, []
     if resume:
@@ -82,6 +90,8 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
         changes = resume_changes(state.get("config", {}), dataclasses.asdict(config), state.get("stage", "refine"))
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
+        for group in opt.param_groups:  # the implementation follows this run's device, not the checkpoint's
+            group["fused"] = opt.defaults["fused"]
         sched.load_state_dict(state["scheduler"])
         step, losses = int(state["step"]), list(state["losses"])
         if changes:

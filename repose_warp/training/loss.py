@@ -85,7 +85,9 @@ def feature_stage_loss(model, batch, diff_region: str = "object", mask_weight: f
     meshes = [net.meshes[n] for n in batch.names]
     with torch.no_grad():
         feats = [f.detach() for f in net.vertex_features(batch.names)]
-        at_gt = render(meshes, feats, batch.poses_gt, batch.K, fmap.shape[1:3])
+        # the batch's own poses and K, and the model's textures (a non-finite loss is dropped by the loop):
+        # no value checks, so that the step never waits for the device
+        at_gt = render(meshes, feats, batch.poses_gt, batch.K, fmap.shape[1:3], validate=False)
     l_diff = _masked_mean_sq(fmap, at_gt.features, diff_mask(batch.masks, at_gt.mask, diff_region))
     l_mask = mask_loss(logits, batch.masks)
     loss = l_diff.mean() + mask_weight * l_mask.mean()
@@ -110,7 +112,7 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     from .distributed import unwrap
 
     weights = add_loss_weights(add_loss, iterations)
-    out = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=iterations)
+    out = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=iterations, validate=False)
     model = unwrap(model)  # a DistributedDataParallel wrapper is called, its module read
     add = add_errors(model.meshes, batch.names, out.poses, batch.poses_gt, batch.symmetric)
     scored = [(w, add if k == iterations else
@@ -119,7 +121,7 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     meshes = [model.meshes[n] for n in batch.names]
     with torch.no_grad():
         at_gt = render(meshes, [f.detach() for f in out.vertex_features], batch.poses_gt, batch.K,
-                       out.feature_map.shape[1:3])
+                       out.feature_map.shape[1:3], validate=False)
     f_gt = interpolate_features(at_gt, meshes, out.vertex_features)
     l_diff = _masked_mean_sq(out.feature_map, f_gt, diff_mask(batch.masks, at_gt.mask, diff_region))
     l_mask = mask_loss(out.mask_logits, batch.masks)
@@ -131,7 +133,7 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     drift = None
     if fixed_point_weight > 0:
         at_truth = model.refine_features(out.feature_map, out.mask_logits, batch.names, batch.poses_gt, batch.K,
-                                         iterations, None, "soft")
+                                         iterations, None, "soft", validate=False)
         drift = add_errors(model.meshes, batch.names, at_truth.poses, batch.poses_gt, batch.symmetric)
         drift = torch.where(torch.isfinite(drift), drift, 0.0)
         loss = loss + fixed_point_weight * drift.mean()
