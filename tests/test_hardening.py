@@ -105,6 +105,16 @@ def test_mesh_is_immutable_and_a_batch_is_a_snapshot(case):
     batch = rw.MeshBatch([mesh, mesh])
     assert batch.batch == 2 and batch.num_vertices == 2 * mesh.num_vertices
     assert torch.equal(batch.vertices[: mesh.num_vertices], torch.tensor(mesh.vertices))
+    assert torch.equal(batch.faces[mesh.num_faces:], torch.tensor(mesh.faces) + mesh.num_vertices)
+    assert batch.vertex_object.tolist() == [0] * mesh.num_vertices + [1] * mesh.num_vertices
+    assert batch.face_offsets.tolist() == [0, mesh.num_faces]
+    # the batch is packed from per-mesh device copies, but owns its tensors: writing into one batch changes
+    # neither the mesh's copies nor the next batch
+    batch.vertices.add_(1.0)
+    batch.faces.zero_()
+    again = rw.MeshBatch([mesh])
+    assert torch.equal(again.vertices, torch.tensor(mesh.vertices))
+    assert torch.equal(again.faces, torch.tensor(mesh.faces))
 
 
 def test_string_scale_and_float32_overflow_are_refused():

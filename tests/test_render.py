@@ -129,3 +129,23 @@ def test_interpolate_features_values_and_gradient_match_numpy(rwd, duck, ape):
                 expected[m.faces[face[y, x], k]] += bary[y, x, k] * up[y, x]
         assert (face >= 0).sum() > 100
         np.testing.assert_allclose(feats[b].grad.numpy(), expected, atol=1e-5)
+
+
+def test_render_without_value_checks(rwd, duck):
+    """``validate=False`` renders valid inputs exactly as the checked call does and skips only the value checks
+    (non-finite or non-rigid poses are the caller's business); shapes are still refused."""
+    gen = torch.Generator().manual_seed(3)
+    poses = random_poses(2, gen).float()
+    K = G.pinhole_intrinsics(40, 56, 300.0)
+    noc = torch.from_numpy(duck.normalized_coordinates())
+    checked = rwd.render(duck, noc, poses, K, (40, 56))
+    unchecked = rwd.render(duck, noc, poses, K, (40, 56), validate=False)
+    assert checked.mask.sum() > 100
+    assert torch.equal(checked.face_id, unchecked.face_id) and torch.equal(checked.features, unchecked.features)
+    bad = poses.clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        rwd.render(duck, noc, bad, K, (40, 56))
+    rwd.render(duck, noc, bad, K, (40, 56), validate=False)  # no value check, no error
+    with pytest.raises(ValueError, match="shape"):
+        rwd.render(duck, noc, poses[:, :3], K, (40, 56), validate=False)

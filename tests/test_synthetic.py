@@ -52,3 +52,21 @@ def test_image_scale_shrinks_the_camera():
     assert torch.allclose(half.K[:, 0, 0].cpu(), 0.5 * full.K[:, 0, 0].cpu())
     ratio = float(half.masks.sum()) / float(full.masks.sum())
     assert 0.15 < ratio < 0.35  # areas scale with the square of the focal length (occluders aside)
+
+
+def test_upload_keeps_every_value_and_dtype():
+    """The generator's one-transfer upload: on the CPU the same tensors; names, shapes, dtypes and values kept,
+    host values passed through (on a GPU the same, through one pinned copy per dtype: REPOSE_WARP_TEST_DEVICE)."""
+    from repose_warp.data.synthetic import upload
+
+    gen = torch.Generator().manual_seed(0)
+    draws = {"a": torch.rand(3, 4, generator=gen), "b": torch.randint(5, (7,), generator=gen),
+             "c": torch.rand(2, generator=gen) > 0.5, "d": torch.rand(2, 1, 1, 1, generator=gen),
+             "bg_rows": torch.tensor([0, 2]), "bg_crops": ("host", 1)}
+    out = upload(draws, torch.device(TEST_DEVICE))
+    assert out["bg_crops"] == ("host", 1) and out["bg_rows_host"] == [0, 2]
+    for name, t in draws.items():
+        if isinstance(t, torch.Tensor):
+            assert out[name].dtype == t.dtype and out[name].shape == t.shape
+            assert out[name].device.type == torch.device(TEST_DEVICE).type
+            assert torch.equal(out[name].cpu(), t)
