@@ -71,10 +71,11 @@ class MeshBatch:
         copies = [_on_device(m, device) for m in meshes]
         self.vertices = torch.cat([v for v, _ in copies]).contiguous()
         self.faces = torch.cat([f + off for (_, f), off in zip(copies, self.vertex_offsets[:-1])]).contiguous()
-        self.vertex_object = torch.cat([torch.full((c,), k, dtype=torch.int32, device=device)
-                                        for k, c in enumerate(counts)])
-        self.face_object = torch.cat([torch.full((c,), k, dtype=torch.int32, device=device)
-                                      for k, c in enumerate(face_counts)])
+        index = torch.arange(len(meshes), dtype=torch.int32, device=device)
+        self.vertex_object = torch.repeat_interleave(index, host_to_device(counts, torch.int64, device),
+                                                     output_size=self.vertex_offsets[-1])
+        self.face_object = torch.repeat_interleave(index, host_to_device(face_counts, torch.int64, device),
+                                                   output_size=sum(face_counts))
         self.face_offsets = host_to_device(self.face_offsets_host, torch.int32, device)
         self.wp_vertices = wp_view(self.vertices, wp.vec3)
         self.wp_vertices_2d = wp_view(self.vertices)

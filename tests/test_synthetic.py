@@ -62,7 +62,7 @@ def test_upload_keeps_every_value_and_dtype():
     gen = torch.Generator().manual_seed(0)
     draws = {"a": torch.rand(3, 4, generator=gen), "b": torch.randint(5, (7,), generator=gen),
              "c": torch.rand(2, generator=gen) > 0.5, "d": torch.rand(2, 1, 1, 1, generator=gen),
-             "bg_rows": torch.tensor([0, 2]), "bg_crops": ("host", 1)}
+             "bg_rows": torch.tensor([0, 2]), "bg_rows_host": [0, 2], "bg_crops": ("host", 1)}
     out = upload(draws, torch.device(TEST_DEVICE))
     assert out["bg_crops"] == ("host", 1) and out["bg_rows_host"] == [0, 2]
     for name, t in draws.items():

@@ -235,7 +235,7 @@ class SyntheticGenerator:
             corner = torch.rand(B, 2, generator=gen)
             rows = torch.nonzero(out["bg_kind"] == 2).flatten()
             out["bg_crops"] = (source, corner)  # host values (crop offsets), not uploaded
-            out["bg_rows"] = rows
+            out["bg_rows"], out["bg_rows_host"] = rows, rows.tolist()  # index_copy's index; the host's loop
         return out
 
     def _backgrounds(self, d) -> torch.Tensor:
@@ -329,11 +329,10 @@ class SyntheticGenerator:
 def upload(tensors: dict, device: torch.device) -> dict:
     """``{name: CPU tensor}`` on ``device``: the same dict on the CPU; to a GPU one pinned, non-blocking copy per
     dtype (the host goes on at once instead of waiting for the stream's earlier work, as one pageable copy per
-    tensor would). Values that are not tensors (e.g. ``bg_crops``) pass through; ``bg_rows`` also stays on the
-    host as ``bg_rows_host`` (a list)."""
+    tensor would). Values that are not tensors (e.g. ``bg_crops``) pass through."""
+    from ..batch import host_to_device
+
     out = dict(tensors)
-    if "bg_rows" in out:
-        out["bg_rows_host"] = out["bg_rows"].tolist()
     if device.type == "cpu":
         return out
     groups: dict = {}
@@ -341,11 +340,7 @@ def upload(tensors: dict, device: torch.device) -> dict:
         if isinstance(t, torch.Tensor):
             groups.setdefault(t.dtype, []).append(name)
     for dtype, names in groups.items():
-        flat = torch.cat([tensors[n].reshape(-1) for n in names])
-        if device.type == "cuda":
-            flat = flat.pin_memory().to(device, non_blocking=True)
-        else:
-            flat = flat.to(device)
+        flat = host_to_device(torch.cat([tensors[n].reshape(-1) for n in names]), dtype, device)
         at = 0
         for n in names:
             t = tensors[n]
