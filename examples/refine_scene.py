@@ -222,7 +222,7 @@ def load_shipped_model(spec: str, device: str):
     if not spec and not pretrained.available():
         return None, "this installation ships no pretrained model"
     try:
-        return pretrained.load(spec or pretrained.available()[0], device), ""
+        return pretrained.load(spec or pretrained.default(device), device), ""
     except (FileNotFoundError, ValueError) as exc:
         return None, str(exc).splitlines()[0]
 
@@ -237,7 +237,7 @@ def main(argv=None) -> int:
                     help="learned: the shipped model refines from a rendered camera image; exact: features "
                          "rendered at the true poses; auto: learned when its model and meshes are found")
     ap.add_argument("--model", default="", help="learned: shipped model name or repose-warp train checkpoint "
-                                                "(default: the first shipped model)")
+                                                "(default: the shipped model meant for --device)")
     ap.add_argument("--preset", default="lm", choices=["lm", "lmo"], help="learned: initial-pose error preset")
     ap.add_argument("--stage", help="exact: USD stage with meshes and a camera (default: a bunny scene built now)")
     ap.add_argument("--camera", help="exact, --stage: camera prim path (default: the first camera)")

@@ -74,17 +74,16 @@ def run(mesh=None, batch: int = 5, iterations: int = 10, rotation_deg: float = 8
 def run_learned(model_spec: str = "", obj: str = "", count: int = 6, preset: str = "lm", device: str = "cpu",
                 seed: int = 4242, models_dir: str | None = None, out: str = "out/repose_demo_learned.png") -> dict:
     """Refine ``count`` synthetic crops of ``obj`` with a pretrained model (name or checkpoint path; default:
-    the first shipped one) and write an overlay; returns per-sample ADD(-S) before and after (metres)."""
+    the shipped one meant for ``device``, see :func:`repose_warp.pretrained.default`) and write an overlay; returns per-sample ADD(-S) before and after (metres)."""
     from . import pretrained
     from .data.linemod import LINEMOD_SYMMETRIC
     from .data.synthetic import SyntheticGenerator
     from .training import add_errors, save_overlays
 
     if not model_spec:
-        names = pretrained.available()
-        if not names:
+        if not pretrained.available():
             raise ValueError("--learned: this installation ships no pretrained model (see repose_warp.pretrained)")
-        model_spec = names[0]
+        model_spec = pretrained.default(device)
     model = pretrained.load(model_spec, device, models_dir)
     obj = obj or sorted(model.meshes)[0]
     if obj not in model.meshes:
@@ -127,7 +126,7 @@ def main(argv=None) -> int:
                          help="refine synthetic shaded crops of a LineMOD object with a pretrained model, from the "
                               "image alone (needs the LineMOD meshes: --data or $REPOSE_WARP_DATA)")
     learned.add_argument("--model", default="", help="shipped model name or training checkpoint (default: the "
-                                                      "first shipped model)")
+                                                      "shipped model meant for --device)")
     learned.add_argument("--object", default="", help="object to refine (default: the model's first)")
     learned.add_argument("--preset", default="lm", choices=["lm", "lmo"], help="initial-pose error preset")
     learned.add_argument("--data", default="", help="LineMOD models folder (default: the data folder)")

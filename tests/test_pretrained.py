@@ -67,6 +67,35 @@ def test_damaged_or_crafted_weights_are_refused(tiny_checkpoint, tmp_path):
     assert not (tmp_path / "pwned").exists()
 
 
+
+def test_default_and_object_lookup_follow_the_device(tiny_checkpoint, tmp_path):
+    """Two models that know the ape, one meant for the CPU and one for CUDA: ``default`` and the lookup by object
+    name pick the one of the device's kind; a model that says nothing is the fallback."""
+    path, _ = tiny_checkpoint
+    with pytest.raises(ValueError, match="ships no model"):
+        pretrained.default("cpu", str(tmp_path))
+    pretrained.export(str(path), "plain", str(tmp_path))
+    assert pretrained.default("cpu", str(tmp_path)) == pretrained.default("cuda", str(tmp_path)) == "plain"
+    pretrained.export(str(path), "b_gpu", str(tmp_path), training={"device": "cuda"})
+    pretrained.export(str(path), "c_cpu", str(tmp_path), training={"device": "cpu"})
+    assert pretrained.available(str(tmp_path)) == ["b_gpu", "c_cpu", "plain"]
+    assert pretrained.default("cpu", str(tmp_path)) == "c_cpu"
+    assert pretrained.default(torch.device("cuda", 0), str(tmp_path)) == "b_gpu"
+    assert pretrained.objects(str(tmp_path), "cpu") == {"ape": "c_cpu"}
+    assert pretrained.objects(str(tmp_path), "cuda") == {"ape": "b_gpu"}
+    assert pretrained.info("ape", str(tmp_path), "cpu")["name"] == "c_cpu"
+    model = pretrained.load("ape", device="cpu", models_dir=str(LINEMOD), folder=str(tmp_path))
+    assert sorted(model.meshes) == ["ape"]
+
+
+def test_shipped_models_name_their_device():
+    """Every shipped model says which kind of device it is meant for, and each kind has one (the README's
+    commands rely on it: the CPU demo must not pick the GPU model)."""
+    kinds = [pretrained.info(n)["training"].get("device") for n in pretrained.available()]
+    assert all(k in ("cpu", "cuda") for k in kinds), kinds
+    if pretrained.available():
+        assert pretrained.info(pretrained.default("cpu"))["training"]["device"] == "cpu"
+
 @pytest.mark.parametrize("name", pretrained.available() or [pytest.param("none", marks=pytest.mark.skip(
     reason="this checkout ships no pretrained weights (repose_warp/pretrained/manifest.json)"))])
 def test_shipped_model_refines_closer_than_its_input(name):

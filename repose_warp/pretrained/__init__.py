@@ -7,8 +7,14 @@ at load time (``$REPOSE_WARP_DATA/linemod/models`` or ``../shared/data/linemod/m
 
 >>> from repose_warp import pretrained
 >>> pretrained.available()                       # doctest: +SKIP
-['linemod4']
+['linemod4_cpu96', 'linemod4_h100']
+>>> pretrained.default("cuda")                   # the model meant for that kind of device  # doctest: +SKIP
+'linemod4_h100'
 >>> model = pretrained.load("ape", device="cuda")  # the model that knows the ape  # doctest: +SKIP
+
+A manifest entry's ``training.device`` ("cpu" or "cuda") says which kind of device a model is meant for: the
+CUDA models refine larger crops with a wider encoder (more accurate, too slow for a small CPU). Where several
+shipped models know an object, naming the object picks the one meant for the device.
 
 ``python -m repose_warp.pretrained export RUN/last.pt --name NAME`` writes a training checkpoint in this format.
 """
@@ -25,7 +31,7 @@ import sys
 
 import torch
 
-__all__ = ["available", "objects", "info", "load", "from_checkpoint", "export"]
+__all__ = ["available", "default", "objects", "info", "load", "from_checkpoint", "export"]
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 PART_BYTES = 16 * 2**20  # each file of a model stays within 16 MiB
@@ -45,17 +51,45 @@ def available(folder: str = HERE) -> list[str]:
     return sorted(_manifest(folder))
 
 
-def objects(folder: str = HERE) -> dict[str, str]:
-    """``{object name: model name}`` of every object a shipped model refines."""
-    return {obj: name for name, entry in sorted(_manifest(folder).items()) for obj in entry["architecture"]["objects"]}
+def _device_type(device) -> str:
+    if device is None:
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return torch.device(device).type
 
 
-def info(name: str, folder: str = HERE) -> dict:
-    """The manifest entry of a model (or of the model that knows object ``name``): objects, architecture,
-    files, sha256, training (command, steps, card, date) and its held-out evaluation where recorded."""
+def _meant_for(entry: dict, device_type: str) -> bool:
+    return entry.get("training", {}).get("device") == device_type
+
+
+def default(device=None, folder: str = HERE) -> str:
+    """The name of the shipped model meant for ``device``'s kind (``"cpu"`` or ``"cuda"``; default: CUDA when
+    available, else the CPU): the first in :func:`available` whose manifest entry says so, else the first
+    shipped model. Raises ValueError when none is shipped."""
+    manifest = _manifest(folder)
+    if not manifest:
+        raise ValueError("pretrained: this installation ships no model (repose_warp/pretrained/manifest.json)")
+    kind = _device_type(device)
+    return next((name for name in sorted(manifest) if _meant_for(manifest[name], kind)), sorted(manifest)[0])
+
+
+def objects(folder: str = HERE, device=None) -> dict[str, str]:
+    """``{object name: model name}`` of every object a shipped model refines; where several models know an
+    object, the one meant for ``device``'s kind (see :func:`default`), else the first by name."""
+    manifest, kind, owners = _manifest(folder), _device_type(device), {}
+    for name, entry in sorted(manifest.items()):
+        for obj in entry["architecture"]["objects"]:
+            if obj not in owners or (_meant_for(entry, kind) and not _meant_for(manifest[owners[obj]], kind)):
+                owners[obj] = name
+    return owners
+
+
+def info(name: str, folder: str = HERE, device=None) -> dict:
+    """The manifest entry of a model (or of the model that knows object ``name``, see :func:`objects`): objects,
+    architecture, files, sha256, training (command, steps, card, date, device) and its held-out evaluation where
+    recorded."""
     manifest = _manifest(folder)
     if name not in manifest:
-        owners = objects(folder)
+        owners = objects(folder, device)
         if name not in owners:
             raise ValueError(f"pretrained: no model or object named {name!r}; models: {sorted(manifest)}, "
                              f"objects: {sorted(owners)}")
@@ -76,8 +110,9 @@ def load(name: str, device=None, models_dir: str | None = None, folder: str = HE
     """A shipped model as a :class:`repose_warp.models.RePOSE` in eval mode (float32 weights).
 
     Args:
-        name: a model name from :func:`available`, an object name (the model that refines it), or the path of a
-            ``repose-warp train`` checkpoint (see :func:`from_checkpoint`).
+        name: a model name from :func:`available`, an object name (the model that refines it; the one meant for
+            ``device`` where several do, see :func:`objects`), or the path of a ``repose-warp train`` checkpoint
+            (see :func:`from_checkpoint`).
         device: torch device (default: CUDA when available, else the CPU).
         models_dir: BOP LineMOD models folder holding the objects' meshes (default: the data folder).
 
@@ -85,7 +120,7 @@ def load(name: str, device=None, models_dir: str | None = None, folder: str = HE
     whose vertex count differs from the one the model was trained on raises ValueError."""
     if os.path.isfile(name):
         return from_checkpoint(name, device, models_dir)
-    entry = info(name, folder)
+    entry = info(name, folder, device)
     arch = entry["architecture"]
     blob = _read_parts(entry, folder)  # ValueError on a checksum mismatch
     try:
@@ -180,8 +215,9 @@ def main(argv=None) -> int:
     if args.command == "list":
         for name in available():
             entry = info(name)
-            logger.info("%s: %s (%d steps, %.1f MB)", name, ", ".join(entry["architecture"]["objects"]),
-                        entry["steps"], entry["bytes"] / 1e6)
+            meant = entry.get("training", {}).get("device")
+            logger.info("%s: %s (%d steps, %.1f MB%s)", name, ", ".join(entry["architecture"]["objects"]),
+                        entry["steps"], entry["bytes"] / 1e6, f", for {meant}" if meant else "")
         return 0
     evaluation = json.load(open(args.evaluation)) if args.evaluation else None
     entry = export(args.checkpoint, args.name, args.folder, json.loads(args.training), evaluation)
