@@ -34,7 +34,7 @@ import torch
 
 logger = logging.getLogger("repose_warp.refine")
 
-__all__ = ["refine_bop_scene", "refine_usd_stage", "main"]
+__all__ = ["refine_bop_scene", "refine_usd_stage", "local_mask_iou", "main"]
 
 STATUS_NAMES = {0: "ok", 1: "empty", 2: "singular", 3: "clipped"}
 
@@ -60,7 +60,8 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
 
     ``track``: the images form a sequence (in image-id order): each object starts from its refined pose of the
     previous image (one instance per object id), unless that result was lost: the intersection over union of
-    its rendered silhouette and the mask head's mask in its window is below ``lost_iou``, its final LM cost
+    its rendered silhouette and the mask head's mask around it (:func:`local_mask_iou`) is below ``lost_iou``,
+    its final LM cost
     (``cost_final``) is above ``lost_cost`` when that is given (the residual's say), or the pose is not
     finite), and then it starts again from the image's own estimate (``start`` in the JSON says which).
 
@@ -221,7 +222,7 @@ def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = 
     time samples the stage is a sequence: every sampled time is refined (camera, intrinsics and initial poses
     read at that time) and the refined poses are written as time samples. ``track`` (a sequence only): each
     object starts from its refined pose of the previous time unless that result was lost (IoU of its rendered
-    silhouette and the mask head's mask below ``lost_iou``, a final LM cost above ``lost_cost`` when given, or a
+    silhouette and the mask head's mask around it below ``lost_iou``, see :func:`local_mask_iou`, a final LM cost above ``lost_cost`` when given, or a
     non-finite pose); then from the stage's pose at the time (``start`` in the JSON says which).
 
     Writes ``<stage name>_refined.usda`` (or ``layer_name``, a ``.usda`` file name: a text layer that sublayers
@@ -376,18 +377,42 @@ def _restart_lost(model, out, run, starts, frames, row_frames, row_names, K, sid
     run["agreement"] = agreement
 
 
+AGREEMENT_MARGIN = 0.25  # the box of local_mask_iou: the silhouette's bounding box grown by this on each side
+
+
+def local_mask_iou(rendered: torch.Tensor, predicted: torch.Tensor, margin: float = AGREEMENT_MARGIN) -> torch.Tensor:
+    """(B,) IoU of ``rendered`` and ``predicted`` ((B,H,W) bool masks), counted only inside the bounding box of
+    the rendered mask grown by ``margin`` times its height and width on each side (clipped to the image).
+    The mask head's false positives elsewhere in the window (other objects, clutter) then do not count, while
+    a silhouette that has slid off the object still does. An empty rendered mask gives 0."""
+    B, H, W = rendered.shape
+    rows, cols = rendered.any(2), rendered.any(1)  # (B,H), (B,W)
+    ys = torch.arange(H, device=rendered.device)
+    xs = torch.arange(W, device=rendered.device)
+    big = torch.tensor(max(H, W) + 1, device=rendered.device)
+    y0 = torch.where(rows, ys, big).amin(1)
+    y1 = torch.where(rows, ys, -1).amax(1) + 1
+    x0 = torch.where(cols, xs, big).amin(1)
+    x1 = torch.where(cols, xs, -1).amax(1) + 1
+    dy, dx = ((y1 - y0) * margin).long(), ((x1 - x0) * margin).long()
+    inside_y = (ys[None] >= (y0 - dy)[:, None]) & (ys[None] < (y1 + dy)[:, None])
+    inside_x = (xs[None] >= (x0 - dx)[:, None]) & (xs[None] < (x1 + dx)[:, None])
+    box = inside_y[:, :, None] & inside_x[:, None, :]
+    inter = (rendered & predicted & box).sum((1, 2)).float()
+    union = ((rendered | predicted) & box).sum((1, 2)).float()
+    return torch.where(rows.any(1), inter / union.clamp(min=1), torch.zeros_like(inter))
+
+
 def _mask_agreement(model, out, row_names, side) -> list:
-    """Per object: IoU of the silhouette rendered at its refined pose and the mask head's mask, in its window."""
+    """Per object: :func:`local_mask_iou` of the silhouette rendered at its refined pose and the mask head's mask,
+    in its window."""
     from .render import render
 
     meshes = [model.meshes[n] for n in row_names]
     ones = [torch.ones(m.num_vertices, 1, device=out.poses.device) for m in meshes]
     with torch.no_grad():
         rendered = render(meshes, ones, out.poses.detach().float(), out.crop_K.float(), (side, side)).mask
-    predicted = out.mask_logits > 0
-    inter = (rendered & predicted).sum((1, 2)).float()
-    union = (rendered | predicted).sum((1, 2)).float().clamp(min=1)
-    return (inter / union).cpu().tolist()
+    return local_mask_iou(rendered, out.mask_logits > 0).cpu().tolist()
 
 
 def _collect_overlays(store, meshes, members, row_frames, poses_init, poses_refined, K):
@@ -449,7 +474,8 @@ def main(argv=None) -> int:
                          "stage's pose at that time); refined poses go into the layer as time samples")
     ap.add_argument("--lost-iou", type=float, default=0.5,
                     help="with --track: an object is lost when the IoU of its refined silhouette and the predicted "
-                         "mask falls below this")
+                         "mask falls below this; the IoU counts the pixels in the silhouette's bounding box grown "
+                         "by a quarter on each side, so that false positives elsewhere do not count")
     ap.add_argument("--lost-cost", type=float, default=None,
                     help="with --track: an object is also lost when its final LM cost (cost_final in refined.json) "
                          "is above this (default: the mask rule alone)")

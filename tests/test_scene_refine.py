@@ -348,3 +348,44 @@ def test_torchrun_shards_images_and_writes_the_single_process_outputs(scene, tmp
         assert {k: v for k, v in x.items() if not k.startswith(("pose", "cost", "time"))} == {
             k: v for k, v in y.items() if not k.startswith(("pose", "cost", "time"))}
         assert np.allclose(x["pose_refined"], y["pose_refined"], atol=1e-5)
+
+
+def _local_iou_reference(rendered: np.ndarray, predicted: np.ndarray, margin: float) -> float:
+    """Brute force: the box from the rendered mask's extreme pixels, grown by int(margin * extent) each side."""
+    ys, xs = np.nonzero(rendered)
+    if len(ys) == 0:
+        return 0.0
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    dy, dx = int((y1 - y0) * margin), int((x1 - x0) * margin)
+    box = np.zeros_like(rendered)
+    box[max(0, y0 - dy) : y1 + dy, max(0, x0 - dx) : x1 + dx] = True
+    inter = (rendered & predicted & box).sum()
+    union = ((rendered | predicted) & box).sum()
+    return inter / max(union, 1)
+
+
+def test_local_mask_iou_matches_a_brute_force_reference_and_ignores_far_false_positives():
+    from repose_warp.scene_refine import local_mask_iou
+
+    rng = np.random.default_rng(3)
+    rendered = np.zeros((5, 40, 50), bool)
+    predicted = rng.random((5, 40, 50)) < 0.3
+    rendered[0, 10:20, 15:30] = True
+    rendered[1, 0:5, 45:50] = True  # at the corner: the box is clipped
+    rendered[2, 12, 7] = True  # one pixel
+    rendered[3] = rng.random((40, 50)) < 0.1  # scattered: the box spans most of the image
+    # rendered[4] stays empty: agreement 0
+    got = local_mask_iou(torch.from_numpy(rendered), torch.from_numpy(predicted)).numpy()
+    want = [_local_iou_reference(r, p, 0.25) for r, p in zip(rendered, predicted)]
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    assert got[4] == 0.0
+    # a perfect mask plus false positives far from the object: full agreement, where the plain IoU is low
+    clean = np.zeros((1, 40, 50), bool)
+    clean[0, 10:20, 15:30] = True
+    noisy = clean.copy()
+    noisy[0, 30:40, 35:50] = True
+    iou = local_mask_iou(torch.from_numpy(clean), torch.from_numpy(noisy))
+    assert float(iou) == 1.0
+    # the silhouette slid off the mask by half its width: the agreement falls
+    moved = np.roll(clean, 7, axis=2)
+    assert float(local_mask_iou(torch.from_numpy(moved), torch.from_numpy(noisy))) < 0.6
