@@ -74,7 +74,8 @@ def run(mesh=None, batch: int = 5, iterations: int = 10, rotation_deg: float = 8
 def run_learned(model_spec: str = "", obj: str = "", count: int = 6, preset: str = "lm", device: str = "cpu",
                 seed: int = 4242, models_dir: str | None = None, out: str = "out/repose_demo_learned.png") -> dict:
     """Refine ``count`` synthetic crops of ``obj`` with a pretrained model (name or checkpoint path; default:
-    the shipped one meant for ``device``, see :func:`repose_warp.pretrained.default`) and write an overlay; returns per-sample ADD(-S) before and after (metres)."""
+    the shipped one meant for ``device``, see :func:`repose_warp.pretrained.default`) and write an overlay;
+    returns per-sample ADD(-S) before and after (metres)."""
     from . import pretrained
     from .data.linemod import LINEMOD_SYMMETRIC
     from .data.synthetic import SyntheticGenerator
