@@ -61,9 +61,9 @@ def refine_bop_scene(scene_dir: str, estimates_csv: str, model, models_dir: str,
     ``track``: the images form a sequence (in image-id order): each object starts from its refined pose of the
     previous image (one instance per object id), unless that result was lost: the intersection over union of
     its rendered silhouette and the mask head's mask around it (:func:`local_mask_iou`) is below ``lost_iou``,
-    its final LM cost
-    (``cost_final``) is above ``lost_cost`` when that is given (the residual's say), or the pose is not
-    finite), and then it starts again from the image's own estimate (``start`` in the JSON says which).
+    its final LM cost (``cost_final``) is above ``lost_cost`` when that is given (the residual's say), or the
+    pose is not finite), and then it starts again from the image's own estimate (``start`` in the JSON says
+    which).
 
     Everything is checked before the first output is written: a scene without ``scene_camera.json``, an
     estimate whose image or camera entry is missing, a CSV with bad rotations, an object id absent from
@@ -222,8 +222,9 @@ def refine_usd_stage(stage_path: str, model, out_dir: str, camera: str | None = 
     time samples the stage is a sequence: every sampled time is refined (camera, intrinsics and initial poses
     read at that time) and the refined poses are written as time samples. ``track`` (a sequence only): each
     object starts from its refined pose of the previous time unless that result was lost (IoU of its rendered
-    silhouette and the mask head's mask around it below ``lost_iou``, see :func:`local_mask_iou`, a final LM cost above ``lost_cost`` when given, or a
-    non-finite pose); then from the stage's pose at the time (``start`` in the JSON says which).
+    silhouette and the mask head's mask around it below ``lost_iou``, see :func:`local_mask_iou`; a final LM
+    cost above ``lost_cost`` when given; or a non-finite pose); then from the stage's pose at the time
+    (``start`` in the JSON says which).
 
     Writes ``<stage name>_refined.usda`` (or ``layer_name``, a ``.usda`` file name: a text layer that sublayers
     the input and overrides the refined objects' transforms; the input is not modified), ``refined.json`` (per
@@ -389,11 +390,8 @@ def local_mask_iou(rendered: torch.Tensor, predicted: torch.Tensor, margin: floa
     rows, cols = rendered.any(2), rendered.any(1)  # (B,H), (B,W)
     ys = torch.arange(H, device=rendered.device)
     xs = torch.arange(W, device=rendered.device)
-    big = torch.tensor(max(H, W) + 1, device=rendered.device)
-    y0 = torch.where(rows, ys, big).amin(1)
-    y1 = torch.where(rows, ys, -1).amax(1) + 1
-    x0 = torch.where(cols, xs, big).amin(1)
-    x1 = torch.where(cols, xs, -1).amax(1) + 1
+    y0, y1 = torch.where(rows, ys, H).amin(1), torch.where(rows, ys, -1).amax(1) + 1
+    x0, x1 = torch.where(cols, xs, W).amin(1), torch.where(cols, xs, -1).amax(1) + 1
     dy, dx = ((y1 - y0) * margin).long(), ((x1 - x0) * margin).long()
     inside_y = (ys[None] >= (y0 - dy)[:, None]) & (ys[None] < (y1 + dy)[:, None])
     inside_x = (xs[None] >= (x0 - dx)[:, None]) & (xs[None] < (x1 + dx)[:, None])
