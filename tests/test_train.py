@@ -188,3 +188,26 @@ def test_fixed_point_term_is_the_drift_from_the_truth(tmp_path):
     assert float((with_fp - base).detach()) == pytest.approx(2.0 * float(drift), rel=1e-4, abs=1e-9)
     with_fp.backward()
     assert model.unet.head.weight.grad is not None and torch.isfinite(model.unet.head.weight.grad).all()
+
+
+def test_init_weights_start_a_new_run_from_a_whole_model(tmp_path):
+    """--init-weights copies every weight of another model (a checkpoint here; a shipped name works the same way)
+    and starts at step 0; a model of another architecture, or a name that is no model, is refused by name."""
+    cfg = tiny(tmp_path, stage="features", steps=3, crop=64, image_scale=0.5, eval_samples=0, checkpoint_every=3,
+               calibration_samples=0)
+    first = T.train(cfg, progress=False)["model"]
+    source = str(tmp_path / "run" / "last.pt")
+    new = tiny(tmp_path, stage="refine", steps=1, crop=64, image_scale=0.5, eval_samples=0, checkpoint_every=1,
+               calibration_samples=0, init_weights=source, out=str(tmp_path / "second"), lr=1e-12)
+    model = T.build(new)[0]
+    T.load_init_weights(model, source)
+    for key, value in first.state_dict().items():
+        if key != "step_gain":
+            assert torch.equal(model.state_dict()[key], value), key
+    summary = T.train(new, progress=False)  # one step at a vanishing learning rate: still the first model's weights
+    assert summary["steps"] == 1 and len(summary["losses"]) == 1
+    assert torch.allclose(summary["model"].unet.head.weight, first.unet.head.weight, atol=1e-6)
+    with pytest.raises(ValueError, match="width"):
+        T.load_init_weights(T.build(tiny(tmp_path, width=16, crop=64))[0], source)
+    with pytest.raises(ValueError, match="neither a file nor a shipped model"):
+        T.load_init_weights(model, "no_such_model")

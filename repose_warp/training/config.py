@@ -40,6 +40,7 @@ class TrainConfig:
     channels: int = 3
     texture_init: str = "colors"  # what the textures start as: "colors" (vertex colours) or "coordinates"
     encoder_weights: str = ""  # a torchvision-format ResNet-18 state dict to start the encoder from
+    init_weights: str = ""  # a whole model (shipped name or checkpoint) to start every weight from
     amp: bool = True  # bf16 autocast + channels-last for the U-Net on CUDA
     region: str = "auto"  # pixel rule of the LM normal equations (see repose_warp.REGIONS)
     diff_region: str = "object"  # pixels of L_diff: "object" (visible object, published) or "crop" (+ background)
@@ -117,7 +118,8 @@ class TrainConfig:
 ARCHITECTURE_FIELDS = ("objects", "channels", "width", "texture_init")  # shapes of the weights: must match
 SCHEDULE_FIELDS = ("lr", "lr_halve_every")  # honoured: applied to the restored optimiser, and logged
 RUN_FIELDS = ("steps", "max_minutes", "checkpoint_every", "eval_samples", "eval_seed", "calibration_samples", "out", "device", "data",
-              "background", "stage", "feature_steps", "encoder_weights", "amp")  # how long, where, which stage
+              "background", "stage", "feature_steps", "encoder_weights", "init_weights",
+              "amp")  # how long, where, which stage
 # (a run resumes across stages: a dense-stage checkpoint continues with --stage refine), free to change
 REFINE_FIELDS = ("region", "alpha", "add_loss", "iterations", "fixed_point_weight")  # read by the end-to-end
 # stage alone: free to change where the checkpoint was written in the dense stage (no LM ran before it)
@@ -155,6 +157,11 @@ FIELD_HELP = {
                     "unshaded colour)",
     "encoder_weights": "a torchvision-format ResNet-18 state dict (.pth; ImageNet or a pose estimator's backbone) "
                        "to start the encoder from; needs --width 64; default: random weights",
+    "init_weights": "start every weight (U-Net, mask head, textures, damping) from a whole model: the name of a "
+                    "shipped model (python -m repose_warp.pretrained list) or a training checkpoint; its objects, width, "
+                    "channels and texture initialisation must be this run's; the run starts at step 0 with a "
+                    "fresh optimiser (fine tuning, e.g. the end to end stage from a shipped dense model); "
+                    "ignored with --resume, whose checkpoint holds the weights",
     "amp": "run the U-Net in bf16 autocast with channels-last tensors on CUDA (the LM stays float32); "
            "--no-amp for float32",
     "region": "pixels of the LM normal equations: " + region_help().replace("%", "%%"),

@@ -18,7 +18,7 @@ from .report import Progress, evaluate, save_loss_curve, save_overlays
 
 logger = logging.getLogger("repose_warp.train")
 
-__all__ = ["build", "make_optimizer", "train"]
+__all__ = ["build", "load_init_weights", "make_optimizer", "train"]
 
 
 def build(config: TrainConfig, rank: int = 0, device: str | None = None):
@@ -51,6 +51,34 @@ def build(config: TrainConfig, rank: int = 0, device: str | None = None):
     return model, train_gen, eval_gen
 
 
+def load_init_weights(model, source: str) -> None:
+    """Copy every weight of a whole model into ``model`` (``TrainConfig.init_weights``): a shipped model's name or a
+    ``repose-warp train`` checkpoint. The step gains are left out (training runs with gains of 1 and refits them).
+
+    Raises:
+        ValueError: the source's objects (names and vertex counts), width, channels or texture initialisation
+        differ from ``model``'s (the weights would not be the same tensors), or its file is not a model.
+    """
+    from .. import pretrained
+
+    if not os.path.isfile(source) and source not in pretrained.available():
+        raise ValueError(f"init_weights: {source!r} is neither a file nor a shipped model "
+                         f"(available: {', '.join(pretrained.available())})")
+    src = pretrained.load(source, device="cpu")
+    mine, theirs = model.architecture(), src.architecture()
+    differ = [k for k in ("objects", "channels", "width", "texture_init") if mine[k] != theirs[k]]
+    if differ:
+        raise ValueError("init_weights: " + source + " differs from this run's model in " + ", ".join(
+            f"{k} ({theirs[k]!r} there, {mine[k]!r} here)" for k in differ))
+    state = {k: v for k, v in src.state_dict().items() if k != "step_gain"}
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    missing = [k for k in missing if k != "step_gain"]
+    if missing or unexpected:  # the same architecture fields with other tensors: a damaged or foreign file
+        raise ValueError(f"init_weights: {source} does not fit this run's model (missing {missing[:3]}, "
+                         f"unexpected {unexpected[:3]})")
+    logger.info("weights initialised from %s", source)
+
+
 def make_optimizer(model, lr: float, device) -> torch.optim.Adam:
     """Adam over the model's parameters; on CUDA the fused implementation (one kernel for all parameters
     instead of several per tensor; the same update and the same state dict, so checkpoints move between the
@@ -81,6 +109,8 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
     ctx = setup(config.device)
     torch.manual_seed(config.seed)
     model, train_gen, eval_gen = build(config, ctx.rank, ctx.device)
+    if config.init_weights and not resume:
+        load_init_weights(model, config.init_weights)
     progress = progress and ctx.is_main
     opt = make_optimizer(model, config.lr, ctx.device)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=config.lr_halve_every, gamma=0.5)
