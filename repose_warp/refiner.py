@@ -30,7 +30,7 @@ import warp as wp
 from . import _checks
 from ._warp import DeviceArray, on_stream, torch_stream, warp_session, wp_device, wp_view
 from .batch import MeshBatch
-from .kernels import normal_eqs, pyramid, solve
+from .kernels import normal_eqs, pyramid, solve, validate
 from .kernels.solve import STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR
 from .lm import LMOptions, NormalEquations, image_cost, pyramid_levels, residual_and_count, unpack_normal_equations
 from .render import RenderBuffers
@@ -72,6 +72,11 @@ class RefineResult:
         level: (T,) int, the pyramid scale factor of each iteration.
         gained: (T, B) bool, the proposed step was lengthened by ``LMOptions.coarse_gain`` (a coarse level
             before its first rejection, with a pixel rule that includes the silhouette).
+        input_errors: (B,) int32 bit mask of the value checks made on the device (``validate="device"``; None
+            otherwise): 0 for a valid object, else ``BAD_POSE`` 1, ``BAD_INTRINSICS`` 2, ``BAD_DAMPING`` 4,
+            ``BAD_FEATURE_MAP`` 8, ``BAD_TEXTURE`` 16 (:mod:`repose_warp.kernels.validate`) or'd together. A
+            flagged object keeps its initial pose (every row of ``history``) and is not converged; its other
+            records are undefined. :meth:`check_inputs` raises for them.
     """
 
     poses: torch.Tensor
@@ -86,11 +91,42 @@ class RefineResult:
     converged: torch.Tensor = None
     level: torch.Tensor = None
     gained: torch.Tensor = None
+    input_errors: torch.Tensor = None
+
+    def check_inputs(self) -> "RefineResult":
+        """Raise ValueError naming the first object whose inputs failed the device-side value checks
+        (``validate="device"``; one host synchronisation); returns self when all are valid (or when the call
+        checked its inputs on the host, which raises before refining)."""
+        if self.input_errors is None:
+            return self
+        errors = self.input_errors.cpu()
+        bad = torch.nonzero(errors).flatten()
+        if len(bad):
+            b = int(bad[0])
+            raise ValueError(input_error_message(b, int(errors[b])) + (
+                f" ({len(bad)} objects have invalid inputs)" if len(bad) > 1 else ""))
+        return self
 
     @property
     def failed(self) -> torch.Tensor:
         """(B,) bool: objects whose every step was empty or singular (pose left unchanged)."""
         return ((self.status == STEP_EMPTY) | (self.status == STEP_SINGULAR)).all(0)
+
+
+INPUT_ERROR_MESSAGES = (  # bit of kernels.validate -> what is wrong, worded like the host checks
+    (1, "poses_init[{b}]: contains NaN or infinite values, or is not a rigid transform [R | t; 0 0 0 1] with R "
+        "a rotation"),
+    (2, "K[{b}]: contains NaN or infinite values, or is not [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0"),
+    (4, "damping[{b}]: must be finite and >= 0"),
+    (8, "feature_map[{b}]: contains NaN or infinite values"),
+    (16, "vertex_features of object {b}: contains NaN or infinite values"),
+)
+
+
+def input_error_message(b: int, code: int) -> str:
+    """The message of object ``b``'s input error bit mask (:attr:`RefineResult.input_errors`)."""
+    parts = [text.format(b=b) for bit, text in INPUT_ERROR_MESSAGES if code & bit]
+    return "; ".join(parts) or f"object {b}: input error code {code}"
 
 
 @dataclass
@@ -353,7 +389,7 @@ class Refiner:
             for lv in self.levels[:-1]:
                 lv.position = "coarse"
             self.levels[-1].position = "finest"
-        self._graphs = {}  # use_target_mask -> captured graph
+        self._graphs = {}  # (use_target_mask, device_checks) -> captured graph
         self._stream = None
         self._generation = 0  # counts differentiable forwards, so a stale backward is detected
         self._awaiting_backward = False
@@ -386,6 +422,7 @@ class Refiner:
         self.steps = zeros(T, B, 6)[0]
         self.status, self.accepted, self.gained = (zeros(T, B, dtype=torch.int32)[0] for _ in range(3))
         self.converged = zeros(B, dtype=torch.int32)[0]
+        self.input_errors = zeros(B, dtype=torch.int32)[0]  # validate="device": kernels.validate's flags
         self._accumulated = wp_view(self.neq[: T + L])  # zeroed at the start of every loop
         starts = self._level_starts = [sum(t for _, t in plan[:k]) for k in range(L)]
         # where the result reads its rows: the normal equations at the pose each iteration starts from (on its
@@ -415,24 +452,37 @@ class Refiner:
 
     # ----------------------------------------------------------------------------------------------- calls
     def __call__(self, feature_map, vertex_features, poses_init, K, damping=None, target_mask=None,
-                 validate: bool = True) -> RefineResult:
-        """Refine (see the class docstring). ``validate=False`` skips the value checks (finite inputs, rigid
-        poses, the intrinsics' form, damping >= 0) and with them the call's one host synchronisation: for a
-        refiner replayed in a loop on inputs known to be valid (invalid ones then give undefined results);
-        shapes, dtypes and devices are checked either way."""
+                 validate: bool | str = True) -> RefineResult:
+        """Refine (see the class docstring). The value checks (finite inputs, rigid poses, the intrinsics'
+        form, damping >= 0; shapes, dtypes and devices are checked in every mode):
+
+        * ``validate=True``: on the host, before refining (one host synchronisation); ValueError names the bad
+          argument.
+        * ``validate="device"``: by kernels inside the loop (and its CUDA graph), no host synchronisation: an
+          invalid object keeps its initial pose and is flagged in ``RefineResult.input_errors``;
+          :meth:`RefineResult.check_inputs` raises for it. Not for calls under autograd.
+        * ``validate=False``: skipped, for inputs known to be valid (invalid ones give undefined results)."""
+        if validate is not True and validate is not False and validate != "device":
+            raise ValueError(f"validate: expected True, False or 'device', got {validate!r}")
+        device_checks = validate == "device"
         feats, K, damping = self.check_inputs(feature_map, vertex_features, poses_init, K, damping, target_mask,
-                                              validate)
+                                              validate is True)
         use_mask = target_mask is not None
         differentiable = self.differentiable and torch.is_grad_enabled() and any(
             t.requires_grad for t in (feature_map, feats, damping, poses_init))
         if differentiable:
+            if device_checks:
+                raise ValueError("validate='device' is for calls without autograd; use validate=True")
             history = _RefineFunction.apply(feats, damping, poses_init, target_mask, K, self, feature_map)
         else:
             with torch.no_grad():
                 self._copy_inputs(feature_map, target_mask, feats, damping, poses_init, K)
-            self.run(use_mask)
+            self.run(use_mask, device_checks)
             history = self.history.clone()
-        return self._result(history)
+        result = self._result(history)
+        if device_checks:
+            result.input_errors = self.input_errors.clone()
+        return result
 
     def check_inputs(self, feature_map, vertex_features, poses_init, K, damping=None, target_mask=None,
                      validate: bool = True):
@@ -527,12 +577,31 @@ class Refiner:
         for lv in self.levels:
             lv.zero_grads()
 
-    def _launch_all(self, use_mask: bool):
-        """The whole loop: one memset of the accumulated normal equations, the coarse levels' images pooled from
-        the finest level's, each level's iterations (level k starts where level k - 1 ended: the same row of
-        ``history``), then the convergence flags."""
+    def _check_inputs_on_device(self):
+        """``validate="device"``: per-object error flags of the inputs as copied into the buffers (the initial
+        pose, the finest level's K and target, the damping of the first level, the vertex features)."""
         dev = wp_device(self.batch.device)
         B, finest = self.batch.batch, self.levels[-1]
+        errors = wp_view(self.input_errors)
+        errors.zero_()
+        wp.launch(validate.check_object_inputs, dim=B, device=dev, record_tape=False,
+                  inputs=[self.levels[0].initial_pose, finest.intrinsics, wp_view(self.damping_rows[0]), errors])
+        wp.launch(validate.check_finite_rows, dim=finest.target.t.shape[0], device=dev, record_tape=False,
+                  inputs=[finest.target.w, finest.height * finest.width, self.batch.wp_vertex_object,
+                          int(validate.BAD_FEATURE_MAP), errors])
+        wp.launch(validate.check_finite_rows, dim=self.batch.num_vertices, device=dev, record_tape=False,
+                  inputs=[self.vertex_features.w, 0, self.batch.wp_vertex_object, int(validate.BAD_TEXTURE),
+                          errors])
+
+    def _launch_all(self, use_mask: bool, device_checks: bool = False):
+        """The whole loop: one memset of the accumulated normal equations, the coarse levels' images pooled from
+        the finest level's, each level's iterations (level k starts where level k - 1 ended: the same row of
+        ``history``), then the convergence flags; with ``device_checks`` the inputs' value checks first and
+        the initial pose given back to the objects they flag last."""
+        dev = wp_device(self.batch.device)
+        B, finest = self.batch.batch, self.levels[-1]
+        if device_checks:
+            self._check_inputs_on_device()
         self._accumulated.zero_()
         for lv in self.levels[:-1]:
             lv.pool_from(finest, use_mask)
@@ -544,28 +613,33 @@ class Refiner:
                   inputs=[last.steps, last.status, last.accepted, before.accepted, int(finest.iterations > 1),
                           last.current_in, last.current_out, last.pose_in, float(opt.converge_rotation),
                           float(opt.converge_translation), float(opt.converge_cost), wp_view(self.converged)])
+        if device_checks:
+            wp.launch(validate.keep_initial_pose, dim=B, device=dev, record_tape=False,
+                      inputs=[wp_view(self.input_errors), wp_view(self.history, wp.mat44), wp_view(self.converged)])
 
-    def run(self, use_mask: bool = False):
+    def run(self, use_mask: bool = False, device_checks: bool = False):
         """Launch the loop on the buffers as they are (inputs already copied): on the CPU directly, on CUDA
         on torch's current stream, or as the captured graph on the refiner's own stream (ordered after the
-        caller's stream and before its later work)."""
+        caller's stream and before its later work). ``device_checks``: with the value checks of
+        ``validate="device"`` (their flags in ``input_errors``)."""
         device = self.batch.device
         with warp_session():
             if device.type != "cuda" or not self.use_graph:
                 with on_stream(device):
-                    self._launch_all(use_mask)
+                    self._launch_all(use_mask, device_checks)
                 return
             caller = torch_stream(device)
-            graph = self._graphs.get(use_mask)
+            key = (bool(use_mask), bool(device_checks))
+            graph = self._graphs.get(key)
             if graph is None:
                 if self._stream is None:
                     self._stream = wp.Stream(wp_device(device))
                 self._stream.wait_stream(caller)
                 with on_stream(device, self._stream):
-                    self._launch_all(use_mask)  # warm-up: loads modules outside the capture
+                    self._launch_all(use_mask, device_checks)  # warm-up: loads modules outside the capture
                     with wp.ScopedCapture(device=wp_device(device), stream=self._stream) as capture:
-                        self._launch_all(use_mask)
-                graph = self._graphs[use_mask] = capture.graph
+                        self._launch_all(use_mask, device_checks)
+                graph = self._graphs[key] = capture.graph
             self._stream.wait_stream(caller)
             wp.capture_launch(graph, stream=self._stream)
             caller.wait_stream(self._stream)

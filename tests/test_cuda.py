@@ -77,3 +77,24 @@ def test_unet_graph_replays_the_eager_unet():
     assert (graph_a[0] - graph_b[0]).abs().max() > 1e-3  # the replay read the new input; a's output kept
     model.train()
     assert model.features(a)[0].requires_grad  # training calls stay eager (autograd)
+
+
+def test_device_validation_in_the_captured_graph(duck):
+    """validate="device" replays a graph of its own (the checks inside it): on valid inputs the poses of the
+    host-checked graph; a NaN in one object's feature map, written into the same buffers on the next replay, flags
+    that object alone, which keeps its initial pose."""
+    gen = torch.Generator().manual_seed(3)
+    poses_gt = random_poses(3, gen).float().cuda()
+    feats = torch.from_numpy(duck.normalized_coordinates()).cuda()
+    target = rw.render(duck, feats, poses_gt, K.cuda(), SIZE)
+    init = G.perturb_poses(poses_gt, 4.0, 0.008, generator=gen).cuda()
+    refiner = rw.Refiner([duck] * 3, SIZE, 3, rw.LMOptions(iterations=4), device="cuda")
+    checked = refiner(target.features, feats, init, K.cuda(), target_mask=target.mask)
+    fine = refiner(target.features, feats, init, K.cuda(), target_mask=target.mask, validate="device")
+    assert (fine.poses - checked.poses).abs().max() < 1e-6 and fine.input_errors.tolist() == [0, 0, 0]
+    bad = target.features.clone()
+    bad[1, 10, 10, 2] = float("nan")
+    out = refiner(bad, feats, init, K.cuda(), target_mask=target.mask, validate="device")
+    assert out.input_errors.tolist() == [0, 8, 0]
+    assert torch.equal(out.poses[1], init[1]) and (out.poses[[0, 2]] - checked.poses[[0, 2]]).abs().max() < 1e-6
+    assert len(refiner._graphs) == 2  # host-checked and device-checked graphs, each captured once

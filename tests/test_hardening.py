@@ -16,7 +16,7 @@ from repose_warp import usd
 from repose_warp.files import atomic_output, remove_stale_temporaries
 from repose_warp.training import TrainConfig, load_checkpoint
 
-from conftest import LINEMOD, ellipsoid_mesh, linemod_path
+from conftest import LINEMOD, TEST_DEVICE, ellipsoid_mesh, linemod_path
 from reference import raycast
 
 from test_inputs import K, SIZE, case  # noqa: F401  (the small refinement case, a fixture)
@@ -93,6 +93,94 @@ def test_validate_false_skips_only_the_value_checks(case):
     with pytest.raises(ValueError, match="NaN"):
         refiner(fmap, feats, bad, K)
     refiner(fmap, feats, bad, K, validate=False)  # not checked: the caller vouches for the inputs
+
+
+def _device_check_case(case, batch=4):
+    """B copies of the small case on the test device, the ellipsoid moved a little in each."""
+    mesh, feats, pose, fmap = case
+    dev = torch.device(TEST_DEVICE)
+    poses = pose.expand(batch, 4, 4).clone()
+    poses[:, 0, 3] += torch.linspace(-0.004, 0.004, batch)
+    refiner = rw.Refiner(mesh if batch == 1 else [mesh] * batch, SIZE, 3, rw.LMOptions(iterations=2), device=dev)
+    return refiner, [feats.to(dev)] * batch, poses.to(dev), fmap.expand(batch, -1, -1, -1).clone().to(dev), \
+        K.expand(batch, 3, 3).clone().to(dev)
+
+
+def test_device_validation_flags_the_bad_object_and_refines_the_others(case):
+    """validate="device" (no host synchronisation): on valid inputs, the result of the host-checked call and no
+    error flags; each kind of bad value flags its own bit on its own object only, which keeps its initial pose,
+    while the other objects' poses are those of the valid call; check_inputs() raises naming the argument."""
+    from repose_warp.kernels import validate as V
+
+    refiner, feats, poses, fmap, Ks = _device_check_case(case)
+    checked = refiner(fmap, feats, poses, Ks)
+    fine = refiner(fmap, feats, poses, Ks, validate="device")
+    assert torch.equal(fine.poses, checked.poses) and torch.equal(fine.history, checked.history)
+    assert fine.input_errors.tolist() == [0, 0, 0, 0] and fine.check_inputs() is fine
+    assert checked.input_errors is None and checked.check_inputs() is checked
+    nan = float("nan")
+    texture = feats[0].clone()
+    texture[7, 1] = float("inf")
+    bad_cases = [  # (what, object, bit, message)
+        ("pose", 1, int(V.BAD_POSE), "poses_init\\[1\\]"),
+        ("pose_nan", 2, int(V.BAD_POSE), "poses_init\\[2\\]"),
+        ("K", 3, int(V.BAD_INTRINSICS), "K\\[3\\]"),
+        ("damping", 0, int(V.BAD_DAMPING), "damping\\[0\\]"),
+        ("feature_map", 2, int(V.BAD_FEATURE_MAP), "feature_map\\[2\\]"),
+        ("texture", 1, int(V.BAD_TEXTURE), "vertex_features of object 1"),
+    ]
+    for what, b, bit, message in bad_cases:
+        p, f, fm, k = poses.clone(), list(feats), fmap.clone(), Ks.clone()
+        damping = torch.full((4,), rw.LMOptions().damping, device=poses.device)
+        if what == "pose":
+            p[b, 0, 0] *= 1.01  # no longer a rotation
+        elif what == "pose_nan":
+            p[b, 1, 3] = nan
+        elif what == "K":
+            k[b, 2, 0] = 0.5
+        elif what == "damping":
+            damping[b] = -1.0
+        elif what == "feature_map":
+            fm[b, 3, 4, 0] = nan
+        else:
+            f[b] = texture.to(poses.device)
+        with pytest.raises(ValueError):  # the host checks refuse the same input
+            refiner(fm, f, p, k, damping=damping)
+        out = refiner(fm, f, p, k, damping=damping, validate="device")
+        expected = [0, 0, 0, 0]
+        expected[b] = bit
+        assert out.input_errors.tolist() == expected, what
+        others = [j for j in range(4) if j != b]
+        assert torch.equal(out.poses[others], checked.poses[others]), what
+        assert torch.equal(out.history[:, b].nan_to_num(), p[b].expand_as(out.history[:, b]).nan_to_num()), what
+        assert not bool(out.converged[b]), what
+        with pytest.raises(ValueError, match=message):
+            out.check_inputs()
+    with pytest.raises(ValueError, match="validate"):
+        refiner(fmap, feats, poses, Ks, validate="later")
+
+
+def test_device_validation_accepts_what_the_host_checks_accept(case):
+    """Either side of the tolerances (a rotation scaled by 1 + 2e-4 or 1 + 5e-3, a bottom row off by 1e-7 or
+    1e-5), the device checks decide as the host checks do."""
+    refiner, feats, poses, fmap, Ks = _device_check_case(case, batch=1)
+    decisions = []
+    for scale, bottom in ((1 + 2e-4, 0.0), (1 + 5e-3, 0.0), (1.0, 1e-7), (1.0, 1e-5)):
+        p = poses.clone()
+        p[0, :3, :3] = torch.linalg.qr(torch.randn(3, 3, generator=torch.Generator().manual_seed(1)))[0].to(
+            p.device) * scale
+        if torch.det(p[0, :3, :3]) < 0:
+            p[0, :3, 0] *= -1
+        p[0, 3, 0] = bottom
+        try:
+            refiner(fmap, feats, p, Ks)
+            host_ok = True
+        except ValueError:
+            host_ok = False
+        device_ok = refiner(fmap, feats, p, Ks, validate="device").input_errors.tolist() == [0]
+        assert host_ok == device_ok, (scale, bottom, host_ok, device_ok)
+        decisions.append(host_ok)
+    assert decisions == [True, False, True, False]
 
 
 # ------------------------------------------------------------------------------------------------ meshes
