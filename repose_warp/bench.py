@@ -126,6 +126,10 @@ def bench_case(meshes, batch, size, iterations, device, warmup, repeats):
         call = rw.Refiner(mesh_batch, size, 3, options, use_graph=graph)
         row[f"refiner_novalidate_{tag}_ms"] = timer(
             lambda c=call: c(fmap, feats_d, init_d, K_d, target_mask=mask, validate=False), warmup, repeats)
+        # the same with the value checks inside the loop (validate="device"): per-object flags, no host sync
+        checked = rw.Refiner(mesh_batch, size, 3, options, use_graph=graph)
+        row[f"refiner_device_validate_{tag}_ms"] = timer(
+            lambda c=checked: c(fmap, feats_d, init_d, K_d, target_mask=mask, validate="device"), warmup, repeats)
     if size[0] != size[1]:  # full frames: refine() on a 384 x 384 window per object (refine's window=)
         row["refine_window_ms"] = timer(lambda: rw.refine(fmap, objs, feats_d, init_d, K_d, options=options,
                                                           target_mask=mask, window=WINDOW), warmup, repeats)
@@ -174,7 +178,8 @@ def _summarise_trace(events: list, top: int) -> dict:
 
 def profile_case(meshes, batch, size, iterations, device, top: int = 15) -> dict:
     """Where one call's time goes: the loop launched without a graph (each kernel's GPU time), one ``refine()``
-    call and one ``Refiner`` call with ``validate=False`` (host API calls, torch operators, wall time)."""
+    call and ``Refiner`` calls with ``validate=False`` and ``validate="device"`` (host API calls, torch operators,
+    wall time)."""
     from torch.profiler import ProfilerActivity, profile
 
     import repose_warp as rw
@@ -191,6 +196,8 @@ def profile_case(meshes, batch, size, iterations, device, top: int = 15) -> dict
         "loop_eager": lambda: eager.run(use_mask=True),
         "refine_call": lambda: rw.refine(fmap, objs, feats_d, init_d, K_d, options=options, target_mask=mask),
         "refiner_novalidate": lambda: graph(fmap, feats_d, init_d, K_d, target_mask=mask, validate=False),
+        "refiner_device_validate": lambda: graph(fmap, feats_d, init_d, K_d, target_mask=mask,
+                                                 validate="device"),
     }
     eager(fmap, feats_d, init_d, K_d, target_mask=mask)
     out = {"batch": batch, "height": size[0], "width": size[1], "iterations": iterations}
@@ -212,7 +219,7 @@ def profile_case(meshes, batch, size, iterations, device, top: int = 15) -> dict
 def print_profile(prof: dict) -> None:
     """Markdown tables of :func:`profile_case`'s result."""
     print(f"# profile: {prof['batch']} objects, {prof['height']}x{prof['width']}, {prof['iterations']} iterations")
-    for name in ("loop_eager", "refine_call", "refiner_novalidate"):
+    for name in ("loop_eager", "refine_call", "refiner_novalidate", "refiner_device_validate"):
         p = prof[name]
         print(f"\n## {name}: wall {p['wall_ms']:.3f} ms (profiled), GPU busy {p['gpu_total_us']:.1f} us in "
               f"{p['gpu_launches']} kernels/copies, {p['launch_calls']} launch calls, {p['torch_op_calls']} torch ops")
@@ -482,7 +489,8 @@ def main(argv=None) -> int:
         cols = ["batch", "height", "width", "pixels_per_object", "render_ms", "iteration_nograph_ms",
                 "loop_nograph_ms", "refine_call_nograph_ms"]
         if device.type == "cuda":
-            cols += ["iteration_graph_ms", "loop_graph_ms", "refine_call_graph_ms", "refiner_novalidate_graph_ms"]
+            cols += ["iteration_graph_ms", "loop_graph_ms", "refine_call_graph_ms", "refiner_novalidate_graph_ms",
+                     "refiner_device_validate_graph_ms"]
         if any("refine_window_ms" in r for r in rows):
             cols += ["refine_window_ms", "rot_err_window_deg"]
         cols += ["rot_err_init_deg", "rot_err_final_deg"]

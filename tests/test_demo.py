@@ -68,3 +68,4 @@ def test_bench_scaling_and_profile_smoke(tmp_path):
                        "--data", data]) == 0
     row = json.loads(prof.read_text())["rows"][0]
     assert row["refine_call"]["torch_op_calls"] > 0 and row["refiner_novalidate"]["wall_ms"] > 0
+    assert row["refiner_device_validate"]["torch_op_calls"] <= row["refine_call"]["torch_op_calls"]

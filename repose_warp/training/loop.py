@@ -51,9 +51,10 @@ def build(config: TrainConfig, rank: int = 0, device: str | None = None):
     return model, train_gen, eval_gen
 
 
-def load_init_weights(model, source: str) -> None:
+def load_init_weights(model, source: str, models_dir: str | None = None) -> None:
     """Copy every weight of a whole model into ``model`` (``TrainConfig.init_weights``): a shipped model's name or a
     ``repose-warp train`` checkpoint. The step gains are left out (training runs with gains of 1 and refits them).
+    ``models_dir``: the LineMOD models folder the source's meshes are read from (default: the data folder).
 
     Raises:
         ValueError: the source's objects (names and vertex counts), width, channels or texture initialisation
@@ -64,7 +65,7 @@ def load_init_weights(model, source: str) -> None:
     if not os.path.isfile(source) and source not in pretrained.available():
         raise ValueError(f"init_weights: {source!r} is neither a file nor a shipped model "
                          f"(available: {', '.join(pretrained.available())})")
-    src = pretrained.load(source, device="cpu")
+    src = pretrained.load(source, device="cpu", models_dir=models_dir)
     mine, theirs = model.architecture(), src.architecture()
     differ = [k for k in ("objects", "channels", "width", "texture_init") if mine[k] != theirs[k]]
     if differ:
@@ -110,7 +111,7 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
     torch.manual_seed(config.seed)
     model, train_gen, eval_gen = build(config, ctx.rank, ctx.device)
     if config.init_weights and not resume:
-        load_init_weights(model, config.init_weights)
+        load_init_weights(model, config.init_weights, config.data or None)
     progress = progress and ctx.is_main
     opt = make_optimizer(model, config.lr, ctx.device)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=config.lr_halve_every, gamma=0.5)
