@@ -339,8 +339,9 @@ def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, devic
     """The whole RePOSE inference on ``frames`` frames in one call: the U-Net once per (H, W) frame (untrained
     weights, bf16 + channels-last on CUDA), then ``objects`` objects per frame refined against windows of its
     features (:meth:`RePOSE.refine_frames`); eager and with the U-Net replayed as a CUDA graph
-    (``RePOSE.unet_graph``, CUDA only); also the U-Net alone and the old per-object call (the U-Net once per
-    object on its own crop)."""
+    (``RePOSE.unet_graph``, CUDA only; then also without host synchronisation: frame indices on the device and
+    ``validate="device"``); also the U-Net alone and the old per-object call (the U-Net once per object on its
+    own crop)."""
     from . import geometry as G
     from .models import RePOSE
 
@@ -371,13 +372,18 @@ def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, devic
             row["unet_graph_ms"] = timer(lambda: model.features(frame), warmup, repeats)
             row["pipeline_graph_ms"] = timer(lambda: model.refine_frames(frame, index, names, poses, Kf, crop=side),
                                              warmup, repeats)
+            # no host synchronisation: the frame indices on the device, the value checks inside the loop
+            index_d = torch.tensor(index, device=device)
+            row["pipeline_graph_device_ms"] = timer(lambda: model.refine_frames(
+                frame, index_d, names, poses, Kf, crop=side, validate="device"), warmup, repeats)
             model.unet_graph = False
         if frames == 1:
             centre = G.project_points(torch.zeros(1, 3, device=device), poses, K)[:, 0]
             Kc = G.crop_intrinsics(K.expand(objects, 3, 3), (centre - side / 2).round())
             crops = torch.rand(objects, 3, side, side, generator=gen).to(device)
             row["per_object_crops_ms"] = timer(lambda: model(crops, names, poses, Kc), warmup, repeats)
-    best = min(row.get("pipeline_graph_ms", row["pipeline_ms"]), row["pipeline_ms"])
+    best = min(row.get("pipeline_graph_device_ms", row["pipeline_ms"]), row.get("pipeline_graph_ms", row["pipeline_ms"]),
+               row["pipeline_ms"])
     row["frames_per_s"] = frames * 1e3 / best
     row["objects_per_s"] = count * 1e3 / best
     return row
@@ -483,7 +489,7 @@ def main(argv=None) -> int:
         cols = ["frames", "objects", "height", "width", "crop", "unet_ms", "pipeline_ms", "frames_per_s",
                 "objects_per_s"]
         if device.type == "cuda":
-            cols[6:6] = ["unet_graph_ms", "pipeline_graph_ms"]
+            cols[6:6] = ["unet_graph_ms", "pipeline_graph_ms", "pipeline_graph_device_ms"]
         cols.append("per_object_crops_ms")
     else:
         cols = ["batch", "height", "width", "pixels_per_object", "render_ms", "iteration_nograph_ms",

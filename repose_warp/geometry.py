@@ -148,10 +148,11 @@ def window_offsets(poses: torch.Tensor, K: torch.Tensor, window: int, height: in
     the image and on multiples of ``align`` pixels. No host synchronisation."""
     with torch.no_grad():
         centre = project_points(poses.new_zeros(poses.shape[0], 1, 3), poses.detach(), K.to(poses.dtype))[:, 0]
-        limit = torch.tensor([(width - window) // align * align, (height - window) // align * align],
-                             device=centre.device, dtype=centre.dtype)
-        corner = torch.nan_to_num((centre - window / 2) / align).round() * align
-        return corner.clamp(min=torch.zeros_like(limit), max=limit).long()
+        corner = (torch.nan_to_num((centre - window / 2) / align).round() * align).clamp(min=0)
+        # the upper limits as Python numbers: a tensor made from them would be a host-to-device copy (a sync)
+        x0 = corner[:, 0].clamp(max=(width - window) // align * align)
+        y0 = corner[:, 1].clamp(max=(height - window) // align * align)
+        return torch.stack([x0, y0], 1).long()
 
 
 def gather_windows(images: torch.Tensor, index: torch.Tensor, offset: torch.Tensor, window: int) -> torch.Tensor:

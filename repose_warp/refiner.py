@@ -74,7 +74,8 @@ class RefineResult:
             before its first rejection, with a pixel rule that includes the silhouette).
         input_errors: (B,) int32 bit mask of the value checks made on the device (``validate="device"``; None
             otherwise): 0 for a valid object, else ``BAD_POSE`` 1, ``BAD_INTRINSICS`` 2, ``BAD_DAMPING`` 4,
-            ``BAD_FEATURE_MAP`` 8, ``BAD_TEXTURE`` 16 (:mod:`repose_warp.kernels.validate`) or'd together. A
+            ``BAD_FEATURE_MAP`` 8, ``BAD_TEXTURE`` 16 (:mod:`repose_warp.kernels.validate`; and
+            ``BAD_FRAME_INDEX`` 32 from :meth:`~repose_warp.models.RePOSE.refine_frames`) or'd together. A
             flagged object keeps its initial pose (every row of ``history``) and is not converged; its other
             records are undefined. :meth:`check_inputs` raises for them.
     """
@@ -120,7 +121,9 @@ INPUT_ERROR_MESSAGES = (  # bit of kernels.validate -> what is wrong, worded lik
     (4, "damping[{b}]: must be finite and >= 0"),
     (8, "feature_map[{b}]: contains NaN or infinite values"),
     (16, "vertex_features of object {b}: contains NaN or infinite values"),
+    (32, "frame_index[{b}]: not the index of one of the frames"),
 )
+BAD_FRAME_INDEX = 32  # RePOSE.refine_frames(validate="device"): the object's frame index is out of range
 
 
 def input_error_message(b: int, code: int) -> str:

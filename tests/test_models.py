@@ -186,6 +186,23 @@ def test_refine_frames_runs_the_unet_once_per_frame_and_refines_crops(rwd):
         model.refine_frames(frames, [0, 2, 1], ["blob"] * 3, poses, K, crop=32)
     with pytest.raises(ValueError, match="crop"):
         model.refine_frames(frames, [0, 0, 1], ["blob"] * 3, poses, K, crop=128)
+    # without host synchronisation: the same poses on valid inputs; a frame index out of range, or a NaN pose,
+    # flags that object alone, which keeps its initial pose, and check_inputs() names it
+    index_d = torch.tensor([0, 0, 1], device=dev)
+    with torch.no_grad():
+        quiet = model.refine_frames(frames, index_d, ["blob"] * 3, poses, K, crop=32, validate="device")
+        assert torch.equal(quiet.poses, out.poses) and quiet.refine.input_errors.tolist() == [0, 0, 0]
+        bad_poses = poses.clone()
+        bad_poses[0, 0, 3] = float("nan")
+        flagged = model.refine_frames(frames, torch.tensor([0, 2, 1], device=dev), ["blob"] * 3, bad_poses, K,
+                                      crop=32, validate="device")
+    assert flagged.refine.input_errors.tolist() == [1, 32, 0]
+    assert torch.equal(flagged.poses[1], poses[1]) and torch.allclose(flagged.poses[2], out.poses[2], atol=1e-6)
+    with pytest.raises(ValueError, match=r"poses_init\[0\].*\(2 objects"):
+        flagged.refine.check_inputs()
+    with torch.no_grad():  # unchecked: an index out of range is clamped, never read out of bounds
+        assert torch.isfinite(model.refine_frames(frames, [0, 5, 1], ["blob"] * 3, poses, K, crop=32,
+                                                  validate=False).poses).all()
     with pytest.raises(ValueError, match="fmap"):  # a feature map of another width than the model's d
         model.refine_features(out.feature_map[2:, ..., :2], out.mask_logits[2:], ["blob"], poses[2:], out.crop_K[2:])
     with pytest.raises(ValueError, match="mask_logits"):

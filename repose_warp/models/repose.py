@@ -10,7 +10,7 @@ from torch import nn
 from ..batch import MeshBatch
 from ..lm import LMOptions
 from ..mesh import Mesh
-from ..refiner import Refiner
+from ..refiner import BAD_FRAME_INDEX, Refiner
 from .damping import LearnedDamping
 from .step_gain import apply_step_gain
 from .texture import TextureNet
@@ -263,7 +263,7 @@ class RePOSE(nn.Module):
 
     def forward(self, images: torch.Tensor, names: list[str], poses_init: torch.Tensor, K: torch.Tensor,
                 iterations: int | None = None, target_mask: torch.Tensor | None = None,
-                mask: str = "soft", features_only: bool = False, validate: bool = True):
+                mask: str = "soft", features_only: bool = False, validate: bool | str = True):
         """Refine ``poses_init`` (B,4,4, object to camera, metres) of the objects ``names`` (B) seen in
         ``images`` (B,3,H,W) float in [0,1] with intrinsics ``K`` (B,3,3, pixels).
 
@@ -283,8 +283,10 @@ class RePOSE(nn.Module):
         ``features_only=True`` returns ``(F_inp, mask_logits)`` without refining (the dense training stage, through
         the same ``forward`` so that DistributedDataParallel sees it).
 
-        ``validate=False`` skips the refiner's value checks of ``poses_init`` and ``K`` (finite, rigid), which
-        wait for the device once per call: for training on the generator's own batches."""
+        ``validate``: the refiner's value checks of its inputs (:meth:`repose_warp.Refiner.__call__`): ``True``
+        on the host (one wait for the device per call), ``"device"`` inside the loop (flags in
+        ``out.refine.input_errors``, no wait; not under autograd), ``False`` skipped (training on the generator's
+        own batches)."""
         self._check_names(names)
         if len(names) != images.shape[0]:
             raise ValueError(f"names: {len(names)} names for {images.shape[0]} images")
@@ -296,7 +298,8 @@ class RePOSE(nn.Module):
 
     def refine_frames(self, frames: torch.Tensor, frame_index, names: list[str], poses_init: torch.Tensor,
                       K: torch.Tensor, crop: int = 256, iterations: int | None = None,
-                      target_mask: torch.Tensor | None = None, mask: str = "soft") -> RePOSEOutput:
+                      target_mask: torch.Tensor | None = None, mask: str = "soft",
+                      validate: bool | str = True) -> RePOSEOutput:
         """Frame-level inference: the U-Net runs once per frame, then every object is refined against a
         ``crop`` x ``crop`` window of its frame's F_inp (and mask), centred on the projection of its initial
         pose's origin and kept inside the frame, with the window's shifted intrinsics.
@@ -306,6 +309,13 @@ class RePOSE(nn.Module):
             frame_index: (B,) int, the frame of each object. names: B object names.
             poses_init: (B,4,4) object to camera (metres). K: (F,3,3) intrinsics of the frames (pixels).
             target_mask: optional (F,H,W) bool masks of the frames (cropped like the features).
+            validate: ``True`` checks ``frame_index`` and the refiner's inputs on the host (host synchronisations,
+                ValueError on bad values); ``"device"`` checks them without synchronising: an object whose
+                frame index lies outside ``[0, F)`` (its window is then taken from the nearest frame) or whose
+                values are bad keeps its initial pose and is flagged in ``out.refine.input_errors``
+                (``BAD_FRAME_INDEX`` 32 besides the refiner's bits; ``out.refine.check_inputs()`` raises);
+                ``False`` skips the value checks (indices are still clamped, never read out of bounds). Pass
+                ``frame_index`` as a tensor on the frames' device to avoid its host-to-device copy.
         Returns: :class:`RePOSEOutput` with the crops' ``feature_map`` / ``mask_logits``, ``crop_K`` and
         ``crop_offsets``. Objects close together share pixels of the one mask head's mask (it marks "the
         object" of a training crop, not which object)."""
@@ -316,8 +326,12 @@ class RePOSE(nn.Module):
         index = torch.as_tensor(frame_index, device=frames.device).long()
         if index.ndim != 1 or index.numel() != len(names):
             raise ValueError(f"frame_index: expected ({len(names)},) indices, one per name")
-        if index.numel() and (int(index.min()) < 0 or int(index.max()) >= F):
+        if validate is True and index.numel() and (int(index.min()) < 0 or int(index.max()) >= F):
             raise ValueError(f"frame_index: indices must lie in [0, {F}), got {index.tolist()}")
+        bad_index = None
+        if validate is not True:  # no synchronisation: clamped for the gathers, flagged with "device"
+            bad_index = (index < 0) | (index >= F)
+            index = index.clamp(0, F - 1)
         if K.shape != (F, 3, 3):
             raise ValueError(f"K: expected ({F}, 3, 3) intrinsics of the frames, got {tuple(K.shape)}")
         from .. import geometry as G
@@ -328,7 +342,12 @@ class RePOSE(nn.Module):
         fmap_c, logits_c = (G.gather_windows(t, index, offset, crop) for t in (fmap, mask_logits))
         mask_c = G.gather_windows(target_mask, index, offset, crop) if target_mask is not None else None
         K_c = G.crop_intrinsics(Kb, offset.to(Kb.dtype))
-        out = self.refine_features(fmap_c, logits_c, names, poses_init, K_c, iterations, mask_c, mask)
+        out = self.refine_features(fmap_c, logits_c, names, poses_init, K_c, iterations, mask_c, mask, validate)
+        if validate == "device" and out.refine is not None:  # an object of no frame keeps its initial pose
+            out.refine.input_errors |= bad_index.to(torch.int32) * BAD_FRAME_INDEX
+            keep = bad_index[:, None, None]
+            out.poses = torch.where(keep, poses_init, out.poses)
+            out.lm_poses = torch.where(keep, poses_init, out.lm_poses)
         out.crop_K, out.crop_offsets = K_c, offset
         return out
 
@@ -340,7 +359,7 @@ class RePOSE(nn.Module):
     def refine_features(self, fmap: torch.Tensor, mask_logits: torch.Tensor, names: list[str],
                         poses_init: torch.Tensor, K: torch.Tensor, iterations: int | None = None,
                         target_mask: torch.Tensor | None = None, mask: str = "soft",
-                        validate: bool = True) -> RePOSEOutput:
+                        validate: bool | str = True) -> RePOSEOutput:
         """The refinement half of :meth:`forward`, from a given F_inp ``fmap`` (B,H,W,d) float32 and mask logits
         (B,H,W) instead of the U-Net's: for features computed once and refined several times, or for ablations
         (e.g. the textures rendered at the ground truth as a perfect U-Net's output: what the loop itself can
