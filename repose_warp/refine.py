@@ -81,6 +81,7 @@ def refine(
     finest_robust: str = LMOptions.finest_robust,
     finest_robust_scale: float = LMOptions.finest_robust_scale,
     window: int | str | None = None,
+    validate: bool | str = True,
 ) -> RefineResult:
     """Refine B object poses so that their rendered features match ``feature_map`` (RePOSE's LM loop).
 
@@ -115,6 +116,10 @@ def refine(
             ``costs`` then cover the window. ``"auto"``: the smallest multiple of 32 pixels that holds every
             object's bounding sphere (``Mesh.radius``) at its initial pose 1.5 times over (one host
             synchronisation). None (the default), or a window not smaller than the image: the whole image.
+        validate: the value checks (finite inputs, rigid poses, the form of ``K``, damping >= 0): ``True`` on the
+            host before refining (one host synchronisation; ValueError); ``"device"`` inside the loop, without
+            synchronising: a bad object keeps its initial pose and is flagged in ``RefineResult.input_errors``
+            (:meth:`RefineResult.check_inputs` raises); ``False`` skipped. See :meth:`Refiner.__call__`.
 
     Returns:
         :class:`RefineResult`. Objects off screen, behind the camera or with an empty mask keep their pose
@@ -122,8 +127,8 @@ def refine(
         ``vertex_features``, ``damping`` or ``poses_init`` requires grad.
 
     Raises:
-        ValueError / TypeError naming the argument: wrong shapes, dtypes, devices, non-finite values,
-        mismatched ``d`` or bad options.
+        ValueError / TypeError naming the argument: wrong shapes, dtypes, devices, non-finite values (with
+        ``validate=True``), mismatched ``d`` or bad options.
     """
     if options is None:
         options = LMOptions(iterations=iterations, damping=0.0 if isinstance(damping, torch.Tensor) else damping,
@@ -160,7 +165,8 @@ def refine(
         refiner = Refiner(batch, (H, W), d, options, differentiable=True, use_graph=False)
     else:
         refiner = _cached_refiner(batch, H, W, d, options, use_graph)
-    return refiner(feature_map, vertex_features, poses_init, K, damping=damping, target_mask=target_mask)
+    return refiner(feature_map, vertex_features, poses_init, K, damping=damping, target_mask=target_mask,
+                   validate=validate)
 
 
 def _auto_window(batch, poses_init, K, B: int) -> int:

@@ -158,6 +158,9 @@ def test_device_validation_flags_the_bad_object_and_refines_the_others(case):
             out.check_inputs()
     with pytest.raises(ValueError, match="validate"):
         refiner(fmap, feats, poses, Ks, validate="later")
+    mesh, _, _, _ = case
+    through_refine = rw.refine(fmap, [mesh] * 4, feats, poses, Ks, iterations=2, validate="device")
+    assert torch.equal(through_refine.poses, checked.poses) and through_refine.input_errors.tolist() == [0] * 4
 
 
 def test_device_validation_accepts_what_the_host_checks_accept(case):
