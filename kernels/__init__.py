@@ -11,5 +11,6 @@ The kernels know nothing of torch: they read and write ``wp.array`` buffers laid
 Modules, in pipeline order: :mod:`.camera` (pose, projection and its Jacobian: the camera model, once),
 :mod:`.pyramid` (coarse-to-fine levels), :mod:`.project`, :mod:`.rasterize`, :mod:`.interpolate`,
 :mod:`.gradient`, :mod:`.robust` (M-estimator weights), :mod:`.normal_eqs` (region rules, residual and Jacobian,
-reduction), :mod:`.solve` (damped solve, trust region, step acceptance, convergence flags).
+reduction), :mod:`.solve` (damped solve, trust region, step acceptance, convergence flags), :mod:`.validate`
+(the inputs' value checks on the device, per object).
 """
