@@ -73,6 +73,7 @@ def test_tiny_staged_training_losses_fall_and_resume(tmp_path):
     for color in OVERLAY_COLORS.values():  # gt, initial, refined contours drawn
         assert (overlays[:68] == color).all(-1).sum() > 20, color
     state = torch.load(run / "last.pt", weights_only=True)
+    assert state["step_gain_fitted"] is True  # the end-of-call fit ran and the checkpoint was written again
     assert state["step"] == 450 and state["stage"] == "refine" and state["architecture"]["objects"] == {
         "cat": summary["model"].meshes["cat"].num_vertices}
     cfg.steps, cfg.eval_samples = 455, 0
@@ -211,3 +212,25 @@ def test_init_weights_start_a_new_run_from_a_whole_model(tmp_path):
         T.load_init_weights(T.build(tiny(tmp_path, width=16, crop=64))[0], source)
     with pytest.raises(ValueError, match="neither a file nor a shipped model"):
         T.load_init_weights(model, "no_such_model")
+
+
+
+def test_a_checkpoint_awaiting_its_gain_fit_says_so(tmp_path, caplog):
+    """A checkpoint written before the end-of-call gain fit (its gains still ones) is flagged, and loading it warns
+    that its poses are the LM's own; one of a run without a fit is not."""
+    from repose_warp import pretrained
+
+    cfg = tiny(tmp_path, stage="features", steps=2, crop=64, image_scale=0.5, eval_samples=0, checkpoint_every=2,
+               calibration_samples=0)
+    T.train(cfg, progress=False)
+    path = tmp_path / "run" / "last.pt"
+    state = torch.load(path, weights_only=True)
+    assert state["step_gain_fitted"] is None
+    with caplog.at_level("WARNING", logger="repose_warp.pretrained"):
+        pretrained.load(str(path), device="cpu", models_dir=str(LINEMOD))
+    assert "step gains" not in caplog.text
+    state["step_gain_fitted"] = False
+    torch.save(state, tmp_path / "pending.pt")
+    with caplog.at_level("WARNING", logger="repose_warp.pretrained"):
+        pretrained.load(str(tmp_path / "pending.pt"), device="cpu", models_dir=str(LINEMOD))
+    assert "before its step gains were fitted" in caplog.text

@@ -161,6 +161,10 @@ def from_checkpoint(path: str, device=None, models_dir: str | None = None):
     state = load_checkpoint(path, map_location="cpu")
     if "architecture" not in state:
         raise ValueError(f"{path}: a checkpoint without the model's architecture (written before 0.3)")
+    if state.get("step_gain_fitted") is False:
+        logger.warning("%s: written before its step gains were fitted (a training call that is still fitting "
+                       "them, or stopped before): its poses are the LM's own; wait for the call to end, or run "
+                       "repose-warp calibrate", path)
     return _build(state["architecture"], state["model"], device, models_dir, str(path), state.get("config", {}))
 
 

@@ -142,13 +142,16 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
         atomic_write_bytes(os.path.join(config.out, "config.json"),
                            json.dumps(dataclasses.asdict(config), indent=1).encode(), overwrite=True)
     net = wrap(model, ctx)  # what the losses call: DDP over the model when distributed
+    # written with each checkpoint: False while the gains are ones awaiting the end-of-call fit, None without one
+    gains_fitted = False if config.calibration_samples > 0 else None
 
     def save(tag):
         if not ctx.is_main:
             return
         save_checkpoint({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                          "step": step, "losses": losses, "config": dataclasses.asdict(config),
-                         "stage": config.stage_at(max(step - 1, 0)), "architecture": model.architecture()},
+                         "stage": config.stage_at(max(step - 1, 0)), "architecture": model.architecture(),
+                         "step_gain_fitted": gains_fitted},
                         os.path.join(config.out, f"{tag}.pt"))
         save_loss_curve(losses, os.path.join(config.out, "loss_curve.png"))
 
@@ -207,6 +210,7 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
         summary["step_gain"] = calibrate(model, None, config.preset, config.calibration_samples, crop=config.crop,
                                          background=config.background, image_scale=config.image_scale,
                                          batch_size=config.batch_size, progress=progress)
+        gains_fitted = True
         save("last")
         model.train()
     if config.eval_samples > 0 and ctx.is_main:
