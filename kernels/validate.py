@@ -10,7 +10,9 @@ caller before the checks):
   with ``fx, fy > 0``;
 * ``BAD_DAMPING`` (4): the Marquardt factor is NaN, infinite or negative;
 * ``BAD_FEATURE_MAP`` (8): the object's feature map has a NaN / infinite value;
-* ``BAD_TEXTURE`` (16): the object's vertex features have a NaN / infinite value.
+* ``BAD_TEXTURE`` (16): the object's vertex features have a NaN / infinite value;
+* ``BAD_FRAME_INDEX`` (32, not set by a kernel): the object's frame index lies outside the frames
+  (:meth:`repose_warp.models.RePOSE.refine_frames`).
 
 The tolerances are those of the host checks (:mod:`repose_warp._checks`), so both paths accept the same inputs.
 :func:`keep_initial_pose` then gives every flagged object its initial pose back.
@@ -23,8 +25,10 @@ BAD_INTRINSICS = wp.constant(2)
 BAD_DAMPING = wp.constant(4)
 BAD_FEATURE_MAP = wp.constant(8)
 BAD_TEXTURE = wp.constant(16)
+BAD_FRAME_INDEX = 32  # set by RePOSE.refine_frames(validate="device") in torch: a frame index out of range
 
-__all__ = ["BAD_POSE", "BAD_INTRINSICS", "BAD_DAMPING", "BAD_FEATURE_MAP", "BAD_TEXTURE", "check_object_inputs",
+__all__ = ["BAD_POSE", "BAD_INTRINSICS", "BAD_DAMPING", "BAD_FEATURE_MAP", "BAD_TEXTURE", "BAD_FRAME_INDEX",
+           "check_object_inputs",
            "check_finite_rows", "keep_initial_pose"]
 
 RIGID_TOLERANCE = wp.constant(1.0e-3)
@@ -34,11 +38,7 @@ BOTTOM_TOLERANCE = wp.constant(1.0e-6)
 @wp.func
 def pose_is_rigid(T: wp.mat44):
     """``T`` is finite and ``[R | t; 0 0 0 1]`` with ``R`` a rotation (the host check's tolerances)."""
-    ok = bool(True)
-    for r in range(4):
-        for c in range(4):
-            if not wp.isfinite(T[r, c]):
-                ok = False
+    ok = wp.isfinite(T)
     if ok:
         R = wp.mat33(T[0, 0], T[0, 1], T[0, 2], T[1, 0], T[1, 1], T[1, 2], T[2, 0], T[2, 1], T[2, 2])
         E = R * wp.transpose(R)
@@ -61,11 +61,7 @@ def pose_is_rigid(T: wp.mat44):
 @wp.func
 def intrinsics_are_pinhole(K: wp.mat33):
     """``K`` is finite and ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` with ``fx, fy > 0``."""
-    ok = bool(True)
-    for r in range(3):
-        for c in range(3):
-            if not wp.isfinite(K[r, c]):
-                ok = False
+    ok = wp.isfinite(K)
     if ok:
         if not (K[0, 0] > 0.0 and K[1, 1] > 0.0):
             ok = False

@@ -382,8 +382,7 @@ def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, devic
             Kc = G.crop_intrinsics(K.expand(objects, 3, 3), (centre - side / 2).round())
             crops = torch.rand(objects, 3, side, side, generator=gen).to(device)
             row["per_object_crops_ms"] = timer(lambda: model(crops, names, poses, Kc), warmup, repeats)
-    best = min(row.get("pipeline_graph_device_ms", row["pipeline_ms"]), row.get("pipeline_graph_ms", row["pipeline_ms"]),
-               row["pipeline_ms"])
+    best = min(row[k] for k in ("pipeline_ms", "pipeline_graph_ms", "pipeline_graph_device_ms") if k in row)
     row["frames_per_s"] = frames * 1e3 / best
     row["objects_per_s"] = count * 1e3 / best
     return row

@@ -115,15 +115,15 @@ class RefineResult:
 
 
 INPUT_ERROR_MESSAGES = (  # bit of kernels.validate -> what is wrong, worded like the host checks
-    (1, "poses_init[{b}]: contains NaN or infinite values, or is not a rigid transform [R | t; 0 0 0 1] with R "
-        "a rotation"),
-    (2, "K[{b}]: contains NaN or infinite values, or is not [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0"),
-    (4, "damping[{b}]: must be finite and >= 0"),
-    (8, "feature_map[{b}]: contains NaN or infinite values"),
-    (16, "vertex_features of object {b}: contains NaN or infinite values"),
-    (32, "frame_index[{b}]: not the index of one of the frames"),
+    (int(validate.BAD_POSE), "poses_init[{b}]: contains NaN or infinite values, or is not a rigid transform "
+                             "[R | t; 0 0 0 1] with R a rotation"),
+    (int(validate.BAD_INTRINSICS), "K[{b}]: contains NaN or infinite values, or is not [[fx, s, cx], [0, fy, cy], "
+                                   "[0, 0, 1]] with fx, fy > 0"),
+    (int(validate.BAD_DAMPING), "damping[{b}]: must be finite and >= 0"),
+    (int(validate.BAD_FEATURE_MAP), "feature_map[{b}]: contains NaN or infinite values"),
+    (int(validate.BAD_TEXTURE), "vertex_features of object {b}: contains NaN or infinite values"),
+    (validate.BAD_FRAME_INDEX, "frame_index[{b}]: not the index of one of the frames"),
 )
-BAD_FRAME_INDEX = 32  # RePOSE.refine_frames(validate="device"): the object's frame index is out of range
 
 
 def input_error_message(b: int, code: int) -> str:

@@ -8,9 +8,10 @@ import torch
 from torch import nn
 
 from ..batch import MeshBatch
+from ..kernels.validate import BAD_FRAME_INDEX
 from ..lm import LMOptions
 from ..mesh import Mesh
-from ..refiner import BAD_FRAME_INDEX, Refiner
+from ..refiner import Refiner
 from .damping import LearnedDamping
 from .step_gain import apply_step_gain
 from .texture import TextureNet
