@@ -9,7 +9,8 @@ The kernels know nothing of torch: they read and write ``wp.array`` buffers laid
   ``vertex_object`` give the object each face / vertex belongs to.
 
 Modules, in pipeline order: :mod:`.camera` (pose, projection and its Jacobian: the camera model, once),
-:mod:`.pyramid` (coarse-to-fine levels), :mod:`.project`, :mod:`.rasterize`, :mod:`.interpolate`,
+:mod:`.pyramid` (coarse-to-fine levels), :mod:`.project`, :mod:`.bounds` (per-object pixel rectangles),
+:mod:`.rasterize`, :mod:`.interpolate`,
 :mod:`.gradient`, :mod:`.robust` (M-estimator weights), :mod:`.normal_eqs` (region rules, residual and Jacobian,
 reduction), :mod:`.solve` (damped solve, trust region, step acceptance, convergence flags), :mod:`.validate`
 (the inputs' value checks on the device, per object).

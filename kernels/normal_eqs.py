@@ -24,19 +24,30 @@ Robust weights (:mod:`.robust`): each selected pixel's terms are weighted by ``w
 least squares), and its robust cost ``c(|e|)`` (``|e|^2`` for plain least squares) is summed.
 
 Per object the reduction writes a ``NORMAL_EQ_SIZE``-vector laid out as ``[H upper triangle (HESSIAN_SIZE
-entries, row-major; slot of (r, q) from hessian_slot) | g (6) | cost | count | informative | image cost | image
-count]``: ``H = sum w J^T J``, ``g = sum w J^T e``, ``cost = sum c(|e|)``, the number of selected pixels, the number
-of informative ones (interior pixels, away from the silhouette, whose image gradient norm over all channels
-exceeds ``min_gradient``: the texture's own information), and the robust cost summed
-over every pixel of the object's image (inside the target mask when one is used) with their number. The image
-cost is what step control compares between poses: unlike the selected pixels, that pixel set does not move
-with the pose, so a pose cannot lower it by rendering fewer pixels.
+entries, row-major; slot of (r, q) from hessian_slot) | g (6) | cost | count | informative]``: ``H = sum w J^T
+J``, ``g = sum w J^T e``, ``cost = sum c(|e|)``, the number of selected pixels and the number of informative ones
+(interior pixels, away from the silhouette, whose image gradient norm over all channels exceeds
+``min_gradient``: the texture's own information).
+
+Beside it, in float64, the *image cost* ``(sum, count)``: the robust cost summed over every pixel of the object's
+image (inside the target mask when one is used), and their number. It is what step control compares between
+poses: unlike the selected pixels, that pixel set does not move with the pose, so a pose cannot lower it by
+rendering fewer pixels.
+
+The reduction visits only the pixels of the render's rectangle (:mod:`.bounds`) grown by one pixel, which holds
+every pixel a region rule can select. The image cost is split the same way: a pixel the render does not cover
+has ``e = F_inp`` whatever the pose, so its cost ``c(|F_inp|)`` is summed once per call over the whole image
+(:func:`make_image_baseline_kernel`, the *baseline*, which also counts the pixels), and the reduction adds, for each
+covered pixel, ``c(|e|) - c(|F_inp|)``: the same sum, over the pixels the pose changes. Both are summed in
+float64, so that the baseline cancels to float64 rounding: near convergence the image cost is far smaller than
+the baseline.
 """
 
 import functools
 
 import warp as wp
 
+from .bounds import rect_area, rect_dilate, rect_pixel
 from .gradient import image_gradient
 from .camera import object_to_camera, pose_translation, projection_pose_jacobian, vec6
 from .robust import robust_weight_cost
@@ -51,15 +62,15 @@ GRADIENT_OFFSET = wp.constant(21)  # g = J^T e, 6 entries
 COST_INDEX = wp.constant(27)  # sum |e|^2
 COUNT_INDEX = wp.constant(28)  # selected pixels
 INFORMATIVE_INDEX = wp.constant(29)  # selected pixels with a non-vanishing image gradient
-IMAGE_COST_INDEX = wp.constant(30)  # sum c(|e|) over every pixel of the image (inside the target mask if used)
-IMAGE_COUNT_INDEX = wp.constant(31)  # the pixels of that sum
-NORMAL_EQ_SIZE = 32
-vec32 = wp.types.vector(length=NORMAL_EQ_SIZE, dtype=wp.float32)
+NORMAL_EQ_SIZE = 30
+neq_vector = wp.types.vector(length=NORMAL_EQ_SIZE, dtype=wp.float32)
+IMAGE_COST_SIZE = 2  # (sum c(|e|) over every pixel of the image, inside the target mask if used; those pixels)
 
 __all__ = ["REGION_MASK", "REGION_MASK_RING", "REGION_INTERIOR", "HESSIAN_SIZE", "GRADIENT_OFFSET", "COST_INDEX",
-           "COUNT_INDEX", "INFORMATIVE_INDEX", "IMAGE_COST_INDEX", "IMAGE_COUNT_INDEX", "NORMAL_EQ_SIZE", "vec32", "vec6", "hessian_slot", "select_pixel", "pixel_pose_jacobian",
+           "COUNT_INDEX", "INFORMATIVE_INDEX", "NORMAL_EQ_SIZE", "IMAGE_COST_SIZE", "neq_vector", "vec6",
+           "hessian_slot", "select_pixel", "pixel_pose_jacobian",
            "channel_terms", "pixel_jacobians", "reduction_threads",
-           "make_normal_equations_kernel"]
+           "make_normal_equations_kernel", "make_image_baseline_kernel"]
 
 
 @wp.func
@@ -229,17 +240,75 @@ def reduction_threads(pixels: int, block: int, pixels_per_thread: int) -> int:
     return -(-pixels // span) * block
 
 
+@wp.func
+def image_cost_term(target: wp.array2d(dtype=float), i: int, channels: int, robust: int, robust_scale: float):
+    """``c(|F_inp|)`` at flat pixel ``i``: its image cost where nothing is rendered (the render is 0 there)."""
+    r2 = float(0.0)
+    for c in range(channels):
+        r2 += target[i, c] * target[i, c]
+    w, cost = robust_weight_cost(r2, robust, robust_scale)
+    return cost
+
+
+@functools.lru_cache(maxsize=None)
+def make_image_baseline_kernel(channels: int, pixels_per_thread: int = 1):
+    """Kernel summing the image cost of an empty render, ``sum c(|F_inp|)``, and the number of pixels (inside
+    the target mask when used) per object, in float64, and adding both into every row of ``rows`` (``(R, B,
+    IMAGE_COST_SIZE)`` float64: the image costs a level's reductions accumulate into, zeroed first).
+
+    Launch like :func:`make_normal_equations_kernel` (``dim = B * threads``, ``block_dim = block``). Once per
+    call and level: the target does not change during the loop."""
+
+    @wp.kernel(module="unique")
+    def image_baseline(
+        target: wp.array2d(dtype=float),
+        target_mask: wp.array(dtype=wp.uint8),
+        use_target_mask: int,
+        pixels: int,
+        threads_per_object: int,
+        block: int,
+        robust: int,
+        robust_scale: float,
+        rows: wp.array3d(dtype=wp.float64),
+    ):
+        tid = wp.tid()
+        b = tid // threads_per_object
+        t = tid - b * threads_per_object
+        lane = t % block
+        first = (t - lane) * wp.static(pixels_per_thread) + lane
+        cost = wp.float64(0.0)
+        count = wp.float64(0.0)
+        for k in range(wp.static(pixels_per_thread)):
+            p = first + k * block
+            if p < pixels:
+                i = b * pixels + p
+                if use_target_mask == 0 or target_mask[i] != wp.uint8(0):
+                    cost += wp.float64(image_cost_term(target, i, wp.static(channels), robust, robust_scale))
+                    count += wp.float64(1.0)
+        cost_sum = wp.tile_sum(wp.tile(cost))
+        count_sum = wp.tile_sum(wp.tile(count))
+        if t % wp.block_dim() == 0:  # one thread of each launched block (on the CPU a block is one thread)
+            for r in range(rows.shape[0]):
+                wp.atomic_add(rows, r, b, 0, cost_sum[0])
+                wp.atomic_add(rows, r, b, 1, count_sum[0])
+
+    return image_baseline
+
+
 @functools.lru_cache(maxsize=None)
 def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1):
     """Kernel reducing per-object normal equations for feature width ``channels`` (unrolled at compile time).
 
     Launch with ``dim = B * threads`` and ``block_dim = block``, where ``threads`` is
-    :func:`reduction_threads` ``(H * W, block, pixels_per_thread)``. Block ``k`` of an object covers its pixels
-    ``[k * block * pixels_per_thread, (k + 1) * block * pixels_per_thread)``; each thread adds
-    ``pixels_per_thread`` pixels, ``block`` apart (neighbouring threads read neighbouring pixels), in registers,
-    then the block sums its vectors in shared memory (``wp.tile_sum``) and adds them to ``normal_eqs[b]`` with
-    one atomic per entry: the shared-memory reduction, the costly part, runs once per ``pixels_per_thread``
-    pixels. ``normal_eqs`` must be zeroed first.
+    :func:`reduction_threads` ``(H * W, block, pixels_per_thread)``. The pixels visited are those of the render's
+    rectangle ``rects[b]`` grown by one pixel (:mod:`.bounds`), numbered row-major: block ``k`` of an object covers
+    its pixels ``[k * block * pixels_per_thread, (k + 1) * block * pixels_per_thread)`` (blocks past the
+    rectangle return at once); each thread adds ``pixels_per_thread`` pixels, ``block`` apart (neighbouring
+    threads read neighbouring pixels), in registers, then the block sums its vectors in shared memory
+    (``wp.tile_sum``) and adds them to ``normal_eqs[b]`` with one atomic per entry: the shared-memory reduction,
+    the costly part, runs once per ``pixels_per_thread`` pixels. ``normal_eqs`` must be zeroed first, and
+    ``image_cost`` ((B, IMAGE_COST_SIZE) float64) hold the image baseline (:func:`make_image_baseline_kernel`):
+    the reduction adds the covered pixels' change of the image cost.
     """
 
     @wp.kernel(module="unique")
@@ -253,6 +322,7 @@ def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1):
         target: wp.array2d(dtype=float),
         poses: wp.array(dtype=wp.mat44),
         intrinsics: wp.array(dtype=wp.mat33),
+        rects: wp.array(dtype=wp.vec4i),
         height: int,
         width: int,
         replicate_border: int,
@@ -261,26 +331,36 @@ def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1):
         robust: int,
         robust_scale: float,
         min_gradient: float,
-        normal_eqs: wp.array(dtype=vec32),
+        normal_eqs: wp.array(dtype=neq_vector),
+        image_cost: wp.array2d(dtype=wp.float64),
     ):
         tid = wp.tid()
         b = tid // threads_per_object
         t = tid - b * threads_per_object
         lane = t % block
-        first = (t - lane) * wp.static(pixels_per_thread) + lane
-        out = vec32()
+        start = (t - lane) * wp.static(pixels_per_thread)  # the block's first pixel of the rectangle
+        # a ring pixel (REGION_MASK_RING) lies one pixel outside the rendered pixels
+        rect = rect_dilate(rects[b], 1, height, width)
+        area = rect_area(rect)
+        if start >= area:
+            return  # the whole block is past the rectangle (uniform over the block, before its tile sum)
+        first = start + lane
+        out = neq_vector()
+        cost_change = wp.float64(0.0)
         for k in range(wp.static(pixels_per_thread)):
-            p = first + k * block
-            if p < height * width:
+            n = first + k * block
+            if n < area:
+                p = rect_pixel(rect, n, width)
                 i = b * height * width + p
-                if use_target_mask == 0 or target_mask[i] != wp.uint8(0):
+                if face_id[i] >= 0 and (use_target_mask == 0 or target_mask[i] != wp.uint8(0)):
+                    # the image cost's change where the render covers the pixel (elsewhere e = F_inp: baseline)
                     r2_image = float(0.0)
                     for c in range(wp.static(channels)):
                         e_image = target[i, c] - rendered[i, c]
                         r2_image += e_image * e_image
                     w_image, cost_image = robust_weight_cost(r2_image, robust, robust_scale)
-                    out[IMAGE_COST_INDEX] += cost_image
-                    out[IMAGE_COUNT_INDEX] += 1.0
+                    cost_change += wp.float64(cost_image) - wp.float64(
+                        image_cost_term(target, i, wp.static(channels), robust, robust_scale))
                 ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, points_obj, poses,
                                                  intrinsics, b, p, height, width)
                 if ok:
@@ -319,5 +399,8 @@ def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1):
                             out[INFORMATIVE_INDEX] += 1.0
         block_sum = wp.tile_sum(wp.tile(out, preserve_type=True))
         wp.tile_atomic_add(normal_eqs, block_sum, offset=b)
+        change_sum = wp.tile_sum(wp.tile(cost_change))
+        if t % wp.block_dim() == 0:  # one thread of each launched block (on the CPU a block is one thread)
+            wp.atomic_add(image_cost, b, 0, change_sum[0])
 
     return accumulate_normal_equations

@@ -5,9 +5,10 @@ Two passes:
 1. :func:`rasterize_faces` - one thread per face; every pixel centre inside the projected triangle gets an
    ``atomic_min`` of a packed 64-bit key ``(quantised depth << 32) | face``: nearest face wins, ties go to the
    lower face index, so the result is deterministic.
-2. :func:`resolve_pixels` - one thread per pixel; decodes the winning face, recomputes exact
-   perspective-correct barycentrics and depth in float32 from the projected vertices, and interpolates the
-   per-vertex features and object-frame points there (:mod:`.interpolate`), in the same launch.
+2. :func:`resolve_pixels` - threads over each object's pixel rectangle (:mod:`.bounds`; the whole image for an
+   unbounded render); decodes the winning face, recomputes exact perspective-correct barycentrics and depth in
+   float32 from the projected vertices, and interpolates the per-vertex features and object-frame points there
+   (:mod:`.interpolate`), in the same launch.
 
 Near plane: a triangle with any vertex at ``z < near`` is discarded whole (not clipped). Objects behind the
 camera therefore render empty instead of wrapping around. A triangle's pixel bounding box is clamped to the image
@@ -17,12 +18,20 @@ cannot overflow it.
 
 import warp as wp
 
+from .bounds import rect_area, rect_pixel, rect_union
 from .interpolate import background_pixel, interpolate_pixel
 
 EMPTY_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
 DEPTH_QUANTUM = wp.constant(1048576.0)  # key units per metre (~1 um); depths are clamped below 2000 m
 MAX_KEY_DEPTH = wp.constant(2000.0)
 INSIDE_EPS = wp.constant(1.0e-6)  # tolerance on normalised edge functions, keeps shared edges watertight
+RESOLVE_PIXELS_PER_THREAD = 4  # pixels of its rectangle each thread of resolve_pixels / clear_depth_keys visits
+
+
+def pixel_threads(pixels: int) -> int:
+    """Threads per object of :func:`resolve_pixels` and :func:`clear_depth_keys` for ``H * W`` pixels: with
+    :data:`RESOLVE_PIXELS_PER_THREAD` pixels each they cover the whole image, the largest rectangle."""
+    return -(-pixels // RESOLVE_PIXELS_PER_THREAD)
 
 
 @wp.func
@@ -41,9 +50,19 @@ def screen_weights(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, px: float, py: float, 
 
 
 @wp.kernel
-def clear_depth_keys(depth_keys: wp.array(dtype=wp.int64)):
-    i = wp.tid()
-    depth_keys[i] = EMPTY_KEY
+def clear_depth_keys(depth_keys: wp.array(dtype=wp.int64), rects: wp.array(dtype=wp.vec4i),
+                     threads_per_object: int, height: int, width: int):
+    """Empty the z-buffer over each object's rectangle ``rects[b]`` (where the last render wrote its keys);
+    launch dim = ``B * threads_per_object`` (:func:`pixel_threads`)."""
+    tid = wp.tid()
+    b = tid // threads_per_object
+    t = tid - b * threads_per_object
+    r = rects[b]
+    area = rect_area(r)
+    for k in range(wp.static(RESOLVE_PIXELS_PER_THREAD)):
+        q = t + k * threads_per_object
+        if q < area:
+            depth_keys[b * height * width + rect_pixel(r, q, width)] = EMPTY_KEY
 
 
 @wp.kernel
@@ -91,15 +110,16 @@ def rasterize_faces(
                 wp.atomic_min(depth_keys, base + y * width + x, key)
 
 
-@wp.kernel
-def resolve_pixels(
+@wp.func
+def resolve_pixel(
+    i: int,
+    x: int,
+    y: int,
     depth_keys: wp.array(dtype=wp.int64),
     faces: wp.array(dtype=wp.vec3i),
     vertices_px: wp.array(dtype=wp.vec3),
     vertex_features: wp.array2d(dtype=float),
     vertices: wp.array(dtype=wp.vec3),
-    height: int,
-    width: int,
     reset_keys: int,
     channels: int,
     background: float,
@@ -109,17 +129,7 @@ def resolve_pixels(
     pixel_features: wp.array2d(dtype=float),
     pixel_points: wp.array2d(dtype=float),
 ):
-    """Per pixel: winning face (``-1`` = background), perspective-correct barycentrics, depth (metres), and
-    the interpolated features (width ``channels``) and object-frame surface point.
-
-    Barycentrics ``b_k = (l_k / z_k) / sum_j (l_j / z_j)`` from the screen-space weights ``l_k``; depth
-    ``z = sum_k b_k z_k``. Background pixels get ``bary = 0``, ``depth = 0``, ``background`` features and a
-    zero point. Differentiable in the projected vertices (through the barycentrics) and in
-    ``vertex_features``. With ``reset_keys`` the
-    z-buffer is cleared behind the read, ready for the next render (saves :func:`clear_depth_keys`; not under
-    Warp's tape, whose adjoint replay reads the keys again).
-    """
-    i = wp.tid()
+    """Resolve flat pixel ``i`` (column ``x``, row ``y`` of its image): see :func:`resolve_pixels`."""
     key = depth_keys[i]
     if reset_keys != 0:
         depth_keys[i] = EMPTY_KEY
@@ -134,9 +144,7 @@ def resolve_pixels(
     p0 = vertices_px[tri[0]]
     p1 = vertices_px[tri[1]]
     p2 = vertices_px[tri[2]]
-    px = float(i % width)
-    py = float((i // width) % height)
-    l = screen_weights(p0, p1, p2, px, py, 1.0 / edge_function(p0, p1, p2[0], p2[1]))
+    l = screen_weights(p0, p1, p2, float(x), float(y), 1.0 / edge_function(p0, p1, p2[0], p2[1]))
     q0 = l[0] / p0[2]
     q1 = l[1] / p1[2]
     q2 = l[2] / p2[2]
@@ -146,3 +154,53 @@ def resolve_pixels(
     bary[i] = w
     depth[i] = w[0] * p0[2] + w[1] * p1[2] + w[2] * p2[2]
     interpolate_pixel(i, tri, w, vertex_features, vertices, channels, pixel_features, pixel_points)
+
+
+@wp.kernel
+def resolve_pixels(
+    depth_keys: wp.array(dtype=wp.int64),
+    faces: wp.array(dtype=wp.vec3i),
+    vertices_px: wp.array(dtype=wp.vec3),
+    vertex_features: wp.array2d(dtype=float),
+    vertices: wp.array(dtype=wp.vec3),
+    rects: wp.array(dtype=wp.vec4i),
+    previous_rects: wp.array(dtype=wp.vec4i),
+    threads_per_object: int,
+    height: int,
+    width: int,
+    reset_keys: int,
+    channels: int,
+    background: float,
+    face_id: wp.array(dtype=wp.int32),
+    bary: wp.array(dtype=wp.vec3),
+    depth: wp.array(dtype=float),
+    pixel_features: wp.array2d(dtype=float),
+    pixel_points: wp.array2d(dtype=float),
+):
+    """Per pixel of the rectangle holding ``rects[b]`` and ``previous_rects[b]`` (launch dim = ``B *
+    threads_per_object``, :func:`pixel_threads`; full-image rectangles resolve the whole image): winning face
+    (``-1`` = background), perspective-correct barycentrics, depth (metres), and the interpolated features (width
+    ``channels``) and object-frame surface point.
+
+    Barycentrics ``b_k = (l_k / z_k) / sum_j (l_j / z_j)`` from the screen-space weights ``l_k``; depth
+    ``z = sum_k b_k z_k``. Background pixels get ``bary = 0``, ``depth = 0``, ``background`` features and a
+    zero point. Differentiable in the projected vertices (through the barycentrics) and in
+    ``vertex_features``. With ``reset_keys`` the
+    z-buffer is cleared behind the read, ready for the next render (saves :func:`clear_depth_keys`; not under
+    Warp's tape, whose adjoint replay reads the keys again).
+
+    Pixels outside both rectangles are not written: a bounded render relies on them holding the background
+    already (the previous render's rectangle is rewritten, so they do by induction; see :mod:`.bounds`).
+    """
+    tid = wp.tid()
+    b = tid // threads_per_object
+    t = tid - b * threads_per_object
+    r = rect_union(rects[b], previous_rects[b])
+    area = rect_area(r)
+    for k in range(wp.static(RESOLVE_PIXELS_PER_THREAD)):
+        q = t + k * threads_per_object
+        if q < area:
+            p = rect_pixel(r, q, width)
+            resolve_pixel(b * height * width + p, p % width, p // width, depth_keys, faces, vertices_px,
+                          vertex_features, vertices, reset_keys, channels, background, face_id, bary, depth,
+                          pixel_features, pixel_points)

@@ -26,9 +26,7 @@ SINGULAR leave the pose as it is.
 
 import warp as wp
 
-from .normal_eqs import (
-    COUNT_INDEX, GRADIENT_OFFSET, IMAGE_COST_INDEX, IMAGE_COUNT_INDEX, INFORMATIVE_INDEX, hessian_slot, vec32,
-)
+from .normal_eqs import COUNT_INDEX, GRADIENT_OFFSET, INFORMATIVE_INDEX, hessian_slot, neq_vector
 
 STEP_OK = wp.constant(0)
 STEP_EMPTY = wp.constant(1)
@@ -38,7 +36,7 @@ PIVOT_MIN = wp.constant(1.0e-6)  # on the Jacobi-scaled system, whose diagonal i
 
 
 @wp.func
-def unpack_hessian(n: vec32):
+def unpack_hessian(n: neq_vector):
     H = wp.spatial_matrix()
     for r in range(6):
         for q in range(6):
@@ -133,7 +131,7 @@ def apply_increment(T: wp.mat44, omega: wp.vec3, tau: wp.vec3):
 
 
 @wp.func
-def damped_step(n: vec32, lam: float, min_pixels: float, min_rcond: float):
+def damped_step(n: neq_vector, lam: float, min_pixels: float, min_rcond: float):
     """``(xi, status)``: the Marquardt step of one object's normal equations (zero unless ``STEP_OK``)."""
     xi = wp.spatial_vector()
     code = STEP_OK
@@ -175,7 +173,7 @@ def damped_step(n: vec32, lam: float, min_pixels: float, min_rcond: float):
 
 @wp.kernel
 def solve_step(
-    normal_eqs: wp.array(dtype=vec32),
+    normal_eqs: wp.array(dtype=neq_vector),
     damping: wp.array(dtype=float),
     min_pixels: float,
     min_rcond: float,
@@ -225,15 +223,18 @@ def solve_step(
 
 
 @wp.func
-def image_cost(n: vec32):
-    """Mean robust cost over the object's whole image (see :mod:`.normal_eqs`): the objective of step control."""
-    return n[IMAGE_COST_INDEX] / wp.max(n[IMAGE_COUNT_INDEX], 1.0)
+def image_cost(costs: wp.array2d(dtype=wp.float64), b: int):
+    """Mean robust cost over object ``b``'s whole image, float64, from its ``(sum, count)`` row (see
+    :mod:`.normal_eqs`): the objective of step control."""
+    return costs[b, 0] / wp.max(costs[b, 1], wp.float64(1.0))
 
 
 @wp.kernel
 def accept_step(
-    current: wp.array(dtype=vec32),
-    candidate: wp.array(dtype=vec32),
+    current: wp.array(dtype=neq_vector),
+    candidate: wp.array(dtype=neq_vector),
+    current_cost: wp.array2d(dtype=wp.float64),
+    candidate_cost: wp.array2d(dtype=wp.float64),
     poses_in: wp.array(dtype=wp.mat44),
     candidates: wp.array(dtype=wp.mat44),
     damping_in: wp.array(dtype=float),
@@ -244,11 +245,12 @@ def accept_step(
     damping_min: float,
     damping_max: float,
     poses_out: wp.array(dtype=wp.mat44),
-    current_out: wp.array(dtype=vec32),
+    current_out: wp.array(dtype=neq_vector),
+    cost_out: wp.array2d(dtype=wp.float64),
     damping_out: wp.array(dtype=float),
     accepted: wp.array(dtype=wp.int32),
 ):
-    """Keep or take each object's candidate (one thread per object).
+    """Keep or take each object's candidate (one thread per object), with its normal equations and image cost.
 
     A step that was taken (``STEP_OK`` / ``STEP_CLIPPED``) is accepted when ``step_control == 0`` (plain
     Gauss-Newton, damping unchanged), or when the candidate has at least ``min_pixels`` selected pixels and a
@@ -267,7 +269,7 @@ def accept_step(
             take = 1
         else:
             cand = candidate[b]
-            if cand[COUNT_INDEX] >= min_pixels and image_cost(cand) < image_cost(current[b]):
+            if cand[COUNT_INDEX] >= min_pixels and image_cost(candidate_cost, b) < image_cost(current_cost, b):
                 take = 1
                 new_lam = wp.max(lam / damping_factor, damping_min)
             else:
@@ -275,9 +277,13 @@ def accept_step(
     if take == 1:
         poses_out[b] = candidates[b]
         current_out[b] = candidate[b]
+        for k in range(2):
+            cost_out[b, k] = candidate_cost[b, k]
     else:
         poses_out[b] = poses_in[b]
         current_out[b] = current[b]
+        for k in range(2):
+            cost_out[b, k] = current_cost[b, k]
     damping_out[b] = new_lam
     accepted[b] = take
 
@@ -289,8 +295,8 @@ def convergence_flags(
     accepted: wp.array(dtype=wp.int32),
     accepted_before: wp.array(dtype=wp.int32),
     has_before: int,
-    current_in: wp.array(dtype=vec32),
-    current_out: wp.array(dtype=vec32),
+    cost_in: wp.array2d(dtype=wp.float64),
+    cost_out: wp.array2d(dtype=wp.float64),
     poses_in: wp.array(dtype=wp.mat44),
     converge_rotation: float,
     converge_translation: float,
@@ -308,8 +314,8 @@ def convergence_flags(
     depth = wp.abs(poses_in[b][2, 3])
     small_step = (wp.length(wp.vec3(step[0], step[1], step[2])) < converge_rotation
                   and wp.length(wp.vec3(step[3], step[4], step[5])) < converge_translation * depth)
-    before = image_cost(current_in[b])
-    change = wp.abs(before - image_cost(current_out[b])) / wp.max(wp.abs(before), 1.0e-30)
+    before = image_cost(cost_in, b)
+    change = float(wp.abs(before - image_cost(cost_out, b)) / wp.max(wp.abs(before), wp.float64(1.0e-30)))
     small_change = accepted[b] != 0 and change < converge_cost
     stuck = has_before != 0 and accepted[b] == 0 and accepted_before[b] == 0
     flag = int(0)

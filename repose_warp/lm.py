@@ -329,15 +329,13 @@ def pyramid_levels(iterations: int, pyramid: tuple, split: str = "finest_half") 
 class NormalEquations(NamedTuple):
     """Reduced normal equations of B objects (float64): ``H`` (B, 6, 6), ``g`` (B, 6), ``cost`` (B,) the sum of
     robust costs (squared residuals for plain least squares), ``count`` (B,) int64 selected pixels,
-    ``informative`` (B,) int64 selected pixels with a non-vanishing image gradient, ``image_cost`` (B,) the mean
-    robust cost over the whole image (step control's objective)."""
+    ``informative`` (B,) int64 selected pixels with a non-vanishing image gradient."""
 
     H: torch.Tensor
     g: torch.Tensor
     cost: torch.Tensor
     count: torch.Tensor
     informative: torch.Tensor
-    image_cost: torch.Tensor
 
 
 def unpack_normal_equations(neq: torch.Tensor) -> NormalEquations:
@@ -349,7 +347,7 @@ def unpack_normal_equations(neq: torch.Tensor) -> NormalEquations:
     H[..., iu[0], iu[1]] = n[..., : int(_neq.HESSIAN_SIZE)]
     H = H + torch.triu(H, 1).transpose(-1, -2)
     return NormalEquations(H=H, g=n[..., g0 : g0 + 6], cost=n[..., c], count=n[..., k].round().long(),
-                           informative=n[..., int(_neq.INFORMATIVE_INDEX)].round().long(), image_cost=image_cost(n))
+                           informative=n[..., int(_neq.INFORMATIVE_INDEX)].round().long())
 
 
 def residual_and_count(neq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -358,7 +356,8 @@ def residual_and_count(neq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return neq[..., int(_neq.COST_INDEX)] / count.clamp(min=1), count.round().to(torch.int64)
 
 
-def image_cost(neq: torch.Tensor) -> torch.Tensor:
+def mean_image_cost(costs: torch.Tensor) -> torch.Tensor:
     """Mean robust cost over each object's whole image (inside the target mask if used): step control's
-    objective, from the reduced vectors."""
-    return neq[..., int(_neq.IMAGE_COST_INDEX)] / neq[..., int(_neq.IMAGE_COUNT_INDEX)].clamp(min=1)
+    objective, float64, from (..., 2) image cost rows ``(sum, pixel count)`` (:mod:`repose_warp.kernels.normal_eqs`;
+    the sum's float64 rounding can leave a converged cost a hair below zero: clamped at 0)."""
+    return (costs[..., 0] / costs[..., 1].clamp(min=1)).clamp(min=0)

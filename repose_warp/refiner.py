@@ -32,7 +32,8 @@ from ._warp import DeviceArray, on_stream, torch_stream, warp_session, wp_device
 from .batch import MeshBatch
 from .kernels import normal_eqs, pyramid, solve, validate
 from .kernels.solve import STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR
-from .lm import LMOptions, NormalEquations, image_cost, pyramid_levels, residual_and_count, unpack_normal_equations
+from .lm import (LMOptions, NormalEquations, mean_image_cost, pyramid_levels, residual_and_count,
+                 unpack_normal_equations)
 from .render import RenderBuffers
 
 logger = logging.getLogger("repose_warp.refine")
@@ -170,9 +171,12 @@ class IterationBuffers:
     pose_in: wp.array  # (B,) mat44, history[i]
     candidate: wp.array  # (B,) mat44, the pose the step proposes
     pose_out: wp.array  # (B,) mat44, history[i + 1]
-    current_in: wp.array  # (B,) vec32, normal equations at history[i]
-    reduced: wp.array  # (B,) vec32, normal equations at the candidate
-    current_out: wp.array  # (B,) vec32, normal equations at history[i + 1]
+    current_in: wp.array  # (B,) neq_vector, normal equations at history[i]
+    reduced: wp.array  # (B,) neq_vector, normal equations at the candidate
+    current_out: wp.array  # (B,) neq_vector, normal equations at history[i + 1]
+    cost_in: wp.array  # (B, 2) float64 image cost (sum, count) at history[i]
+    cost_reduced: wp.array  # (B, 2) float64, at the candidate
+    cost_out: wp.array  # (B, 2) float64, at history[i + 1]
     damping_in: wp.array  # (B,) float
     damping_out: wp.array  # (B,) float
     steps: wp.array  # (B,) spatial_vector
@@ -244,7 +248,8 @@ class _Level:
             grad = None if self.candidates_grad is None else self.candidates_grad[k]
             return wp_view(self.candidates[k], wp.mat44, grad)
 
-        works = [RenderBuffers(batch, self.height, self.width, d, diff) for _ in range(T + 1 if diff else 1)]
+        works = [RenderBuffers(batch, self.height, self.width, d, diff, bounded=True)
+                 for _ in range(T + 1 if diff else 1)]
         # rows of the refiner's buffers (Refiner._allocate_records): the level's first row of accumulated normal
         # equations (at its initial pose, then one per candidate) and of damping (before each iteration, then
         # after the last) is start + index; the kept normal equations after each iteration start at kept
@@ -252,15 +257,21 @@ class _Level:
         kept = r.kept_rows + start
         self.initial_work = works[0]
         self.initial_pose = row("history", start, wp.mat44)
-        self.initial_reduced = row("neq", acc, normal_eqs.vec32)
-        current_out = [row("neq", kept + k, normal_eqs.vec32) for k in range(T)]
+        self.initial_reduced = row("neq", acc, normal_eqs.neq_vector)
+        self.initial_cost = wp_view(r.image_costs[acc])
+        # the level's accumulated image costs (at its initial pose, then each candidate), for the image baseline
+        self.accumulated_costs = wp_view(r.image_costs[acc: acc + T + 1])
+        current_out = [row("neq", kept + k, normal_eqs.neq_vector) for k in range(T)]
         current_in = [self.initial_reduced] + current_out[:-1]
+        cost_out = [wp_view(r.image_costs[kept + k]) for k in range(T)]
+        cost_in = [self.initial_cost] + cost_out[:-1]
         self.iterations_buffers = [
             IterationBuffers(
                 work=works[k + 1 if diff else 0], pose_in=row("history", start + k, wp.mat44),
                 candidate=candidate(k), pose_out=row("history", start + k + 1, wp.mat44),
-                current_in=current_in[k], reduced=row("neq", acc + 1 + k, normal_eqs.vec32),
-                current_out=current_out[k], damping_in=row("damping_rows", damp + k),
+                current_in=current_in[k], reduced=row("neq", acc + 1 + k, normal_eqs.neq_vector),
+                current_out=current_out[k], cost_in=cost_in[k], cost_reduced=wp_view(r.image_costs[acc + 1 + k]),
+                cost_out=cost_out[k], damping_in=row("damping_rows", damp + k),
                 damping_out=row("damping_rows", damp + k + 1),
                 steps=wp_view(r.steps[start + k], wp.spatial_vector), status=wp_view(r.status[start + k]),
                 accepted=wp_view(r.accepted[start + k]),
@@ -295,23 +306,37 @@ class _Level:
                   inputs=[finest.target.w, finest.target_mask.w, int(use_mask), finest.height, finest.width,
                           self.target.w, self.target_mask.w])
 
-    def _render_and_reduce(self, work: RenderBuffers, pose: wp.array, out: wp.array, use_mask: bool):
-        """Render at ``pose`` and add its normal equations into ``out`` (zeroed beforehand)."""
+    def add_image_baseline(self, rows: wp.array, use_mask: bool):
+        """Add the image cost of an empty render (and the pixel count) into ``rows`` ((R, B, 2) float64 image
+        costs, zeroed beforehand): the part of every reduction's image cost that the pose does not change."""
+        r, rule = self.refiner, self.rule(use_mask)
+        wp.launch(r.image_baseline, dim=r.batch.batch * self.reduce_threads, block_dim=BLOCK_DIM,
+                  device=wp_device(r.batch.device), record_tape=False,
+                  inputs=[self.target.w, self.target_mask.w, int(use_mask), self.height * self.width,
+                          self.reduce_threads, BLOCK_DIM, rule.robust_code, rule.robust_scale, rows])
+
+    def _render_and_reduce(self, work: RenderBuffers, pose: wp.array, out: wp.array, cost: wp.array,
+                           use_mask: bool):
+        """Render at ``pose`` and add its normal equations into ``out`` (zeroed beforehand) and its image cost's
+        change into ``cost`` (zeroed, then given the image baseline by :meth:`add_image_baseline`)."""
         r, opt = self.refiner, self.refiner.options
         rule = self.rule(use_mask)
         work.launch(pose, self.intrinsics, r.vertex_features.w, float(opt.near), 0.0)
         wp.launch(r.accumulate, dim=r.batch.batch * self.reduce_threads, block_dim=BLOCK_DIM,
                   device=wp_device(r.batch.device),
                   inputs=[work.face_id.w, self.target_mask.w, int(use_mask), rule.region_code, work.points.w,
-                          work.features.w, self.target.w, pose, self.intrinsics, self.height, self.width,
-                          int(opt.border == "replicate"), self.reduce_threads, BLOCK_DIM, rule.robust_code,
-                          rule.robust_scale, float(opt.min_gradient), out])
+                          work.features.w, self.target.w, pose, self.intrinsics, work.rects.w, self.height,
+                          self.width, int(opt.border == "replicate"), self.reduce_threads, BLOCK_DIM,
+                          rule.robust_code, rule.robust_scale, float(opt.min_gradient), out, cost])
 
     def launch(self, use_mask: bool):
-        """Initial reduction, then per iteration: solve, render and reduce the candidate, accept or reject."""
+        """Image baseline, initial reduction, then per iteration: solve, render and reduce the candidate, accept
+        or reject."""
         r, opt = self.refiner, self.refiner.options
         dev, B = wp_device(r.batch.device), r.batch.batch
-        self._render_and_reduce(self.initial_work, self.initial_pose, self.initial_reduced, use_mask)
+        self.add_image_baseline(self.accumulated_costs, use_mask)
+        self._render_and_reduce(self.initial_work, self.initial_pose, self.initial_reduced, self.initial_cost,
+                                use_mask)
         silhouette = self.rule(use_mask).silhouette
         for it in self.iterations_buffers:
             # the finest level, and pixel rules without the silhouette, take the plain step (LMOptions.coarse_gain)
@@ -320,11 +345,12 @@ class _Level:
                       inputs=[it.current_in, it.damping_in, float(opt.min_pixels), float(opt.min_rcond),
                               float(opt.max_rotation), float(opt.max_translation), gain, it.gained_before,
                               it.accepted_before, it.pose_in, it.candidate, it.steps, it.status, it.gained])
-            self._render_and_reduce(it.work, it.candidate, it.reduced, use_mask)
+            self._render_and_reduce(it.work, it.candidate, it.reduced, it.cost_reduced, use_mask)
             wp.launch(solve.accept_step, dim=B, device=dev,
-                      inputs=[it.current_in, it.reduced, it.pose_in, it.candidate, it.damping_in, it.status,
-                              int(opt.step_control), float(opt.min_pixels), float(opt.damping_factor),
-                              DAMPING_MIN, DAMPING_MAX, it.pose_out, it.current_out, it.damping_out, it.accepted])
+                      inputs=[it.current_in, it.reduced, it.cost_in, it.cost_reduced, it.pose_in, it.candidate,
+                              it.damping_in, it.status, int(opt.step_control), float(opt.min_pixels),
+                              float(opt.damping_factor), DAMPING_MIN, DAMPING_MAX, it.pose_out, it.current_out,
+                              it.cost_out, it.damping_out, it.accepted])
 
 
 DAMPING_MIN, DAMPING_MAX = 1e-6, 1e6  # range of the adapted Marquardt factor
@@ -382,6 +408,7 @@ class Refiner:
                 or self.pixels_per_thread < 1:
             raise ValueError(f"pixels_per_thread: expected an int >= 1, got {self.pixels_per_thread!r}")
         self.accumulate = normal_eqs.make_normal_equations_kernel(channels, self.pixels_per_thread)
+        self.image_baseline = normal_eqs.make_image_baseline_kernel(channels, self.pixels_per_thread)
         # levels whose image would be smaller than MIN_LEVEL_SIZE pixels are skipped (their iterations go to the others)
         factors = tuple(f for f in self.options.pyramid if min(H, W) // f >= MIN_LEVEL_SIZE) or (1,)
         self.level_plan = pyramid_levels(self.options.iterations, factors, self.options.pyramid_split)
@@ -405,6 +432,7 @@ class Refiner:
         * ``neq`` (2T + L, B, NORMAL_EQ_SIZE): rows s_k + k .. s_k + k + T_k are level k's accumulated normal
           equations (at its initial pose, then at each candidate; zeroed once per call by one memset), rows
           T + L + s_k + j the ones kept after its iteration j;
+        * ``image_costs`` (2T + L, B, 2) float64: the image cost (sum, pixel count) of each row of ``neq``;
         * ``damping_rows`` (T + L, B): rows s_k + k .. s_k + k + T_k, the damping before each of level k's
           iterations and after its last (each level starts from the call's damping);
         * ``steps``, ``status``, ``accepted``, ``gained`` (T, B, ...): one row per iteration;
@@ -420,6 +448,7 @@ class Refiner:
 
         self.history, self.history_grad = zeros(T + 1, B, 4, 4, grad=True)
         self.neq, self.neq_grad = zeros(2 * T + L, B, normal_eqs.NORMAL_EQ_SIZE, grad=True)
+        self.image_costs = zeros(2 * T + L, B, normal_eqs.IMAGE_COST_SIZE, dtype=torch.float64)[0]
         self.damping_rows, self.damping_rows_grad = zeros(T + L, B, grad=True)
         self.intrinsics, self.intrinsics_grad = zeros(L, B, 3, 3, grad=True)
         self.steps = zeros(T, B, 6)[0]
@@ -427,6 +456,7 @@ class Refiner:
         self.converged = zeros(B, dtype=torch.int32)[0]
         self.input_errors = zeros(B, dtype=torch.int32)[0]  # validate="device": kernels.validate's flags
         self._accumulated = wp_view(self.neq[: T + L])  # zeroed at the start of every loop
+        self._accumulated_costs = wp_view(self.image_costs[: T + L])  # zeroed, then given the image baselines
         starts = self._level_starts = [sum(t for _, t in plan[:k]) for k in range(L)]
         # where the result reads its rows: the normal equations at the pose each iteration starts from (on its
         # level), then at the final pose; the damping each iteration's solve used; each level's first damping row
@@ -534,7 +564,9 @@ class Refiner:
             self._copy_inputs(feature_map, target_mask, feats, damping, poses, K)
         with warp_session(), on_stream(dev):
             lv.initial_reduced.zero_()
-            lv._render_and_reduce(lv.initial_work, lv.initial_pose, lv.initial_reduced, use_mask)
+            lv.initial_cost.zero_()
+            lv.add_image_baseline(wp_view(self.image_costs[:1]), use_mask)
+            lv._render_and_reduce(lv.initial_work, lv.initial_pose, lv.initial_reduced, lv.initial_cost, use_mask)
             r, rule = lv.initial_work, lv.rule(use_mask)
             wp.launch(normal_eqs.pixel_jacobians, dim=B * H * W, device=wp_device(dev),
                       inputs=[r.face_id.w, lv.target_mask.w, int(use_mask), rule.region_code, r.points.w,
@@ -546,7 +578,7 @@ class Refiner:
         return Linearization(H=neq.H, g=neq.g, cost=neq.cost, pixels=neq.count, informative=neq.informative,
                              jacobian=jac.view(B, H, W, d, 6), residual=resid.view(B, H, W, d),
                              weight=weight.view(B, H, W).clamp(min=0), selected=selected,
-                             image_cost=neq.image_cost)
+                             image_cost=mean_image_cost(self.image_costs[0]))
 
     # ------------------------------------------------------------------------------------------ internals
     def _result(self, history: torch.Tensor) -> RefineResult:
@@ -554,11 +586,12 @@ class Refiner:
         poses = history[-1]  # outside no_grad: the poses carry the history's autograd graph
         with torch.no_grad():
             rows = self.neq.index_select(0, self._result_rows)  # (T + 1, B, NORMAL_EQ_SIZE)
+            costs = mean_image_cost(self.image_costs.index_select(0, self._result_rows)).float()
             residuals, pixels = residual_and_count(rows[:-1])
             return RefineResult(
                 poses=poses, history=history, residuals=residuals, pixels=pixels,
                 status=self.status.to(torch.int64), steps=self.steps.clone(), accepted=self.accepted.bool(),
-                damping=self.damping_rows.index_select(0, self._damping_used), costs=image_cost(rows),
+                damping=self.damping_rows.index_select(0, self._damping_used), costs=costs,
                 converged=self.converged.bool(), level=self._level_factors.clone(), gained=self.gained.bool())
 
     def _copy_inputs(self, feature_map, target_mask, vertex_features, damping, poses_init, K):
@@ -606,6 +639,7 @@ class Refiner:
         if device_checks:
             self._check_inputs_on_device()
         self._accumulated.zero_()
+        self._accumulated_costs.zero_()
         for lv in self.levels[:-1]:
             lv.pool_from(finest, use_mask)
         for lv in self.levels:
@@ -614,7 +648,7 @@ class Refiner:
         opt = self.options
         wp.launch(solve.convergence_flags, dim=B, device=dev, record_tape=False,
                   inputs=[last.steps, last.status, last.accepted, before.accepted, int(finest.iterations > 1),
-                          last.current_in, last.current_out, last.pose_in, float(opt.converge_rotation),
+                          last.cost_in, last.cost_out, last.pose_in, float(opt.converge_rotation),
                           float(opt.converge_translation), float(opt.converge_cost), wp_view(self.converged)])
         if device_checks:
             wp.launch(validate.keep_initial_pose, dim=B, device=dev, record_tape=False,

@@ -15,7 +15,7 @@ import warp as wp
 from . import _checks
 from ._warp import DeviceArray, on_stream, warp_session, wp_device, wp_view
 from .batch import MeshBatch, as_mesh_batch
-from .kernels import project, rasterize
+from .kernels import bounds, project, rasterize
 
 __all__ = ["RenderResult", "RenderBuffers", "render", "interpolate_features"]
 
@@ -54,26 +54,43 @@ class RenderBuffers:
 
     Each output is a :class:`~repose_warp._warp.DeviceArray` (torch tensor + Warp view; with
     ``differentiable=True`` float outputs carry gradient buffers for Warp's tape).
+
+    ``bounded=True`` (the refinement loop's renders, background 0 only): each render finds each object's pixel
+    rectangle (:func:`repose_warp.kernels.bounds.object_pixel_bounds`, into ``rects``; the previous render's in
+    ``previous_rects``) and resolves only the pixels of their union, which keeps every pixel outside ``rects`` at
+    the background; the outputs are the same as an unbounded render's, and the loop's reduction enumerates
+    ``rects`` instead of the image. Unbounded buffers resolve the whole image on every render.
     """
 
-    def __init__(self, batch: MeshBatch, height: int, width: int, channels: int, differentiable: bool = False):
+    def __init__(self, batch: MeshBatch, height: int, width: int, channels: int, differentiable: bool = False,
+                 bounded: bool = False):
         self.batch, self.height, self.width, self.channels = batch, height, width, channels
-        self.differentiable = differentiable
+        self.differentiable, self.bounded = differentiable, bounded
         self.num_pixels = n = batch.batch * height * width
+        self.threads_per_object = rasterize.pixel_threads(height * width)
         V, dev = batch.num_vertices, batch.device
 
         def array(shape, **kw):
             return DeviceArray(shape, dev, differentiable=differentiable, **kw)
 
+        # a bounded render rewrites only the pixels its rectangles cover: the buffers start as a blank render
+        blank = 0 if bounded else None
         self.vertices_cam = array((V, 3), wp_dtype=wp.vec3)
         self.vertices_px = array((V, 3), wp_dtype=wp.vec3)
         # an empty z-buffer; each render leaves it empty again (see launch)
         self.depth_keys = array((n,), dtype=torch.int64, fill=int(rasterize.EMPTY_KEY))
-        self.face_id = array((n,), dtype=torch.int32)
-        self.bary = array((n, 3), wp_dtype=wp.vec3)
-        self.depth = array((n,))
-        self.features = array((n, channels))
-        self.points = array((n, 3))
+        self.face_id = array((n,), dtype=torch.int32, fill=-1 if bounded else None)
+        self.bary = array((n, 3), wp_dtype=wp.vec3, fill=blank)
+        self.depth = array((n,), fill=blank)
+        self.features = array((n, channels), fill=blank)
+        self.points = array((n, 3), fill=blank)
+        # (x0, y0, x1, y1) per object, inclusive; a bounded render starts from empty ones, an unbounded one keeps
+        # the whole image
+        rect = [0, 0, -1, -1] if bounded else [0, 0, width - 1, height - 1]
+        self.rects = DeviceArray((batch.batch, 4), dev, dtype=torch.int32, wp_dtype=wp.vec4i, fill=0)
+        self.rects.t.copy_(torch.tensor(rect, dtype=torch.int32).expand(batch.batch, 4))
+        self.previous_rects = DeviceArray((batch.batch, 4), dev, dtype=torch.int32, wp_dtype=wp.vec4i, fill=0)
+        self.previous_rects.t.copy_(self.rects.t)
 
     def arrays(self) -> list[DeviceArray]:
         return [self.vertices_cam, self.vertices_px, self.depth_keys, self.face_id, self.bary, self.depth,
@@ -81,27 +98,39 @@ class RenderBuffers:
 
     def launch(self, poses: wp.array, intrinsics: wp.array, vertex_features: wp.array, near: float,
                background: float):
-        """Transform, rasterise, then resolve and interpolate (features and object-frame points) in one pass, on
-        the current stream of the device (call under :func:`~repose_warp._warp.warp_session`).
+        """Transform, (bounded: find the objects' rectangles,) rasterise, then resolve and interpolate (features
+        and object-frame points) in one pass, on the current stream of the device (call under
+        :func:`~repose_warp._warp.warp_session`).
 
         The z-buffer starts empty and the resolve pass empties it again behind its read; under Warp's tape
         (``differentiable``), whose adjoint replay of the resolve pass reads the keys again, it is cleared by its
-        own launch before the scatter instead."""
+        own launch before the scatter instead (over the last render's rectangles)."""
+        if self.bounded and background != 0.0:
+            raise ValueError("a bounded render keeps background 0 outside its rectangles; got background "
+                             f"{background}")
         p, dev = self.batch, wp_device(self.batch.device)
         wp.launch(project.transform_and_project, dim=p.num_vertices, device=dev,
                   inputs=[p.wp_vertices, p.wp_vertex_object, poses, intrinsics, self.vertices_cam.w,
                           self.vertices_px.w])
-        # z-buffer keys are integers (no gradient): keep these launches off the tape
+        # rectangles and z-buffer keys are integers (no gradient): keep these launches off the tape
+        if self.bounded:
+            wp.launch_tiled(bounds.object_pixel_bounds, dim=[p.batch], block_dim=bounds.BOUNDS_BLOCK, device=dev,
+                            record_tape=False,
+                            inputs=[self.vertices_px.w, p.wp_vertex_offsets, near, self.height, self.width,
+                                    self.rects.w, self.previous_rects.w])
+        tpo = self.threads_per_object
         if self.differentiable:
-            wp.launch(rasterize.clear_depth_keys, dim=self.num_pixels, device=dev, inputs=[self.depth_keys.w],
-                      record_tape=False)
+            # the keys the last render left are inside its rectangles (previous_rects after object_pixel_bounds)
+            wp.launch(rasterize.clear_depth_keys, dim=p.batch * tpo, device=dev, record_tape=False,
+                      inputs=[self.depth_keys.w, self.previous_rects.w, tpo, self.height, self.width])
         wp.launch(rasterize.rasterize_faces, dim=p.num_faces, device=dev, record_tape=False,
                   inputs=[p.wp_faces, p.wp_face_object, self.vertices_px.w, near, self.height, self.width,
                           self.depth_keys.w])
-        wp.launch(rasterize.resolve_pixels, dim=self.num_pixels, device=dev,
+        wp.launch(rasterize.resolve_pixels, dim=p.batch * tpo, device=dev,
                   inputs=[self.depth_keys.w, p.wp_faces, self.vertices_px.w, vertex_features, p.wp_vertices,
-                          self.height, self.width, int(not self.differentiable), self.channels, background,
-                          self.face_id.w, self.bary.w, self.depth.w, self.features.w, self.points.w])
+                          self.rects.w, self.previous_rects.w, tpo, self.height, self.width,
+                          int(not self.differentiable), self.channels, background, self.face_id.w, self.bary.w,
+                          self.depth.w, self.features.w, self.points.w])
 
     def result(self) -> RenderResult:
         """The outputs as a :class:`RenderResult` (views of these buffers; face ids made per object)."""

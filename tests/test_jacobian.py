@@ -97,7 +97,8 @@ def finite_difference_jacobian(rwd, p, eps_rot=1e-3, eps_trans=1e-3 * 0.6):
 def test_reduction_equals_sum_of_pixel_terms(rwd, duck, robust):
     """H = sum w J^T J, g = sum w J^T e, cost = sum 2 rho(|e|), against a numpy sum of the per-pixel twin's
     terms with weights and costs from the textbook M-estimators (scale 0.02: a share of pixels is down-weighted)."""
-    lin = make_problem(rwd, duck, robust=robust, robust_scale=0.02)["lin"]
+    p = make_problem(rwd, duck, robust=robust, robust_scale=0.02)
+    lin = p["lin"]
     sel = lin.selected[0].numpy()
     J = lin.jacobian[0].double().numpy()[sel]  # (P, d, 6)
     e = lin.residual[0].double().numpy()[sel]  # (P, d)
@@ -111,6 +112,14 @@ def test_reduction_equals_sum_of_pixel_terms(rwd, duck, robust):
     assert np.abs(lin.H[0].numpy() - H_ref).max() <= 1e-4 * np.abs(H_ref).max()
     assert np.abs(lin.g[0].numpy() - g_ref).max() <= 1e-4 * np.abs(g_ref).max()
     assert abs(float(lin.cost[0]) - c.sum()) <= 1e-4 * c.sum()
+    # step control's image cost: the mean robust cost over every pixel of the target mask, rendered or not (the
+    # loop sums the unrendered ones once per call and the rendered ones' change per render)
+    inside = p["target"].mask[0].numpy()
+    at_pose = rwd.render(duck, p["feats"], p["pose"][None].float(), p["K"].float(), p["size"])
+    e_all = p["target"].features[0].double().numpy() - at_pose.features[0].double().numpy()
+    _, c_all = robust_weight_cost(np.linalg.norm(e_all[inside], axis=1), robust, 0.02)
+    assert (inside & ~at_pose.mask[0].numpy()).sum() > 20, "some target pixels should be outside the render"
+    assert abs(float(lin.image_cost[0]) - c_all.mean()) <= 1e-5 * c_all.mean()
 
 
 def test_robust_weights_reduce_to_least_squares_for_small_residuals(rwd, duck):

@@ -149,3 +149,60 @@ def test_render_without_value_checks(rwd, duck):
     rwd.render(duck, noc, bad, K, (40, 56), validate=False)  # no value check, no error
     with pytest.raises(ValueError, match="shape"):
         rwd.render(duck, noc, poses[:, :3], K, (40, 56), validate=False)
+
+
+@pytest.mark.parametrize("differentiable", [False, True])
+def test_bounded_renders_equal_full_renders_over_a_sequence(duck, ape, differentiable):
+    """The loop's bounded buffers (each render resolves only its objects' rectangles and the previous render's)
+    give every output of a full render, pixel for pixel, over a sequence of poses that moves the objects, takes
+    one off screen and one behind the camera, and brings them back; the rectangles hold every covered pixel and
+    are empty when nothing is drawn."""
+    import warp as wp
+
+    from repose_warp._warp import on_stream, warp_session, wp_view
+    from repose_warp.render import RenderBuffers
+
+    from conftest import TEST_DEVICE
+
+    dev = torch.device(TEST_DEVICE)
+    size = (60, 80)
+    K = G.pinhole_intrinsics(*size, 300.0)
+    meshes = [duck, ape]
+    batch = rw.MeshBatch(meshes, dev)
+    feats = [torch.from_numpy(m.normalized_coordinates()).float() for m in meshes]
+    vf = torch.cat(feats).to(dev).contiguous()
+    buffers = RenderBuffers(batch, *size, 3, differentiable=differentiable, bounded=True)
+    base = random_poses(2, torch.Generator().manual_seed(8), dist=(0.5, 0.6)).float()
+
+    def moved(dx, dy, dz):
+        p = base.clone()
+        p[:, 0, 3] += torch.tensor(dx)
+        p[:, 1, 3] += torch.tensor(dy)
+        p[:, 2, 3] += torch.tensor(dz)
+        return p
+
+    sequence = [moved([0, 0], [0, 0], [0, 0]),
+                moved([0.03, -0.02], [0.01, 0.02], [-0.2, 0.0]),  # duck nearer (larger), ape shifted
+                moved([0.08, 0], [0, 0], [0, 0]),  # duck partly off the right edge
+                moved([1.0, 0], [0, 0], [0, -1.2]),  # duck off screen, ape behind the camera
+                moved([0, 0.01], [0, 0], [0, 0]),  # both back
+                moved([0, 0], [0, 0], [0, 0])]
+    for k, poses in enumerate(sequence):
+        poses_d = poses.to(dev).contiguous()
+        K_d = K.expand(2, 3, 3).to(dev).contiguous()
+        with warp_session(), on_stream(dev):
+            buffers.launch(wp_view(poses_d, wp.mat44), wp_view(K_d, wp.mat33), wp_view(vf), 0.01, 0.0)
+        got = buffers.result()
+        want = rw.render(meshes, feats, poses, K, size)
+        for name in ("face_id", "mask", "features", "depth", "bary", "points"):
+            assert torch.equal(getattr(got, name).cpu(), getattr(want, name)), (k, name)
+        rects = buffers.rects.t.cpu()
+        for b in range(2):
+            ys, xs = torch.nonzero(want.mask[b], as_tuple=True)
+            x0, y0, x1, y1 = rects[b].tolist()
+            if len(xs) == 0:
+                assert x0 > x1 or y0 > y1, (k, b, rects[b])
+            else:
+                assert x0 <= int(xs.min()) and x1 >= int(xs.max()) and y0 <= int(ys.min()) and y1 >= int(ys.max())
+        if k == 3:  # nothing drawn: the duck is off screen, the ape behind the camera
+            assert not want.mask.any() and ((rects[:, 0] > rects[:, 2]) | (rects[:, 1] > rects[:, 3])).all()

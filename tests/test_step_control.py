@@ -27,20 +27,25 @@ def case(rwd, mesh, n, seed, rot_deg=3.0, trans=0.01):
 
 
 def _vectors(costs):
+    """(normal equations with ``count`` selected pixels, float64 image costs (sum, pixels) of mean ``cost``)."""
     out = np.zeros((len(costs), NE.NORMAL_EQ_SIZE), np.float32)
+    image = np.zeros((len(costs), NE.IMAGE_COST_SIZE), np.float64)
     for b, (cost, count) in enumerate(costs):
-        out[b, int(NE.IMAGE_COST_INDEX)], out[b, int(NE.IMAGE_COUNT_INDEX)] = cost * 100, 100
+        image[b] = cost * 100, 100
         out[b, int(NE.COUNT_INDEX)] = count
-    return out
+    return out, image
 
 
 def test_accept_kernel_keeps_or_takes_and_passes_gradients_to_the_branch_taken():
     dev = TEST_DEVICE  # the kernel on the device under test (CPU by default, CUDA with REPOSE_WARP_TEST_DEVICE)
     # objects: lower cost (taken), higher cost (rejected), candidate off screen (rejected), singular (kept)
-    current = wp.array(_vectors([(1.0, 500), (1.0, 500), (1.0, 500), (1.0, 500)]), dtype=NE.vec32, device=dev,
-                       requires_grad=True)
-    candidate = wp.array(_vectors([(0.5, 500), (2.0, 500), (0.1, 3), (0.5, 500)]), dtype=NE.vec32, device=dev,
-                         requires_grad=True)
+    current_neq, current_cost = _vectors([(1.0, 500), (1.0, 500), (1.0, 500), (1.0, 500)])
+    candidate_neq, candidate_cost = _vectors([(0.5, 500), (2.0, 500), (0.1, 3), (0.5, 500)])
+    current = wp.array(current_neq, dtype=NE.neq_vector, device=dev, requires_grad=True)
+    candidate = wp.array(candidate_neq, dtype=NE.neq_vector, device=dev, requires_grad=True)
+    current_cost = wp.array(current_cost, dtype=wp.float64, device=dev)
+    candidate_cost = wp.array(candidate_cost, dtype=wp.float64, device=dev)
+    cost_out = wp.zeros((4, NE.IMAGE_COST_SIZE), dtype=wp.float64, device=dev)
     eye = np.tile(np.eye(4, dtype=np.float32), (4, 1, 1))
     moved = eye.copy()
     moved[:, 0, 3] = 0.01
@@ -49,20 +54,23 @@ def test_accept_kernel_keeps_or_takes_and_passes_gradients_to_the_branch_taken()
     damping = wp.array(np.full(4, 0.1, np.float32), dtype=float, device=dev, requires_grad=True)
     status = wp.array(np.array([0, 3, 0, 2], np.int32), dtype=wp.int32, device=dev)
     poses_out = wp.zeros(4, dtype=wp.mat44, device=dev, requires_grad=True)
-    current_out = wp.zeros(4, dtype=NE.vec32, device=dev, requires_grad=True)
+    current_out = wp.zeros(4, dtype=NE.neq_vector, device=dev, requires_grad=True)
     damping_out = wp.zeros(4, dtype=float, device=dev, requires_grad=True)
     accepted = wp.zeros(4, dtype=wp.int32, device=dev)
     tape = wp.Tape()
     with tape:
         wp.launch(solve.accept_step, dim=4, device=dev,
-                  inputs=[current, candidate, poses_in, candidates, damping, status, 1, 16.0, 10.0, 1e-6, 1e6],
-                  outputs=[poses_out, current_out, damping_out, accepted])
+                  inputs=[current, candidate, current_cost, candidate_cost, poses_in, candidates, damping, status, 1,
+                          16.0, 10.0, 1e-6, 1e6],
+                  outputs=[poses_out, current_out, cost_out, damping_out, accepted])
     assert accepted.numpy().tolist() == [1, 0, 0, 0]
     out = poses_out.numpy()
     assert out[0, 0, 3] == pytest.approx(0.01) and (out[1:, 0, 3] == 0).all()
     assert np.allclose(damping_out.numpy(), [0.01, 1.0, 1.0, 0.1])  # taken /10, rejected x10, singular kept
     assert np.allclose(current_out.numpy()[0], candidate.numpy()[0]) and np.allclose(current_out.numpy()[1],
                                                                                         current.numpy()[1])
+    assert np.array_equal(cost_out.numpy()[0], candidate_cost.numpy()[0])  # the image cost goes with its pose
+    assert np.array_equal(cost_out.numpy()[1:], current_cost.numpy()[1:])
     poses_out.grad = wp.array(np.ones((4, 4, 4), np.float32), dtype=wp.mat44, device=dev)
     damping_out.grad = wp.array(np.ones(4, np.float32), dtype=float, device=dev)
     tape.backward()
