@@ -3,7 +3,7 @@
 A rectangle is a ``wp.vec4i`` ``(x0, y0, x1, y1)`` of inclusive pixel bounds (pixel centres at integer
 coordinates); it is empty when ``x0 > x1`` or ``y0 > y1`` (:data:`EMPTY_RECT`). A bounded render
 (:class:`repose_warp.render.RenderBuffers` with ``bounded=True``) keeps two per object: the current render's
-(:func:`object_pixel_bounds`: the projected vertices in front of the near plane, clamped to the image, which
+(:func:`object_rects`: the projection of boxes that bound the object's vertices, clamped to the image, which
 contains every pixel the rasteriser can write) and the previous render's. Its resolve pass rewrites the pixels of
 their union, so that outside the current rectangle every pixel holds the background: whatever reads the render
 (the whole image) sees a full render, while the stages that only need the object's pixels enumerate its rectangle
@@ -12,8 +12,9 @@ their union, so that outside the current rectangle every pixel holds the backgro
 
 import warp as wp
 
+from .camera import object_to_camera, project
+
 EMPTY_RECT = wp.constant(wp.vec4i(0, 0, -1, -1))
-BOUNDS_BLOCK = 256  # threads per object of object_pixel_bounds
 
 
 @wp.func
@@ -60,47 +61,73 @@ def full_rect(height: int, width: int):
     return wp.vec4i(0, 0, width - 1, height - 1)
 
 
+RECT_BLOCK = 32  # threads per object of object_rects (one per box; the meshes' cell boxes number <= 27)
+
+
 @wp.kernel
-def object_pixel_bounds(
-    vertices_px: wp.array(dtype=wp.vec3),
-    vertex_offsets: wp.array(dtype=wp.int32),
+def object_rects(
+    poses: wp.array(dtype=wp.mat44),
+    intrinsics: wp.array(dtype=wp.mat33),
+    boxes: wp.array(dtype=wp.vec3),
+    box_offsets: wp.array(dtype=wp.int32),
     near: float,
     height: int,
     width: int,
-    bounds: wp.array(dtype=wp.vec4i),
+    rects: wp.array(dtype=wp.vec4i),
     previous: wp.array(dtype=wp.vec4i),
 ):
-    """Per object (one block each; launch with ``wp.launch_tiled(dim=[B], block_dim=BOUNDS_BLOCK)``): the pixel
-    rectangle of its projected vertices with ``z >= near`` (those the rasteriser keeps), clamped to the image, into
-    ``bounds[b]``, after moving the old ``bounds[b]`` to ``previous[b]``.
+    """Per object (one block each: ``wp.launch_tiled(dim=[B], block_dim=RECT_BLOCK)``): move ``rects[b]`` to
+    ``previous[b]``, then write the pixel rectangle of the object at ``poses[b]``: the projection of the corners
+    of its object-frame boxes (``boxes[2 k]`` = lo, ``boxes[2 k + 1]`` = hi for its boxes ``k`` in
+    ``box_offsets[b] .. box_offsets[b + 1]``, which hold every vertex) grown by one pixel (float rounding),
+    clamped to the image.
 
-    Every face the rasteriser draws has its three vertices at ``z >= near``, and it writes only pixel centres
-    inside its vertices' bounding box, so the rectangle holds every pixel the render writes. Not differentiable
-    (integer output); launch it off the tape."""
+    The projection of a box in front of the camera is the convex hull of its projected corners, and it holds the
+    projection of every vertex inside the box, so the rectangle holds every pixel the render can write. Corners on
+    both sides of the near plane give the whole image; all of them behind it (or a non-finite pose) an empty
+    rectangle: the rasteriser discards every face there. Not differentiable (integer output); launch it off the
+    tape."""
     b, lane = wp.tid()
+    T = poses[b]
+    K = intrinsics[b]
     x_lo = float(1.0e30)
     y_lo = float(1.0e30)
     x_hi = float(-1.0e30)
     y_hi = float(-1.0e30)
-    for v in range(vertex_offsets[b] + lane, vertex_offsets[b + 1], wp.block_dim()):
-        p = vertices_px[v]
-        if p[2] >= near and wp.isfinite(p):
-            x_lo = wp.min(x_lo, p[0])
-            y_lo = wp.min(y_lo, p[1])
-            x_hi = wp.max(x_hi, p[0])
-            y_hi = wp.max(y_hi, p[1])
+    in_front = int(0)
+    behind = int(0)
+    for k in range(box_offsets[b] + lane, box_offsets[b + 1], wp.block_dim()):
+        lo = boxes[2 * k]
+        hi = boxes[2 * k + 1]
+        for c in range(8):
+            corner = wp.vec3(wp.where((c & 1) != 0, hi[0], lo[0]), wp.where((c & 2) != 0, hi[1], lo[1]),
+                             wp.where((c & 4) != 0, hi[2], lo[2]))
+            p = project(K, object_to_camera(T, corner))
+            if p[2] >= near:  # false for NaN
+                in_front += 1
+                x_lo = wp.min(x_lo, p[0])
+                y_lo = wp.min(y_lo, p[1])
+                x_hi = wp.max(x_hi, p[0])
+                y_hi = wp.max(y_hi, p[1])
+            else:
+                behind += 1
     x_lo_all = wp.tile_min(wp.tile(x_lo))
     y_lo_all = wp.tile_min(wp.tile(y_lo))
     x_hi_all = wp.tile_max(wp.tile(x_hi))
     y_hi_all = wp.tile_max(wp.tile(y_hi))
+    front_all = wp.tile_sum(wp.tile(in_front))
+    behind_all = wp.tile_sum(wp.tile(behind))
     if lane == 0:
-        previous[b] = bounds[b]
-        # clamp in floating point before int(), as the rasteriser does (coordinates beyond 2^31 stay safe)
-        x0 = wp.max(x_lo_all[0], 0.0)
-        y0 = wp.max(y_lo_all[0], 0.0)
-        x1 = wp.min(x_hi_all[0], float(width - 1))
-        y1 = wp.min(y_hi_all[0], float(height - 1))
+        previous[b] = rects[b]
         r = EMPTY_RECT
-        if x0 <= x1 and y0 <= y1:
-            r = wp.vec4i(int(wp.ceil(x0)), int(wp.ceil(y0)), int(wp.floor(x1)), int(wp.floor(y1)))
-        bounds[b] = r
+        if behind_all[0] == 0 and front_all[0] > 0:
+            # clamp in floating point before int(), as the rasteriser does (coordinates beyond 2^31 stay safe)
+            x0 = wp.max(x_lo_all[0] - 1.0, 0.0)
+            y0 = wp.max(y_lo_all[0] - 1.0, 0.0)
+            x1 = wp.min(x_hi_all[0] + 1.0, float(width - 1))
+            y1 = wp.min(y_hi_all[0] + 1.0, float(height - 1))
+            if x0 <= x1 and y0 <= y1:
+                r = wp.vec4i(int(wp.ceil(x0)), int(wp.ceil(y0)), int(wp.floor(x1)), int(wp.floor(y1)))
+        elif front_all[0] > 0:
+            r = full_rect(height, width)
+        rects[b] = r

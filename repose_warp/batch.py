@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import warp as wp
 
@@ -46,7 +47,8 @@ class MeshBatch:
         vertex_object / face_object: (V,) / (F,) int32 object index of each vertex / face.
         vertex_offsets / face_offsets_host: lists of B + 1 / B ints, each object's first vertex / face.
         face_offsets: (B,) int32 tensor of ``face_offsets_host`` on the device.
-        vertex_offsets_device: (B + 1,) int32 tensor of ``vertex_offsets`` on the device.
+        boxes: (C, 2, 3) float32 object-frame boxes ``(lo, hi)`` (metres) bounding the vertices of each object
+            (:meth:`Mesh.cell_boxes`), object after object; box_offsets: (B + 1,) int32 each object's first box.
     """
 
     def __init__(self, meshes, device="cpu"):
@@ -78,12 +80,18 @@ class MeshBatch:
         self.face_object = torch.repeat_interleave(index, host_to_device(face_counts, torch.int64, device),
                                                    output_size=sum(face_counts))
         self.face_offsets = host_to_device(self.face_offsets_host, torch.int32, device)
-        self.vertex_offsets_device = host_to_device(self.vertex_offsets, torch.int32, device)
+        boxes = [m.cell_boxes() for m in meshes]
+        self.box_offsets_host = [0]
+        for bx in boxes:
+            self.box_offsets_host.append(self.box_offsets_host[-1] + len(bx))
+        self.boxes = host_to_device(np.concatenate(boxes), torch.float32, device)
+        self.box_offsets = host_to_device(self.box_offsets_host, torch.int32, device)
         self.wp_vertices = wp_view(self.vertices, wp.vec3)
         self.wp_vertices_2d = wp_view(self.vertices)
         self.wp_faces = wp_view(self.faces, wp.vec3i)
         self.wp_vertex_object = wp_view(self.vertex_object)
-        self.wp_vertex_offsets = wp_view(self.vertex_offsets_device)
+        self.wp_boxes = wp_view(self.boxes.view(-1, 3), wp.vec3)
+        self.wp_box_offsets = wp_view(self.box_offsets)
         self.wp_face_object = wp_view(self.face_object)
 
     @property

@@ -75,6 +75,21 @@ class Mesh:
             self._device_cache[key] = torch.tensor(self.vertices, device=device)
         return self._device_cache[key]
 
+    def cell_boxes(self, splits: int = 3) -> np.ndarray:
+        """(C, 2, 3) float32 object-frame bounding boxes ``(lo, hi)`` (metres) of the vertices in each non-empty cell
+        of the bounding box split ``splits`` times along each axis. Every vertex lies in one of them, so the
+        projection of their corners bounds the mesh's image; 27 boxes follow a mesh more tightly than its one
+        bounding box (the loop's pixel rectangles: :mod:`repose_warp.kernels.bounds`). Cached."""
+        key = ("cell_boxes", int(splits))
+        if key not in self._device_cache:
+            v = self.vertices
+            lo, extent = v.min(0), np.maximum(v.max(0) - v.min(0), 1e-12)
+            cell = np.minimum(((v - lo) / extent * splits).astype(np.int64), splits - 1)
+            index = (cell[:, 0] * splits + cell[:, 1]) * splits + cell[:, 2]
+            self._device_cache[key] = np.stack([np.stack([v[index == k].min(0), v[index == k].max(0)])
+                                                for k in np.unique(index)]).astype(np.float32)
+        return self._device_cache[key]
+
     def normalized_coordinates(self) -> np.ndarray:
         """(N, 3) float32 vertex coordinates mapped into [0, 1] by the bounding box: a smooth texture."""
         lo = self.vertices.min(0)

@@ -56,7 +56,7 @@ class RenderBuffers:
     ``differentiable=True`` float outputs carry gradient buffers for Warp's tape).
 
     ``bounded=True`` (the refinement loop's renders, background 0 only): each render finds each object's pixel
-    rectangle (:func:`repose_warp.kernels.bounds.object_pixel_bounds`, into ``rects``; the previous render's in
+    rectangle (:func:`repose_warp.kernels.bounds.object_rects`: the projection of boxes bounding it, into ``rects``; the previous render's in
     ``previous_rects``) and resolves only the pixels of their union, which keeps every pixel outside ``rects`` at
     the background; the outputs are the same as an unbounded render's, and the loop's reduction enumerates
     ``rects`` instead of the image. Unbounded buffers resolve the whole image on every render.
@@ -114,13 +114,13 @@ class RenderBuffers:
                           self.vertices_px.w])
         # rectangles and z-buffer keys are integers (no gradient): keep these launches off the tape
         if self.bounded:
-            wp.launch_tiled(bounds.object_pixel_bounds, dim=[p.batch], block_dim=bounds.BOUNDS_BLOCK, device=dev,
+            wp.launch_tiled(bounds.object_rects, dim=[p.batch], block_dim=bounds.RECT_BLOCK, device=dev,
                             record_tape=False,
-                            inputs=[self.vertices_px.w, p.wp_vertex_offsets, near, self.height, self.width,
+                            inputs=[poses, intrinsics, p.wp_boxes, p.wp_box_offsets, near, self.height, self.width,
                                     self.rects.w, self.previous_rects.w])
         tpo = self.threads_per_object
         if self.differentiable:
-            # the keys the last render left are inside its rectangles (previous_rects after object_pixel_bounds)
+            # the keys the last render left are inside its rectangles (previous_rects after object_rects)
             wp.launch(rasterize.clear_depth_keys, dim=p.batch * tpo, device=dev, record_tape=False,
                       inputs=[self.depth_keys.w, self.previous_rects.w, tpo, self.height, self.width])
         wp.launch(rasterize.rasterize_faces, dim=p.num_faces, device=dev, record_tape=False,
