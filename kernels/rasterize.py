@@ -197,10 +197,13 @@ def resolve_pixels(
     t = tid - b * threads_per_object
     r = rect_union(rects[b], previous_rects[b])
     area = rect_area(r)
+    whole = area == height * width  # then the q-th pixel of the rectangle is pixel q (saves the index arithmetic)
     for k in range(wp.static(RESOLVE_PIXELS_PER_THREAD)):
         q = t + k * threads_per_object
         if q < area:
-            p = rect_pixel(r, q, width)
+            p = q
+            if not whole:
+                p = rect_pixel(r, q, width)
             resolve_pixel(b * height * width + p, p % width, p // width, depth_keys, faces, vertices_px,
                           vertex_features, vertices, reset_keys, channels, background, face_id, bary, depth,
                           pixel_features, pixel_points)
