@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# On the GPU machine (after the Warp bundle is staged into /tmp/rw_site): the CUDA tests of the loop, then
+# `repose-warp bench` of this tree and of a reference copy of the package, back to back in one call (timings are
+# compared only within a call), and optionally the pipeline bench. Logs and JSON go into $OUT/compare.tgz.
+# Usage: bash scripts/gpu_compare.sh DATA_DIR REFERENCE_DIR
+#   REFERENCE_DIR: a folder holding an older `repose_warp` package (kernels included, no weights needed), made
+#   here before the call, e.g.  git worktree add /tmp/ref <commit> && mkdir ref && cp -rL /tmp/ref/repose_warp ref/
+#   (inside the working tree, untracked and not ignored, so that it travels to the device machine).
+#   TESTS (default: test_cuda.py test_render.py test_step_control.py test_jacobian.py), TT (their time limit, s),
+#   REP (bench repeats, default 30), BT (each bench's time limit, s), PIPE=1 (also `bench --pipeline`).
+set -uo pipefail
+REPO="$(cd "$(dirname "$0")/.." && pwd)"
+DATA="$1"; REF="$(cd "$2" && pwd)"
+OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
+WORK="$(mktemp -d)"
+trap 'tar czf "$OUT/compare.tgz" -C "$WORK" .' EXIT
+source /tmp/rw_site/env.sh
+rm -rf /tmp/rw_proj
+pip install -q --no-deps --no-build-isolation --no-index --target /tmp/rw_proj "$REPO" 2>&1 | grep -v "root' user" || true
+export PYTHONPATH=/tmp/rw_proj:$PYTHONPATH PYTHONUNBUFFERED=1
+quiet() { grep -v "^Module\|^Warp\|^   \|^timing"; }
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$WORK/card.txt"
+rm -rf /tmp/rw_tests && cp -r "$REPO/tests" /tmp/rw_tests
+# shellcheck disable=SC2086
+(cd /tmp/rw_tests && REPOSE_WARP_TEST_DEVICE=cuda REPOSE_WARP_DATA="$DATA" timeout "${TT:-200}" python -m pytest -q \
+  -p no:cacheprovider ${TESTS:-test_cuda.py test_render.py test_step_control.py test_jacobian.py} 2>&1 | quiet \
+  > "$WORK/tests_cuda.log")
+grep -E "^(FAILED|ERROR)|passed|failed" "$WORK/tests_cuda.log" | tail -6
+cd /tmp
+for tree in this reference; do
+  path="$PYTHONPATH"; [ "$tree" = reference ] && path="$REF:$PYTHONPATH"
+  PYTHONPATH="$path" timeout "${BT:-200}" python -m repose_warp.bench --device cuda --data "$DATA/linemod/models" \
+    --repeats "${REP:-30}" --json "$WORK/bench_$tree.json" 2>&1 | quiet > "$WORK/bench_$tree.log"
+  echo "== $tree"; tail -9 "$WORK/bench_$tree.log"
+done
+if [ "${PIPE:-0}" = 1 ]; then
+  timeout 200 python -m repose_warp.bench --pipeline --device cuda --data "$DATA/linemod/models" --batches 1 5 \
+    --sizes 480x640 --frames 1 4 --repeats 30 --json "$WORK/pipeline.json" 2>&1 | quiet > "$WORK/pipeline.log"
+  tail -6 "$WORK/pipeline.log"
+fi
