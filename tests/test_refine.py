@@ -151,3 +151,49 @@ def test_a_window_that_holds_the_objects_refines_as_the_whole_frame(rwd, duck, w
     for bad in (0, 2.5, True, "big"):
         with pytest.raises(ValueError, match="window"):
             rw.refine(target.features, duck, feats, init, Kf, window=bad)
+
+
+@pytest.mark.parametrize("with_mask", [False, True])
+def test_pixel_rectangles_do_not_change_the_loop(duck, ape, monkeypatch, with_mask):
+    """The loop's per-pixel stages visit each object's pixel rectangle; with every rectangle forced to the whole
+    image (the loop before rectangles) the default loop takes the same steps to the same poses and costs, up to
+    the float rounding of sums taken in another order. Two meshes, 5 objects, full 120x160 frames (the objects
+    cover a few percent of them), one object partly off the frame."""
+    from repose_warp import refiner as refiner_module
+    from repose_warp.render import RenderBuffers
+
+    from conftest import TEST_DEVICE
+
+    class WholeImage(RenderBuffers):
+        def launch(self, *args, **kwargs):
+            super().launch(*args, **kwargs)
+            self.rects.t[:, 0:2] = 0
+            self.rects.t[:, 2] = self.width - 1
+            self.rects.t[:, 3] = self.height - 1
+
+    dev = torch.device(TEST_DEVICE)
+    size = (120, 160)
+    K = G.pinhole_intrinsics(*size, 240.0)
+    meshes = [duck, ape, duck, ape, duck]
+    feats = [torch.from_numpy(m.normalized_coordinates()) for m in meshes]
+    gen = torch.Generator().manual_seed(11)
+    gt = random_poses(5, gen, dist=(0.5, 0.7)).float()
+    gt[:, 0, 3] += torch.tensor([0.0, 0.05, -0.05, 0.2, 0.0])  # the fourth object is cut by the frame's edge
+    target = rw.render(meshes, feats, gt, K, size)
+    init = G.perturb_poses(gt, 3.0, 0.01, generator=gen, exact=True)
+    batch = rw.MeshBatch(meshes, dev)
+    options = rw.LMOptions(iterations=6)
+    inputs = (target.features.to(dev), [f.float().to(dev) for f in feats], init.to(dev), K.expand(5, 3, 3).to(dev))
+    mask = target.mask.to(dev) if with_mask else None
+    refiner = rw.Refiner(batch, size, 3, options, use_graph=False)
+    bounded = refiner(*inputs, target_mask=mask)
+    rects = refiner.levels[-1].initial_work.rects.t.cpu()
+    assert ((rects[:, 2] - rects[:, 0] + 1) * (rects[:, 3] - rects[:, 1] + 1)).max() < 0.2 * size[0] * size[1]
+    monkeypatch.setattr(refiner_module, "RenderBuffers", WholeImage)
+    whole_refiner = rw.Refiner(batch, size, 3, options, use_graph=False)
+    assert isinstance(whole_refiner.levels[-1].initial_work, WholeImage)
+    whole = whole_refiner(*inputs, target_mask=mask)
+    assert torch.equal(bounded.accepted, whole.accepted) and torch.equal(bounded.status, whole.status)
+    assert torch.allclose(bounded.poses, whole.poses, atol=2e-6)
+    assert torch.allclose(bounded.costs, whole.costs, rtol=1e-4, atol=1e-9)
+    assert (G.rotation_error_deg(bounded.poses.cpu()[:, :3, :3], gt[:, :3, :3]) < 1.0).all()
