@@ -355,12 +355,15 @@ def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1):
                 if face_id[i] >= 0 and (use_target_mask == 0 or target_mask[i] != wp.uint8(0)):
                     # the image cost's change where the render covers the pixel (elsewhere e = F_inp: baseline)
                     r2_image = float(0.0)
+                    r2_empty = float(0.0)  # what the pixel's residual is where nothing is rendered: F_inp
                     for c in range(wp.static(channels)):
-                        e_image = target[i, c] - rendered[i, c]
+                        f_inp = target[i, c]
+                        e_image = f_inp - rendered[i, c]
                         r2_image += e_image * e_image
+                        r2_empty += f_inp * f_inp
                     w_image, cost_image = robust_weight_cost(r2_image, robust, robust_scale)
-                    cost_change += wp.float64(cost_image) - wp.float64(
-                        image_cost_term(target, i, wp.static(channels), robust, robust_scale))
+                    w_empty, cost_empty = robust_weight_cost(r2_empty, robust, robust_scale)
+                    cost_change += wp.float64(cost_image) - wp.float64(cost_empty)
                 ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, points_obj, poses,
                                                  intrinsics, b, p, height, width)
                 if ok:

@@ -110,52 +110,6 @@ def rasterize_faces(
                 wp.atomic_min(depth_keys, base + y * width + x, key)
 
 
-@wp.func
-def resolve_pixel(
-    i: int,
-    x: int,
-    y: int,
-    depth_keys: wp.array(dtype=wp.int64),
-    faces: wp.array(dtype=wp.vec3i),
-    vertices_px: wp.array(dtype=wp.vec3),
-    vertex_features: wp.array2d(dtype=float),
-    vertices: wp.array(dtype=wp.vec3),
-    reset_keys: int,
-    channels: int,
-    background: float,
-    face_id: wp.array(dtype=wp.int32),
-    bary: wp.array(dtype=wp.vec3),
-    depth: wp.array(dtype=float),
-    pixel_features: wp.array2d(dtype=float),
-    pixel_points: wp.array2d(dtype=float),
-):
-    """Resolve flat pixel ``i`` (column ``x``, row ``y`` of its image): see :func:`resolve_pixels`."""
-    key = depth_keys[i]
-    if reset_keys != 0:
-        depth_keys[i] = EMPTY_KEY
-    if key == EMPTY_KEY:
-        face_id[i] = -1
-        bary[i] = wp.vec3(0.0)
-        depth[i] = 0.0
-        background_pixel(i, channels, background, pixel_features, pixel_points)
-        return
-    f = int(key & wp.int64(0xFFFFFFFF))
-    tri = faces[f]
-    p0 = vertices_px[tri[0]]
-    p1 = vertices_px[tri[1]]
-    p2 = vertices_px[tri[2]]
-    l = screen_weights(p0, p1, p2, float(x), float(y), 1.0 / edge_function(p0, p1, p2[0], p2[1]))
-    q0 = l[0] / p0[2]
-    q1 = l[1] / p1[2]
-    q2 = l[2] / p2[2]
-    inv_sum = 1.0 / (q0 + q1 + q2)
-    w = wp.vec3(q0 * inv_sum, q1 * inv_sum, q2 * inv_sum)
-    face_id[i] = f
-    bary[i] = w
-    depth[i] = w[0] * p0[2] + w[1] * p1[2] + w[2] * p2[2]
-    interpolate_pixel(i, tri, w, vertex_features, vertices, channels, pixel_features, pixel_points)
-
-
 @wp.kernel
 def resolve_pixels(
     depth_keys: wp.array(dtype=wp.int64),
@@ -204,6 +158,29 @@ def resolve_pixels(
             p = q
             if not whole:
                 p = rect_pixel(r, q, width)
-            resolve_pixel(b * height * width + p, p % width, p // width, depth_keys, faces, vertices_px,
-                          vertex_features, vertices, reset_keys, channels, background, face_id, bary, depth,
-                          pixel_features, pixel_points)
+            i = b * height * width + p
+            key = depth_keys[i]
+            if reset_keys != 0:
+                depth_keys[i] = EMPTY_KEY
+            if key == EMPTY_KEY:
+                face_id[i] = -1
+                bary[i] = wp.vec3(0.0)
+                depth[i] = 0.0
+                background_pixel(i, channels, background, pixel_features, pixel_points)
+            else:
+                f = int(key & wp.int64(0xFFFFFFFF))
+                tri = faces[f]
+                p0 = vertices_px[tri[0]]
+                p1 = vertices_px[tri[1]]
+                p2 = vertices_px[tri[2]]
+                l = screen_weights(p0, p1, p2, float(p % width), float(p // width),
+                                   1.0 / edge_function(p0, p1, p2[0], p2[1]))
+                q0 = l[0] / p0[2]
+                q1 = l[1] / p1[2]
+                q2 = l[2] / p2[2]
+                inv_sum = 1.0 / (q0 + q1 + q2)
+                w = wp.vec3(q0 * inv_sum, q1 * inv_sum, q2 * inv_sum)
+                face_id[i] = f
+                bary[i] = w
+                depth[i] = w[0] * p0[2] + w[1] * p1[2] + w[2] * p2[2]
+                interpolate_pixel(i, tri, w, vertex_features, vertices, channels, pixel_features, pixel_points)
