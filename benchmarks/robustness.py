@@ -88,6 +88,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ycbv-can", default=os.path.join(os.path.dirname(os.path.dirname(default_models_dir())),
                                                        "ycbv", "models", "obj_000001.ply"), help="YCB-V can PLY (mm)")
     ap.add_argument("--poses", type=int, default=50, help="random poses per mesh")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="another draw of poses: each mesh's seed is its index plus this (0: the tables' draw)")
     ap.add_argument("--iterations", type=int, default=10)
     ap.add_argument("--options", choices=["default", "published"], default="default")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override an LMOptions field")
@@ -115,7 +117,7 @@ def main(argv=None) -> int:
                   "median 2D error px (initial) | ended worse in 2D | converged |")
             print("|---|---|---|---|---|---|---|")
             for k, (name, (mesh, sym)) in enumerate(meshes.items()):
-                row = run_mesh(mesh, sym, args.poses, SETTINGS[setting], options, use_mask, seed=k)
+                row = run_mesh(mesh, sym, args.poses, SETTINGS[setting], options, use_mask, seed=k + args.seed)
                 row.update(mesh=name, setting=setting, mask=use_mask)
                 rows.append(row)
                 for key in total:
@@ -132,7 +134,7 @@ def main(argv=None) -> int:
         print("\n## constant texture (0.5 everywhere), lm setting, no target mask")
         singular, moved, count = 0, 0.0, 0
         for k, (name, (mesh, sym)) in enumerate(meshes.items()):
-            row = run_mesh(mesh, sym, args.poses, SETTINGS["lm"], options, False, seed=k, texture="constant")
+            row = run_mesh(mesh, sym, args.poses, SETTINGS["lm"], options, False, seed=k + args.seed, texture="constant")
             row.update(mesh=name, setting="constant", mask=False)
             rows.append(row)
             singular += row["singular_all"]

@@ -9,10 +9,11 @@ Trust region: if ``|omega| > max_rotation`` (radians) or ``|tau| > max_translati
 object's current depth), the whole step is scaled down uniformly to fit, so that poorly constrained directions
 (depth, first of all) cannot overshoot.
 
-Candidate (left-multiplicative): ``R <- exp([omega]_x) R``, ``t <- t + tau``, the damped step first multiplied by
-``gain`` (``LMOptions.coarse_gain`` on the coarser pyramid levels, 1 on the finest) until the level's first
-rejected step: from then on the level's steps are plain. :func:`solve_step` writes the
-candidate pose; :func:`accept_step` then compares the robust image cost at the candidate (its reduction) with the
+Candidate (left-multiplicative): ``R <- exp([omega]_x) R``, ``t <- t + tau``, the damped step first lengthened
+until the level's first rejected step (from then on the level's steps are plain): its rotation and the part of
+``tau`` across the line of sight to the object by ``gain``, the part along it by ``gain_depth``
+(``LMOptions.coarse_gain`` and ``coarse_gain_depth`` on the coarser pyramid levels, 1 on the finest).
+:func:`solve_step` writes the candidate pose; :func:`accept_step` then compares the robust image cost at the candidate (its reduction) with the
 one at the current pose (Levenberg-Marquardt step control): an accepted step moves the pose and divides the
 damping by ``damping_factor``, a rejected one keeps the pose (and its normal equations) and multiplies it.
 
@@ -171,6 +172,15 @@ def damped_step(n: neq_vector, lam: float, min_pixels: float, min_rcond: float):
     return xi, code
 
 
+@wp.func
+def lengthen_translation(tau: wp.vec3, position: wp.vec3, gain: float, gain_depth: float):
+    """``tau`` with its component along the line of sight to ``position`` (the object's origin in the camera
+    frame, metres) multiplied by ``gain_depth`` and the rest by ``gain``."""
+    ray = position / wp.max(wp.length(position), 1.0e-12)
+    along = wp.dot(tau, ray) * ray
+    return along * gain_depth + (tau - along) * gain
+
+
 @wp.kernel
 def solve_step(
     normal_eqs: wp.array(dtype=neq_vector),
@@ -180,6 +190,7 @@ def solve_step(
     max_rotation: float,
     max_translation: float,
     gain: float,
+    gain_depth: float,
     gained_before: wp.array(dtype=wp.int32),
     accepted_before: wp.array(dtype=wp.int32),
     poses_in: wp.array(dtype=wp.mat44),
@@ -189,19 +200,21 @@ def solve_step(
     gained: wp.array(dtype=wp.int32),
 ):
     """One damped Gauss-Newton step per object into ``candidates`` (the current pose where no step is taken);
-    see the module docstring. ``gained[b]`` = the step was lengthened by ``gain`` (!= 1): as long as every
+    see the module docstring. ``gained[b]`` = the step was lengthened (``gain`` on the rotation and on the
+    translation across the line of sight, ``gain_depth`` along it; not both 1): as long as every
     earlier step of the level was (``gained_before``, ones at the level's first iteration) and was accepted
     (``accepted_before``). Every output is written exactly once (Warp's adjoints of array writes need it)."""
     b = wp.tid()
     T = poses_in[b]
     xi, code = damped_step(normal_eqs[b], wp.max(damping[b], 0.0), min_pixels, min_rcond)
     lengthen = int(0)
-    if gain != 1.0 and gained_before[b] != 0 and accepted_before[b] != 0:
-        lengthen = 1
-        xi = xi * gain
-    gained[b] = lengthen
     omega = wp.vec3(xi[0], xi[1], xi[2])
     tau = wp.vec3(xi[3], xi[4], xi[5])
+    if (gain != 1.0 or gain_depth != 1.0) and gained_before[b] != 0 and accepted_before[b] != 0:
+        lengthen = 1
+        omega = omega * gain
+        tau = lengthen_translation(tau, wp.vec3(T[0, 3], T[1, 3], T[2, 3]), gain, gain_depth)
+    gained[b] = lengthen
     shrink = float(1.0)
     rot = wp.length(omega)
     trans = wp.length(tau)

@@ -90,8 +90,9 @@ class LMOptions:
             (8, 4, 2, 1): 1, 2, 2, 5), ``"finest_double"`` (the finest level gets twice the share of each coarser
             one: 2, 2, 2, 4) or ``"even"``. With the finest level's own rule (``finest_region``) half on the
             finest level measured best (BENCHMARKS.md, "Robust loop").
-        coarse_gain: the proposed step is multiplied by this on every level but the finest (before the trust
-            region clips it; > 0; 1: the plain LM step; default 3, measured with both of those splits), where the
+        coarse_gain: the proposed step's rotation and its translation across the line of sight to the object
+            are multiplied by this on every level but the finest (before the trust region clips it; > 0; 1: the
+            plain LM step; default 3, measured with both of those splits; see ``coarse_gain_depth``), where the
             pixel rule includes the silhouette (``"mask_ring"``, ``"mask"``; ``"auto"``'s coarse levels).
             Far from the optimum a Gauss-Newton step on silhouette residuals undershoots (a pixel's residual
             stops growing once the edge has passed it, the linear model does not), so coarse levels crawl; step
@@ -99,6 +100,14 @@ class LMOptions:
             are plain (``RefineResult.gained`` says which steps were lengthened). The finest level keeps the
             plain step (its precision), and so does ``"interior"`` (no silhouette residuals: its steps do not
             undershoot, and lengthening them was measured to hurt).
+        coarse_gain_depth: the factor of the same steps' translation along the line of sight to the object (the
+            ray through its origin; > 0, capped at ``coarse_gain``; None, the default: ``coarse_gain``, the whole
+            step lengthened alike; see :attr:`depth_gain`). A coarse image barely shows depth (a 3% change of
+            scale moves the edges of a 16-pixel-wide silhouette by a quarter of a pixel): traced, a depth step
+            lengthened 3 times hit the trust region, and the finest level then crawled back from the depth
+            error. Measured (BENCHMARKS.md, "Depth steps on the coarse levels"): 1 or 2 helped the harder
+            starts (1 most) and cost some of the LineMOD-like starts with a target mask, so the default is
+            unchanged.
         max_rotation: trust region on each step's rotation, radians (> 0).
         max_translation: trust region on each step's translation, as a fraction of the object's depth (> 0).
         min_pixels: objects with fewer selected (or informative) pixels keep their pose (>= 0).
@@ -137,6 +146,7 @@ class LMOptions:
     pyramid: tuple = (8, 4, 2, 1)
     pyramid_split: str = "finest_half"
     coarse_gain: float = 3.0
+    coarse_gain_depth: float | None = None
     max_rotation: float = 0.2
     max_translation: float = 0.03
     min_pixels: float = 16
@@ -178,8 +188,11 @@ class LMOptions:
             value = _number(name, getattr(self, name))
             if not (0 < value < math.inf):
                 raise ValueError(f"{name}: must be a positive finite number, got {getattr(self, name)!r}")
-        if not (0 < _number("coarse_gain", self.coarse_gain) < math.inf):
-            raise ValueError(f"coarse_gain: must be a positive finite number, got {self.coarse_gain!r}")
+        for name in ("coarse_gain", "coarse_gain_depth"):
+            if name == "coarse_gain_depth" and self.coarse_gain_depth is None:
+                continue
+            if not (0 < _number(name, getattr(self, name)) < math.inf):
+                raise ValueError(f"{name}: must be a positive finite number, got {getattr(self, name)!r}")
         if self.pyramid_split not in PYRAMID_SPLITS:
             raise ValueError(f"pyramid_split: expected one of {list(PYRAMID_SPLITS)}, got {self.pyramid_split!r}")
         if not (1 < _number("damping_factor", self.damping_factor) < math.inf):
@@ -197,6 +210,14 @@ class LMOptions:
                 or any(a <= b for a, b in zip(pyramid, pyramid[1:]))):
             raise ValueError(f"pyramid: expected decreasing integer scale factors ending with 1, e.g. (4, 2, 1); "
                              f"got {self.pyramid!r}")
+
+    @property
+    def depth_gain(self) -> float:
+        """The factor a lengthened coarse step's depth part takes: ``coarse_gain`` where ``coarse_gain_depth`` is
+        None, else ``min(coarse_gain_depth, coarse_gain)``."""
+        if self.coarse_gain_depth is None:
+            return float(self.coarse_gain)
+        return min(float(self.coarse_gain_depth), float(self.coarse_gain))
 
     def resolved_region(self, use_target_mask: bool) -> str:
         """``region`` on a single level (``"auto"``: ``"interior"`` with a target mask, ``"mask_ring"`` without)."""
@@ -259,6 +280,8 @@ class LMOptions:
                     out[key] = low in ("1", "true", "yes")
                 elif isinstance(current, tuple):
                     out[key] = tuple(int(v) for v in value.split(","))
+                elif current is None:  # an optional number
+                    out[key] = None if value.strip().lower() == "none" else float(value)
                 else:
                     out[key] = type(current)(value)
             except ValueError:

@@ -77,6 +77,7 @@ def refine(
     pyramid: tuple = LMOptions.pyramid,
     pyramid_split: str = LMOptions.pyramid_split,
     coarse_gain: float = LMOptions.coarse_gain,
+    coarse_gain_depth: float | None = LMOptions.coarse_gain_depth,
     finest_region: str = LMOptions.finest_region,
     finest_robust: str = LMOptions.finest_robust,
     finest_robust_scale: float = LMOptions.finest_robust_scale,
@@ -99,7 +100,8 @@ def refine(
         poses_init: (B, 4, 4) float32 initial object-to-camera poses (metres).
         K: (3, 3) or (B, 3, 3) float32 intrinsics of the feature map's pixels.
         iterations, region, max_rotation, max_translation, min_pixels, near, robust, robust_scale,
-            step_control, pyramid, pyramid_split, coarse_gain, finest_region, finest_robust, finest_robust_scale:
+            step_control, pyramid, pyramid_split, coarse_gain, coarse_gain_depth, finest_region, finest_robust,
+            finest_robust_scale:
             see :class:`~repose_warp.LMOptions` (ignored when ``options`` is given).
         damping: Marquardt factor ``lambda >= 0``: a float or a (B,) tensor (a tensor that requires grad is
             learned through the refinement).
@@ -135,7 +137,8 @@ def refine(
                             region=region, max_rotation=max_rotation, max_translation=max_translation,
                             min_pixels=min_pixels, near=near, robust=robust, robust_scale=robust_scale,
                             step_control=step_control, pyramid=pyramid, pyramid_split=pyramid_split,
-                            coarse_gain=coarse_gain, finest_region=finest_region, finest_robust=finest_robust,
+                            coarse_gain=coarse_gain, coarse_gain_depth=coarse_gain_depth,
+                            finest_region=finest_region, finest_robust=finest_robust,
                             finest_robust_scale=finest_robust_scale)
     elif not isinstance(options, LMOptions):
         raise TypeError(f"options: expected an LMOptions, got {type(options).__name__}")

@@ -71,8 +71,9 @@ class RefineResult:
             last accepted step changed the cost by less than ``converge_cost`` (see :class:`LMOptions`), or the
             last two steps were rejected (no nearby pose lowers the cost: a minimum).
         level: (T,) int, the pyramid scale factor of each iteration.
-        gained: (T, B) bool, the proposed step was lengthened by ``LMOptions.coarse_gain`` (a coarse level
-            before its first rejection, with a pixel rule that includes the silhouette).
+        gained: (T, B) bool, the proposed step was lengthened by ``LMOptions.coarse_gain`` (its depth part by
+            ``coarse_gain_depth``; a coarse level before its first rejection, with a pixel rule that includes the
+            silhouette).
         input_errors: (B,) int32 bit mask of the value checks made on the device (``validate="device"``; None
             otherwise): 0 for a valid object, else ``BAD_POSE`` 1, ``BAD_INTRINSICS`` 2, ``BAD_DAMPING`` 4,
             ``BAD_FEATURE_MAP`` 8, ``BAD_TEXTURE`` 16 (:mod:`repose_warp.kernels.validate`; and
@@ -340,10 +341,11 @@ class _Level:
         silhouette = self.rule(use_mask).silhouette
         for it in self.iterations_buffers:
             # the finest level, and pixel rules without the silhouette, take the plain step (LMOptions.coarse_gain)
-            gain = float(opt.coarse_gain) if self.factor > 1 and silhouette else 1.0
+            gained = self.factor > 1 and silhouette
+            gain, gain_depth = (float(opt.coarse_gain), float(opt.depth_gain)) if gained else (1.0, 1.0)
             wp.launch(solve.solve_step, dim=B, device=dev,
                       inputs=[it.current_in, it.damping_in, float(opt.min_pixels), float(opt.min_rcond),
-                              float(opt.max_rotation), float(opt.max_translation), gain, it.gained_before,
+                              float(opt.max_rotation), float(opt.max_translation), gain, gain_depth, it.gained_before,
                               it.accepted_before, it.pose_in, it.candidate, it.steps, it.status, it.gained])
             self._render_and_reduce(it.work, it.candidate, it.reduced, it.cost_reduced, use_mask)
             wp.launch(solve.accept_step, dim=B, device=dev,

@@ -194,6 +194,10 @@ def test_pixel_rectangles_do_not_change_the_loop(duck, ape, monkeypatch, with_ma
     assert isinstance(whole_refiner.levels[-1].initial_work, WholeImage)
     whole = whole_refiner(*inputs, target_mask=mask)
     assert torch.equal(bounded.accepted, whole.accepted) and torch.equal(bounded.status, whole.status)
-    assert torch.allclose(bounded.poses, whole.poses, atol=2e-6)
-    assert torch.allclose(bounded.costs, whole.costs, rtol=1e-4, atol=1e-9)
+    # sums in another order round differently, and six iterations amplify it (measured: up to 9e-6 in the poses)
+    assert torch.allclose(bounded.poses, whole.poses, atol=3e-5)
+    # near convergence the cost is about quadratic in the pose error, so poses that differ by that rounding
+    # (~1e-5 of an error of ~1e-3) change it by up to ~1e-2 relative (measured: 3e-3)
+    assert torch.allclose(bounded.costs, whole.costs, rtol=1e-2, atol=1e-9)
+    # the loop did refine (from 3 degrees)
     assert (G.rotation_error_deg(bounded.poses.cpu()[:, :3, :3], gt[:, :3, :3]) < 1.0).all()

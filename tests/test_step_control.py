@@ -245,9 +245,19 @@ def test_pyramid_splits_share_out_every_iteration():
             assert counts == sorted(counts)  # finer levels never get fewer
     with pytest.raises(ValueError, match="split"):
         pyramid_levels(4, (2, 1), "odd")
-    for bad in (dict(coarse_gain=0.0), dict(coarse_gain=float("nan")), dict(pyramid_split="odd")):
+    for bad in (dict(coarse_gain=0.0), dict(coarse_gain=float("nan")), dict(coarse_gain_depth=-1.0),
+                dict(coarse_gain_depth=float("inf")), dict(pyramid_split="odd")):
         with pytest.raises(ValueError, match=next(iter(bad))):
             rw.LMOptions(**bad)
+
+
+def lengthened(steps, positions, gain, gain_depth):
+    """(B, 6) float64 steps with the rotation and the translation across the line of sight to ``positions``
+    (B, 3) multiplied by ``gain``, the translation along it by ``gain_depth``."""
+    ray = positions / positions.norm(dim=-1, keepdim=True)
+    tau = steps[:, 3:]
+    along = (tau * ray).sum(-1, keepdim=True) * ray
+    return torch.cat([gain * steps[:, :3], gain_depth * along + gain * (tau - along)], dim=-1)
 
 
 def test_coarse_gain_lengthens_the_coarse_steps_only(rwd, duck):
@@ -256,11 +266,23 @@ def test_coarse_gain_lengthens_the_coarse_steps_only(rwd, duck):
     not use it."""
     feats, target, gt, init = case(rwd, duck, 4, seed=6, rot_deg=2.0, trans=0.004)
     plain = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=1.0)
-    gained = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=2.5)
+    gained = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=2.5,
+                        coarse_gain_depth=2.5)
     assert plain.level.tolist() == [2, 1]
+    # coarse_gain=1 is the plain step: the depth factor (default 2) is capped at it
+    assert rw.LMOptions(coarse_gain=1.0).depth_gain == 1.0 and not plain.gained.any()
     free = (plain.status[0] == rw.STEP_OK) & (gained.status[0] == rw.STEP_OK)
     assert free.sum() >= 2
     assert torch.allclose(gained.steps[0][free], 2.5 * plain.steps[0][free], rtol=1e-5, atol=1e-8)
+    # the part of the translation along the line of sight to the object takes its own factor
+    split = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=2.5,
+                       coarse_gain_depth=0.5)
+    free = (plain.status[0] == rw.STEP_OK) & (split.status[0] == rw.STEP_OK)
+    assert free.sum() >= 2
+    expected = lengthened(plain.steps[0].double(), init[:, :3, 3].double(), 2.5, 0.5)
+    assert torch.allclose(split.steps[0][free].double(), expected[free], rtol=1e-5, atol=1e-8)
+    along = (expected[:, 3:] * torch.nn.functional.normalize(init[:, :3, 3].double(), dim=-1)).sum(-1)
+    assert (along[free].abs() > 1e-5).all()  # the case has steps in depth for the factor to act on
     a = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=1.0,
                    region="interior")  # no silhouette pixels: the plain step
     b = rwd.refine(target.features, duck, feats, init, K, iterations=2, pyramid=(2, 1), coarse_gain=2.5,
@@ -283,9 +305,9 @@ def test_a_rejection_turns_the_gain_off_for_the_rest_of_the_level(rwd, duck):
     from repose_warp.lm import pyramid_levels
 
     feats, target, gt, init = case(rwd, duck, 4, seed=7, rot_deg=6.0, trans=0.02)
-    gain = 3.0
+    gain, gain_depth = 3.0, 1.5
     res = rwd.refine(target.features, duck, feats, init, K, iterations=12, pyramid=(2, 1), coarse_gain=gain,
-                     damping=1e-3, max_rotation=10.0, max_translation=10.0)
+                     coarse_gain_depth=gain_depth, damping=1e-3, max_rotation=10.0, max_translation=10.0)
     coarse = dict(pyramid_levels(12, (2, 1), rw.LMOptions().pyramid_split))[2]
     assert not res.gained[coarse:].any()
     pooled, _ = pool_level(target.features, target.mask, 2)
@@ -293,14 +315,16 @@ def test_a_rejection_turns_the_gain_off_for_the_rest_of_the_level(rwd, duck):
     for k in range(coarse):
         lin = rwd.linearize(pooled, duck, feats, res.history[k], scale_intrinsics(K, 2))
         for b in range(4):
-            lengthened = bool(res.accepted[:k, b].all())  # no rejection yet on this level
-            assert bool(res.gained[k, b]) == lengthened
+            was_lengthened = bool(res.accepted[:k, b].all())  # no rejection yet on this level
+            assert bool(res.gained[k, b]) == was_lengthened
             if res.status[k, b] != rw.STEP_OK:
                 continue
             D = torch.diag(torch.diagonal(lin.H[b]))
             plain = torch.linalg.solve(lin.H[b] + float(res.damping[k, b]) * D, lin.g[b])
-            expected = plain * (gain if lengthened else 1.0)
-            seen.add(lengthened)
+            expected = plain
+            if was_lengthened:
+                expected = lengthened(plain[None], res.history[k, b, :3, 3][None].double(), gain, gain_depth)[0]
+            seen.add(was_lengthened)
             assert torch.allclose(res.steps[k, b].double(), expected, rtol=2e-3, atol=1e-6), (k, b)
     assert seen == {True, False}, "the case should see both a lengthened step and a plain one after a rejection"
 
