@@ -13,9 +13,10 @@ Candidate (left-multiplicative): ``R <- exp([omega]_x) R``, ``t <- t + tau``, th
 until the level's first rejected step (from then on the level's steps are plain): its rotation and the part of
 ``tau`` across the line of sight to the object by ``gain``, the part along it by ``gain_depth``
 (``LMOptions.coarse_gain`` and ``coarse_gain_depth`` on the coarser pyramid levels, 1 on the finest).
-:func:`solve_step` writes the candidate pose; :func:`accept_step` then compares the robust image cost at the candidate (its reduction) with the
-one at the current pose (Levenberg-Marquardt step control): an accepted step moves the pose and divides the
-damping by ``damping_factor``, a rejected one keeps the pose (and its normal equations) and multiplies it.
+:func:`solve_step` writes the candidate pose; :func:`accept_step` then compares the robust image cost at the
+candidate (its reduction) with the one at the current pose (Levenberg-Marquardt step control): an accepted step
+moves the pose and divides the damping by ``damping_factor``, a rejected one keeps the pose (and its normal
+equations) and multiplies it.
 
 Status codes per object (``status[b]``): ``STEP_OK`` (0) a full step; ``STEP_EMPTY`` (1) fewer than
 ``min_pixels`` selected pixels (object off screen, behind the camera, empty mask); ``STEP_SINGULAR`` (2) too

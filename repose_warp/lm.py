@@ -184,15 +184,13 @@ class LMOptions:
         if not (0 <= damping < math.inf):
             raise ValueError(f"damping: must be finite and >= 0, got {self.damping!r}")
         for name in ("max_rotation", "max_translation", "near", "robust_scale", "converge_rotation",
-                     "converge_translation", "converge_cost"):
+                     "converge_translation", "converge_cost", "coarse_gain"):
             value = _number(name, getattr(self, name))
             if not (0 < value < math.inf):
                 raise ValueError(f"{name}: must be a positive finite number, got {getattr(self, name)!r}")
-        for name in ("coarse_gain", "coarse_gain_depth"):
-            if name == "coarse_gain_depth" and self.coarse_gain_depth is None:
-                continue
-            if not (0 < _number(name, getattr(self, name)) < math.inf):
-                raise ValueError(f"{name}: must be a positive finite number, got {getattr(self, name)!r}")
+        depth_gain = self.coarse_gain_depth
+        if depth_gain is not None and not (0 < _number("coarse_gain_depth", depth_gain) < math.inf):
+            raise ValueError(f"coarse_gain_depth: must be None or a positive finite number, got {depth_gain!r}")
         if self.pyramid_split not in PYRAMID_SPLITS:
             raise ValueError(f"pyramid_split: expected one of {list(PYRAMID_SPLITS)}, got {self.pyramid_split!r}")
         if not (1 < _number("damping_factor", self.damping_factor) < math.inf):

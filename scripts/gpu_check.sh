@@ -7,11 +7,7 @@ REPO="$(cd "$(dirname "$0")/.." && pwd)"
 DATA="$1"; shift
 REF="${1:-}"; [ $# -gt 0 ] && shift
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
-source /tmp/rw_site/env.sh
-rm -rf /tmp/rw_proj
-pip install -q --no-deps --no-build-isolation --no-index --target /tmp/rw_proj "$REPO" 2>&1 | grep -v "root' user" || true
-export PYTHONPATH=/tmp/rw_proj:$PYTHONPATH PYTHONUNBUFFERED=1
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/card.txt"
+source "$REPO/scripts/gpu_setup.sh" "$OUT"
 rm -rf /tmp/rw_tests && cp -r "$REPO/tests" /tmp/rw_tests && cd /tmp/rw_tests
 REPOSE_WARP_TEST_DEVICE=cuda REPOSE_WARP_DATA="$DATA" timeout 300 python -m pytest -q -p no:cacheprovider . 2>&1 \
   | grep -v "^Module\|^Warp\|^   " > "$OUT/tests_cuda.log"; tail -4 "$OUT/tests_cuda.log"

@@ -14,12 +14,7 @@ DATA="$1"; REF="$(cd "$2" && pwd)"
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 WORK="$(mktemp -d)"
 trap 'tar czf "$OUT/compare.tgz" -C "$WORK" .' EXIT
-source /tmp/rw_site/env.sh
-rm -rf /tmp/rw_proj
-pip install -q --no-deps --no-build-isolation --no-index --target /tmp/rw_proj "$REPO" 2>&1 | grep -v "root' user" || true
-export PYTHONPATH=/tmp/rw_proj:$PYTHONPATH PYTHONUNBUFFERED=1
-quiet() { grep -v "^Module\|^Warp\|^   \|^timing"; }
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$WORK/card.txt"
+source "$REPO/scripts/gpu_setup.sh" "$WORK"
 rm -rf /tmp/rw_tests && cp -r "$REPO/tests" /tmp/rw_tests
 # shellcheck disable=SC2086
 (cd /tmp/rw_tests && REPOSE_WARP_TEST_DEVICE=cuda REPOSE_WARP_DATA="$DATA" timeout "${TT:-200}" python -m pytest -q \

@@ -13,12 +13,7 @@ DATA="$1"; REF="$2"
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 FINAL="$OUT"; OUT="$(mktemp -d)"  # everything is written here, then archived into $FINAL/gpu_quick.tgz
 trap 'tar czf "$FINAL/gpu_quick.tgz" -C "$OUT" . && rm -rf "$OUT"' EXIT
-source /tmp/rw_site/env.sh
-rm -rf /tmp/rw_proj
-pip install -q --no-deps --no-build-isolation --no-index --target /tmp/rw_proj "$REPO" 2>&1 | grep -v "root' user" || true
-export PYTHONPATH=/tmp/rw_proj:$PYTHONPATH PYTHONUNBUFFERED=1
-quiet() { grep -v "^Module\|^Warp\|^   \|^timing"; }
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/card.txt"
+source "$REPO/scripts/gpu_setup.sh" "$OUT"
 cd /tmp
 python "$REPO/scripts/cpu_cuda_agreement.py" check "$REF" --mesh "$DATA/linemod/models/obj_000009.ply" 2>&1 | quiet | tee "$OUT/agreement.log" | tail -3
 rm -rf /tmp/rw_tests && cp -r "$REPO/tests" /tmp/rw_tests

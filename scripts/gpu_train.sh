@@ -15,11 +15,7 @@ set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 DATA="$1"; RUN="$2"; shift 2
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
-source /tmp/rw_site/env.sh
-rm -rf /tmp/rw_proj  # this call's working tree, not an earlier call's
-pip install -q --no-deps --no-build-isolation --no-index --target /tmp/rw_proj "$REPO" 2>&1 | grep -v "root' user" || true
-export PYTHONPATH=/tmp/rw_proj${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/card.txt"
+source "$REPO/scripts/gpu_setup.sh" "$OUT"
 BG=(); [ -f "$DATA/000001-color.png" ] && BG=(--background "$DATA/000001-color.png")
 quiet() { grep -v "^Module\|^Warp\|^   "; }
 cd /tmp
