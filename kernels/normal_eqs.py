@@ -15,8 +15,13 @@ Region rules (which pixels enter the sums; ``target_mask``, when used, is inters
 * ``REGION_MASK_RING`` (1): the rendered mask and its 1-pixel 4-neighbour ring, i.e. every pixel where the
   zero-padded central differences see the object (the published code). A ring pixel borrows the surface
   point of its first masked neighbour (right, left, below, above).
-* ``REGION_INTERIOR`` (2): pixels whose whole 5-point stencil lies inside the rendered mask, so every gradient
-  is a clean difference of surface features.
+* ``REGION_INTERIOR`` (2): pixels whose whole 5-point stencil lies inside the rendered mask and on one surface,
+  so every gradient is a clean difference of surface features: each of the four neighbours' surface points lies
+  within ``max_gap`` pixel footprints (the pixel's camera depth over the focal length ``fx``) of the pixel's
+  own. A stencil across a self-occlusion edge (a handle in front of the body behind it) fails that test: its
+  central difference is a jump between two surfaces, not a gradient of either, and its huge ``J^T J`` would
+  shorten every step (measured: the finest level then crawled in depth, BENCHMARKS.md "One surface per
+  stencil").
 
 Any other code selects no pixel.
 
@@ -68,7 +73,7 @@ IMAGE_COST_SIZE = 2  # (sum c(|e|) over every pixel of the image, inside the tar
 
 __all__ = ["REGION_MASK", "REGION_MASK_RING", "REGION_INTERIOR", "HESSIAN_SIZE", "GRADIENT_OFFSET", "COST_INDEX",
            "COUNT_INDEX", "INFORMATIVE_INDEX", "NORMAL_EQ_SIZE", "IMAGE_COST_SIZE", "neq_vector", "vec6",
-           "hessian_slot", "select_pixel", "pixel_pose_jacobian",
+           "hessian_slot", "select_pixel", "stencil_on_one_surface", "pixel_pose_jacobian",
            "channel_terms", "pixel_jacobians", "reduction_threads",
            "make_normal_equations_kernel", "make_image_baseline_kernel"]
 
@@ -139,11 +144,31 @@ def select_pixel(
 
 
 @wp.func
+def surface_point(points_obj: wp.array2d(dtype=float), i: int):
+    return wp.vec3(points_obj[i, 0], points_obj[i, 1], points_obj[i, 2])
+
+
+@wp.func
+def stencil_on_one_surface(points_obj: wp.array2d(dtype=float), i: int, width: int, limit: float):
+    """The surface points of pixel ``i``'s four neighbours (all rendered) lie within ``limit`` metres of its own
+    (squared distances: no square root, no undefined adjoint at a zero distance)."""
+    x = surface_point(points_obj, i)
+    limit_sq = limit * limit
+    return (
+        wp.length_sq(surface_point(points_obj, i + 1) - x) <= limit_sq
+        and wp.length_sq(surface_point(points_obj, i - 1) - x) <= limit_sq
+        and wp.length_sq(surface_point(points_obj, i + width) - x) <= limit_sq
+        and wp.length_sq(surface_point(points_obj, i - width) - x) <= limit_sq
+    )
+
+
+@wp.func
 def pixel_pose_jacobian(
     face_id: wp.array(dtype=wp.int32),
     target_mask: wp.array(dtype=wp.uint8),
     use_target_mask: int,
     region: int,
+    max_gap: float,
     points_obj: wp.array2d(dtype=float),
     poses: wp.array(dtype=wp.mat44),
     intrinsics: wp.array(dtype=wp.mat33),
@@ -152,15 +177,21 @@ def pixel_pose_jacobian(
     height: int,
     width: int,
 ):
-    """``(selected, du/dxi, dv/dxi)`` of pixel ``p`` of object ``b``: the region rule, then the projection
-    Jacobian at the surface point that serves the pixel (zeros when it is not selected)."""
+    """``(selected, du/dxi, dv/dxi)`` of pixel ``p`` of object ``b``: the region rule (``REGION_INTERIOR`` with
+    its one-surface test, ``max_gap`` pixel footprints), then the projection Jacobian at the surface point that
+    serves the pixel (zeros when it is not selected)."""
     src = select_pixel(face_id, target_mask, use_target_mask, region, b, p % width, p // width, height, width)
     ju = vec6()
     jv = vec6()
     if src >= 0:
         T = poses[b]
-        xc = object_to_camera(T, wp.vec3(points_obj[src, 0], points_obj[src, 1], points_obj[src, 2]))
-        ju, jv = projection_pose_jacobian(xc, pose_translation(T), intrinsics[b])
+        K = intrinsics[b]
+        xc = object_to_camera(T, surface_point(points_obj, src))
+        if region == REGION_INTERIOR:
+            if not stencil_on_one_surface(points_obj, src, width, max_gap * xc[2] / K[0, 0]):
+                src = -1
+        if src >= 0:
+            ju, jv = projection_pose_jacobian(xc, pose_translation(T), K)
     return src >= 0, ju, jv
 
 
@@ -189,6 +220,7 @@ def pixel_jacobians(
     target_mask: wp.array(dtype=wp.uint8),
     use_target_mask: int,
     region: int,
+    max_gap: float,
     points_obj: wp.array2d(dtype=float),
     rendered: wp.array2d(dtype=float),
     target: wp.array2d(dtype=float),
@@ -214,8 +246,8 @@ def pixel_jacobians(
     hw = height * width
     b = i // hw
     p = i - b * hw
-    ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, points_obj, poses, intrinsics,
-                                     b, p, height, width)
+    ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, max_gap, points_obj, poses,
+                                     intrinsics, b, p, height, width)
     r2 = float(0.0)
     for c in range(channels):
         e, gu, gv = channel_terms(rendered, target, i, c, p % width, p // width, height, width, replicate_border)
@@ -317,6 +349,7 @@ def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1):
         target_mask: wp.array(dtype=wp.uint8),
         use_target_mask: int,
         region: int,
+        max_gap: float,
         points_obj: wp.array2d(dtype=float),
         rendered: wp.array2d(dtype=float),
         target: wp.array2d(dtype=float),
@@ -364,8 +397,8 @@ def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1):
                     w_image, cost_image = robust_weight_cost(r2_image, robust, robust_scale)
                     w_empty, cost_empty = robust_weight_cost(r2_empty, robust, robust_scale)
                     cost_change += wp.float64(cost_image) - wp.float64(cost_empty)
-                ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, points_obj, poses,
-                                                 intrinsics, b, p, height, width)
+                ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, max_gap,
+                                                 points_obj, poses, intrinsics, b, p, height, width)
                 if ok:
                     # sum over channels of the 2x2 gradient products, then one outer product per pixel:
                     # sum_c J_c^T J_c = s_uu ju ju^T + s_uv (ju jv^T + jv ju^T) + s_vv jv jv^T

@@ -35,7 +35,8 @@ class Region(NamedTuple):
 REGIONS: dict[str, Region] = {
     "auto": Region(-1, "pyramid: 'mask_ring' on the coarser levels, 'interior' (Tukey weights) on the finest; "
                        "one level: 'interior' with a target mask, 'mask_ring' without (the default: measured best)"),
-    "interior": Region(int(_neq.REGION_INTERIOR), "pixels whose 5-point stencil lies inside the rendered mask"),
+    "interior": Region(int(_neq.REGION_INTERIOR), "pixels whose 5-point stencil lies inside the rendered mask and "
+                                                  "on one surface (see max_stencil_gap)"),
     "mask": Region(int(_neq.REGION_MASK), "every pixel of the rendered mask (the paper's wording)"),
     "mask_ring": Region(int(_neq.REGION_MASK_RING), "the rendered mask and its 1-px ring (the published code)"),
 }
@@ -108,6 +109,14 @@ class LMOptions:
             error. Measured (BENCHMARKS.md, "Depth steps on the coarse levels"): 1 or 2 helped the harder
             starts (1 most) and cost some of the LineMOD-like starts with a target mask, so the default is
             unchanged.
+        max_stencil_gap: the ``"interior"`` rule's one-surface test, in pixel footprints (the pixel's camera depth
+            over the focal length ``fx``; > 0, ``math.inf``: off): a pixel is selected only where its four
+            stencil neighbours' surface points lie within this distance of its own. Farther, the stencil straddles
+            a self-occlusion edge (a cup's handle in front of its body), whose central difference is a jump
+            between two surfaces rather than a gradient: such pixels inflated ``H`` and shortened every step, and
+            the finest level crawled (traced: 4-6 mm of depth per iteration). 3 (the default) still keeps
+            surfaces seen at up to about 70 degrees from head-on. Measured: BENCHMARKS.md, "One surface per
+            stencil".
         max_rotation: trust region on each step's rotation, radians (> 0).
         max_translation: trust region on each step's translation, as a fraction of the object's depth (> 0).
         min_pixels: objects with fewer selected (or informative) pixels keep their pose (>= 0).
@@ -147,6 +156,7 @@ class LMOptions:
     pyramid_split: str = "finest_half"
     coarse_gain: float = 3.0
     coarse_gain_depth: float | None = None
+    max_stencil_gap: float = 3.0
     max_rotation: float = 0.2
     max_translation: float = 0.03
     min_pixels: float = 16
@@ -188,6 +198,8 @@ class LMOptions:
             value = _number(name, getattr(self, name))
             if not (0 < value < math.inf):
                 raise ValueError(f"{name}: must be a positive finite number, got {getattr(self, name)!r}")
+        if not (0 < _number("max_stencil_gap", self.max_stencil_gap)):  # NaN fails too; inf: the test is off
+            raise ValueError(f"max_stencil_gap: must be a positive number (inf: off), got {self.max_stencil_gap!r}")
         depth_gain = self.coarse_gain_depth
         if depth_gain is not None and not (0 < _number("coarse_gain_depth", depth_gain) < math.inf):
             raise ValueError(f"coarse_gain_depth: must be None or a positive finite number, got {depth_gain!r}")

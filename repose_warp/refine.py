@@ -78,6 +78,7 @@ def refine(
     pyramid_split: str = LMOptions.pyramid_split,
     coarse_gain: float = LMOptions.coarse_gain,
     coarse_gain_depth: float | None = LMOptions.coarse_gain_depth,
+    max_stencil_gap: float = LMOptions.max_stencil_gap,
     finest_region: str = LMOptions.finest_region,
     finest_robust: str = LMOptions.finest_robust,
     finest_robust_scale: float = LMOptions.finest_robust_scale,
@@ -100,8 +101,8 @@ def refine(
         poses_init: (B, 4, 4) float32 initial object-to-camera poses (metres).
         K: (3, 3) or (B, 3, 3) float32 intrinsics of the feature map's pixels.
         iterations, region, max_rotation, max_translation, min_pixels, near, robust, robust_scale,
-            step_control, pyramid, pyramid_split, coarse_gain, coarse_gain_depth, finest_region, finest_robust,
-            finest_robust_scale:
+            step_control, pyramid, pyramid_split, coarse_gain, coarse_gain_depth, max_stencil_gap, finest_region,
+            finest_robust, finest_robust_scale:
             see :class:`~repose_warp.LMOptions` (ignored when ``options`` is given).
         damping: Marquardt factor ``lambda >= 0``: a float or a (B,) tensor (a tensor that requires grad is
             learned through the refinement).
@@ -138,7 +139,7 @@ def refine(
                             min_pixels=min_pixels, near=near, robust=robust, robust_scale=robust_scale,
                             step_control=step_control, pyramid=pyramid, pyramid_split=pyramid_split,
                             coarse_gain=coarse_gain, coarse_gain_depth=coarse_gain_depth,
-                            finest_region=finest_region, finest_robust=finest_robust,
+                            max_stencil_gap=max_stencil_gap, finest_region=finest_region, finest_robust=finest_robust,
                             finest_robust_scale=finest_robust_scale)
     elif not isinstance(options, LMOptions):
         raise TypeError(f"options: expected an LMOptions, got {type(options).__name__}")
@@ -205,7 +206,8 @@ def _shapes_checked(poses_init, K, B: int, device):
 
 def linearize(feature_map, meshes, vertex_features, poses, K, region: str = LMOptions.region, target_mask=None,
               near: float = LMOptions.near, robust: str = LMOptions.robust,
-              robust_scale: float = LMOptions.robust_scale) -> Linearization:
+              robust_scale: float = LMOptions.robust_scale,
+              max_stencil_gap: float = LMOptions.max_stencil_gap) -> Linearization:
     """Render at ``poses`` and return the Gauss-Newton system of the first LM iteration, pixel by pixel too
     (robust weights included; ``robust="none"`` for plain least squares).
 
@@ -216,7 +218,8 @@ def linearize(feature_map, meshes, vertex_features, poses, K, region: str = LMOp
     _checks.check_device(device, "feature_map")
     batches, _ = _caches()
     batch = as_mesh_batch(meshes, B, device, batches)
-    options = LMOptions(iterations=1, region=region, near=near, robust=robust, robust_scale=robust_scale, pyramid=(1,))
+    options = LMOptions(iterations=1, region=region, near=near, robust=robust, robust_scale=robust_scale, pyramid=(1,),
+                        max_stencil_gap=max_stencil_gap)
     refiner = _cached_refiner(batch, H, W, d, options, False)
     with torch.no_grad():
         return refiner.linearize(feature_map, vertex_features, poses, K, target_mask=target_mask)

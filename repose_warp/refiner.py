@@ -325,7 +325,8 @@ class _Level:
         work.launch(pose, self.intrinsics, r.vertex_features.w, float(opt.near), 0.0)
         wp.launch(r.accumulate, dim=r.batch.batch * self.reduce_threads, block_dim=BLOCK_DIM,
                   device=wp_device(r.batch.device),
-                  inputs=[work.face_id.w, self.target_mask.w, int(use_mask), rule.region_code, work.points.w,
+                  inputs=[work.face_id.w, self.target_mask.w, int(use_mask), rule.region_code,
+                          float(opt.max_stencil_gap), work.points.w,
                           work.features.w, self.target.w, pose, self.intrinsics, work.rects.w, self.height,
                           self.width, int(opt.border == "replicate"), self.reduce_threads, BLOCK_DIM,
                           rule.robust_code, rule.robust_scale, float(opt.min_gradient), out, cost])
@@ -571,7 +572,8 @@ class Refiner:
             lv._render_and_reduce(lv.initial_work, lv.initial_pose, lv.initial_reduced, lv.initial_cost, use_mask)
             r, rule = lv.initial_work, lv.rule(use_mask)
             wp.launch(normal_eqs.pixel_jacobians, dim=B * H * W, device=wp_device(dev),
-                      inputs=[r.face_id.w, lv.target_mask.w, int(use_mask), rule.region_code, r.points.w,
+                      inputs=[r.face_id.w, lv.target_mask.w, int(use_mask), rule.region_code,
+                              float(opt.max_stencil_gap), r.points.w,
                               r.features.w, lv.target.w, lv.initial_pose, lv.intrinsics, H, W,
                               int(opt.border == "replicate"), d, rule.robust_code, rule.robust_scale],
                       outputs=[wp_view(jac), wp_view(resid), wp_view(weight)])

@@ -9,7 +9,7 @@ import repose_warp as rw
 from repose_warp import geometry as G
 from repose_warp.kernels import normal_eqs
 
-from conftest import TEST_DEVICE, ellipsoid_mesh, random_poses
+from conftest import TEST_DEVICE, ellipsoid_mesh, plane_mesh, random_poses
 from reference import robust_weight_cost
 
 
@@ -232,3 +232,82 @@ def test_reduction_gradients_are_the_same_whatever_the_pixels_per_thread(rwd, du
     assert float(f1.abs().max()) > 0 and float(t1.abs().max()) > 0
     assert torch.allclose(f4, f1, rtol=1e-3, atol=1e-5 * float(f1.abs().max()))
     assert torch.allclose(t4, t1, rtol=1e-3, atol=1e-5 * float(t1.abs().max()))
+
+
+def stacked_planes_mesh() -> rw.Mesh:
+    """A 4 x 4 cm plane 4 cm in front of (towards the camera from) a 12 x 10 cm one: inside the silhouette the
+    render jumps from one surface to the other along the small plane's outline (a self-occlusion edge)."""
+    back, front = plane_mesh(size=(0.12, 0.10), cells=(12, 10)), plane_mesh(size=(0.04, 0.04), cells=(4, 4))
+    v = np.concatenate([back.vertices, front.vertices - [0.0, 0.0, 0.04]])
+    f = np.concatenate([back.faces, front.faces + len(back.vertices)])
+    return rw.make_mesh(v, f, name="stacked_planes")
+
+
+def interior_rule_numpy(render, fx: float, max_gap: float) -> np.ndarray:
+    """(H, W) bool: the 5-point stencil inside the render's mask and, where ``max_gap`` is finite, each of the
+    four neighbours' object-frame surface points within ``max_gap * depth / fx`` metres of the pixel's own."""
+    m = render.mask[0].numpy()
+    X = render.points[0].double().numpy()
+    z = render.depth[0].double().numpy()
+    sel = np.zeros_like(m)
+    sel[1:-1, 1:-1] = m[1:-1, 1:-1] & m[2:, 1:-1] & m[:-2, 1:-1] & m[1:-1, 2:] & m[1:-1, :-2]
+    if np.isfinite(max_gap):
+        limit = max_gap * z[1:-1, 1:-1] / fx
+        c = X[1:-1, 1:-1]
+        for n in (X[2:, 1:-1], X[:-2, 1:-1], X[1:-1, 2:], X[1:-1, :-2]):
+            sel[1:-1, 1:-1] &= np.linalg.norm(n - c, axis=-1) <= limit
+    return sel
+
+
+@pytest.mark.parametrize("max_gap", [3.0, 1.5, float("inf")])
+def test_interior_rule_keeps_stencils_on_one_surface(rwd, max_gap):
+    """The 'interior' rule's selection equals the numpy rule from the render's mask, depths and surface points; the
+    one-surface test drops the pixels along the front plane's outline (and only the finite gaps do)."""
+    mesh = stacked_planes_mesh()
+    size = (64, 80)
+    K = G.pinhole_intrinsics(*size, 400.0).double()
+    pose = torch.eye(4, dtype=torch.float64)
+    pose[:3, :3] = G.so3_exp(torch.tensor([0.25, -0.2, 0.05], dtype=torch.float64))
+    pose[:3, 3] = torch.tensor([0.003, -0.002, 0.6])
+    feats = torch.from_numpy(mesh.normalized_coordinates())
+    at_pose = rwd.render(mesh, feats, pose[None].float(), K.float(), size)
+    target = rwd.render(mesh, feats, perturbed(pose, torch.tensor([0.01, 0.0, 0.0, 0.002, 0.0, 0.0]))[None].float(),
+                        K.float(), size)
+    lin = rwd.linearize(target.features, mesh, feats, pose[None].float(), K.float(), region="interior",
+                        max_stencil_gap=max_gap)
+    selected = lin.selected[0].cpu().numpy()
+    expected = interior_rule_numpy(at_pose, float(K[0, 0]), max_gap)
+    plain = interior_rule_numpy(at_pose, float(K[0, 0]), float("inf"))
+    # float32 distances against float64 ones: a pixel may flip only where its distance is at the limit, which the
+    # planes' regular grid of pixels does not reach by more than a few pixels
+    assert (selected != expected).sum() <= 3, (selected != expected).sum()
+    assert int(lin.pixels[0]) == selected.sum()
+    dropped = plain.sum() - selected.sum()
+    if np.isfinite(max_gap):
+        assert dropped > 40, f"the front plane's outline should drop pixels, dropped {dropped}"
+        assert selected.sum() > 0.8 * plain.sum()
+    else:
+        assert dropped <= 3
+
+
+def test_one_surface_stencils_make_the_depth_step_full(rwd):
+    """From a pure 20 mm depth error, the finest level's rule (interior, Tukey 0.3), three iterations: with the
+    one-surface test the depth error falls below 1 mm; without it the stencils across the front plane's outline
+    inflate H and the steps fall short (the crawl traced on LineMOD's cup)."""
+    mesh = stacked_planes_mesh()
+    size = (64, 80)
+    K = G.pinhole_intrinsics(*size, 400.0)
+    gt = torch.eye(4)
+    gt[:3, :3] = G.so3_exp(torch.tensor([0.25, -0.2, 0.05], dtype=torch.float64)).float()
+    gt[:3, 3] = torch.tensor([0.003, -0.002, 0.6])
+    init = gt.clone()
+    init[2, 3] += 0.02
+    feats = torch.from_numpy(mesh.normalized_coordinates())
+    target = rwd.render(mesh, feats, gt[None], K, size)
+    errors = {}
+    for gap in (3.0, float("inf")):
+        res = rwd.refine(target.features, mesh, feats, init[None], K, iterations=3, pyramid=(1,), region="interior",
+                         robust="tukey", robust_scale=0.3, max_stencil_gap=gap)
+        errors[gap] = abs(float(res.poses[0, 2, 3]) - 0.6)
+    assert errors[3.0] < 1e-3, errors
+    assert errors[float("inf")] > 2 * errors[3.0], errors

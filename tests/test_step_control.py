@@ -246,9 +246,14 @@ def test_pyramid_splits_share_out_every_iteration():
     with pytest.raises(ValueError, match="split"):
         pyramid_levels(4, (2, 1), "odd")
     for bad in (dict(coarse_gain=0.0), dict(coarse_gain=float("nan")), dict(coarse_gain_depth=-1.0),
-                dict(coarse_gain_depth=float("inf")), dict(pyramid_split="odd")):
+                dict(coarse_gain_depth=float("inf")), dict(pyramid_split="odd"), dict(max_stencil_gap=0.0),
+                dict(max_stencil_gap=-2.0), dict(max_stencil_gap=float("nan"))):
         with pytest.raises(ValueError, match=next(iter(bad))):
             rw.LMOptions(**bad)
+    with pytest.raises(TypeError, match="max_stencil_gap"):
+        rw.LMOptions(max_stencil_gap="3")
+    assert rw.LMOptions(max_stencil_gap=float("inf")).max_stencil_gap == float("inf")  # inf: the test is off
+    assert rw.LMOptions().parse_overrides(["max_stencil_gap=inf"]) == {"max_stencil_gap": float("inf")}
 
 
 def lengthened(steps, positions, gain, gain_depth):
