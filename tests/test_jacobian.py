@@ -243,6 +243,18 @@ def stacked_planes_mesh() -> rw.Mesh:
     return rw.make_mesh(v, f, name="stacked_planes")
 
 
+STACKED_SIZE = (64, 80)  # image of the stacked planes, f = 400 px
+
+
+def stacked_planes_pose() -> torch.Tensor:
+    """(4, 4) float64 pose of the stacked planes 0.6 m away, turned so that the front plane's outline crosses
+    the back plane's surface."""
+    pose = torch.eye(4, dtype=torch.float64)
+    pose[:3, :3] = G.so3_exp(torch.tensor([0.25, -0.2, 0.05], dtype=torch.float64))
+    pose[:3, 3] = torch.tensor([0.003, -0.002, 0.6])
+    return pose
+
+
 def interior_rule_numpy(render, fx: float, max_gap: float) -> np.ndarray:
     """(H, W) bool: the 5-point stencil inside the render's mask and, where ``max_gap`` is finite, each of the
     four neighbours' object-frame surface points within ``max_gap * depth / fx`` metres of the pixel's own."""
@@ -264,11 +276,9 @@ def test_interior_rule_keeps_stencils_on_one_surface(rwd, max_gap):
     """The 'interior' rule's selection equals the numpy rule from the render's mask, depths and surface points; the
     one-surface test drops the pixels along the front plane's outline (and only the finite gaps do)."""
     mesh = stacked_planes_mesh()
-    size = (64, 80)
+    size = STACKED_SIZE
     K = G.pinhole_intrinsics(*size, 400.0).double()
-    pose = torch.eye(4, dtype=torch.float64)
-    pose[:3, :3] = G.so3_exp(torch.tensor([0.25, -0.2, 0.05], dtype=torch.float64))
-    pose[:3, 3] = torch.tensor([0.003, -0.002, 0.6])
+    pose = stacked_planes_pose()
     feats = torch.from_numpy(mesh.normalized_coordinates())
     at_pose = rwd.render(mesh, feats, pose[None].float(), K.float(), size)
     target = rwd.render(mesh, feats, perturbed(pose, torch.tensor([0.01, 0.0, 0.0, 0.002, 0.0, 0.0]))[None].float(),
@@ -295,11 +305,9 @@ def test_one_surface_stencils_make_the_depth_step_full(rwd):
     one-surface test the depth error falls below 1 mm; without it the stencils across the front plane's outline
     inflate H and the steps fall short (the crawl traced on LineMOD's cup)."""
     mesh = stacked_planes_mesh()
-    size = (64, 80)
+    size = STACKED_SIZE
     K = G.pinhole_intrinsics(*size, 400.0)
-    gt = torch.eye(4)
-    gt[:3, :3] = G.so3_exp(torch.tensor([0.25, -0.2, 0.05], dtype=torch.float64)).float()
-    gt[:3, 3] = torch.tensor([0.003, -0.002, 0.6])
+    gt = stacked_planes_pose().float()
     init = gt.clone()
     init[2, 3] += 0.02
     feats = torch.from_numpy(mesh.normalized_coordinates())
