@@ -201,16 +201,20 @@ def scale_intrinsics(K: torch.Tensor, factor: int) -> torch.Tensor:
 
 
 def pool_level(feature_map: torch.Tensor, target_mask, factor: int):
-    """(B, H, W, d) features and optional (B, H, W) bool mask averaged over ``factor x factor`` blocks (the mask
-    keeps the blocks that are at least half inside): what :mod:`repose_warp.kernels.pyramid` computes inside the
-    loop, in torch (for tests and inspection)."""
+    """(B, H, W, d) features and optional (B, H, W) bool mask averaged over ``factor x factor`` blocks: what
+    :mod:`repose_warp.kernels.pyramid` computes inside the loop, in torch (for tests and inspection). With a
+    mask, a block's features average its pixels inside the mask (all of them where none is) and the pooled mask
+    keeps the blocks that are more than half inside."""
     if factor == 1:
         return feature_map, target_mask
-    f = torch.nn.functional.avg_pool2d(feature_map.permute(0, 3, 1, 2), factor).permute(0, 2, 3, 1).contiguous()
+    f = torch.nn.functional.avg_pool2d(feature_map.permute(0, 3, 1, 2), factor)
     m = None
     if target_mask is not None:
-        m = torch.nn.functional.avg_pool2d(target_mask[:, None].float(), factor)[:, 0] >= 0.5
-    return f, m
+        inside = torch.nn.functional.avg_pool2d(target_mask[:, None].to(feature_map.dtype), factor)
+        masked = torch.nn.functional.avg_pool2d(feature_map.permute(0, 3, 1, 2) * target_mask[:, None], factor)
+        f = torch.where(inside > 0, masked / inside.clamp_min(1e-12), f)
+        m = inside[:, 0] > 0.5
+    return f.permute(0, 2, 3, 1).contiguous(), m
 
 
 class _Level:

@@ -202,8 +202,8 @@ def test_pixel_rectangles_do_not_change_the_loop(duck, ape, monkeypatch, with_ma
     # (~1e-5 of an error of ~1e-3) change it by up to ~1e-2 relative (measured: 3e-3)
     assert torch.allclose(bounded.costs, whole.costs, rtol=1e-2, atol=1e-9)
     # the loop did refine (from 3 degrees). Known failure: with the target mask, the object cut by the frame's edge
-    # ends at 7.2 deg (BENCHMARKS.md, "One surface per stencil": its 60x80 level, 76 pixels, takes it from 3 to
-    # 18 deg, and the finest level's last two steps are rejected)
+    # ends at 5.0 deg (BENCHMARKS.md, "The target pyramid inside the mask": its 60x80 level, 68 pixels, takes it
+    # from 3 to 13.6 deg, and the finest level's last two steps are rejected)
     error = G.rotation_error_deg(bounded.poses.cpu()[:, :3, :3], gt[:, :3, :3])
     assert (error[[0, 1, 2, 4]] < 1.0).all(), error
     assert with_mask or error[3] < 1.0, error

@@ -195,8 +195,9 @@ def test_pyramid_level_is_a_render_at_scaled_intrinsics(rwd, duck):
 
 @pytest.mark.parametrize("factor,size", [(2, (17, 23)), (4, (32, 40)), (3, (20, 16))])
 def test_pool_kernel_matches_torch_avg_pool(factor, size):
-    """The in-loop pooling kernel against torch's avg_pool2d (values, the half-inside mask rule, a remainder
-    dropped), and its adjoint under Warp's tape against torch autograd."""
+    """The in-loop pooling kernel against torch's avg_pool2d (values averaged inside the mask, the more-than-half-
+    inside mask rule, a remainder dropped), and its adjoint under Warp's tape against torch autograd; without a mask, the
+    plain block average."""
     import warp as wp
 
     from repose_warp._warp import on_stream, warp_session, wp_view
@@ -206,8 +207,18 @@ def test_pool_kernel_matches_torch_avg_pool(factor, size):
     B, (H, W), d = 2, size, 3
     feats = torch.rand(B, H, W, d, generator=gen, dtype=torch.float32).to(TEST_DEVICE)
     mask = (torch.rand(B, H, W, generator=gen) > 0.4).to(TEST_DEVICE)
+    mask[0, :factor, :factor] = False  # a block with no pixel inside the mask: its plain average
+    mask[1, :factor, :factor] = False
+    mask[1, :factor // 2, :factor] = True  # a tie (even factors: half inside), left out of the pooled mask
     h, w = H // factor, W // factor
     ref_f, ref_m = pool_level(feats, mask, factor)
+    # the reference itself, by brute force over the blocks
+    for b, y, x in [(0, 0, 0), (1, 0, 0), (1, h - 1, w - 1), (0, h // 2, w // 2)]:
+        block_f = feats[b, y * factor:(y + 1) * factor, x * factor:(x + 1) * factor].reshape(-1, d)
+        block_m = mask[b, y * factor:(y + 1) * factor, x * factor:(x + 1) * factor].reshape(-1)
+        expected = block_f[block_m].mean(0) if block_m.any() else block_f.mean(0)
+        assert torch.allclose(ref_f[b, y, x], expected, atol=1e-6)
+        assert bool(ref_m[b, y, x]) == (2 * int(block_m.sum()) > factor * factor)
     out_f = torch.zeros(B * h * w, d, device=TEST_DEVICE)
     out_m = torch.zeros(B * h * w, dtype=torch.uint8, device=TEST_DEVICE)
     grad_in, grad_out = torch.zeros_like(feats), torch.zeros_like(out_f)
@@ -224,9 +235,18 @@ def test_pool_kernel_matches_torch_avg_pool(factor, size):
     assert torch.allclose(out_f.view(B, h, w, d), ref_f, atol=1e-6)
     assert torch.equal(out_m.view(B, h, w).bool(), ref_m)
     x = feats.clone().requires_grad_(True)
-    (pool_level(x, None, factor)[0] * upstream.view(B, h, w, d)).sum().backward()
+    (pool_level(x, mask, factor)[0] * upstream.view(B, h, w, d)).sum().backward()
     assert torch.allclose(grad_in, x.grad, atol=1e-6)
     assert float(x.grad[:, h * factor:].abs().sum() + x.grad[:, :, w * factor:].abs().sum()) == 0.0
+    # without a mask: the plain average
+    out_plain = torch.zeros_like(out_f)
+    with warp_session(), on_stream(feats.device):
+        wp.launch(make_pool_kernel(factor, d), dim=B * h * w, device=str(feats.device),
+                  inputs=[wp_view(feats.reshape(-1, d)), wp_view(mask.to(torch.uint8).reshape(-1)), 0, H, W,
+                          wp_view(out_plain), wp_view(out_m)])
+    plain = torch.nn.functional.avg_pool2d(feats.permute(0, 3, 1, 2), factor).permute(0, 2, 3, 1)
+    assert torch.allclose(out_plain.view(B, h, w, d), plain, atol=1e-6)
+    assert not torch.allclose(plain, ref_f, atol=1e-3)  # the mask did change the values
 
 
 def test_pyramid_splits_share_out_every_iteration():
@@ -315,7 +335,7 @@ def test_a_rejection_turns_the_gain_off_for_the_rest_of_the_level(rwd, duck):
                      coarse_gain_depth=gain_depth, damping=1e-3, max_rotation=10.0, max_translation=10.0)
     coarse = dict(pyramid_levels(12, (2, 1), rw.LMOptions().pyramid_split))[2]
     assert not res.gained[coarse:].any()
-    pooled, _ = pool_level(target.features, target.mask, 2)
+    pooled, _ = pool_level(target.features, None, 2)
     seen = set()
     for k in range(coarse):
         lin = rwd.linearize(pooled, duck, feats, res.history[k], scale_intrinsics(K, 2))
@@ -374,7 +394,7 @@ def test_finest_level_steps_follow_its_rule(rwd, duck, finest):
     checked = 0
     for k, factor in enumerate(res.level.tolist()):
         r = rule if factor == 1 else coarse_rule
-        fmap, Kk = (target.features, K) if factor == 1 else (pool_level(target.features, target.mask, factor)[0],
+        fmap, Kk = (target.features, K) if factor == 1 else (pool_level(target.features, None, factor)[0],
                                                              scale_intrinsics(K, factor))
         lin = rwd.linearize(fmap, duck, feats, res.history[k], Kk, region=r.region, robust=r.robust,
                             robust_scale=r.robust_scale)
