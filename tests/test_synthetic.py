@@ -70,3 +70,58 @@ def test_upload_keeps_every_value_and_dtype():
             assert out[name].dtype == t.dtype and out[name].shape == t.shape
             assert out[name].device.type == torch.device(TEST_DEVICE).type
             assert torch.equal(out[name].cpu(), t)
+
+
+def _per_sample_views(names, seed: int, index: int, size: int):
+    """The generator's first draws, one sample at a time (the reference for its batched poses): an object name,
+    then distance, azimuth, elevation and roll, then a shift across the view, each pose built by look_at_pose."""
+    import math
+
+    gen = torch.Generator().manual_seed(seed * 1_000_003 + index)
+    chosen = [names[int(torch.randint(len(names), (1,), generator=gen))] for _ in range(size)]
+    poses = []
+    for _ in range(size):
+        z = 0.6 + 0.6 * torch.rand(1, generator=gen).item()
+        az = 2 * math.pi * torch.rand(1, generator=gen).item()
+        el = math.radians(10 + 75 * torch.rand(1, generator=gen).item())
+        T = G.look_at_pose([z * math.cos(el) * math.cos(az), z * math.cos(el) * math.sin(az), z * math.sin(el)],
+                           up=(0.0, 0.0, 1.0), dtype=torch.float64)
+        roll = G.so3_exp(torch.tensor([0.0, 0.0, (torch.rand(1, generator=gen).item() - 0.5) * math.pi / 2],
+                                      dtype=torch.float64))
+        T[:3, :3], T[:3, 3] = roll @ T[:3, :3], roll @ T[:3, 3]
+        T[:2, 3] += (torch.rand(2, generator=gen, dtype=torch.float64) - 0.5) * 0.3 * z
+        poses.append(T)
+    return chosen, torch.stack(poses)
+
+
+def test_batched_views_are_the_per_sample_draws():
+    """The generator draws a batch's views in one pass (a few host operations instead of ~100 per sample); its
+    names and ground-truth poses are those of the per-sample draws, for several batch sizes, so the training and
+    held-out sets are the samples they were."""
+    linemod_path(1), linemod_path(5), linemod_path(9)
+    meshes, _ = linemod_meshes(LINEMOD, ["ape", "cat", "duck"])
+    gen = SyntheticGenerator(meshes, "lmo", crop=64, seed=5000, image_scale=0.25)
+    for index, size in ((0, 1), (3, 5), (8, 16), (2, 33)):
+        batch = gen.batch(index, size)
+        names, poses = _per_sample_views(gen.names, 5000, index, size)
+        assert batch.names == names
+        assert torch.allclose(batch.poses_gt.cpu().double(), poses, rtol=0, atol=1e-7)  # float32 of the same pose
+
+
+def test_viewpoint_poses_look_at_the_origin_upright():
+    """Each pose of viewpoint_poses equals look_at_pose then the roll and the shift, the straight-down view
+    (where +z up is the viewing direction) included."""
+    from repose_warp.data.synthetic import viewpoint_poses
+
+    eyes = torch.tensor([[0.3, -0.4, 0.5], [0.0, 0.0, 0.9], [-0.7, 0.1, 0.05]], dtype=torch.float64)
+    rolls = torch.tensor([0.2, -0.6, 0.0], dtype=torch.float64)
+    shifts = torch.tensor([[0.01, -0.02], [0.0, 0.03], [-0.05, 0.0]], dtype=torch.float64)
+    T = viewpoint_poses(eyes, rolls, shifts)
+    for b in range(3):
+        ref = G.look_at_pose(eyes[b].tolist(), dtype=torch.float64)
+        roll = G.so3_exp(torch.tensor([0.0, 0.0, float(rolls[b])], dtype=torch.float64))
+        ref[:3, :3], ref[:3, 3] = roll @ ref[:3, :3], roll @ ref[:3, 3]
+        ref[:2, 3] += shifts[b]
+        assert torch.allclose(T[b], ref, atol=1e-12), b
+        # the object's origin lies on the optical axis before the shift
+        assert torch.allclose(T[b, :2, 3] - shifts[b], torch.zeros(2, dtype=torch.float64), atol=1e-12)

@@ -74,6 +74,32 @@ def perturb_with_preset(poses: torch.Tensor, diameters, preset: PerturbationPres
     return p.to(poses.dtype)
 
 
+def viewpoint_poses(eyes: torch.Tensor, rolls: torch.Tensor, shifts: torch.Tensor) -> torch.Tensor:
+    """Batched ground-truth poses of the synthetic views (float64).
+
+    Args:
+        eyes: (B, 3) camera centres in the object frame (metres), looking at the object's origin with the object's
+            +z up (:func:`~repose_warp.geometry.look_at_pose` for each).
+        rolls: (B,) rotations about the camera's optical axis (radians), applied after the look-at.
+        shifts: (B, 2) translations added to the pose's x and y (camera frame, metres).
+    Returns:
+        (B, 4, 4) float64 object-to-camera poses (OpenCV camera)."""
+    B = eyes.shape[0]
+    z = torch.nn.functional.normalize(-eyes, dim=1)
+    up = eyes.new_tensor([0.0, 0.0, 1.0]).expand(B, 3)
+    x = torch.linalg.cross(z, up, dim=1)
+    x = torch.where(x.norm(dim=1, keepdim=True) < 1e-9,
+                    torch.linalg.cross(z, eyes.new_tensor([0.0, 1.0, 0.0]).expand(B, 3), dim=1), x)
+    x = torch.nn.functional.normalize(x, dim=1)
+    R = torch.stack([x, torch.linalg.cross(z, x, dim=1), z], dim=1)  # rows: camera axes in object coordinates
+    roll = G.so3_exp(torch.stack([torch.zeros_like(rolls), torch.zeros_like(rolls), rolls], dim=1))
+    T = torch.eye(4, dtype=torch.float64).repeat(B, 1, 1)
+    T[:, :3, :3] = roll @ R
+    T[:, :3, 3] = -(roll @ (R @ eyes[:, :, None]))[:, :, 0]
+    T[:, :2, 3] += shifts
+    return T
+
+
 def vertex_normals(mesh: Mesh) -> np.ndarray:
     """(N, 3) float32 area-weighted vertex normals (object frame)."""
     v, f = mesh.vertices.astype(np.float64), mesh.faces
@@ -165,22 +191,21 @@ class SyntheticGenerator:
     def batch(self, index: int, size: int) -> SyntheticBatch:
         gen = torch.Generator().manual_seed(self.seed * 1_000_003 + index)
         # every random draw first, on the host, in one fixed order (the batch's generator) ...
-        names = [self.names[int(torch.randint(len(self.names), (1,), generator=gen))] for _ in range(size)]
+        names = [self.names[i] for i in torch.randint(len(self.names), (size,), generator=gen).tolist()]
         meshes = [self.meshes[n] for n in names]
-        poses = []
+        # per sample: distance, azimuth, elevation and roll (float32), then the shift across the view (float64); one
+        # draw of four equals four draws of one (the CPU generator fills a tensor in order), so the samples are
+        # those of the per-sample draws they replace
+        eyes, rolls, shifts, depths = [], [], [], []
         for _ in range(size):
-            z = 0.6 + 0.6 * torch.rand(1, generator=gen).item()
-            az = 2 * math.pi * torch.rand(1, generator=gen).item()
-            el = math.radians(10 + 75 * torch.rand(1, generator=gen).item())
-            eye = [z * math.cos(el) * math.cos(az), z * math.cos(el) * math.sin(az), z * math.sin(el)]
-            T = G.look_at_pose(eye, up=(0.0, 0.0, 1.0), dtype=torch.float64)
-            roll = G.so3_exp(torch.tensor([0.0, 0.0, (torch.rand(1, generator=gen).item() - 0.5) * math.pi / 2],
-                                          dtype=torch.float64))
-            T[:3, :3] = roll @ T[:3, :3]
-            T[:3, 3] = roll @ T[:3, 3]
-            T[:2, 3] += (torch.rand(2, generator=gen, dtype=torch.float64) - 0.5) * 0.3 * z
-            poses.append(T)
-        poses_gt = torch.stack(poses)
+            r_z, r_az, r_el, r_roll = torch.rand(4, generator=gen).tolist()
+            z, az, el = 0.6 + 0.6 * r_z, 2 * math.pi * r_az, math.radians(10 + 75 * r_el)
+            eyes.append([z * math.cos(el) * math.cos(az), z * math.cos(el) * math.sin(az), z * math.sin(el)])
+            rolls.append((r_roll - 0.5) * math.pi / 2)
+            shifts.append(torch.rand(2, generator=gen, dtype=torch.float64))
+            depths.append(z)
+        poses_gt = viewpoint_poses(torch.tensor(eyes, dtype=torch.float64), torch.tensor(rolls, dtype=torch.float64),
+                                   (torch.stack(shifts) - 0.5) * 0.3 * torch.tensor(depths, dtype=torch.float64)[:, None])
         diameters = torch.tensor([m.diameter for m in meshes], dtype=torch.float64)
         poses_init = perturb_with_preset(poses_gt, diameters, self.preset, gen)
         # crop centred on the initial pose's projected origin, full resolution
