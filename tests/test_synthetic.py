@@ -125,3 +125,29 @@ def test_viewpoint_poses_look_at_the_origin_upright():
         assert torch.allclose(T[b], ref, atol=1e-12), b
         # the object's origin lies on the optical axis before the shift
         assert torch.allclose(T[b, :2, 3] - shifts[b], torch.zeros(2, dtype=torch.float64), atol=1e-12)
+
+
+def test_background_crops_are_slices_of_their_frames():
+    """Real-frame backgrounds: each crop (one gather for the whole batch) is its frame's slice at its corner,
+    its last row and column repeated where the frame is smaller than the crop; frames of different sizes."""
+    import numpy as np
+
+    from repose_warp.data.synthetic import upload
+
+    linemod_path(1)
+    meshes, _ = linemod_meshes(LINEMOD, ["ape"])
+    rng = np.random.default_rng(3)
+    frames = [rng.integers(0, 256, (40, 90, 3), dtype=np.uint8), rng.integers(0, 256, (70, 50, 3), dtype=np.uint8)]
+    S = 64
+    gen = SyntheticGenerator(meshes, "lm", frames, crop=S, seed=1, device=TEST_DEVICE)
+    draws = gen._draw_backgrounds(24, torch.Generator().manual_seed(9))
+    rows = draws["bg_rows_host"]
+    assert len(rows) > 3 and set(draws["bg_source"].tolist()) == {0, 1}
+    images = gen._backgrounds(upload(draws, torch.device(TEST_DEVICE))).cpu()
+    for k, b in enumerate(rows):
+        frame = torch.from_numpy(frames[int(draws["bg_source"][k])]).permute(2, 0, 1).float()[None] / 255
+        y, x = int(draws["bg_y"][k, 0]), int(draws["bg_x"][k, 0])
+        assert 0 <= y <= max(frame.shape[2] - S, 0) and 0 <= x <= max(frame.shape[3] - S, 0)
+        piece = frame[:, :, y: y + S, x: x + S]
+        ref = torch.nn.functional.pad(piece, (0, S - piece.shape[3], 0, S - piece.shape[2]), mode="replicate")
+        assert torch.equal(images[b], ref[0].permute(1, 2, 0)), b

@@ -185,7 +185,15 @@ class SyntheticGenerator:
         self.backgrounds = [np.asarray(b) for b in backgrounds]
         self.symmetric = set(symmetric)
         self.crop, self.seed, self.device = crop, seed, torch.device(device)
-        self._background_tensors = [torch.from_numpy(np.ascontiguousarray(b)).to(self.device) for b in self.backgrounds]
+        # the frames in one zero-padded (n, h_max, w_max, 3) uint8 tensor on the device, so that every crop of a
+        # batch is one gather (each crop reads only its own frame's extent); their (h, w) on the host
+        self._background_sizes = torch.tensor([b.shape[:2] for b in self.backgrounds], dtype=torch.int64)
+        if self.backgrounds:
+            h_max, w_max = self._background_sizes.amax(0).tolist()
+            stack = np.zeros((len(self.backgrounds), h_max, w_max, 3), np.uint8)
+            for k, b in enumerate(self.backgrounds):
+                stack[k, : b.shape[0], : b.shape[1]] = b
+            self._background_stack = torch.from_numpy(stack).to(self.device)
         self._attrs = {n: shading_attributes(meshes[n]).to(self.device) for n in self.names}
 
     def batch(self, index: int, size: int) -> SyntheticBatch:
@@ -259,8 +267,15 @@ class SyntheticGenerator:
             source = torch.randint(len(self.backgrounds), (B,), generator=gen)
             corner = torch.rand(B, 2, generator=gen)
             rows = torch.nonzero(out["bg_kind"] == 2).flatten()
-            out["bg_crops"] = (source, corner)  # host values (crop offsets), not uploaded
-            out["bg_rows"], out["bg_rows_host"] = rows, rows.tolist()  # index_copy's index; the host's loop
+            # each crop's pixel rows and columns in its frame: from the corner's fraction of the frame's free
+            # span, truncated; a crop past the frame's end repeats its last row or column
+            size = self._background_sizes[source[rows]]  # (n, 2)
+            start = (corner[rows] * ((size - self.crop).clamp(min=0) + 1)).long()
+            steps = torch.arange(self.crop)
+            out["bg_source"] = source[rows]
+            out["bg_y"] = torch.minimum(start[:, :1] + steps, size[:, :1] - 1)  # (n, S)
+            out["bg_x"] = torch.minimum(start[:, 1:] + steps, size[:, 1:] - 1)
+            out["bg_rows"], out["bg_rows_host"] = rows, rows.tolist()  # index_copy's index; whether any
         return out
 
     def _backgrounds(self, d) -> torch.Tensor:
@@ -274,17 +289,9 @@ class SyntheticGenerator:
         out = d["bg_c0"][:, None, None] * (1 - pattern) + d["bg_c1"][:, None, None] * pattern
         noise = torch.nn.functional.interpolate(d["bg_low"], size=(S, S), mode="bicubic", align_corners=False)
         out = torch.where((d["bg_kind"] == 1)[:, None, None, None], noise.permute(0, 2, 3, 1).clamp(0, 1), out)
-        if "bg_crops" in d and d["bg_rows_host"]:
-            source, corner = d["bg_crops"]
-            crops = []
-            for b in d["bg_rows_host"]:
-                src = self._background_tensors[int(source[b])]
-                h, w = src.shape[:2]
-                y, x = int(corner[b, 0] * (max(h - S, 0) + 1)), int(corner[b, 1] * (max(w - S, 0) + 1))
-                crop = src[y : y + S, x : x + S].permute(2, 0, 1).float() / 255
-                crops.append(torch.nn.functional.pad(crop[None], (0, S - crop.shape[2], 0, S - crop.shape[1]),
-                                                     mode="replicate")[0].permute(1, 2, 0))
-            out = out.index_copy(0, d["bg_rows"], torch.stack(crops))
+        if d.get("bg_rows_host"):
+            crops = self._background_stack[d["bg_source"][:, None, None], d["bg_y"][:, :, None], d["bg_x"][:, None, :]]
+            out = out.index_copy(0, d["bg_rows"], crops.float() / 255)
         return out
 
     def _draw_occluders(self, size, gen) -> dict:
@@ -354,7 +361,7 @@ class SyntheticGenerator:
 def upload(tensors: dict, device: torch.device) -> dict:
     """``{name: CPU tensor}`` on ``device``: the same dict on the CPU; to a GPU one pinned, non-blocking copy per
     dtype (the host goes on at once instead of waiting for the stream's earlier work, as one pageable copy per
-    tensor would). Values that are not tensors (e.g. ``bg_crops``) pass through."""
+    tensor would). Values that are not tensors (e.g. ``bg_rows_host``) pass through."""
     from ..batch import host_to_device
 
     out = dict(tensors)
