@@ -30,9 +30,9 @@ import warp as wp
 from . import _checks
 from ._warp import DeviceArray, on_stream, torch_stream, warp_session, wp_device, wp_view
 from .batch import MeshBatch
-from .kernels import normal_eqs, pyramid, solve, validate
+from .kernels import normal_eqs, pyramid, records, solve, validate
 from .kernels.solve import STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR
-from .lm import (LMOptions, NormalEquations, mean_image_cost, pyramid_levels, residual_and_count,
+from .lm import (LMOptions, NormalEquations, mean_image_cost, pyramid_levels,
                  unpack_normal_equations)
 from .render import RenderBuffers
 
@@ -476,6 +476,15 @@ class Refiner:
                                           dtype=torch.int64, device=dev)
         self._damping_starts = torch.tensor([starts[k] + k for k in range(L)], dtype=torch.int64, device=dev)
         self._level_factors = torch.tensor([f for f, t in plan for _ in range(t)], dtype=torch.int64, device=dev)
+        # the result's records in its own dtypes, written by one kernel at the end of the loop (kernels.records)
+        self._result_floats = zeros(3 * T + 1, B)[0]
+        self._result_counts = zeros(2 * T, B, dtype=torch.int64)[0]
+        self._result_flags = zeros(2 * T + 1, B, dtype=torch.uint8)[0]
+        self._records_inputs = [wp_view(self.neq), wp_view(self.image_costs), wp_view(self.damping_rows),
+                                wp_view(self._result_rows), wp_view(self._damping_used), wp_view(self.status),
+                                wp_view(self.accepted), wp_view(self.gained), wp_view(self.converged)]
+        self._records_outputs = [wp_view(self._result_floats), wp_view(self._result_counts),
+                                 wp_view(self._result_flags)]
         # K of level k = K * scale_k + shift_k: scale_intrinsics (affine in K) as one operation for all levels
         shift = torch.stack([scale_intrinsics(torch.zeros(3, 3), f) for f, _ in plan])[:, None]
         scale = torch.stack([scale_intrinsics(torch.ones(3, 3), f) for f, _ in plan])[:, None] - shift
@@ -590,17 +599,17 @@ class Refiner:
 
     # ------------------------------------------------------------------------------------------ internals
     def _result(self, history: torch.Tensor) -> RefineResult:
-        """The call's :class:`RefineResult`, read from the records (fresh tensors; no host synchronisation)."""
+        """The call's :class:`RefineResult`: copies of the records the loop's last kernel gathered (fresh
+        tensors; no host synchronisation)."""
+        T = self.options.iterations
         poses = history[-1]  # outside no_grad: the poses carry the history's autograd graph
         with torch.no_grad():
-            rows = self.neq.index_select(0, self._result_rows)  # (T + 1, B, NORMAL_EQ_SIZE)
-            costs = mean_image_cost(self.image_costs.index_select(0, self._result_rows)).float()
-            residuals, pixels = residual_and_count(rows[:-1])
+            floats, counts = self._result_floats.clone(), self._result_counts.clone()
+            flags = self._result_flags.clone().view(torch.bool)
             return RefineResult(
-                poses=poses, history=history, residuals=residuals, pixels=pixels,
-                status=self.status.to(torch.int64), steps=self.steps.clone(), accepted=self.accepted.bool(),
-                damping=self.damping_rows.index_select(0, self._damping_used), costs=costs,
-                converged=self.converged.bool(), level=self._level_factors.clone(), gained=self.gained.bool())
+                poses=poses, history=history, residuals=floats[:T], pixels=counts[:T], status=counts[T:],
+                steps=self.steps.clone(), accepted=flags[:T], damping=floats[2 * T + 1:], costs=floats[T: 2 * T + 1],
+                converged=flags[2 * T], level=self._level_factors.clone(), gained=flags[T: 2 * T])
 
     def _copy_inputs(self, feature_map, target_mask, vertex_features, damping, poses_init, K):
         """Write a call's inputs into the loop's buffers (the finest level's; the coarser levels pool them inside
@@ -661,6 +670,8 @@ class Refiner:
         if device_checks:
             wp.launch(validate.keep_initial_pose, dim=B, device=dev, record_tape=False,
                       inputs=[wp_view(self.input_errors), wp_view(self.history, wp.mat44), wp_view(self.converged)])
+        wp.launch(records.gather_result_records, dim=B, device=dev, record_tape=False, inputs=self._records_inputs,
+                  outputs=self._records_outputs)
 
     def run(self, use_mask: bool = False, device_checks: bool = False):
         """Launch the loop on the buffers as they are (inputs already copied): on the CPU directly, on CUDA

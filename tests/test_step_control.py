@@ -424,3 +424,37 @@ def test_option_overrides_are_read_as_the_fields_types():
                        ("step_control=maybe", "not a valid bool")):
         with pytest.raises(ValueError, match=match):
             base.parse_overrides([bad])
+
+
+@pytest.mark.parametrize("pyramid,with_mask", [((1,), False), ((4, 2, 1), True)])
+def test_result_records_are_the_loop_buffers_read_in_torch(duck, ape, pyramid, with_mask):
+    """The result's records, gathered by one kernel at the end of the loop (kernels.records), equal the torch
+    reading of the loop's buffers they replace: rows picked by the row plan, mean costs, counts, dtypes, flags."""
+    from repose_warp.lm import mean_image_cost, residual_and_count
+
+    gen = torch.Generator().manual_seed(21)
+    gt = random_poses(4, gen, dist=(0.45, 0.7)).float()
+    meshes = [duck, ape, duck, ape]
+    feats = [torch.from_numpy(m.normalized_coordinates()) for m in meshes]
+    target = rw.render(meshes, feats, gt, K, SIZE)
+    init = G.perturb_poses(gt, 4.0, 0.02, generator=gen, exact=True)
+    init[3, 0, 3] = 5.0  # off screen: empty steps
+    dev = torch.device(TEST_DEVICE)
+    refiner = rw.Refiner(meshes, SIZE, 3, rw.LMOptions(iterations=6, pyramid=pyramid), device=dev)
+    res = refiner(target.features.to(dev), [f.to(dev) for f in feats], init.to(dev), K.to(dev),
+                  target_mask=target.mask.to(dev) if with_mask else None)
+    rows = refiner.neq.index_select(0, refiner._result_rows)
+    residuals, pixels = residual_and_count(rows[:-1])
+    costs = mean_image_cost(refiner.image_costs.index_select(0, refiner._result_rows)).float()
+    expected = dict(residuals=residuals, pixels=pixels, status=refiner.status.to(torch.int64), costs=costs,
+                    damping=refiner.damping_rows.index_select(0, refiner._damping_used),
+                    accepted=refiner.accepted.bool(), gained=refiner.gained.bool(), converged=refiner.converged.bool())
+    for name, value in expected.items():
+        got = getattr(res, name)
+        assert got.dtype == value.dtype and got.shape == value.shape and torch.equal(got, value), name
+    assert res.status[:, 3].eq(rw.STEP_EMPTY).all() and res.accepted[:, :3].any() and (res.pixels[:, 3] == 0).all()
+    assert len(set(res.damping[:, 0].tolist())) > 1  # the damping adapted: not one constant row
+    # fresh tensors: a second call does not change the first result
+    before = {name: getattr(res, name).clone() for name in expected}
+    refiner(target.features.to(dev), [f.to(dev) for f in feats], gt.to(dev), K.to(dev))
+    assert all(torch.equal(getattr(res, name), value) for name, value in before.items())
