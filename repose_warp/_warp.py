@@ -97,7 +97,3 @@ class DeviceArray:
                   else torch.full(shape, fill, dtype=dtype, device=device))
         self.grad = torch.zeros_like(self.t) if differentiable and dtype == torch.float32 else None
         self.w = wp_view(self.t, wp_dtype, self.grad)
-
-    def zero_grad(self):
-        if self.grad is not None:
-            self.grad.zero_()

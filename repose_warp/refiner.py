@@ -292,11 +292,10 @@ class _Level:
             out += w.arrays()
         return out
 
-    def zero_grads(self):
-        for a in self.arrays():
-            a.zero_grad()
-        if self.candidates_grad is not None:
-            self.candidates_grad.zero_()
+    def gradient_buffers(self) -> list[torch.Tensor]:
+        """This level's gradient tensors under the tape (none for a refiner that is not differentiable)."""
+        out = [a.grad for a in self.arrays() if a.grad is not None]
+        return out + ([self.candidates_grad] if self.candidates_grad is not None else [])
 
     # -------------------------------------------------------------------------------------------- launches
     def rule(self, use_mask: bool):
@@ -430,6 +429,7 @@ class Refiner:
         self._stream = None
         self._generation = 0  # counts differentiable forwards, so a stale backward is detected
         self._awaiting_backward = False
+        self._gradients = None  # the tape's gradient buffers, listed on first use (_zero_grads)
 
     def _allocate_records(self):
         """The loop's records, laid out over all levels (T iterations in all, L levels, level k starting at
@@ -624,11 +624,13 @@ class Refiner:
         torch.addcmul(self._k_shift, K.unsqueeze(0), self._k_scale, out=self.intrinsics)
 
     def _zero_grads(self):
-        self.vertex_features.zero_grad()
-        for g in (self.history_grad, self.neq_grad, self.damping_rows_grad, self.intrinsics_grad):
-            g.zero_()
-        for lv in self.levels:
-            lv.zero_grads()
+        """Zero every gradient buffer of the tape: one multi-tensor operation (a few fused kernels on CUDA)
+        instead of one per buffer."""
+        if self._gradients is None:
+            grads = [self.vertex_features.grad, self.history_grad, self.neq_grad, self.damping_rows_grad,
+                     self.intrinsics_grad] + [g for lv in self.levels for g in lv.gradient_buffers()]
+            self._gradients = [g for g in grads if g is not None]
+        torch._foreach_zero_(self._gradients)
 
     def _check_inputs_on_device(self):
         """``validate="device"``: per-object error flags of the inputs as copied into the buffers (the initial

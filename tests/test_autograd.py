@@ -172,3 +172,33 @@ def test_initial_pose_gradient_matches_finite_differences(rwd, problem):
     analytic = xi.grad.numpy()
     assert np.abs(fd).max() > 1e-2, "with heavy damping the initial pose still matters after two iterations"
     assert np.abs(analytic - fd).max() <= 2e-2 * np.abs(fd).max(), (analytic, fd)
+
+
+def test_a_reused_refiner_gives_the_same_gradients_every_call(problem):
+    """A differentiable Refiner kept across training steps (as RePOSE keeps them): each backward starts from zeroed
+    gradient buffers on every pyramid level, so call after call gives the gradients of a fresh refiner (a buffer
+    left unzeroed would add the previous call's adjoints)."""
+    from conftest import TEST_DEVICE
+
+    dev = torch.device(TEST_DEVICE)
+    p = problem
+    # every step taken (no step control), so that gradients flow through the coarse level too
+    options = rw.LMOptions(iterations=3, pyramid=(2, 1), pyramid_split="even", step_control=False)
+
+    def gradients(refiner):
+        fmap, feats, poses = (t.detach().to(dev).clone().requires_grad_(True)
+                              for t in (p["target"].features, p["feats"], p["init"]))
+        r = refiner(fmap, feats, poses, K.to(dev))
+        (r.poses * p["weights"].to(dev)).sum().backward()
+        assert not refiner.busy
+        return [t.grad.detach().clone() for t in (fmap, feats, poses)]
+
+    def fresh():
+        return rw.Refiner([p["mesh"]] * 2, SIZE, 3, options, device=dev, differentiable=True)
+
+    reference = gradients(fresh())
+    assert all(float(g.abs().max()) > 0 for g in reference)
+    kept = fresh()
+    for _ in range(3):
+        for got, want in zip(gradients(kept), reference):
+            assert torch.allclose(got, want, rtol=1e-4, atol=1e-7)
