@@ -151,3 +151,15 @@ def test_background_crops_are_slices_of_their_frames():
         piece = frame[:, :, y: y + S, x: x + S]
         ref = torch.nn.functional.pad(piece, (0, S - piece.shape[3], 0, S - piece.shape[2]), mode="replicate")
         assert torch.equal(images[b], ref[0].permute(1, 2, 0)), b
+
+
+def test_backgrounds_must_be_rgb_uint8_images():
+    import numpy as np
+    import pytest
+
+    linemod_path(1)
+    meshes, _ = linemod_meshes(LINEMOD, ["ape"])
+    for bad in (np.zeros((40, 50), np.uint8), np.zeros((40, 50, 4), np.uint8), np.zeros((40, 50, 3), np.float32),
+                np.zeros((0, 50, 3), np.uint8)):
+        with pytest.raises(ValueError, match=r"backgrounds\[1\]: expected an \(H, W, 3\) uint8"):
+            SyntheticGenerator(meshes, "lm", [np.zeros((40, 50, 3), np.uint8), bad], crop=32)

@@ -183,6 +183,10 @@ class SyntheticGenerator:
         if isinstance(preset, str) and preset not in PRESETS:
             raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
         self.backgrounds = [np.asarray(b) for b in backgrounds]
+        for k, b in enumerate(self.backgrounds):
+            if b.ndim != 3 or b.shape[2] != 3 or b.dtype != np.uint8 or min(b.shape[:2]) < 1:
+                raise ValueError(f"backgrounds[{k}]: expected an (H, W, 3) uint8 RGB image, got shape {b.shape} "
+                                 f"and dtype {b.dtype}")
         self.symmetric = set(symmetric)
         self.crop, self.seed, self.device = crop, seed, torch.device(device)
         # the frames in one zero-padded (n, h_max, w_max, 3) uint8 tensor on the device, so that every crop of a
