@@ -6,15 +6,23 @@
 #   REFERENCE_DIR: a folder holding an older `repose_warp` package (kernels included, no weights needed), made
 #   here before the call, e.g.  git worktree add /tmp/ref <commit> && mkdir ref && cp -rL /tmp/ref/repose_warp ref/
 #   (inside the working tree, untracked and not ignored, so that it travels to the device machine).
+#   REFERENCE_DIR "-": time this tree only (the shortest run that still gives every number of the loop).
 #   TESTS (default: test_cuda.py test_render.py test_step_control.py test_jacobian.py), TT (their time limit, s),
-#   REP (bench repeats, default 30), BT (each bench's time limit, s), PIPE=1 (also `bench --pipeline`).
+#   REP (bench repeats, default 30), BT (each bench's time limit, s), PIPE=1 (also `bench --pipeline`),
+#   AGREE=ref.pt (first `scripts/cpu_cuda_agreement.py check` against a reference saved on a CPU machine with
+#   `scripts/cpu_cuda_agreement.py save ref.pt --mesh obj_000009.ply`).
 set -uo pipefail
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
-DATA="$1"; REF="$(cd "$2" && pwd)"
+DATA="$1"; REF="$2"; [ "$REF" != - ] && REF="$(cd "$REF" && pwd)"
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 WORK="$(mktemp -d)"
 trap 'tar czf "$OUT/compare.tgz" -C "$WORK" .' EXIT
 source "$REPO/scripts/gpu_setup.sh" "$WORK"
+if [ -n "${AGREE:-}" ]; then
+  (cd /tmp && timeout 60 python "$REPO/scripts/cpu_cuda_agreement.py" check "$AGREE" \
+    --mesh "$DATA/linemod/models/obj_000009.ply" 2>&1 | quiet > "$WORK/agreement.log")
+  tail -3 "$WORK/agreement.log"
+fi
 rm -rf /tmp/rw_tests && cp -r "$REPO/tests" /tmp/rw_tests
 # shellcheck disable=SC2086
 (cd /tmp/rw_tests && REPOSE_WARP_TEST_DEVICE=cuda REPOSE_WARP_DATA="$DATA" timeout "${TT:-200}" python -m pytest -q \
@@ -22,7 +30,8 @@ rm -rf /tmp/rw_tests && cp -r "$REPO/tests" /tmp/rw_tests
   > "$WORK/tests_cuda.log")
 grep -E "^(FAILED|ERROR)|passed|failed" "$WORK/tests_cuda.log" | tail -6
 cd /tmp
-for tree in this reference; do
+trees=(this); [ "$REF" != - ] && trees+=(reference)
+for tree in "${trees[@]}"; do
   path="$PYTHONPATH"; [ "$tree" = reference ] && path="$REF:$PYTHONPATH"
   PYTHONPATH="$path" timeout "${BT:-200}" python -m repose_warp.bench --device cuda --data "$DATA/linemod/models" \
     --repeats "${REP:-30}" --json "$WORK/bench_$tree.json" 2>&1 | quiet > "$WORK/bench_$tree.log"
