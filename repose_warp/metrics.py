@@ -131,7 +131,10 @@ def _mean_nearest(pred: torch.Tensor, gt: torch.Tensor, chunk: int, max_elements
 
 
 def add_or_add_s(poses_pred, poses_gt, points, symmetric) -> torch.Tensor:
-    """ADD-S where ``symmetric`` (a bool or (B,) bool tensor), ADD elsewhere."""
+    """ADD-S where ``symmetric`` (a bool or (B,) bool tensor), ADD elsewhere. A Python bool decides on the host;
+    a tensor is read back (one host synchronisation on a GPU) to pick the ADD-S samples."""
+    if isinstance(symmetric, bool):
+        return add_s(poses_pred, poses_gt, points) if symmetric else add(poses_pred, poses_gt, points)
     sym = torch.as_tensor(symmetric, device=poses_pred.device).expand(poses_pred.shape[0])
     out = add(poses_pred, poses_gt, points)
     if bool(sym.any()):

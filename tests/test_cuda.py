@@ -98,3 +98,27 @@ def test_device_validation_in_the_captured_graph(duck):
     assert out.input_errors.tolist() == [0, 8, 0]
     assert torch.equal(out.poses[1], init[1]) and (out.poses[[0, 2]] - checked.poses[[0, 2]]).abs().max() < 1e-6
     assert len(refiner._graphs) == 2  # host-checked and device-checked graphs, each captured once
+
+
+def test_add_errors_from_names_does_not_synchronise():
+    """The training loss's ADD(-S), with the batch's ADD-S objects as host names: no host synchronisation (torch's
+    sync debug mode raises on one)."""
+    from conftest import LINEMOD, linemod_path
+    from repose_warp import training as T
+    from repose_warp.data.linemod import linemod_meshes
+
+    linemod_path(1), linemod_path(10)
+    meshes, _ = linemod_meshes(LINEMOD, ["ape", "eggbox"])
+    names = ["eggbox", "ape", "ape", "eggbox"]
+    gt = torch.eye(4, device="cuda").repeat(4, 1, 1)
+    gt[:, 2, 3] = 0.8
+    pred = gt.clone()
+    pred[:, 0, 3] += 0.01
+    T.add_errors(meshes, names, pred, gt, frozenset({"eggbox"}))  # warm-up: device copies of the meshes
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        err = T.add_errors(meshes, names, pred, gt, frozenset({"eggbox"}))
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    reference = T.add_errors(meshes, names, pred.cpu(), gt.cpu(), frozenset({"eggbox"}))
+    assert torch.allclose(err.cpu(), reference, atol=1e-6) and torch.allclose(err[1:3].cpu(), torch.full((2,), 0.01))

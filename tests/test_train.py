@@ -234,3 +234,31 @@ def test_a_checkpoint_awaiting_its_gain_fit_says_so(tmp_path, caplog):
     with caplog.at_level("WARNING", logger="repose_warp.pretrained"):
         pretrained.load(str(tmp_path / "pending.pt"), device="cpu", models_dir=str(LINEMOD))
     assert "before its step gains were fitted" in caplog.text
+
+
+def test_add_errors_from_names_equal_the_per_sample_metrics():
+    """L_ADD(-S)'s errors, with the ADD-S objects given as host names (no host synchronisation on a GPU) or as a
+    (B,) tensor, equal ADD and ADD-S sample by sample; a tensor that flags only some samples of an object is
+    followed sample by sample."""
+    from repose_warp import geometry as G
+    from repose_warp import metrics as M
+    from repose_warp.data.linemod import linemod_meshes
+
+    linemod_path(1), linemod_path(10)
+    meshes, _ = linemod_meshes(LINEMOD, ["ape", "eggbox"])
+    names = ["eggbox", "ape", "ape", "eggbox", "ape"]
+    gen = torch.Generator().manual_seed(2)
+    gt = torch.eye(4).repeat(5, 1, 1)
+    gt[:, 2, 3] = 0.8
+    pred = G.perturb_poses(gt, 6.0, 0.01, generator=gen)
+    pts = {n: m.vertices_on(torch.device("cpu")) for n, m in meshes.items()}
+    per_sample = torch.stack([(M.add_s if n == "eggbox" else M.add)(pred[b: b + 1], gt[b: b + 1], pts[n])[0]
+                              for b, n in enumerate(names)])
+    by_names = T.add_errors(meshes, names, pred, gt, frozenset({"eggbox"}))
+    by_tensor = T.add_errors(meshes, names, pred, gt, torch.tensor([n == "eggbox" for n in names]))
+    assert torch.allclose(by_names, per_sample, atol=1e-7) and torch.equal(by_names, by_tensor)
+    assert (by_names[[0, 3]] < M.add(pred[[0, 3]], gt[[0, 3]], pts["eggbox"])).all()  # ADD-S below ADD there
+    mixed = T.add_errors(meshes, names, pred, gt, torch.tensor([True, False, False, False, False]))
+    assert torch.allclose(mixed[0], per_sample[0]) and torch.allclose(mixed[3], M.add(pred[3:4], gt[3:4], pts["eggbox"])[0])
+    with pytest.raises(ValueError, match="symmetric: 4 flags for 5 samples"):
+        T.add_errors(meshes, names, pred, gt, torch.zeros(4, dtype=torch.bool))

@@ -144,7 +144,9 @@ def render_shaded(meshes: list, attributes: list, poses: torch.Tensor, K: torch.
 @dataclass
 class SyntheticBatch:
     """images (B,3,S,S) float in [0,1]; names (B); poses_gt, poses_init (B,4,4); K (B,3,3) of the crops;
-    masks (B,S,S) visible object pixels; diameters (B,) metres; symmetric (B,) bool."""
+    masks (B,S,S) visible object pixels; diameters (B,) metres; symmetric (B,) bool; symmetric_names: the
+    batch's objects scored with ADD-S, on the host (None: not known, read ``symmetric``) (so that a loss can pick ADD or ADD-S per object without
+    reading ``symmetric`` back from a GPU)."""
 
     images: torch.Tensor
     names: list
@@ -154,6 +156,7 @@ class SyntheticBatch:
     masks: torch.Tensor
     diameters: torch.Tensor
     symmetric: torch.Tensor
+    symmetric_names: frozenset | None = None
 
 
 class SyntheticGenerator:
@@ -245,7 +248,8 @@ class SyntheticGenerator:
         img = self._jitter(img, d, self._device_generator(index))
         return SyntheticBatch(
             images=img.permute(0, 3, 1, 2).contiguous(), names=names, poses_gt=d["poses_gt"],
-            poses_init=d["poses_init"], K=d["K"], masks=mask, diameters=d["diameters"], symmetric=d["symmetric"])
+            poses_init=d["poses_init"], K=d["K"], masks=mask, diameters=d["diameters"], symmetric=d["symmetric"],
+            symmetric_names=frozenset(n for n in names if n in self.symmetric))
 
     def _device_generator(self, index: int) -> torch.Generator:
         """The generator for full-image random tensors: the batch's own (CPU) generator on the CPU; on

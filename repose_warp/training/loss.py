@@ -10,15 +10,28 @@ __all__ = ["add_errors", "diff_mask", "add_loss_weights", "mask_loss", "feature_
            "stage_loss"]
 
 
-def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.Tensor, symmetric: torch.Tensor):
+def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.Tensor, symmetric):
     """(B,) ADD(-S) in metres of ``poses`` against ``poses_gt`` (B, 4, 4); ``names`` picks each sample's mesh
-    from ``meshes`` and ``symmetric`` (B,) bool the ADD-S samples. One metric call per object in the batch."""
+    from ``meshes``. ``symmetric``: the ADD-S samples, as a (B,) bool tensor, or as the set of object names scored
+    with ADD-S (``SyntheticBatch.symmetric_names``), which needs no host synchronisation on a GPU (a tensor there
+    is read back once). One metric call per object in the batch; each object's sample indices go to the device
+    through pinned memory, without waiting for the stream."""
     from .. import metrics as M
+    from ..batch import host_to_device
 
+    if isinstance(symmetric, torch.Tensor):
+        flags = [bool(f) for f in symmetric.reshape(-1).tolist()]
+        if len(flags) != len(names):
+            raise ValueError(f"symmetric: {len(flags)} flags for {len(names)} samples")
+    else:
+        flags = [n in symmetric for n in names]
     out = poses.new_zeros(len(names))
     for name in dict.fromkeys(names):
-        idx = torch.tensor([b for b, n in enumerate(names) if n == name], device=poses.device)
-        err = M.add_or_add_s(poses[idx], poses_gt[idx], meshes[name].vertices_on(poses.device), symmetric[idx])
+        rows = [b for b, n in enumerate(names) if n == name]
+        idx = host_to_device(rows, torch.int64, poses.device)
+        sym = [flags[b] for b in rows]
+        sym = sym[0] if len(set(sym)) == 1 else torch.tensor(sym)  # one bool per object, as a batch has
+        err = M.add_or_add_s(poses[idx], poses_gt[idx], meshes[name].vertices_on(poses.device), sym)
         out = out.index_put((idx,), err)
     return out
 
@@ -96,6 +109,12 @@ def feature_stage_loss(model, batch, diff_region: str = "object", mask_weight: f
     return loss, stats
 
 
+def _symmetric_of(batch):
+    """The batch's ADD-S objects as host names when it carries them (a :class:`SyntheticBatch`), else its tensor."""
+    names = getattr(batch, "symmetric_names", None)
+    return names if names is not None else batch.symmetric
+
+
 def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str = "object", add_loss: str = "final",
                  mask_weight: float = 0.0, fixed_point_weight: float = 0.0):
     """Training loss of one synthetic batch; returns (loss, stats: 0-d detached tensors, model output). Nothing
@@ -114,9 +133,10 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     weights = add_loss_weights(add_loss, iterations)
     out = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=iterations, validate=False)
     model = unwrap(model)  # a DistributedDataParallel wrapper is called, its module read
-    add = add_errors(model.meshes, batch.names, out.poses, batch.poses_gt, batch.symmetric)
+    sym = _symmetric_of(batch)
+    add = add_errors(model.meshes, batch.names, out.poses, batch.poses_gt, sym)
     scored = [(w, add if k == iterations else
-               add_errors(model.meshes, batch.names, out.history[k], batch.poses_gt, batch.symmetric))
+               add_errors(model.meshes, batch.names, out.history[k], batch.poses_gt, sym))
               for k, w in enumerate(weights, start=1) if w > 0]
     meshes = [model.meshes[n] for n in batch.names]
     with torch.no_grad():
@@ -134,11 +154,11 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     if fixed_point_weight > 0:
         at_truth = model.refine_features(out.feature_map, out.mask_logits, batch.names, batch.poses_gt, batch.K,
                                          iterations, None, "soft", validate=False)
-        drift = add_errors(model.meshes, batch.names, at_truth.poses, batch.poses_gt, batch.symmetric)
+        drift = add_errors(model.meshes, batch.names, at_truth.poses, batch.poses_gt, sym)
         drift = torch.where(torch.isfinite(drift), drift, 0.0)
         loss = loss + fixed_point_weight * drift.mean()
     with torch.no_grad():
-        add0 = add_errors(model.meshes, batch.names, batch.poses_init, batch.poses_gt, batch.symmetric)
+        add0 = add_errors(model.meshes, batch.names, batch.poses_init, batch.poses_gt, sym)
     stats = {"loss": loss.detach(), "add_mm": add.detach().mean() * 1e3, "add0_mm": add0.mean() * 1e3,
              "diff": l_diff.detach().mean(), "mask_iou": _mask_iou(out.mask_logits, batch.masks)}
     if drift is not None:
