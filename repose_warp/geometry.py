@@ -77,19 +77,21 @@ def perturb_poses(poses: torch.Tensor, rotation_deg: float, translation: float, 
 
 
 def look_at_pose(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), dtype=torch.float32) -> torch.Tensor:
-    """Object-to-camera pose (4, 4) of a camera at ``eye`` (object frame) looking at ``target``, OpenCV axes."""
+    """Object-to-camera pose (4, 4) of a camera at ``eye`` (object frame) looking at ``target``, OpenCV axes;
+    ``eye`` (B, 3) gives the (B, 4, 4) poses of B cameras at once."""
     eye, target, up = (torch.as_tensor(v, dtype=torch.float64) for v in (eye, target, up))
-    z = torch.nn.functional.normalize(target - eye, dim=0)
-    x = torch.linalg.cross(z, up)
-    if x.norm() < 1e-9:
-        x = torch.linalg.cross(z, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
-    x = torch.nn.functional.normalize(x, dim=0)
-    y = torch.linalg.cross(z, x)
-    R = torch.stack([x, y, z])  # rows: camera axes in object coordinates
-    T = torch.eye(4, dtype=torch.float64)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ eye
-    return T.to(dtype)
+    eyes = eye.reshape(-1, 3)
+    z = torch.nn.functional.normalize(target - eyes, dim=-1)
+    x = torch.linalg.cross(z, up.expand_as(z), dim=-1)
+    x = torch.where(x.norm(dim=-1, keepdim=True) < 1e-9,  # looking along up: any other axis will do
+                    torch.linalg.cross(z, z.new_tensor([0.0, 1.0, 0.0]).expand_as(z), dim=-1), x)
+    x = torch.nn.functional.normalize(x, dim=-1)
+    y = torch.linalg.cross(z, x, dim=-1)
+    R = torch.stack([x, y, z], dim=-2)  # rows: camera axes in object coordinates
+    T = torch.eye(4, dtype=torch.float64).repeat(eyes.shape[0], 1, 1)
+    T[:, :3, :3] = R
+    T[:, :3, 3] = -(R @ eyes[:, :, None])[:, :, 0]
+    return (T[0] if eye.ndim == 1 else T).to(dtype)
 
 
 def pinhole_intrinsics(height: int, width: int, focal_px: float) -> torch.Tensor:

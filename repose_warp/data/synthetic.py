@@ -79,23 +79,15 @@ def viewpoint_poses(eyes: torch.Tensor, rolls: torch.Tensor, shifts: torch.Tenso
 
     Args:
         eyes: (B, 3) camera centres in the object frame (metres), looking at the object's origin with the object's
-            +z up (:func:`~repose_warp.geometry.look_at_pose` for each).
+            +z up (:func:`~repose_warp.geometry.look_at_pose`).
         rolls: (B,) rotations about the camera's optical axis (radians), applied after the look-at.
         shifts: (B, 2) translations added to the pose's x and y (camera frame, metres).
     Returns:
         (B, 4, 4) float64 object-to-camera poses (OpenCV camera)."""
-    B = eyes.shape[0]
-    z = torch.nn.functional.normalize(-eyes, dim=1)
-    up = eyes.new_tensor([0.0, 0.0, 1.0]).expand(B, 3)
-    x = torch.linalg.cross(z, up, dim=1)
-    x = torch.where(x.norm(dim=1, keepdim=True) < 1e-9,
-                    torch.linalg.cross(z, eyes.new_tensor([0.0, 1.0, 0.0]).expand(B, 3), dim=1), x)
-    x = torch.nn.functional.normalize(x, dim=1)
-    R = torch.stack([x, torch.linalg.cross(z, x, dim=1), z], dim=1)  # rows: camera axes in object coordinates
+    T = G.look_at_pose(eyes, up=(0.0, 0.0, 1.0), dtype=torch.float64)
     roll = G.so3_exp(torch.stack([torch.zeros_like(rolls), torch.zeros_like(rolls), rolls], dim=1))
-    T = torch.eye(4, dtype=torch.float64).repeat(B, 1, 1)
-    T[:, :3, :3] = roll @ R
-    T[:, :3, 3] = -(roll @ (R @ eyes[:, :, None]))[:, :, 0]
+    T[:, :3, :3] = roll @ T[:, :3, :3]
+    T[:, :3, 3] = (roll @ T[:, :3, 3:])[:, :, 0]
     T[:, :2, 3] += shifts
     return T
 
@@ -145,8 +137,8 @@ def render_shaded(meshes: list, attributes: list, poses: torch.Tensor, K: torch.
 class SyntheticBatch:
     """images (B,3,S,S) float in [0,1]; names (B); poses_gt, poses_init (B,4,4); K (B,3,3) of the crops;
     masks (B,S,S) visible object pixels; diameters (B,) metres; symmetric (B,) bool; symmetric_names: the
-    batch's objects scored with ADD-S, on the host (None: not known, read ``symmetric``) (so that a loss can pick ADD or ADD-S per object without
-    reading ``symmetric`` back from a GPU)."""
+    batch's objects scored with ADD-S, on the host, so that a loss picks ADD or ADD-S per object without reading
+    ``symmetric`` back from a GPU (None: not known; read ``symmetric``)."""
 
     images: torch.Tensor
     names: list
