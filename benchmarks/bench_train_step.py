@@ -8,6 +8,9 @@ Two measurements, both after ``--warmup`` steps:
 * **stream**: ``--repeats`` steps back to back, timed by one pair of CUDA events around all of them (host clock on
   the CPU): the time a step adds to a training run, with host and device work overlapping as they do in
   ``repose-warp train``.
+* ``--profile``: one more step under ``torch.profiler``, each part in its own window closed by a synchronisation:
+  per part its wall time, the GPU's busy time (every kernel, Warp's included), the launches and torch operators,
+  and the kernels with the most GPU time. A part whose GPU time is far below its wall time is bound by the host.
 
 Example: ``python benchmarks/bench_train_step.py --device cuda --batch-size 16 --stage refine --json step.json``
 """
@@ -61,6 +64,61 @@ def one_step(model, opt, gen, cfg, stage, index, clock=None):
     mark()
 
 
+def profile_step(model, opt, gen, cfg, stage, index, top=12) -> dict:
+    """One step, each part profiled in its own window (see the module docstring); returns
+    ``{part: {"wall_ms", "gpu_total_us", "gpu_launches", "launch_calls", "torch_op_calls", "gpu", ...}}``."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from repose_warp.bench import _summarise_trace, _trace_events
+
+    cuda = torch.device(cfg.device).type == "cuda"
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    state = {}
+
+    def data():
+        state["batch"] = gen.batch(index, cfg.batch_size)
+
+    def forward():
+        state["loss"] = T.stage_loss(model, state["batch"], cfg, stage)[0]
+
+    def backward():
+        opt.zero_grad(set_to_none=True)
+        state["loss"].backward()
+
+    def optimizer():
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+
+    out = {}
+    for name, fn in (("data", data), ("forward", forward), ("backward", backward), ("optimizer", optimizer)):
+        if cuda:
+            torch.cuda.synchronize()
+        with profile(activities=activities) as prof:
+            t0 = time.perf_counter()
+            fn()
+            if cuda:
+                torch.cuda.synchronize()
+            wall = (time.perf_counter() - t0) * 1e3
+        out[name] = {"wall_ms": round(wall, 3), **_summarise_trace(_trace_events(prof), top)}
+    return out
+
+
+def print_step_profile(prof: dict) -> None:
+    """Markdown tables of :func:`profile_step`'s result, through logging."""
+    lines = ["| part | wall ms (profiled) | GPU busy ms | kernels/copies | launch calls | torch op events (nested ones included) |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for name, p in prof.items():
+        lines.append(f"| {name} | {p['wall_ms']:.2f} | {p['gpu_total_us'] / 1e3:.2f} | {p['gpu_launches']} | "
+                     f"{p['launch_calls']} | {p['torch_op_calls']} |")
+    for name, p in prof.items():
+        if p["gpu"]:
+            lines += ["", f"{name}: the kernels with the most GPU time", "| kernel | calls | total us |",
+                      "| --- | --- | --- |"] + [f"| {r[0]} | {r[1]} | {r[2]:.1f} |" for r in p["gpu"]]
+        lines += ["", f"{name}: the torch operators with the most host time", "| operator | calls | total us |",
+                  "| --- | --- | --- |"] + [f"| {r[0]} | {r[1]} | {r[2]:.1f} |" for r in p["torch_ops"][:8]]
+    logging.info("%s", "\n".join(lines))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--objects", nargs="+", default=["ape"])
@@ -77,6 +135,8 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--json", help="write the results (milliseconds) to this file")
+    ap.add_argument("--profile", action="store_true",
+                    help="also profile one step, part by part (torch.profiler; GPU busy time against wall time)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     cfg = T.TrainConfig(objects=args.objects, data=args.data, background=args.background, device=args.device,
@@ -107,9 +167,13 @@ def main(argv=None) -> int:
     logging.info("| part | median ms |\n| --- | --- |\n%s", "\n".join(f"| {k} | {v:.2f} |" for k, v in medians.items()))
     logging.info("stream: %.2f ms a step (%d steps back to back) -> %.1f steps/s, %.0f samples/s", stream_ms,
                  args.repeats, 1e3 / stream_ms, 1e3 * args.batch_size / stream_ms)
+    result = {"card": card, "args": vars(args), "median_ms": medians, "stream_ms": stream_ms}
+    if args.profile:
+        result["profile"] = profile_step(model, opt, gen, cfg, args.stage, 20_000)
+        print_step_profile(result["profile"])
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"card": card, "args": vars(args), "median_ms": medians, "stream_ms": stream_ms}, f, indent=1)
+            json.dump(result, f, indent=1)
     return 0
 
 
