@@ -67,12 +67,9 @@ def one_step(model, opt, gen, cfg, stage, index, clock=None):
 def profile_step(model, opt, gen, cfg, stage, index, top=12) -> dict:
     """One step, each part profiled in its own window (see the module docstring); returns
     ``{part: {"wall_ms", "gpu_total_us", "gpu_launches", "launch_calls", "torch_op_calls", "gpu", ...}}``."""
-    from torch.profiler import ProfilerActivity, profile
-
-    from repose_warp.bench import _summarise_trace, _trace_events
+    from repose_warp.bench import profile_window
 
     cuda = torch.device(cfg.device).type == "cuda"
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
     state = {}
 
     def data():
@@ -90,16 +87,8 @@ def profile_step(model, opt, gen, cfg, stage, index, top=12) -> dict:
         opt.step()
 
     out = {}
-    for name, fn in (("data", data), ("forward", forward), ("backward", backward), ("optimizer", optimizer)):
-        if cuda:
-            torch.cuda.synchronize()
-        with profile(activities=activities) as prof:
-            t0 = time.perf_counter()
-            fn()
-            if cuda:
-                torch.cuda.synchronize()
-            wall = (time.perf_counter() - t0) * 1e3
-        out[name] = {"wall_ms": round(wall, 3), **_summarise_trace(_trace_events(prof), top)}
+    parts = (("data", data), ("forward", forward), ("backward", backward), ("optimizer", optimizer))
+    out = {name: profile_window(fn, cuda, top) for name, fn in parts}
     return out
 
 

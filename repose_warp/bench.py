@@ -180,8 +180,6 @@ def profile_case(meshes, batch, size, iterations, device, top: int = 15) -> dict
     """Where one call's time goes: the loop launched without a graph (each kernel's GPU time), one ``refine()``
     call and ``Refiner`` calls with ``validate=False`` and ``validate="device"`` (host API calls, torch operators,
     wall time)."""
-    from torch.profiler import ProfilerActivity, profile
-
     import repose_warp as rw
 
     objs, feats, poses, K, target, init = make_case(meshes, batch, size, device=device)
@@ -189,7 +187,6 @@ def profile_case(meshes, batch, size, iterations, device, top: int = 15) -> dict
     options = rw.LMOptions(iterations=iterations)
     mesh_batch = rw.MeshBatch(objs, device)
     cuda = device.type == "cuda"
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
     eager = rw.Refiner(mesh_batch, size, 3, options, use_graph=False)
     graph = rw.Refiner(mesh_batch, size, 3, options)
     calls = {
@@ -204,16 +201,25 @@ def profile_case(meshes, batch, size, iterations, device, top: int = 15) -> dict
     for name, fn in calls.items():
         for _ in range(5):  # warm-up: modules loaded, graphs captured, caches filled
             fn()
+        out[name] = profile_window(fn, cuda, top)
+    return out
+
+
+def profile_window(fn, cuda: bool, top: int = 15) -> dict:
+    """Run ``fn()`` once under ``torch.profiler`` between two synchronisations: its wall time (ms) and
+    :func:`_summarise_trace` of what it ran (GPU kernels and copies, host API calls, torch operators)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    if cuda:
+        torch.cuda.synchronize()
+    with profile(activities=activities) as prof:
+        t0 = time.perf_counter()
+        fn()
         if cuda:
             torch.cuda.synchronize()
-        with profile(activities=activities) as prof:
-            t0 = time.perf_counter()
-            fn()
-            if cuda:
-                torch.cuda.synchronize()
-            wall = (time.perf_counter() - t0) * 1e3
-        out[name] = {"wall_ms": round(wall, 3), **_summarise_trace(_trace_events(prof), top)}
-    return out
+        wall = (time.perf_counter() - t0) * 1e3
+    return {"wall_ms": round(wall, 3), **_summarise_trace(_trace_events(prof), top)}
 
 
 def print_profile(prof: dict) -> None:
