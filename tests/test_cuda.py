@@ -79,6 +79,47 @@ def test_unet_graph_replays_the_eager_unet():
     assert model.features(a)[0].requires_grad  # training calls stay eager (autograd)
 
 
+@pytest.mark.parametrize("amp", [False, True])
+def test_unet_train_graph_gives_the_eager_outputs_and_gradients(amp):
+    """RePOSE.unet_train_graph: a training-mode call runs the U-Net's forward and backward as CUDA graphs whose
+    outputs and parameter gradients equal the eager model's (a copy with the same weights), also after an
+    optimiser step changed the weights in place and for a new batch; the state dict is unchanged."""
+    import copy
+
+    from repose_warp.models import RePOSE
+
+    from conftest import ellipsoid_mesh
+
+    eager = RePOSE({"blob": ellipsoid_mesh(rings=6, segments=8)}, width=16, amp=amp).cuda().train()
+    if amp:
+        eager.unet.to(memory_format=torch.channels_last)
+    graphed = copy.deepcopy(eager)
+    graphed.unet_train_graph = True
+    keys = list(graphed.state_dict())
+    tol = 3e-2 if amp else 2e-3
+    opts = [torch.optim.SGD(m.parameters(), lr=0.1) for m in (eager, graphed)]
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(2):
+        images = torch.rand(2, 3, 64, 80, generator=gen).cuda()
+        outs = []
+        for model, opt in zip((eager, graphed), opts):
+            opt.zero_grad(set_to_none=True)
+            fmap, logits = model.features(images)
+            ((fmap - 0.3) ** 2).mean().add(torch.sigmoid(logits).mean()).backward()
+            outs.append((fmap.detach(), logits.detach(),
+                         [p.grad.clone() for p in model.unet.parameters()]))
+            opt.step()
+        (fe, le, ge), (fg, lg, gg) = outs
+        assert (fe - fg).abs().max() < tol * (1 + fe.abs().max())
+        assert (le - lg).abs().max() < tol * (1 + le.abs().max())
+        for a, b in zip(ge, gg):
+            assert (a - b).abs().max() <= tol * (a.abs().max() + 1e-6)
+    assert len(graphed._unet_train_graphs) == 1 and list(graphed.state_dict()) == keys
+    graphed.eval()
+    with torch.no_grad():  # eval mode is the eager U-Net again
+        assert graphed.features(images)[0].shape == fmap.shape
+
+
 def test_device_validation_in_the_captured_graph(duck):
     """validate="device" replays a graph of its own (the checks inside it): on valid inputs the poses of the
     host-checked graph; a NaN in one object's feature map, written into the same buffers on the next replay, flags

@@ -61,6 +61,18 @@ class RePOSEOutput:
     crop_offsets: torch.Tensor | None = None  # (B,2) int64 (x0, y0) of each crop in its frame (refine_frames only)
 
 
+class _ModuleCall(nn.Module):
+    """Calls ``module`` (a submodule, so that its parameters are this wrapper's): what
+    :func:`torch.cuda.make_graphed_callables` graphs in :meth:`RePOSE.features`, leaving ``module`` itself as it is."""
+
+    def __init__(self, module: nn.Module):
+        super().__init__()
+        self.module = module
+
+    def forward(self, x):
+        return self.module(x)
+
+
 class RePOSE(nn.Module):
     """RePOSE refiner for a fixed set of objects.
 
@@ -120,6 +132,8 @@ class RePOSE(nn.Module):
         self.lm_options = LMOptions(iterations=iterations, **self.refine_options)
         self._refiners = {}  # (names, H, W, d, iterations, device) -> Refiner
         self.unet_graph = False  # see features(): replay the U-Net as a CUDA graph in eval-mode inference
+        self.unet_train_graph = False  # see features(): the U-Net's forward and backward as CUDA graphs in training
+        self._unet_train_graphs = {}  # (shape, dtype, device, weights) -> graphed U-Net (make_graphed_callables)
         self._texture_cache = {}  # name -> (weights' versions, texture), for inference (see vertex_features)
         self._unet_graphs = {}  # (shape, dtype, device, weights) -> (graph, input buffer, outputs)
         # the crops the model was trained on (side in pixels, scale of the LineMOD camera): set from the training
@@ -211,10 +225,27 @@ class RePOSE(nn.Module):
 
         With ``unet_graph`` set (an attribute, False by default), an eval-mode call on CUDA without autograd replays
         a CUDA graph of the U-Net captured for that image shape (fewer launches from the host); the outputs are
-        fresh tensors either way."""
+        fresh tensors either way. With ``unet_train_graph`` set (False by default; ``repose-warp train
+        --unet-graph``), a training-mode call on CUDA under autograd runs the U-Net's forward and its backward as
+        two CUDA graphs captured for that image shape (:func:`torch.cuda.make_graphed_callables`); the
+        parameters' gradients are the eager ones to float rounding."""
+        if images.is_cuda and torch.is_grad_enabled() and self.training and self.unet_train_graph:
+            return self._train_graphed_features(images)
         if (self.unet_graph and images.is_cuda and not self.training and not torch.is_grad_enabled()):
             return self._graphed_features(images)
         return self._unet(images)
+
+    def _train_graphed_features(self, images: torch.Tensor):
+        # make_graphed_callables patches the forward of the module it is given: give it a wrapper of the U-Net
+        # (kept in a dict, not as a submodule, so that the state dict is unchanged), one per image shape
+        key = (tuple(images.shape), images.dtype, images.device, next(self.unet.parameters()).data_ptr())
+        graphed = self._unet_train_graphs.get(key)
+        x = images.contiguous(memory_format=torch.channels_last) if self.amp else images
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.amp, cache_enabled=False):
+            if graphed is None:
+                graphed = torch.cuda.make_graphed_callables(_ModuleCall(self.unet), (x.detach(),))
+                self._unet_train_graphs = {key: graphed}  # training batches keep one shape: keep one graph
+            return graphed(x)
 
     def _unet(self, images: torch.Tensor, cache: bool = True):
         if self.amp and images.is_cuda:

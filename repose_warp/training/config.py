@@ -42,6 +42,7 @@ class TrainConfig:
     encoder_weights: str = ""  # a torchvision-format ResNet-18 state dict to start the encoder from
     init_weights: str = ""  # a whole model (shipped name or checkpoint) to start every weight from
     amp: bool = True  # bf16 autocast + channels-last for the U-Net on CUDA
+    unet_graph: bool = False  # the U-Net's forward and backward as CUDA graphs (RePOSE.unet_train_graph)
     region: str = "auto"  # pixel rule of the LM normal equations (see repose_warp.REGIONS)
     diff_region: str = "object"  # pixels of L_diff: "object" (visible object, published) or "crop" (+ background)
     add_loss: str = "final"  # L_ADD(-S) of the final pose (published) or "ramp": of every iterate, weighted k
@@ -119,7 +120,7 @@ ARCHITECTURE_FIELDS = ("objects", "channels", "width", "texture_init")  # shapes
 SCHEDULE_FIELDS = ("lr", "lr_halve_every")  # honoured: applied to the restored optimiser, and logged
 RUN_FIELDS = ("steps", "max_minutes", "checkpoint_every", "eval_samples", "eval_seed", "calibration_samples", "out", "device", "data",
               "background", "stage", "feature_steps", "encoder_weights", "init_weights",
-              "amp")  # how long, where, which stage
+              "amp", "unet_graph")  # how long, where, which stage
 # (a run resumes across stages: a dense-stage checkpoint continues with --stage refine), free to change
 REFINE_FIELDS = ("region", "alpha", "add_loss", "iterations", "fixed_point_weight")  # read by the end-to-end
 # stage alone: free to change where the checkpoint was written in the dense stage (no LM ran before it)
@@ -164,6 +165,8 @@ FIELD_HELP = {
                     "ignored with --resume, whose checkpoint holds the weights",
     "amp": "run the U-Net in bf16 autocast with channels-last tensors on CUDA (the LM stays float32); "
            "--no-amp for float32",
+    "unet_graph": "on CUDA, run the U-Net's forward and backward in training as two CUDA graphs captured for the "
+                  "batch's image shape (fewer launches from the host; the same gradients to float rounding)",
     "region": "pixels of the LM normal equations: " + region_help().replace("%", "%%"),
     "diff_region": "pixels of L_diff: 'object' (visible object, as published) or 'crop' (also the background)",
     "add_loss": "which poses L_ADD(-S) scores: 'final' (the refined pose, as published) or 'ramp' (every "
