@@ -123,6 +123,8 @@ def main(argv=None) -> int:
                     help="bf16 autocast + channels-last U-Net on CUDA")
     ap.add_argument("--unet-graph", action="store_true",
                     help="the U-Net's forward and backward as CUDA graphs (repose-warp train --unet-graph)")
+    ap.add_argument("--lm-graph", action="store_true",
+                    help="the differentiable LM and its backward as CUDA graphs (repose-warp train --lm-graph)")
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--json", help="write the results (milliseconds) to this file")
@@ -133,7 +135,7 @@ def main(argv=None) -> int:
     cfg = T.TrainConfig(objects=args.objects, data=args.data, background=args.background, device=args.device,
                         batch_size=args.batch_size, crop=args.crop, width=args.width, iterations=args.iterations,
                         eval_samples=0, amp=args.amp, stage=args.stage,
-                        unet_graph=args.unet_graph)
+                        unet_graph=args.unet_graph, lm_graph=args.lm_graph)
     model, gen, _ = T.build(cfg)
     model.train()
     opt = T.make_optimizer(model, cfg.lr, args.device)
@@ -154,8 +156,8 @@ def main(argv=None) -> int:
     clock.mark()
     stream_ms = clock.intervals_ms()[0] / args.repeats
     card = torch.cuda.get_device_name() if clock.cuda else "cpu"
-    logging.info("%s, stage %s, batch %d, crop %d, %d iterations, amp %s, U-Net graph %s", card, args.stage,
-                 args.batch_size, args.crop, args.iterations, args.amp, args.unet_graph)
+    logging.info("%s, stage %s, batch %d, crop %d, %d iterations, amp %s, U-Net graph %s, LM graph %s", card,
+                 args.stage, args.batch_size, args.crop, args.iterations, args.amp, args.unet_graph, args.lm_graph)
     logging.info("| part | median ms |\n| --- | --- |\n%s", "\n".join(f"| {k} | {v:.2f} |" for k, v in medians.items()))
     logging.info("stream: %.2f ms a step (%d steps back to back) -> %.1f steps/s, %.0f samples/s", stream_ms,
                  args.repeats, 1e3 / stream_ms, 1e3 * args.batch_size / stream_ms)

@@ -375,6 +375,10 @@ class Refiner:
         device: torch device when ``meshes`` is not a MeshBatch (default: cpu).
         differentiable: keep per-iteration buffers and gradients for autograd (training).
         use_graph: capture and replay the loop as a CUDA graph (default: True on CUDA; ignored on the CPU).
+        graph_tape: differentiable calls on CUDA capture the taped loop and, at their first backward, the tape's
+            backward as two CUDA graphs (from a refiner's second differentiable call on; the first runs eagerly
+            and loads the kernels), replayed by later calls: the same gradients, fewer launches from the host
+            (default False; ``repose-warp train --lm-graph``).
         pixels_per_thread: pixels each thread of the normal-equation reduction adds before the block's sum
             (default :data:`PIXELS_PER_THREAD`); the results are the same to float rounding, only the speed
             differs (``repose-warp bench --pixels-per-thread`` times it).
@@ -390,7 +394,7 @@ class Refiner:
 
     def __init__(self, meshes, image_size, channels: int, options: LMOptions | None = None, device=None,
                  differentiable: bool = False, use_graph: bool | None = None,
-                 pixels_per_thread: int | None = None):
+                 pixels_per_thread: int | None = None, graph_tape: bool = False):
         if isinstance(meshes, MeshBatch):
             if device is not None and _checks.resolve_device(device) != meshes.device:
                 raise ValueError(f"device: {device} differs from the MeshBatch's {meshes.device}")
@@ -426,6 +430,9 @@ class Refiner:
                 lv.position = "coarse"
             self.levels[-1].position = "finest"
         self._graphs = {}  # (use_target_mask, device_checks) -> captured graph
+        self.graph_tape = bool(graph_tape) and self.differentiable and dev.type == "cuda"
+        self._tape_graphs = {}  # use_target_mask -> [tape, forward graph, backward graph or None]
+        self._eager_tapes = set()  # use_target_mask values whose kernels an eager taped call has loaded
         self._stream = None
         self._generation = 0  # counts differentiable forwards, so a stale backward is detected
         self._awaiting_backward = False
@@ -702,16 +709,52 @@ class Refiner:
             wp.capture_launch(graph, stream=self._stream)
             caller.wait_stream(self._stream)
 
-    def _run_recorded(self, use_mask: bool) -> wp.Tape:
-        """Launch all iterations under a Warp tape (differentiable refiners only), on torch's stream."""
-        tape = wp.Tape()
-        with warp_session(), on_stream(self.batch.device), tape:
-            self._launch_all(use_mask)
-        return tape
+    def _run_recorded(self, use_mask: bool):
+        """Launch all iterations under a Warp tape (differentiable refiners only), on torch's stream; returns
+        what :meth:`_backward` takes. With ``graph_tape``, from the second call for a mask setting on, the tape
+        is recorded once under a CUDA graph capture and the graph replayed."""
+        device = self.batch.device
+        key = bool(use_mask)
+        if not self.graph_tape or key not in self._eager_tapes:
+            tape = wp.Tape()
+            with warp_session(), on_stream(device), tape:
+                self._launch_all(use_mask)
+            self._eager_tapes.add(key)
+            return tape
+        with warp_session():
+            entry = self._tape_graphs.get(key)
+            if entry is None:
+                if self._stream is None:
+                    self._stream = wp.Stream(wp_device(device))
+                tape = wp.Tape()
+                with on_stream(device, self._stream):
+                    with wp.ScopedCapture(device=wp_device(device), stream=self._stream) as capture, tape:
+                        self._launch_all(use_mask)
+                entry = self._tape_graphs[key] = [tape, capture.graph, None]
+            self._replay(entry[1])
+        return entry
 
-    def _backward(self, tape: wp.Tape):
-        with warp_session(), on_stream(self.batch.device):
-            tape.backward()
+    def _replay(self, graph):
+        """Launch a captured graph on the refiner's stream, ordered after torch's current stream's work and
+        before its later work."""
+        caller = torch_stream(self.batch.device)
+        self._stream.wait_stream(caller)
+        wp.capture_launch(graph, stream=self._stream)
+        caller.wait_stream(self._stream)
+
+    def _backward(self, recorded):
+        device = self.batch.device
+        with warp_session():
+            if isinstance(recorded, wp.Tape):
+                with on_stream(device):
+                    recorded.backward()
+                return
+            if recorded[2] is None:  # the tape's adjoint launches, captured once
+                with on_stream(device, self._stream):
+                    with wp.ScopedCapture(device=wp_device(device), stream=self._stream) as capture:
+                        recorded[0].backward()
+                recorded[2] = capture.graph
+            self._replay(recorded[2])
 
 
 class _RefineFunction(torch.autograd.Function):

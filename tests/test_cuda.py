@@ -120,6 +120,37 @@ def test_unet_train_graph_gives_the_eager_outputs_and_gradients(amp):
         assert graphed.features(images)[0].shape == fmap.shape
 
 
+@pytest.mark.parametrize("use_mask", [False, True])
+def test_graph_tape_gives_the_eager_gradients(duck, use_mask):
+    """Refiner(graph_tape=True): the first differentiable call runs eagerly, the second captures the taped loop
+    (and, at its backward, the tape's backward) as CUDA graphs, later calls replay them. Poses and gradients
+    (feature map, textures, initial poses) equal those of a refiner without graphs, call after call, for new
+    inputs each time."""
+    gen = torch.Generator().manual_seed(4)
+    poses_gt = random_poses(3, gen).float().cuda()
+    feats0 = torch.from_numpy(duck.normalized_coordinates()).cuda()
+    target = rw.render(duck, feats0, poses_gt, K.cuda(), SIZE)
+    options = rw.LMOptions(iterations=4)
+    eager = rw.Refiner([duck] * 3, SIZE, 3, options, device="cuda", differentiable=True)
+    graphed = rw.Refiner([duck] * 3, SIZE, 3, options, device="cuda", differentiable=True, graph_tape=True)
+    weights = torch.randn(3, 4, 4, generator=gen).cuda()
+    for call in range(4):
+        init = G.perturb_poses(poses_gt, 3.0, 0.005, generator=gen).cuda()
+        noise = 0.02 * torch.randn(target.features.shape, generator=gen).cuda()
+        outs = []
+        for refiner in (eager, graphed):
+            fmap, feats, poses = (t.detach().clone().requires_grad_(True)
+                                  for t in (target.features.cuda() + noise, feats0, init))
+            r = refiner(fmap, feats, poses, K.cuda(), target_mask=target.mask.cuda() if use_mask else None)
+            (r.poses * weights).sum().backward()
+            outs.append([r.history.detach()] + [t.grad for t in (fmap, feats, poses)])
+        for want, got in zip(*outs):
+            assert torch.allclose(got, want, rtol=1e-3, atol=1e-5 * float(want.abs().max()) + 1e-8), call
+        assert float(outs[0][1].abs().max()) > 0
+    assert (1 if use_mask else 0) in {int(k) for k in graphed._tape_graphs}
+    assert graphed._tape_graphs[bool(use_mask)][2] is not None  # the backward was captured and replayed
+
+
 def test_device_validation_in_the_captured_graph(duck):
     """validate="device" replays a graph of its own (the checks inside it): on valid inputs the poses of the
     host-checked graph; a NaN in one object's feature map, written into the same buffers on the next replay, flags

@@ -133,6 +133,7 @@ class RePOSE(nn.Module):
         self._refiners = {}  # (names, H, W, d, iterations, device) -> Refiner
         self.unet_graph = False  # see features(): replay the U-Net as a CUDA graph in eval-mode inference
         self.unet_train_graph = False  # see features(): the U-Net's forward and backward as CUDA graphs in training
+        self.lm_graph = False  # the refiners' graph_tape: differentiable LM calls replayed as CUDA graphs (CUDA)
         self._unet_train_graphs = {}  # (shape, dtype, device, weights) -> graphed U-Net (make_graphed_callables)
         self._texture_cache = {}  # name -> (weights' versions, texture), for inference (see vertex_features)
         self._unet_graphs = {}  # (shape, dtype, device, weights) -> (graph, input buffer, outputs)
@@ -178,12 +179,12 @@ class RePOSE(nn.Module):
     def refiner(self, names: list[str], image_size, iterations: int, device) -> Refiner:
         """The model's :class:`~repose_warp.Refiner` for this batch layout (built on first use, reused while it
         is not awaiting a backward)."""
-        key = (tuple(names), tuple(image_size), self.channels, iterations, str(device))
+        key = (tuple(names), tuple(image_size), self.channels, iterations, str(device), bool(self.lm_graph))
         hit = self._refiners.pop(key, None)
         if hit is None or hit.busy:
             batch = hit.batch if hit is not None else MeshBatch([self.meshes[n] for n in names], device)
             hit = Refiner(batch, image_size, self.channels, self.lm_options.replace(iterations=iterations),
-                          differentiable=True)
+                          differentiable=True, graph_tape=bool(self.lm_graph))
         self._refiners[key] = hit
         while len(self._refiners) > 8:
             self._refiners.pop(next(iter(self._refiners)))

@@ -44,7 +44,7 @@ def build(config: TrainConfig, rank: int = 0, device: str | None = None):
         logger.info("encoder initialised from %s (ignored: %s)", config.encoder_weights, ", ".join(ignored) or "none")
     if config.amp and torch.device(device).type == "cuda":
         model.unet.to(memory_format=torch.channels_last)
-    model.unet_train_graph = config.unet_graph
+    model.unet_train_graph, model.lm_graph = config.unet_graph, config.lm_graph
     train_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop,
                                    config.seed + RANK_SEED_STRIDE * rank, device, config.image_scale)
     eval_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.eval_seed,
