@@ -1,0 +1,127 @@
+"""Which part of a learned refiner's pose error costs ADD(-S)@0.1d: depth, the image-plane position, or rotation?
+
+A model refines held-out synthetic samples (the evaluation's samples: seed 5000, the model's crop and camera scale,
+the generator's own backgrounds). For each object and preset this reports ADD(-S)@0.1d of the initial and the
+refined poses, then of the refined poses with one part replaced by the truth:
+
+* ``true depth``: the refined translation moved along its own ray to the true depth (the image position kept);
+* ``true position``: the true image-plane position at the refined depth;
+* ``true rotation``: the true rotation, the refined translation.
+
+A part whose replacement brings the share near 100% is the one to improve. It also reports how the LM's own depth
+step (``out.lm_poses``, before the step gains) follows the depth correction the sample needed: their correlation
+and the least-squares slope (1: the step is right on average; 0: it carries no depth information).
+
+    python benchmarks/error_decomposition.py --model linemod4_cpu96 --objects ape cat duck --samples 256
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+import torch
+
+from repose_warp import metrics as M
+
+logger = logging.getLogger("repose_warp.error_decomposition")
+
+
+def with_depth(poses: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """``poses`` (B,4,4) with each translation scaled along its ray so that its z is ``depth`` (B,)."""
+    out = poses.clone()
+    out[:, :3, 3] = poses[:, :3, 3] * (depth / poses[:, 2, 3])[:, None]
+    return out
+
+
+def with_position(poses: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """``poses`` with the true image-plane position (the true translation's ray) at their own depth."""
+    out = poses.clone()
+    out[:, :3, 3] = with_depth(truth, poses[:, 2, 3])[:, :3, 3]
+    return out
+
+
+def with_rotation(poses: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    out = poses.clone()
+    out[:, :3, :3] = truth[:, :3, :3]
+    return out
+
+
+def decompose(model, name: str, preset: str, samples: int, seed: int = 5000, batch_size: int = 16) -> dict:
+    """The table's row of one object and preset (see the module docstring)."""
+    from repose_warp.data.linemod import LINEMOD_SYMMETRIC
+    from repose_warp.data.synthetic import SyntheticGenerator
+
+    device = next(model.parameters()).device
+    mesh = model.meshes[name]
+    gen = SyntheticGenerator({name: mesh}, preset, [], LINEMOD_SYMMETRIC, model.input_crop, seed, device,
+                             model.input_image_scale)
+    parts = {k: [] for k in ("init", "truth", "refined", "lm", "diameter")}
+    done, index = 0, 0
+    while done < samples:
+        n = min(batch_size, samples - done)
+        batch = gen.batch(index, n)
+        with torch.no_grad():
+            out = model(batch.images, batch.names, batch.poses_init, batch.K)
+        for key, value in (("init", batch.poses_init), ("truth", batch.poses_gt), ("refined", out.poses),
+                           ("lm", out.lm_poses), ("diameter", batch.diameters)):
+            parts[key].append(value.double())
+        done, index = done + n, index + 1
+    p = {k: torch.cat(v) for k, v in parts.items()}
+    truth, refined, d = p["truth"], p["refined"], p["diameter"]
+    points = mesh.vertices_on(device).double()
+    symmetric = name in LINEMOD_SYMMETRIC
+
+    def accuracy(poses):
+        return float((M.add_or_add_s(poses, truth, points, symmetric) < 0.1 * d).float().mean())
+
+    need = p["truth"][:, 2, 3] - p["init"][:, 2, 3]
+    step = p["lm"][:, 2, 3] - p["init"][:, 2, 3]
+    slope = float((need * step).sum() / (step * step).sum().clamp(min=1e-30))
+    return {"object": name, "preset": preset, "samples": samples,
+            "initial": accuracy(p["init"]), "refined": accuracy(refined),
+            "true_depth": accuracy(with_depth(refined, truth[:, 2, 3])),
+            "true_position": accuracy(with_position(refined, truth)),
+            "true_rotation": accuracy(with_rotation(refined, truth)),
+            "depth_error_mm": {"initial": float((p["init"][:, 2, 3] - truth[:, 2, 3]).abs().median() * 1e3),
+                               "refined": float((refined[:, 2, 3] - truth[:, 2, 3]).abs().median() * 1e3)},
+            "lm_depth_step": {"correlation": float(torch.corrcoef(torch.stack([need, step]))[0, 1]),
+                              "slope": slope}}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", default="linemod4_cpu96", help="a shipped model's name or a checkpoint")
+    ap.add_argument("--objects", nargs="+", help="default: every object of the model")
+    ap.add_argument("--presets", nargs="+", default=["lm"])
+    ap.add_argument("--samples", type=int, default=256)
+    ap.add_argument("--data", default="", help="LineMOD models folder (default: the shared data)")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--json", help="write the rows to this file")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    from repose_warp import pretrained
+
+    if args.samples < 1:
+        ap.error("--samples: expected >= 1")
+    model = pretrained.load(args.model, device=args.device, models_dir=args.data or None)
+    rows = [decompose(model, name, preset, args.samples) for preset in args.presets
+            for name in (args.objects or model.object_names)]
+    lines = ["| preset | object | initial | refined | true depth | true position | true rotation | median depth "
+             "error mm (initial -> refined) | LM depth step: correlation, slope |", "|" + " --- |" * 9]
+    for r in rows:
+        lines.append(f"| `{r['preset']}` | {r['object']} | {r['initial']:.1%} | {r['refined']:.1%} | "
+                     f"{r['true_depth']:.1%} | {r['true_position']:.1%} | {r['true_rotation']:.1%} | "
+                     f"{r['depth_error_mm']['initial']:.2f} -> {r['depth_error_mm']['refined']:.2f} | "
+                     f"{r['lm_depth_step']['correlation']:.2f}, {r['lm_depth_step']['slope']:.2f} |")
+    logger.info("%s: ADD(-S)@0.1d of %d samples per row\n%s", args.model, args.samples, "\n".join(lines))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
