@@ -9,6 +9,8 @@
 #   REFERENCE_DIR "-": time this tree only (the shortest run that still gives every number of the loop).
 #   TESTS (default: test_cuda.py test_render.py test_step_control.py test_jacobian.py), TT (their time limit, s),
 #   REP (bench repeats, default 30), BT (each bench's time limit, s), PIPE=1 (also `bench --pipeline`),
+#   STEP=1 (then benchmarks/bench_train_step.py, refine stage, batch 16: eager, --unet-graph, and --unet-graph
+#   --lm-graph with --profile; ST: each one's time limit, s, default 120),
 #   AGREE=ref.pt (first `scripts/cpu_cuda_agreement.py check` against a reference saved on a CPU machine with
 #   `scripts/cpu_cuda_agreement.py save ref.pt --mesh obj_000009.ply`).
 set -uo pipefail
@@ -41,4 +43,15 @@ if [ "${PIPE:-0}" = 1 ]; then
   timeout 200 python -m repose_warp.bench --pipeline --device cuda --data "$DATA/linemod/models" --batches 1 5 \
     --sizes 480x640 --frames 1 4 --repeats 30 --json "$WORK/pipeline.json" 2>&1 | quiet > "$WORK/pipeline.log"
   tail -6 "$WORK/pipeline.log"
+fi
+if [ "${STEP:-0}" = 1 ]; then  # a training step's parts, eager and with the opt-in CUDA graphs (profiled last)
+  BG=(); [ -f "$DATA/000001-color.png" ] && BG=(--background "$DATA/000001-color.png")
+  for variant in eager:"" unet:"--unet-graph" both:"--unet-graph --lm-graph --profile"; do
+    tag="${variant%%:*}"
+    # shellcheck disable=SC2086
+    timeout "${ST:-120}" python "$REPO/benchmarks/bench_train_step.py" --device cuda --batch-size 16 --stage refine \
+      --data "$DATA/linemod/models" "${BG[@]}" ${variant#*:} --json "$WORK/step_$tag.json" 2>&1 | quiet \
+      | grep -v "^USDT" > "$WORK/step_$tag.log"
+    echo "== step ($tag)"; grep -E "^\| (data|forward|backward|optimizer|step) |^stream" "$WORK/step_$tag.log" | head -7
+  done
 fi
