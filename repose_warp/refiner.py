@@ -693,21 +693,17 @@ class Refiner:
                 with on_stream(device):
                     self._launch_all(use_mask, device_checks)
                 return
-            caller = torch_stream(device)
             key = (bool(use_mask), bool(device_checks))
             graph = self._graphs.get(key)
             if graph is None:
-                if self._stream is None:
-                    self._stream = wp.Stream(wp_device(device))
-                self._stream.wait_stream(caller)
-                with on_stream(device, self._stream):
+                stream = self._own_stream()
+                stream.wait_stream(torch_stream(device))
+                with on_stream(device, stream):
                     self._launch_all(use_mask, device_checks)  # warm-up: loads modules outside the capture
-                    with wp.ScopedCapture(device=wp_device(device), stream=self._stream) as capture:
+                    with wp.ScopedCapture(device=wp_device(device), stream=stream) as capture:
                         self._launch_all(use_mask, device_checks)
                 graph = self._graphs[key] = capture.graph
-            self._stream.wait_stream(caller)
-            wp.capture_launch(graph, stream=self._stream)
-            caller.wait_stream(self._stream)
+            self._replay(graph)
 
     def _run_recorded(self, use_mask: bool):
         """Launch all iterations under a Warp tape (differentiable refiners only), on torch's stream; returns
@@ -724,15 +720,20 @@ class Refiner:
         with warp_session():
             entry = self._tape_graphs.get(key)
             if entry is None:
-                if self._stream is None:
-                    self._stream = wp.Stream(wp_device(device))
+                stream = self._own_stream()
                 tape = wp.Tape()
-                with on_stream(device, self._stream):
-                    with wp.ScopedCapture(device=wp_device(device), stream=self._stream) as capture, tape:
+                with on_stream(device, stream):
+                    with wp.ScopedCapture(device=wp_device(device), stream=stream) as capture, tape:
                         self._launch_all(use_mask)
                 entry = self._tape_graphs[key] = [tape, capture.graph, None]
             self._replay(entry[1])
         return entry
+
+    def _own_stream(self):
+        """The refiner's own Warp stream, on which its graphs are captured and replayed (made on first use)."""
+        if self._stream is None:
+            self._stream = wp.Stream(wp_device(self.batch.device))
+        return self._stream
 
     def _replay(self, graph):
         """Launch a captured graph on the refiner's stream, ordered after torch's current stream's work and

@@ -238,7 +238,7 @@ class RePOSE(nn.Module):
 
     def _train_graphed_features(self, images: torch.Tensor):
         # make_graphed_callables patches the forward of the module it is given: give it a wrapper of the U-Net
-        # (kept in a dict, not as a submodule, so that the state dict is unchanged), one per image shape
+        # (kept in a dict, not as a submodule, so that the state dict is unchanged), for the last image shape
         key = (tuple(images.shape), images.dtype, images.device, next(self.unet.parameters()).data_ptr())
         graphed = self._unet_train_graphs.get(key)
         x = images.contiguous(memory_format=torch.channels_last) if self.amp else images
