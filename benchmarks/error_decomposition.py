@@ -12,6 +12,13 @@ A part whose replacement brings the share near 100% is the one to improve. It al
 step (``out.lm_poses``, before the step gains) follows the depth correction the sample needed: their correlation
 and the least-squares slope (1: the step is right on average; 0: it carries no depth information).
 
+``--depth-scan``: whether the learned cost itself locates depth, whatever the optimiser. The refined pose is moved
+along its ray to depths ``z (1 + s)``, ``s`` from -4.8% to +4.8% in steps of 0.3%, and the finest level's image
+cost (its pixel rule and M-estimator, the model's LM target) is evaluated at each; the scan's minimum is compared
+with the relative correction the sample needed, ``z_true / z - 1``. A cost that locates depth puts its minimum
+near that correction; where the minimum lies farther from it than the refined pose does, no search along depth
+(a line search, a finer step) on this cost can help, and the features are what limits depth.
+
     python benchmarks/error_decomposition.py --model linemod4_cpu96 --objects ape cat duck --samples 256
 """
 
@@ -49,7 +56,34 @@ def with_rotation(poses: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def decompose(model, name: str, preset: str, samples: int, seed: int = 5000, batch_size: int = 16) -> dict:
+DEPTH_SCAN = torch.linspace(-0.048, 0.048, 33, dtype=torch.float64)  # relative depth changes of --depth-scan
+
+
+def depth_scan_minima(model, out, names: list[str], K: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+    """(B,) float64: the relative depth change of :data:`DEPTH_SCAN` at which the finest level's image cost of
+    ``model``'s LM target (from ``out``, a :class:`~repose_warp.models.RePOSEOutput`) is lowest along the ray of
+    each pose of ``poses`` (B,4,4)."""
+    from repose_warp.models.repose import OBJECT_LEVEL
+    from repose_warp.refine import linearize
+
+    target, lm_mask = model.lm_target(out.feature_map, out.mask_logits)
+    rule = model.lm_options.level_rule(lm_mask is not None,
+                                       "finest" if len(model.lm_options.pyramid) > 1 else "single")
+    feats = [f + OBJECT_LEVEL for f in out.vertex_features]
+    meshes = [model.meshes[n] for n in names]
+    costs = []
+    for s in DEPTH_SCAN:
+        moved = poses.clone()
+        moved[:, :3, 3] *= 1 + float(s)
+        lin = linearize(target.contiguous(), meshes, feats, moved.float(), K, region=rule.region,
+                        target_mask=lm_mask, robust=rule.robust, robust_scale=rule.robust_scale,
+                        max_stencil_gap=model.lm_options.max_stencil_gap, near=model.lm_options.near)
+        costs.append(lin.image_cost.double())
+    return DEPTH_SCAN.to(poses.device)[torch.stack(costs, 1).argmin(1)]
+
+
+def decompose(model, name: str, preset: str, samples: int, seed: int = 5000, batch_size: int = 16,
+              depth_scan: bool = False) -> dict:
     """The table's row of one object and preset (see the module docstring)."""
     from repose_warp.data.linemod import LINEMOD_SYMMETRIC
     from repose_warp.data.synthetic import SyntheticGenerator
@@ -58,7 +92,7 @@ def decompose(model, name: str, preset: str, samples: int, seed: int = 5000, bat
     mesh = model.meshes[name]
     gen = SyntheticGenerator({name: mesh}, preset, [], LINEMOD_SYMMETRIC, model.input_crop, seed, device,
                              model.input_image_scale)
-    parts = {k: [] for k in ("init", "truth", "refined", "lm", "diameter")}
+    parts = {k: [] for k in ("init", "truth", "refined", "lm", "diameter", "scan")}
     done, index = 0, 0
     while done < samples:
         n = min(batch_size, samples - done)
@@ -68,8 +102,11 @@ def decompose(model, name: str, preset: str, samples: int, seed: int = 5000, bat
         for key, value in (("init", batch.poses_init), ("truth", batch.poses_gt), ("refined", out.poses),
                            ("lm", out.lm_poses), ("diameter", batch.diameters)):
             parts[key].append(value.double())
+        if depth_scan:
+            with torch.no_grad():
+                parts["scan"].append(depth_scan_minima(model, out, batch.names, batch.K, out.poses.double()))
         done, index = done + n, index + 1
-    p = {k: torch.cat(v) for k, v in parts.items()}
+    p = {k: torch.cat(v) for k, v in parts.items() if v}
     truth, refined, d = p["truth"], p["refined"], p["diameter"]
     points = mesh.vertices_on(device).double()
     symmetric = name in LINEMOD_SYMMETRIC
@@ -80,7 +117,7 @@ def decompose(model, name: str, preset: str, samples: int, seed: int = 5000, bat
     need = p["truth"][:, 2, 3] - p["init"][:, 2, 3]
     step = p["lm"][:, 2, 3] - p["init"][:, 2, 3]
     slope = float((need * step).sum() / (step * step).sum().clamp(min=1e-30))
-    return {"object": name, "preset": preset, "samples": samples,
+    row = {"object": name, "preset": preset, "samples": samples,
             "initial": accuracy(p["init"]), "refined": accuracy(refined),
             "true_depth": accuracy(with_depth(refined, truth[:, 2, 3])),
             "true_position": accuracy(with_position(refined, truth)),
@@ -89,6 +126,12 @@ def decompose(model, name: str, preset: str, samples: int, seed: int = 5000, bat
                                "refined": float((refined[:, 2, 3] - truth[:, 2, 3]).abs().median() * 1e3)},
             "lm_depth_step": {"correlation": float(torch.corrcoef(torch.stack([need, step]))[0, 1]),
                               "slope": slope}}
+    if depth_scan:  # the relative depth correction needed at the refined pose, and the scan's minimum
+        rel, found = truth[:, 2, 3] / refined[:, 2, 3] - 1, p["scan"]
+        row["depth_scan"] = {"needed_median_pct": float(rel.abs().median() * 100),
+                             "minimum_off_median_pct": float((rel - found).abs().median() * 100),
+                             "correlation": float(torch.corrcoef(torch.stack([rel, found]))[0, 1])}
+    return row
 
 
 def main(argv=None) -> int:
@@ -100,6 +143,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default="", help="LineMOD models folder (default: the shared data)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", help="write the rows to this file")
+    ap.add_argument("--depth-scan", action="store_true",
+                    help="also scan the learned cost along each refined pose's ray (see above; 33 renders a sample)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from repose_warp import pretrained
@@ -107,7 +152,7 @@ def main(argv=None) -> int:
     if args.samples < 1:
         ap.error("--samples: expected >= 1")
     model = pretrained.load(args.model, device=args.device, models_dir=args.data or None)
-    rows = [decompose(model, name, preset, args.samples) for preset in args.presets
+    rows = [decompose(model, name, preset, args.samples, depth_scan=args.depth_scan) for preset in args.presets
             for name in (args.objects or model.object_names)]
     lines = ["| preset | object | initial | refined | true depth | true position | true rotation | median depth "
              "error mm (initial -> refined) | LM depth step: correlation, slope |", "|" + " --- |" * 9]
@@ -116,6 +161,13 @@ def main(argv=None) -> int:
                      f"{r['true_depth']:.1%} | {r['true_position']:.1%} | {r['true_rotation']:.1%} | "
                      f"{r['depth_error_mm']['initial']:.2f} -> {r['depth_error_mm']['refined']:.2f} | "
                      f"{r['lm_depth_step']['correlation']:.2f}, {r['lm_depth_step']['slope']:.2f} |")
+    if args.depth_scan:
+        lines += ["", "| preset | object | depth correction needed at the refined pose (median) | the cost's minimum "
+                  "along the ray, off by (median) | correlation of the two |", "|" + " --- |" * 5]
+        for r in rows:
+            ds = r["depth_scan"]
+            lines.append(f"| `{r['preset']}` | {r['object']} | {ds['needed_median_pct']:.2f}% | "
+                         f"{ds['minimum_off_median_pct']:.2f}% | {ds['correlation']:.2f} |")
     logger.info("%s: ADD(-S)@0.1d of %d samples per row\n%s", args.model, args.samples, "\n".join(lines))
     if args.json:
         with open(args.json, "w") as f:

@@ -233,3 +233,54 @@ def test_inference_textures_are_reused_until_the_weights_change():
     with torch.no_grad():
         loaded = model.vertex_features(["blob"])[0]
     assert torch.allclose(loaded, first[0]) and loaded is not moved
+
+
+def test_lm_target_follows_the_mask_mode():
+    g = torch.Generator().manual_seed(0)
+    fmap, logits = torch.randn(2, 5, 6, 3, generator=g), torch.randn(2, 5, 6, generator=g)
+    target, lm_mask = RePOSE.lm_target(fmap, logits)  # soft: features + 1, weighed by the mask head
+    torch.testing.assert_close(target, (fmap + 1.0) * torch.sigmoid(logits)[..., None])
+    assert lm_mask is None
+    target, lm_mask = RePOSE.lm_target(fmap, logits, mask="hard")
+    torch.testing.assert_close(target, fmap + 1.0)
+    assert torch.equal(lm_mask, logits > 0)
+    given = torch.rand(2, 5, 6, generator=g) > 0.5  # a given mask replaces the mask head's in both modes
+    target, _ = RePOSE.lm_target(fmap, logits, given)
+    torch.testing.assert_close(target, (fmap + 1.0) * given[..., None].float())
+    assert torch.equal(RePOSE.lm_target(fmap, logits, given, "hard")[1], given)
+    target, lm_mask = RePOSE.lm_target(fmap, logits, mask="none")
+    torch.testing.assert_close(target, fmap + 1.0)
+    assert lm_mask is None
+    with pytest.raises(ValueError, match="mask"):
+        RePOSE.lm_target(fmap, logits, mask="soft_hard")
+
+
+def test_depth_scan_finds_the_true_depth_on_perfect_features():
+    """benchmarks/error_decomposition.py --depth-scan: on the model's own texture rendered at the truth (a perfect
+    U-Net) and the true silhouette as the mask, the scan's minimum is the depth change back to the truth."""
+    import importlib.util
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "error_decomposition.py"
+    spec = importlib.util.spec_from_file_location("error_decomposition", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    blob = ellipsoid_mesh()
+    model = RePOSE({"blob": blob}, width=8, texture_init="coordinates").eval()
+    size = (64, 64)
+    K = G.pinhole_intrinsics(*size, 500.0)[None].repeat(2, 1, 1)
+    truth = torch.eye(4)[None].repeat(2, 1, 1)
+    truth[:, :3, 3] = torch.tensor([[0.004, -0.003, 0.6], [-0.002, 0.002, 0.7]])
+    truth[1, :3, :3] = G.so3_exp(torch.tensor([0.3, -0.2, 0.1]))
+    feats = [f.detach() for f in model.vertex_features(["blob", "blob"])]
+    rendered = rw.render([blob, blob], feats, truth, K, size)
+    logits = torch.where(rendered.face_id >= 0, 20.0, -20.0).float()
+    out = SimpleNamespace(feature_map=rendered.features, mask_logits=logits, vertex_features=feats)
+    for change in (0.03, -0.021):
+        moved = truth.double().clone()
+        moved[:, :3, 3] *= 1 + change
+        found = module.depth_scan_minima(model, out, ["blob", "blob"], K, moved)
+        step = float(module.DEPTH_SCAN[1] - module.DEPTH_SCAN[0])
+        torch.testing.assert_close(found, torch.full((2,), 1 / (1 + change) - 1, dtype=torch.float64),
+                                   atol=step / 2 + 1e-9, rtol=0)

@@ -389,6 +389,23 @@ class RePOSE(nn.Module):
         if unknown:
             raise ValueError(f"names: unknown object(s) {unknown}; this model knows {sorted(self.textures)}")
 
+    @staticmethod
+    def lm_target(fmap: torch.Tensor, mask_logits: torch.Tensor, target_mask: torch.Tensor | None = None,
+                  mask: str = "soft"):
+        """The LM's target image and target mask as :meth:`forward` makes them from F_inp ``fmap`` (B,H,W,d) and
+        ``mask_logits`` (B,H,W) for the mode ``mask`` (see there; ``target_mask`` (B,H,W) bool replaces the
+        predicted mask). Returns ``(target, lm_mask)``: (B,H,W,d) float32 and (B,H,W) bool, or None where the
+        mode passes no target mask to the LM."""
+        if mask not in MASK_MODES:
+            raise ValueError(f"mask: expected one of {MASK_MODES}, got {mask!r}")
+        target, lm_mask = fmap + OBJECT_LEVEL, None
+        if mask == "soft":
+            weight = target_mask.float() if target_mask is not None else torch.sigmoid(mask_logits)
+            target = target * weight[..., None]
+        elif mask == "hard":
+            lm_mask = target_mask if target_mask is not None else (mask_logits > 0).detach()
+        return target, lm_mask
+
     def refine_features(self, fmap: torch.Tensor, mask_logits: torch.Tensor, names: list[str],
                         poses_init: torch.Tensor, K: torch.Tensor, iterations: int | None = None,
                         target_mask: torch.Tensor | None = None, mask: str = "soft",
@@ -403,15 +420,7 @@ class RePOSE(nn.Module):
         if mask_logits.shape != fmap.shape[:3]:
             raise ValueError(f"mask_logits: expected {tuple(fmap.shape[:3])}, got {tuple(mask_logits.shape)}")
         self._check_names(names)
-        if mask not in MASK_MODES:
-            raise ValueError(f"mask: expected one of {MASK_MODES}, got {mask!r}")
-        target = fmap + OBJECT_LEVEL
-        lm_mask = None
-        if mask == "soft":
-            weight = target_mask.float() if target_mask is not None else torch.sigmoid(mask_logits)
-            target = target * weight[..., None]
-        elif mask == "hard":
-            lm_mask = target_mask if target_mask is not None else (mask_logits > 0).detach()
+        target, lm_mask = self.lm_target(fmap, mask_logits, target_mask, mask)
         feats = self.vertex_features(names)
         lm_feats = [f + OBJECT_LEVEL for f in feats]
         damping = self.damping(fmap.shape[0])
