@@ -25,6 +25,7 @@ import time
 import torch
 
 from repose_warp import training as T
+from repose_warp.files import atomic_write_bytes
 
 
 class Clock:
@@ -166,8 +167,7 @@ def main(argv=None) -> int:
         result["profile"] = profile_step(model, opt, gen, cfg, args.stage, 20_000)
         print_step_profile(result["profile"])
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=1)
+        atomic_write_bytes(args.json, json.dumps(result, indent=1).encode(), overwrite=True)
     return 0
 
 

@@ -32,6 +32,7 @@ import sys
 import torch
 
 from repose_warp import metrics as M
+from repose_warp.files import atomic_write_bytes
 
 logger = logging.getLogger("repose_warp.error_decomposition")
 
@@ -170,8 +171,7 @@ def main(argv=None) -> int:
                          f"{ds['minimum_off_median_pct']:.2f}% | {ds['correlation']:.2f} |")
     logger.info("%s: ADD(-S)@0.1d of %d samples per row\n%s", args.model, args.samples, "\n".join(lines))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        atomic_write_bytes(args.json, json.dumps(rows, indent=1).encode(), overwrite=True)
     return 0
 
 
