@@ -19,6 +19,11 @@ with the relative correction the sample needed, ``z_true / z - 1``. A cost that 
 near that correction; where the minimum lies farther from it than the refined pose does, no search along depth
 (a line search, a finer step) on this cost can help, and the features are what limits depth.
 
+``--from-truth``: whether the true pose is a fixed point of the learned LM. The same features are refined once
+more, started at the ground truth; the LM's own poses (before the step gains) and the refined ones are scored
+against it. On exact features they stay there; a learned cost whose minimum is not the truth lets them drift,
+and the drift's depth part shows how far the cost's own optimum lies from the true depth.
+
     python benchmarks/error_decomposition.py --model linemod4_cpu96 --objects ape cat duck --samples 256
 """
 
@@ -83,8 +88,16 @@ def depth_scan_minima(model, out, names: list[str], K: torch.Tensor, poses: torc
     return DEPTH_SCAN.to(poses.device)[torch.stack(costs, 1).argmin(1)]
 
 
+def truth_drift(model, out, names: list[str], K: torch.Tensor, truth: torch.Tensor):
+    """``(lm_poses, poses)`` (B,4,4): ``model``'s refinement of the features of ``out`` (a
+    :class:`~repose_warp.models.RePOSEOutput`) started at ``truth`` (B,4,4), the LM's own poses and those after the
+    step gains."""
+    again = model.refine_features(out.feature_map, out.mask_logits, names, truth.float(), K)
+    return again.lm_poses, again.poses
+
+
 def decompose(model, name: str, preset: str, samples: int, seed: int = 5000, batch_size: int = 16,
-              depth_scan: bool = False) -> dict:
+              depth_scan: bool = False, from_truth: bool = False) -> dict:
     """The table's row of one object and preset (see the module docstring)."""
     from repose_warp.data.linemod import LINEMOD_SYMMETRIC
     from repose_warp.data.synthetic import SyntheticGenerator
@@ -93,7 +106,7 @@ def decompose(model, name: str, preset: str, samples: int, seed: int = 5000, bat
     mesh = model.meshes[name]
     gen = SyntheticGenerator({name: mesh}, preset, [], LINEMOD_SYMMETRIC, model.input_crop, seed, device,
                              model.input_image_scale)
-    parts = {k: [] for k in ("init", "truth", "refined", "lm", "diameter", "scan")}
+    parts = {k: [] for k in ("init", "truth", "refined", "lm", "diameter", "scan", "drift_lm", "drift")}
     done, index = 0, 0
     while done < samples:
         n = min(batch_size, samples - done)
@@ -106,6 +119,11 @@ def decompose(model, name: str, preset: str, samples: int, seed: int = 5000, bat
         if depth_scan:
             with torch.no_grad():
                 parts["scan"].append(depth_scan_minima(model, out, batch.names, batch.K, out.poses.double()))
+        if from_truth:
+            with torch.no_grad():
+                lm_poses, poses = truth_drift(model, out, batch.names, batch.K, batch.poses_gt)
+            parts["drift_lm"].append(lm_poses.double())
+            parts["drift"].append(poses.double())
         done, index = done + n, index + 1
     p = {k: torch.cat(v) for k, v in parts.items() if v}
     truth, refined, d = p["truth"], p["refined"], p["diameter"]
@@ -132,6 +150,12 @@ def decompose(model, name: str, preset: str, samples: int, seed: int = 5000, bat
         row["depth_scan"] = {"needed_median_pct": float(rel.abs().median() * 100),
                              "minimum_off_median_pct": float((rel - found).abs().median() * 100),
                              "correlation": float(torch.corrcoef(torch.stack([rel, found]))[0, 1])}
+    if from_truth:  # how far the learned LM moves a pose started at the truth
+        def drift(poses):
+            add = M.add_or_add_s(poses, truth, points, symmetric) / d
+            return {"median_depth_change_pct": float((poses[:, 2, 3] / truth[:, 2, 3] - 1).abs().median() * 100),
+                    "median_add_d": float(add.median()), "within_0.1d": float((add < 0.1).float().mean())}
+        row["from_truth"] = {"lm": drift(p["drift_lm"]), "refined": drift(p["drift"])}
     return row
 
 
@@ -146,6 +170,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="write the rows to this file")
     ap.add_argument("--depth-scan", action="store_true",
                     help="also scan the learned cost along each refined pose's ray (see above; 33 renders a sample)")
+    ap.add_argument("--from-truth", action="store_true",
+                    help="also refine the same features started at the ground truth and report the drift (see above)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     from repose_warp import pretrained
@@ -153,7 +179,8 @@ def main(argv=None) -> int:
     if args.samples < 1:
         ap.error("--samples: expected >= 1")
     model = pretrained.load(args.model, device=args.device, models_dir=args.data or None)
-    rows = [decompose(model, name, preset, args.samples, depth_scan=args.depth_scan) for preset in args.presets
+    rows = [decompose(model, name, preset, args.samples, depth_scan=args.depth_scan, from_truth=args.from_truth)
+            for preset in args.presets
             for name in (args.objects or model.object_names)]
     lines = ["| preset | object | initial | refined | true depth | true position | true rotation | median depth "
              "error mm (initial -> refined) | LM depth step: correlation, slope |", "|" + " --- |" * 9]
@@ -169,6 +196,14 @@ def main(argv=None) -> int:
             ds = r["depth_scan"]
             lines.append(f"| `{r['preset']}` | {r['object']} | {ds['needed_median_pct']:.2f}% | "
                          f"{ds['minimum_off_median_pct']:.2f}% | {ds['correlation']:.2f} |")
+    if args.from_truth:
+        lines += ["", "| preset | object | started at the truth: LM's own poses, median depth change, median ADD(-S)/d, "
+                  "within 0.1 d | after the step gains, the same |", "|" + " --- |" * 4]
+        for r in rows:
+            a, b = r["from_truth"]["lm"], r["from_truth"]["refined"]
+            lines.append(f"| `{r['preset']}` | {r['object']} | {a['median_depth_change_pct']:.2f}%, "
+                         f"{a['median_add_d']:.3f}, {a['within_0.1d']:.1%} | {b['median_depth_change_pct']:.2f}%, "
+                         f"{b['median_add_d']:.3f}, {b['within_0.1d']:.1%} |")
     logger.info("%s: ADD(-S)@0.1d of %d samples per row\n%s", args.model, args.samples, "\n".join(lines))
     if args.json:
         atomic_write_bytes(args.json, json.dumps(rows, indent=1).encode(), overwrite=True)

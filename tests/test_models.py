@@ -255,17 +255,19 @@ def test_lm_target_follows_the_mask_mode():
         RePOSE.lm_target(fmap, logits, mask="soft_hard")
 
 
-def test_depth_scan_finds_the_true_depth_on_perfect_features():
-    """benchmarks/error_decomposition.py --depth-scan: on the model's own texture rendered at the truth (a perfect
-    U-Net) and the true silhouette as the mask, the scan's minimum is the depth change back to the truth."""
+def _error_decomposition_module():
     import importlib.util
     from pathlib import Path
-    from types import SimpleNamespace
 
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "error_decomposition.py"
     spec = importlib.util.spec_from_file_location("error_decomposition", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    return module
+
+
+def _two_blobs():
+    """(mesh, model, image size, K (2,3,3), true poses (2,4,4), the model's two textures) of two posed blobs."""
     blob = ellipsoid_mesh()
     model = RePOSE({"blob": blob}, width=8, texture_init="coordinates").eval()
     size = (64, 64)
@@ -274,6 +276,39 @@ def test_depth_scan_finds_the_true_depth_on_perfect_features():
     truth[:, :3, 3] = torch.tensor([[0.004, -0.003, 0.6], [-0.002, 0.002, 0.7]])
     truth[1, :3, :3] = G.so3_exp(torch.tensor([0.3, -0.2, 0.1]))
     feats = [f.detach() for f in model.vertex_features(["blob", "blob"])]
+    return blob, model, size, K, truth, feats
+
+
+def test_truth_drift_stays_at_the_truth_on_perfect_features_and_follows_shifted_ones():
+    """benchmarks/error_decomposition.py --from-truth: started at the truth on the model's own texture rendered
+    there (a perfect U-Net), the LM stays; on features rendered 3% farther away, it moves towards them."""
+    from types import SimpleNamespace
+
+    module = _error_decomposition_module()
+    blob, model, size, K, truth, feats = _two_blobs()
+    for change in (0.0, 0.03):
+        seen = truth.clone()
+        seen[:, :3, 3] *= 1 + change
+        rendered = rw.render([blob, blob], feats, seen, K, size)
+        logits = torch.where(rendered.face_id >= 0, 20.0, -20.0).float()
+        out = SimpleNamespace(feature_map=rendered.features, mask_logits=logits)
+        with torch.no_grad():
+            lm_poses, poses = module.truth_drift(model, out, ["blob", "blob"], K, truth)
+        moved = lm_poses[:, 2, 3] / truth[:, 2, 3] - 1
+        if change == 0.0:
+            torch.testing.assert_close(lm_poses, truth, atol=2e-4, rtol=0)
+        else:  # nearly all the way to the features' depth within the model's 5 iterations
+            assert bool((moved > 0.8 * change).all()), moved
+        assert poses.shape == (2, 4, 4) and bool(torch.isfinite(poses).all())
+
+
+def test_depth_scan_finds_the_true_depth_on_perfect_features():
+    """benchmarks/error_decomposition.py --depth-scan: on the model's own texture rendered at the truth (a perfect
+    U-Net) and the true silhouette as the mask, the scan's minimum is the depth change back to the truth."""
+    from types import SimpleNamespace
+
+    module = _error_decomposition_module()
+    blob, model, size, K, truth, feats = _two_blobs()
     rendered = rw.render([blob, blob], feats, truth, K, size)
     logits = torch.where(rendered.face_id >= 0, 20.0, -20.0).float()
     out = SimpleNamespace(feature_map=rendered.features, mask_logits=logits, vertex_features=feats)
