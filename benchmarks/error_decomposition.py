@@ -79,8 +79,7 @@ def depth_scan_minima(model, out, names: list[str], K: torch.Tensor, poses: torc
     meshes = [model.meshes[n] for n in names]
     costs = []
     for s in DEPTH_SCAN:
-        moved = poses.clone()
-        moved[:, :3, 3] *= 1 + float(s)
+        moved = with_depth(poses, poses[:, 2, 3] * (1 + float(s)))
         lin = linearize(target.contiguous(), meshes, feats, moved.float(), K, region=rule.region,
                         target_mask=lm_mask, robust=rule.robust, robust_scale=rule.robust_scale,
                         max_stencil_gap=model.lm_options.max_stencil_gap, near=model.lm_options.near)
@@ -113,17 +112,15 @@ def decompose(model, name: str, preset: str, samples: int, seed: int = 5000, bat
         batch = gen.batch(index, n)
         with torch.no_grad():
             out = model(batch.images, batch.names, batch.poses_init, batch.K)
+            if depth_scan:
+                parts["scan"].append(depth_scan_minima(model, out, batch.names, batch.K, out.poses.double()))
+            if from_truth:
+                lm_poses, poses = truth_drift(model, out, batch.names, batch.K, batch.poses_gt)
+                parts["drift_lm"].append(lm_poses.double())
+                parts["drift"].append(poses.double())
         for key, value in (("init", batch.poses_init), ("truth", batch.poses_gt), ("refined", out.poses),
                            ("lm", out.lm_poses), ("diameter", batch.diameters)):
             parts[key].append(value.double())
-        if depth_scan:
-            with torch.no_grad():
-                parts["scan"].append(depth_scan_minima(model, out, batch.names, batch.K, out.poses.double()))
-        if from_truth:
-            with torch.no_grad():
-                lm_poses, poses = truth_drift(model, out, batch.names, batch.K, batch.poses_gt)
-            parts["drift_lm"].append(lm_poses.double())
-            parts["drift"].append(poses.double())
         done, index = done + n, index + 1
     p = {k: torch.cat(v) for k, v in parts.items() if v}
     truth, refined, d = p["truth"], p["refined"], p["diameter"]
