@@ -255,15 +255,20 @@ def test_lm_target_follows_the_mask_mode():
         RePOSE.lm_target(fmap, logits, mask="soft_hard")
 
 
-def _error_decomposition_module():
+def _benchmark_module(name: str):
+    """The script ``benchmarks/<name>.py`` imported as a module (the benchmarks are not a package)."""
     import importlib.util
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "error_decomposition.py"
-    spec = importlib.util.spec_from_file_location("error_decomposition", path)
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def _error_decomposition_module():
+    return _benchmark_module("error_decomposition")
 
 
 def _two_blobs():
@@ -319,3 +324,40 @@ def test_depth_scan_finds_the_true_depth_on_perfect_features():
         step = float(module.DEPTH_SCAN[1] - module.DEPTH_SCAN[0])
         torch.testing.assert_close(found, torch.full((2,), 1 / (1 + change) - 1, dtype=torch.float64),
                                    atol=step / 2 + 1e-9, rtol=0)
+
+
+def _depth_probe_module():
+    return _benchmark_module("depth_probe")
+
+
+def test_depth_probe_target_moves_a_pose_to_the_true_depth_along_its_ray():
+    """benchmarks/depth_probe.py: the target, applied with moved_along_ray, gives the true depth and keeps the
+    refined pose's image position (the direction of its translation) and rotation."""
+    module = _depth_probe_module()
+    gen = torch.Generator().manual_seed(3)
+    refined = torch.eye(4, dtype=torch.float64)[None].repeat(4, 1, 1)
+    refined[:, :3, :3] = G.so3_exp(0.3 * torch.randn(4, 3, generator=gen, dtype=torch.float64))
+    refined[:, :3, 3] = torch.randn(4, 3, generator=gen, dtype=torch.float64) * 0.05 + torch.tensor([0, 0, 0.9])
+    truth = refined.clone()
+    truth[:, :3, 3] += torch.randn(4, 3, generator=gen, dtype=torch.float64) * 0.01
+    moved = module.moved_along_ray(refined, module.depth_target(refined, truth))
+    torch.testing.assert_close(moved[:, 2, 3], truth[:, 2, 3], rtol=1e-6, atol=0)
+    torch.testing.assert_close(moved[:, :2, 3] / moved[:, 2:3, 3], refined[:, :2, 3] / refined[:, 2:3, 3])
+    torch.testing.assert_close(moved[:, :3, :3], refined[:, :3, :3])
+
+
+def test_depth_probe_learns_a_planted_scale_cue():
+    """The probe (flips and quarter turns as augmentation) learns the radius of a disc that encodes the target,
+    the kind of scale cue it is meant to find; a probe that mixed samples or lost the cue would not."""
+    module = _depth_probe_module()
+    gen = torch.Generator().manual_seed(0)
+    n, size = 768, 32
+    y = 40 * torch.rand(n, generator=gen) - 20
+    yy, xx = torch.meshgrid(torch.arange(size) - 15.5, torch.arange(size) - 15.5, indexing="ij")
+    radius = 8 * torch.exp(y / 100)
+    disc = torch.sigmoid(2 * (radius[:, None, None] - torch.sqrt(xx**2 + yy**2)))
+    x = torch.stack([disc, torch.rand(n, size, size, generator=gen)], 1)
+    net = module.train_probe(x[:640].half(), y[:640], epochs=6, batch_size=32, lr=3e-3)
+    with torch.no_grad():
+        pred = net(x[640:]).squeeze(1)
+    assert float(torch.corrcoef(torch.stack([pred, y[640:]]))[0, 1]) > 0.8
