@@ -18,7 +18,7 @@ The probe is not part of the model: this measures whether building such a depth 
     python benchmarks/depth_probe.py --model linemod4_cpu96 --object ape --train-samples 25600 --epochs 10
 
 Memory: the training inputs are held in float16, ``train_samples x C x crop^2 x 2`` bytes (25600 samples of
-the CPU model: 5.2 GB).
+the CPU model: 5.2 GB; the whole run held about 16 GB).
 """
 
 from __future__ import annotations
