@@ -69,7 +69,7 @@ def collect(model, name: str, seed: int, samples: int, batch_size: int = 16) -> 
         with torch.no_grad():
             out = model(b.images, b.names, b.poses_init, b.K)
             size = tuple(out.mask_logits.shape[1:])
-            rr = render([mesh] * n, [f.detach() for f in out.vertex_features], out.poses.float(), b.K, size)
+            rr = render([mesh] * n, out.vertex_features, out.poses.float(), b.K, size)
         xs.append(torch.cat([out.feature_map.permute(0, 3, 1, 2), rr.features.permute(0, 3, 1, 2),
                              torch.sigmoid(out.mask_logits)[:, None], rr.mask[:, None].float(), b.images], 1).half())
         refined.append(out.poses.double())
