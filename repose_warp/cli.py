@@ -1,4 +1,4 @@
-"""``repose-warp`` command line: ``repose-warp {bench,calibrate,demo,eval,refine,train} --help``.
+"""``repose-warp`` command line: ``repose-warp {bench,calibrate,demo,eval,refine,train,train-depth} --help``.
 
 Errors a user can fix (a missing file, a bad option, an output that exists, no CUDA device) end in one line on
 stderr and exit status 2; ``--traceback`` shows the whole traceback instead.
@@ -17,6 +17,8 @@ COMMANDS = {
     "eval": ("repose_warp.evaluation", "the evaluation protocol (held-out synthetic LineMOD, ADD(-S), AUC, iterations)"),
     "refine": ("repose_warp.scene_refine", "refine a BOP scene's pose estimates (results CSV) with a learned model"),
     "train": ("repose_warp.training.cli", "train the U-Net, deep textures and damping on synthetic LineMOD data"),
+    "train-depth": ("repose_warp.training.depth", "train a model's depth head (the depth its refined poses still "
+                    "have wrong) on its own outputs; writes a new checkpoint"),
 }
 
 

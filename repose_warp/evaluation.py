@@ -309,6 +309,8 @@ def main(argv=None) -> int:
                          "repeatable")
     ap.add_argument("--no-step-gain", action="store_true",
                     help="evaluate the LM's own poses: the model's step gains set to 1 (see repose-warp calibrate)")
+    ap.add_argument("--no-depth-head", action="store_true",
+                    help="leave a model's depth head out (its poses before the head; repose-warp train-depth)")
     ap.add_argument("--rgb-ablation", action="store_true", help="also run the LM on vertex colours vs the raw image")
     ap.add_argument("--data", default="", help="LineMOD models folder (default: the data folder)")
     ap.add_argument("--background", default="", help="a real frame for background crops (as in training)")
@@ -329,6 +331,8 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     args.crop = model.input_crop if args.crop is None else args.crop
     args.image_scale = model.input_image_scale if args.image_scale is None else args.image_scale
+    if args.no_depth_head:
+        model.depth_head_enabled = False
     if args.no_step_gain:
         for name in model.object_names:
             model.set_step_gain(name, [1.0] * 6)

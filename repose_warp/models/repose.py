@@ -13,6 +13,7 @@ from ..lm import LMOptions
 from ..mesh import Mesh
 from ..refiner import Refiner
 from .damping import LearnedDamping
+from .depth_head import DepthHead, depth_head_inputs, input_channels, move_along_ray
 from .step_gain import apply_step_gain
 from .texture import TextureNet
 from .unet import UNet
@@ -46,7 +47,9 @@ class RePOSEOutput:
     :meth:`RePOSE.set_step_gain`; the LM's own where the gains are 1); lm_poses (B,4,4) the LM's refined poses;
     history (iterations+1,B,4,4) the LM's iterates; feature_map (B,H,W,d) F_inp; mask_logits (B,H,W)
     of the mask head (> 0: the object); target_mask (B,H,W) bool, the LM's target mask ("hard" mode; None
-    otherwise); vertex_features: list of B (N_b, d) textures used; damping (B,); refine: the RefineResult."""
+    otherwise); vertex_features: list of B (N_b, d) textures used; damping (B,); refine: the RefineResult;
+    depth_percent (B,) the depth head's prediction (percent, see :mod:`.depth_head`) and poses_before_depth
+    (B,4,4) the poses it moved (both None where no depth head ran)."""
 
     poses: torch.Tensor
     history: torch.Tensor
@@ -59,6 +62,8 @@ class RePOSEOutput:
     lm_poses: torch.Tensor | None = None
     crop_K: torch.Tensor | None = None  # (B,3,3) intrinsics of the crops refined (refine_frames only)
     crop_offsets: torch.Tensor | None = None  # (B,2) int64 (x0, y0) of each crop in its frame (refine_frames only)
+    depth_percent: torch.Tensor | None = None
+    poses_before_depth: torch.Tensor | None = None
 
 
 class _ModuleCall(nn.Module):
@@ -91,6 +96,8 @@ class RePOSE(nn.Module):
             texture on the finest) with ``pyramid_split="finest_half"``. With step gains ``auto`` measured better
             than ``interior`` (BENCHMARKS.md, "Step gains"), as it does on perfect features ("What the learned loop
             reaches with a perfect U-Net"); without them ``interior`` did on the models trained so far.
+        depth_head: give the model a :class:`~repose_warp.models.depth_head.DepthHead` (None by default; see
+            :meth:`add_depth_head`).
 
     **Step gains.** ``step_gain`` (a buffer, (objects, iterations, 6), ones by default: the LM's pose as it is) holds
     per object, iteration count (row ``k - 1`` for ``k`` iterations; counts beyond the model's use its last row) and
@@ -107,10 +114,17 @@ class RePOSE(nn.Module):
     ``forward`` refines through :class:`repose_warp.Refiner` objects that the model keeps per batch layout
     (object names, image size, iterations, device) and reuses from call to call; a refiner whose
     differentiable call still awaits its backward is never reused (a fresh one is built instead).
+
+    **Depth head.** A model with a ``depth_head`` (:mod:`.depth_head`, trained by ``repose-warp train-depth``)
+    moves its refined poses along their viewing rays by the head's gain times its predicted depth correction,
+    read from F_inp, the mask head, the RGB crop and the textures rendered at the refined pose (one more render
+    per call). It runs in :meth:`forward` and :meth:`refine_frames` (which have the images) after one or more
+    iterations while ``depth_head_enabled`` is True (an attribute; ``repose-warp eval --no-depth-head`` clears
+    it), and not in :meth:`refine_features` called on its own.
     """
 
     def __init__(self, meshes: dict[str, Mesh], channels: int = 3, iterations: int = 5, width: int = 64,
-                 amp: bool = False, texture_init: str = "colors", **refine_options):
+                 amp: bool = False, texture_init: str = "colors", depth_head: bool = False, **refine_options):
         super().__init__()
         if not meshes:
             raise ValueError("meshes: at least one object is needed")
@@ -144,6 +158,17 @@ class RePOSE(nn.Module):
         self.register_buffer("step_gain", torch.ones(len(self.object_names), max(int(iterations), 1), 6))
         self._gain_state = None  # (buffer version, any gain != 1), so that forward skips the fusion without a sync
         self._gain_rows = {}  # (names, device) -> rows of step_gain
+        self.depth_head = None
+        self.depth_head_enabled = True
+        if depth_head:
+            self.add_depth_head()
+
+    def add_depth_head(self) -> DepthHead:
+        """Give the model a fresh (untrained, gain 0: it moves nothing) :class:`DepthHead` on the model's device,
+        replacing any it had; returns it."""
+        device = self.step_gain.device
+        self.depth_head = DepthHead(input_channels(self.channels)).to(device)
+        return self.depth_head
 
     def set_step_gain(self, name: str, gain, iterations: int | None = None) -> None:
         """Set the six step gains (rotation x, y, z, translation x, y, z; camera frame) of object ``name`` for
@@ -210,9 +235,12 @@ class RePOSE(nn.Module):
     def architecture(self) -> dict:
         """What building this model again takes (plain types): objects with their vertex counts, channels,
         iterations, width, texture initialisation, refine options."""
-        return {"objects": {n: int(m.num_vertices) for n, m in self.meshes.items()}, "channels": self.channels,
+        arch = {"objects": {n: int(m.num_vertices) for n, m in self.meshes.items()}, "channels": self.channels,
                 "iterations": self.iterations, "width": self.width, "texture_init": self.texture_init,
                 "refine_options": dict(self.refine_options)}
+        if self.depth_head is not None:
+            arch["depth_head"] = True
+        return arch
 
     def load_encoder_weights(self, source) -> list:
         """Initialise the encoder from a torchvision-format ResNet-18 state dict (path or dict); returns the
@@ -326,8 +354,9 @@ class RePOSE(nn.Module):
         if features_only:
             return self.features(images)
         fmap, mask_logits = self.features(images)
-        return self.refine_features(fmap, mask_logits, names, poses_init, K, iterations, target_mask, mask,
-                                    validate)
+        out = self.refine_features(fmap, mask_logits, names, poses_init, K, iterations, target_mask, mask,
+                                   validate)
+        return self._apply_depth_head(out, images, names, K)
 
     def refine_frames(self, frames: torch.Tensor, frame_index, names: list[str], poses_init: torch.Tensor,
                       K: torch.Tensor, crop: int = 256, iterations: int | None = None,
@@ -376,10 +405,15 @@ class RePOSE(nn.Module):
         mask_c = G.gather_windows(target_mask, index, offset, crop) if target_mask is not None else None
         K_c = G.crop_intrinsics(Kb, offset.to(Kb.dtype))
         out = self.refine_features(fmap_c, logits_c, names, poses_init, K_c, iterations, mask_c, mask, validate)
+        if self.depth_head is not None and self.depth_head_enabled and out.refine is not None:
+            crops = G.gather_windows(frames.permute(0, 2, 3, 1), index, offset, crop).permute(0, 3, 1, 2)
+            out = self._apply_depth_head(out, crops, names, K_c)
         if validate == "device" and out.refine is not None:  # an object of no frame keeps its initial pose
             out.refine.input_errors |= bad_index.to(torch.int32) * BAD_FRAME_INDEX
             keep = bad_index[:, None, None]
             out.poses = torch.where(keep, poses_init, out.poses)
+            if out.depth_percent is not None:
+                out.depth_percent = torch.where(bad_index, torch.zeros_like(out.depth_percent), out.depth_percent)
             out.lm_poses = torch.where(keep, poses_init, out.lm_poses)
         out.crop_K, out.crop_offsets = K_c, offset
         return out
@@ -443,3 +477,32 @@ class RePOSE(nn.Module):
             gains = self.step_gain[:, min(iterations, self.step_gain.shape[1]) - 1].index_select(0, rows)
             poses = apply_step_gain(poses_init.to(poses.dtype), poses, gains)
         return RePOSEOutput(poses, res.history, fmap, mask_logits, lm_mask, feats, damping, res, lm_poses=res.poses)
+
+    def _apply_depth_head(self, out: RePOSEOutput, images: torch.Tensor, names: list[str],
+                          K: torch.Tensor) -> RePOSEOutput:
+        """``out`` with its poses moved along their rays by the depth head (see the class docstring); ``out`` as
+        it is without a head, with the head disabled, or for zero iterations. ``images`` (B,3,H,W) the crops
+        refined, ``K`` (B,3,3) their intrinsics."""
+        if self.depth_head is None or not self.depth_head_enabled or out.refine is None:
+            return out
+        percent = self.depth_head(self.depth_head_inputs(out, images, names, K))
+        out.poses_before_depth = out.poses
+        out.poses = move_along_ray(out.poses, self.depth_head.gain * percent)
+        out.depth_percent = percent
+        return out
+
+    def depth_head_inputs(self, out: RePOSEOutput, images: torch.Tensor, names: list[str],
+                          K: torch.Tensor) -> torch.Tensor:
+        """(B, 2d+5, H, W) float32 unstandardised inputs of the depth head at ``out.poses`` (see
+        :func:`.depth_head.depth_head_inputs`): F_inp, the textures rendered at those poses with intrinsics ``K``
+        (B,3,3), the mask head's probability, the render's silhouette and the crops ``images`` (B,3,H,W);
+        detached. What :meth:`forward` feeds the head, and what ``repose-warp train-depth`` trains it on."""
+        from ..render import render
+
+        B, H, W, _ = out.feature_map.shape
+        if images.shape != (B, 3, H, W):
+            raise ValueError(f"images: expected ({B}, 3, {H}, {W}) for the depth head, got {tuple(images.shape)}")
+        with torch.no_grad():
+            rr = render([self.meshes[n] for n in names], out.vertex_features, out.poses.detach().float(),
+                        K.float(), (H, W), validate=False)
+        return depth_head_inputs(out.feature_map, rr.features, out.mask_logits, rr.mask, images)

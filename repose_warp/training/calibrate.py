@@ -43,8 +43,9 @@ def calibrate(model, objects=None, preset: str = "lm", samples: int = 256, seed:
         raise ValueError(f"samples: expected >= 1, got {samples}")
     device = next(model.parameters()).device
     backgrounds = [read_image(background)] if background else []
-    was_training = model.training
+    was_training, head_enabled = model.training, model.depth_head_enabled
     model.eval()
+    model.depth_head_enabled = False  # the gains are fitted on the LM's poses; a depth head would be wasted work
     bar = Progress(len(objects) * -(-samples // batch_size)) if progress else None
     fitted = {}
     try:
@@ -82,6 +83,7 @@ def calibrate(model, objects=None, preset: str = "lm", samples: int = 256, seed:
         if bar:
             bar.close()
         model.train(was_training)
+        model.depth_head_enabled = head_enabled
     return fitted
 
 

@@ -54,7 +54,8 @@ def build(config: TrainConfig, rank: int = 0, device: str | None = None):
 
 def load_init_weights(model, source: str, models_dir: str | None = None) -> None:
     """Copy every weight of a whole model into ``model`` (``TrainConfig.init_weights``): a shipped model's name or a
-    ``repose-warp train`` checkpoint. The step gains are left out (training runs with gains of 1 and refits them).
+    ``repose-warp train`` checkpoint. The step gains are left out (training runs with gains of 1 and refits them),
+    and so is a depth head.
     ``models_dir``: the LineMOD models folder the source's meshes are read from (default: the data folder).
 
     Raises:
@@ -72,7 +73,8 @@ def load_init_weights(model, source: str, models_dir: str | None = None) -> None
     if differ:
         raise ValueError("init_weights: " + source + " differs from this run's model in " + ", ".join(
             f"{k} ({theirs[k]!r} there, {mine[k]!r} here)" for k in differ))
-    state = {k: v for k, v in src.state_dict().items() if k != "step_gain"}
+    # the depth head is left out too: it reads the outputs of the weights about to be trained (train-depth refits it)
+    state = {k: v for k, v in src.state_dict().items() if k != "step_gain" and not k.startswith("depth_head.")}
     missing, unexpected = model.load_state_dict(state, strict=False)
     missing = [k for k in missing if k != "step_gain"]
     if missing or unexpected:  # the same architecture fields with other tensors: a damaged or foreign file
@@ -119,6 +121,9 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
     step, losses = 0, []
     if resume:
         state = load_checkpoint(resume, map_location=ctx.device)
+        if "optimizer" not in state:
+            raise ValueError(f"resume: {resume} holds no optimiser state (a repose-warp train-depth or calibrate "
+                             "output?); start a new run from its weights with --init-weights instead")
         changes = resume_changes(state.get("config", {}), dataclasses.asdict(config), state.get("stage", "refine"))
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])

@@ -1,0 +1,268 @@
+"""``repose-warp train-depth``: train a model's depth head (:mod:`repose_warp.models.depth_head`) on its own outputs.
+
+The rest of the model is fixed. The model refines synthetic samples of its own error preset (step gains as
+fitted, no depth head); the head's inputs at each refined pose and the depth correction still needed,
+``100 log(z_true / z_refined)``, are kept (float16 on the host, so the data is made once and read for several
+epochs). The head trains on them with a smooth L1 loss and a one-cycle schedule, with flips and quarter turns
+of all channels together as augmentation (they keep the scale the target measures). Its gain (how far the
+poses follow it, :data:`GAIN_CHOICES`) is then chosen by ADD(-S)@0.1d on validation samples of another seed;
+a head that does not help gets gain 0 and moves nothing.
+
+Seeds: training ``--seed`` (7000 by default), validation 6000; never the evaluation's 5000, the calibration's
+3000 or the training streams' 0 and 1000.
+
+Memory: ``samples x objects x (2 d + 5) x crop^2 x 2`` bytes of inputs (6400 samples of 4 objects of the CPU
+model: 5.2 GB).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import time
+
+import torch
+from torch import nn
+
+from .. import metrics as M
+from ..files import atomic_write_bytes
+from ..models.depth_head import depth_target, move_along_ray
+from .checkpoint import load_checkpoint, save_checkpoint
+
+logger = logging.getLogger("repose_warp.train")
+
+__all__ = ["collect", "fit_head", "choose_gain", "train_depth_head", "main", "GAIN_CHOICES", "VALIDATION_SEED"]
+
+GAIN_CHOICES = (0.0, 0.25, 0.5, 0.75, 1.0)
+VALIDATION_SEED = 6000
+RESERVED_SEEDS = (0, 1000, 3000, 5000, VALIDATION_SEED)
+
+
+@torch.no_grad()
+def collect(model, objects, preset: str, seed: int, samples: int, batch_size: int = 16, progress=None) -> dict:
+    """Refine ``samples`` samples of each of ``objects`` (``preset``, seed ``seed``, the model's crop and camera
+    scale) with ``model`` (its depth head off) and return ``x`` (N, C, H, W) float16 the head's inputs
+    (unstandardised), ``y`` (N,) float32 the depth correction needed (percent), ``refined`` / ``truth`` (N,4,4)
+    float64 poses, ``names`` (N object names) and ``diameters`` (N,) metres."""
+    from ..data.linemod import LINEMOD_SYMMETRIC
+    from ..data.synthetic import SyntheticGenerator
+
+    device = next(model.parameters()).device
+    enabled, model.depth_head_enabled = model.depth_head_enabled, False
+    xs, refined, truth, names, diameters = [], [], [], [], []
+    try:
+        for name in objects:
+            gen = SyntheticGenerator({name: model.meshes[name]}, preset, [], LINEMOD_SYMMETRIC, model.input_crop,
+                                     seed, device, model.input_image_scale)
+            done, index = 0, 0
+            while done < samples:
+                n = min(batch_size, samples - done)
+                b = gen.batch(index, n)
+                out = model(b.images, b.names, b.poses_init, b.K, validate=False)
+                xs.append(model.depth_head_inputs(out, b.images, b.names, b.K).half().cpu())
+                refined.append(out.poses.double().cpu())
+                truth.append(b.poses_gt.double().cpu())
+                diameters.append(b.diameters.double().cpu())
+                names += list(b.names)
+                done, index = done + n, index + 1
+                if progress:
+                    progress.update(collect=name)
+    finally:
+        model.depth_head_enabled = enabled
+    refined, truth = torch.cat(refined), torch.cat(truth)
+    return {"x": torch.cat(xs), "y": depth_target(refined, truth), "refined": refined, "truth": truth,
+            "names": names, "diameters": torch.cat(diameters)}
+
+
+def _standardise_(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, chunk: int = 2000) -> torch.Tensor:
+    for a in range(0, len(x), chunk):  # in place: the inputs are the run's largest tensor
+        x[a:a + chunk] = ((x[a:a + chunk].float() - mean[:, None, None]) / std[:, None, None]).half()
+    return x
+
+
+def fit_head(head, x: torch.Tensor, y: torch.Tensor, epochs: int, batch_size: int = 64, lr: float = 2e-3,
+             seed: int = 0, progress=None) -> list[float]:
+    """Train ``head`` (a :class:`~repose_warp.models.depth_head.DepthHead`, on the CPU or a GPU) on inputs ``x``
+    (N, C, H, W) float16 and targets ``y`` (N,): its ``mean`` / ``std`` are set from ``x`` (first 2000 samples),
+    ``x`` is standardised in place, then AdamW (weight decay 1e-4) with a one-cycle schedule peaking at ``lr``,
+    smooth L1 loss (beta 0.3), a random horizontal flip and quarter turn per batch. Returns the batch losses; the
+    head is left in eval mode."""
+    device = head.mean.device
+    sample = x[:2000].float()
+    mean, std = sample.mean((0, 2, 3)), sample.std((0, 2, 3)) + 1e-3
+    head.mean.copy_(mean.to(device))
+    head.std.copy_(std.to(device))
+    _standardise_(x, mean, std)
+    torch.manual_seed(seed)
+    head.train()
+    opt = torch.optim.AdamW(head.parameters(), lr, weight_decay=1e-4)
+    per_epoch = max(1, len(x) // batch_size)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=epochs * per_epoch)
+    losses = []
+    for _ in range(epochs):
+        perm = torch.randperm(len(x))
+        for i in range(per_epoch):
+            idx = perm[i * batch_size:(i + 1) * batch_size]
+            xb = x[idx].to(device).float()
+            if torch.rand(()) < 0.5:
+                xb = xb.flip(3)
+            xb = torch.rot90(xb, int(torch.randint(4, ())), (2, 3))
+            loss = nn.functional.smooth_l1_loss(head(xb, standardised=True), y[idx].to(device), beta=0.3)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(loss.item())
+            if progress:
+                progress.update(loss=losses[-1])
+    head.eval()
+    return losses
+
+
+@torch.no_grad()
+def predict(head, x: torch.Tensor, chunk: int = 256) -> torch.Tensor:
+    """(N,) the head's predictions (percent) for unstandardised inputs ``x`` (N, C, H, W), on the host."""
+    device = head.mean.device
+    return torch.cat([head(x[a:a + chunk].to(device)).float().cpu() for a in range(0, len(x), chunk)])
+
+
+def accuracy(data: dict, poses: torch.Tensor, meshes: dict) -> dict:
+    """``{object: ADD(-S)@0.1d}`` of ``poses`` (N,4,4) against ``data`` (from :func:`collect`)."""
+    from ..data.linemod import LINEMOD_SYMMETRIC
+
+    names = data["names"]
+    out = {}
+    for name in dict.fromkeys(names):
+        rows = torch.tensor([i for i, n in enumerate(names) if n == name])
+        points = meshes[name].vertices_on("cpu").double()
+        err = M.add_or_add_s(poses[rows], data["truth"][rows], points, name in LINEMOD_SYMMETRIC)
+        out[name] = float((err < 0.1 * data["diameters"][rows]).double().mean())
+    return out
+
+
+def choose_gain(data: dict, percent: torch.Tensor, meshes: dict) -> tuple[float, dict]:
+    """The gain of :data:`GAIN_CHOICES` whose moved poses score the best mean ADD(-S)@0.1d over the objects of
+    ``data`` (validation samples, :func:`collect`), the smaller on a tie; returns it and ``{gain: {object:
+    accuracy}}``."""
+    table = {k: accuracy(data, move_along_ray(data["refined"], k * percent.double()), meshes) for k in GAIN_CHOICES}
+    mean = {k: sum(v.values()) / len(v) for k, v in table.items()}
+    best = max(GAIN_CHOICES, key=lambda k: (round(mean[k], 9), -k))
+    return best, table
+
+
+def train_depth_head(model, objects=None, samples: int = 6400, validation_samples: int = 256, epochs: int = 10,
+                     seed: int = 7000, preset: str = "lm", batch_size: int = 64, lr: float = 2e-3,
+                     progress: bool = True) -> dict:
+    """Give ``model`` (a :class:`~repose_warp.models.RePOSE`) a new depth head trained on ``samples`` samples of
+    each of ``objects`` (default: all the model's), with its gain chosen on ``validation_samples`` each (seed
+    :data:`VALIDATION_SEED`). The rest of the model is not changed; it is left in eval mode. Returns the record
+    of the run (losses, the validation table, the chosen gain, correlations), as written into the checkpoint."""
+    from .report import Progress
+
+    if seed in RESERVED_SEEDS:
+        raise ValueError(f"seed: {seed} is one of the reserved seeds {RESERVED_SEEDS} (training streams, "
+                         "calibration, validation, evaluation); pick another")
+    if min(samples, validation_samples, epochs, batch_size) < 1:
+        raise ValueError("samples, validation_samples, epochs, batch_size: expected >= 1")
+    objects = list(objects or model.object_names)
+    model._check_names(objects)
+    model.eval()
+    t0 = time.time()
+    per_batch = 16
+    bar = Progress(len(objects) * (-(-samples // per_batch) + -(-validation_samples // per_batch))) if progress \
+        else None
+    val = collect(model, objects, preset, VALIDATION_SEED, validation_samples, per_batch, bar)
+    train = collect(model, objects, preset, seed, samples, per_batch, bar)
+    if bar:
+        bar.close()
+    collect_s = time.time() - t0
+    head = model.add_depth_head()
+    n = len(train["y"])
+    bar = Progress(epochs * max(1, n // batch_size)) if progress else None
+    losses = fit_head(head, train.pop("x"), train["y"], epochs, batch_size, lr, seed, bar)
+    if bar:
+        bar.close()
+    percent = predict(head, val["x"])
+    gain, table = choose_gain(val, percent, model.meshes)
+    head.gain.fill_(gain)
+    corr = float(torch.corrcoef(torch.stack([percent, val["y"]]))[0, 1])
+    record = {"objects": objects, "preset": preset, "samples_per_object": samples, "seed": seed,
+              "validation_samples_per_object": validation_samples, "validation_seed": VALIDATION_SEED,
+              "epochs": epochs, "batch_size": batch_size, "lr": lr, "gain": gain,
+              "validation_correlation": round(corr, 4),
+              "validation_add_0.1d": {str(k): {o: round(a, 4) for o, a in v.items()} for k, v in table.items()},
+              "collect_s": round(collect_s, 1), "fit_s": round(time.time() - t0 - collect_s, 1),
+              "losses": [round(v, 5) for v in losses]}
+    logger.info("depth head: validation correlation %.2f, gain %.2f; ADD(-S)@0.1d at gain 0 -> %.2f: %s", corr,
+                gain, gain, ", ".join(f"{o} {table[0.0][o]:.1%} -> {table[gain][o]:.1%}" for o in objects))
+    return record
+
+
+def main(argv=None) -> int:
+    from ..cli import HelpFormatter, check_device_arg
+
+    ap = argparse.ArgumentParser(
+        prog="repose-warp train-depth", formatter_class=HelpFormatter,
+        description="Train a depth head for a trained model (a shipped model's name or a repose-warp train "
+                    "checkpoint): the model refines synthetic samples, a small CNN learns the depth still wrong "
+                    "at its refined poses, and its gain is chosen on validation samples. Writes OUT/depth.pt (the "
+                    "whole model with its head: repose-warp eval --model OUT/depth.pt, python -m "
+                    "repose_warp.pretrained export), OUT/depth.json and OUT/depth_loss.png.",
+        epilog="example: repose-warp train-depth --model linemod4_cpu96 --samples 6400 --epochs 10 --out runs/depth")
+    ap.add_argument("--model", required=True, help="shipped model name or repose-warp train checkpoint")
+    ap.add_argument("--objects", nargs="+", help="objects to train on (default: all the model's)")
+    ap.add_argument("--samples", type=int, default=6400, help="training samples per object")
+    ap.add_argument("--validation-samples", type=int, default=256, help="per object, for choosing the gain")
+    ap.add_argument("--epochs", type=int, default=10)
+    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--lr", type=float, default=2e-3, help="peak learning rate of the one-cycle schedule")
+    ap.add_argument("--seed", type=int, default=7000, help=f"training samples' seed (not one of {RESERVED_SEEDS})")
+    ap.add_argument("--preset", default="", choices=["", "lm", "lmo"],
+                    help="error preset of the samples (default: the one the model was trained on)")
+    ap.add_argument("--data", default="", help="LineMOD models folder (default: the data folder)")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--out", required=True, help="folder for depth.pt, depth.json, depth_loss.png (created; "
+                                                 "existing files there are not replaced)")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    check_device_arg(ap, args.device)
+    if args.seed in RESERVED_SEEDS:
+        ap.error(f"--seed {args.seed}: reserved for other sample streams {RESERVED_SEEDS}")
+    if min(args.samples, args.validation_samples, args.epochs, args.batch_size) < 1:
+        ap.error("--samples, --validation-samples, --epochs and --batch-size: expected >= 1")
+    paths = {k: os.path.join(args.out, f) for k, f in
+             (("ckpt", "depth.pt"), ("json", "depth.json"), ("png", "depth_loss.png"))}
+    existing = [p for p in paths.values() if os.path.exists(p)]
+    if existing:
+        raise FileExistsError(f"{', '.join(existing)} already exist(s); choose another --out")
+    from .. import pretrained
+
+    if os.path.isfile(args.model):
+        source = load_checkpoint(args.model, map_location="cpu")
+        config, steps = source.get("config", {}), int(source.get("step", 0))
+    else:
+        entry = pretrained.info(args.model)
+        config, steps = entry.get("config", {}), int(entry.get("steps", 0))
+    model = pretrained.load(args.model, args.device, args.data or None)
+    objects = args.objects or model.object_names
+    unknown = [o for o in objects if o not in model.meshes]
+    if unknown:
+        ap.error(f"--objects: {args.model} does not know {unknown} (it refines {sorted(model.meshes)})")
+    preset = args.preset or config.get("preset", "lm")
+    record = train_depth_head(model, objects, args.samples, args.validation_samples, args.epochs, args.seed, preset,
+                              args.batch_size, args.lr)
+    record["source"] = args.model
+    os.makedirs(args.out, exist_ok=True)
+    save_checkpoint({"model": {k: v.cpu() for k, v in model.state_dict().items()},
+                     "architecture": model.architecture(), "step": steps, "config": config, "stage": "depth",
+                     "depth_head": record}, paths["ckpt"])
+    atomic_write_bytes(paths["json"], json.dumps({k: v for k, v in record.items() if k != "losses"},
+                                                 indent=1).encode())
+    from ..plots import plot_loss_curve
+
+    plot_loss_curve(record["losses"], paths["png"], title=f"depth head loss ({len(record['losses'])} batches)",
+                    overwrite=False)
+    logger.info("wrote %s, %s, %s", *paths.values())
+    return 0

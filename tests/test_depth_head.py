@@ -1,0 +1,183 @@
+"""The depth head (repose_warp.models.depth_head) and its training (repose_warp.training.depth)."""
+
+import json
+
+import pytest
+import torch
+
+from repose_warp import geometry as G
+from repose_warp import pretrained
+from repose_warp.models import RePOSE
+from repose_warp.models.depth_head import (DepthHead, depth_head_inputs, depth_target, input_channels,
+                                           move_along_ray)
+from repose_warp.training import depth as D
+
+from conftest import LINEMOD, TEST_DEVICE, ellipsoid_mesh, train_tiny_checkpoint
+
+
+def _poses(n, seed=3):
+    gen = torch.Generator().manual_seed(seed)
+    poses = torch.eye(4, dtype=torch.float64)[None].repeat(n, 1, 1)
+    poses[:, :3, :3] = G.so3_exp(0.3 * torch.randn(n, 3, generator=gen, dtype=torch.float64))
+    poses[:, :3, 3] = torch.randn(n, 3, generator=gen, dtype=torch.float64) * 0.05 + torch.tensor([0, 0, 0.9])
+    return poses, gen
+
+
+def test_target_moves_a_pose_to_the_true_depth_along_its_ray():
+    """depth_target applied with move_along_ray gives the true depth and keeps the refined pose's image position
+    (the direction of its translation) and rotation."""
+    refined, gen = _poses(4)
+    truth = refined.clone()
+    truth[:, :3, 3] += torch.randn(4, 3, generator=gen, dtype=torch.float64) * 0.01
+    moved = move_along_ray(refined, depth_target(refined, truth).double())
+    torch.testing.assert_close(moved[:, 2, 3], truth[:, 2, 3], rtol=1e-6, atol=0)
+    torch.testing.assert_close(moved[:, :2, 3] / moved[:, 2:3, 3], refined[:, :2, 3] / refined[:, 2:3, 3])
+    torch.testing.assert_close(moved[:, :3, :3], refined[:, :3, :3])
+    assert torch.equal(move_along_ray(refined, torch.zeros(4, dtype=torch.float64)), refined)
+
+
+def test_head_shapes_and_errors():
+    d = 3
+    head = DepthHead(input_channels(d))
+    assert head.channels == 11 and float(head.gain) == 0.0
+    assert head(torch.rand(2, 11, 32, 32)).shape == (2,)
+    with pytest.raises(ValueError, match="expected"):
+        head(torch.rand(2, 10, 32, 32))
+    fmap, rend = torch.rand(2, 16, 16, d), torch.rand(2, 16, 16, d)
+    logits, sil, images = torch.randn(2, 16, 16), torch.rand(2, 16, 16) > 0.5, torch.rand(2, 3, 16, 16)
+    x = depth_head_inputs(fmap, rend, logits, sil, images)
+    assert x.shape == (2, 11, 16, 16) and not x.requires_grad
+    torch.testing.assert_close(x[:, :d], fmap.permute(0, 3, 1, 2))
+    torch.testing.assert_close(x[:, d:2 * d], rend.permute(0, 3, 1, 2))
+    torch.testing.assert_close(x[:, 2 * d], torch.sigmoid(logits))
+    torch.testing.assert_close(x[:, 2 * d + 1], sil.float())
+    torch.testing.assert_close(x[:, 2 * d + 2:], images)
+    with pytest.raises(ValueError, match="rendered"):
+        depth_head_inputs(fmap, rend[:, :8], logits, sil, images)
+    with pytest.raises(ValueError, match="images"):
+        depth_head_inputs(fmap, rend, logits, sil, images[:, :2])
+
+
+def test_fit_head_learns_a_planted_scale_cue():
+    """fit_head (standardisation, flips and quarter turns) learns the radius of a disc that encodes the target,
+    the kind of scale cue the head is meant to find; a head that mixed samples or lost the cue would not, and
+    with the targets shuffled it learns nothing."""
+    gen = torch.Generator().manual_seed(0)
+    n, size = 768, 32
+    y = 40 * torch.rand(n, generator=gen) - 20
+    yy, xx = torch.meshgrid(torch.arange(size) - 15.5, torch.arange(size) - 15.5, indexing="ij")
+    radius = 8 * torch.exp(y / 100)
+    disc = torch.sigmoid(2 * (radius[:, None, None] - torch.sqrt(xx**2 + yy**2)))
+    x = torch.stack([disc, 3 + 2 * torch.rand(n, size, size, generator=gen)], 1).half()
+    correlations = []
+    for targets in (y, y[torch.randperm(n, generator=gen)]):
+        head = DepthHead(2)
+        losses = D.fit_head(head, x[:640].clone(), targets[:640], epochs=6, batch_size=32, lr=3e-3)
+        assert len(losses) == 6 * 20 and not head.training
+        assert 3.5 < float(head.mean[1]) < 4.5  # fitted on the unstandardised inputs
+        pred = D.predict(head, x[640:])  # unstandardised: the head standardises with its buffers
+        correlations.append(float(torch.corrcoef(torch.stack([pred, targets[640:]]))[0, 1]))
+    assert correlations[0] > 0.8 and abs(correlations[1]) < 0.4
+
+
+def test_choose_gain_follows_what_helps():
+    """On poses off in depth alone, a prediction equal to the needed correction is followed fully (gain 1) and
+    one of the wrong sign not at all (gain 0, the poses as they were)."""
+    mesh = ellipsoid_mesh(rings=8, segments=12)
+    truth, gen = _poses(40)
+    percent = 8 * torch.rand(40, generator=gen, dtype=torch.float64)  # 0-8 %: 0.1 d is about 1.1 % here
+    refined = move_along_ray(truth, -percent)
+    data = {"refined": refined, "truth": truth, "names": ["blob"] * 40,
+            "diameters": torch.full((40,), mesh.diameter, dtype=torch.float64)}
+    gain, table = D.choose_gain(data, depth_target(refined, truth), {"blob": mesh})
+    assert gain == 1.0 and table[1.0]["blob"] == 1.0 and table[0.0]["blob"] < 0.5
+    gain, table = D.choose_gain(data, -depth_target(refined, truth), {"blob": mesh})
+    assert gain == 0.0 and table[0.0]["blob"] > table[1.0]["blob"]
+
+
+def _model_with_head(gain=0.7):
+    torch.manual_seed(0)
+    dev = torch.device(TEST_DEVICE)
+    model = RePOSE({"blob": ellipsoid_mesh(rings=8, segments=12)}, channels=3, iterations=2, width=8,
+                   depth_head=True).to(dev).eval()
+    model.depth_head.gain.fill_(gain)
+    with torch.no_grad():  # an untrained head predicts about 0: give its output layer a clear answer
+        model.depth_head.net[-1].bias.fill_(2.0)
+    poses = torch.eye(4).repeat(2, 1, 1)
+    poses[:, 2, 3] = 0.5
+    poses[:, 0, 3] = torch.tensor([-0.01, 0.015])
+    return model, torch.rand(2, 3, 32, 32, device=dev), poses.to(dev), \
+        G.pinhole_intrinsics(32, 32, 60.0).to(dev).expand(2, 3, 3).clone()
+
+
+def test_model_with_a_depth_head_moves_its_poses_along_their_rays():
+    """forward: the head reads its inputs at the refined pose and moves it by gain x prediction along its ray;
+    switched off, zero iterations or gain 0 leave the poses of the model without a head. refine_frames on frames
+    as large as the crop gives forward's poses. The head travels in the state dict and the architecture."""
+    model, images, poses, K = _model_with_head()
+    names = ["blob", "blob"]
+    with torch.no_grad():
+        out = model(images, names, poses, K)
+        model.depth_head_enabled = False
+        plain = model(images, names, poses, K)
+        model.depth_head_enabled = True
+        x = model.depth_head_inputs(plain, images, names, K)
+        zero = model(images, names, poses, K, iterations=0)
+        frames = model.refine_frames(images, [0, 1], names, poses, K, crop=32)
+    assert plain.depth_percent is None and zero.depth_percent is None and torch.equal(zero.poses, poses)
+    torch.testing.assert_close(out.poses_before_depth, plain.poses)
+    torch.testing.assert_close(out.depth_percent, model.depth_head(x))
+    assert float(out.depth_percent.abs().min()) > 0.1  # the head moved something
+    torch.testing.assert_close(out.poses, move_along_ray(plain.poses, 0.7 * out.depth_percent))
+    torch.testing.assert_close(frames.poses, out.poses)
+    torch.testing.assert_close(frames.depth_percent, out.depth_percent)
+    model.depth_head.gain.fill_(0.0)
+    with torch.no_grad():
+        torch.testing.assert_close(model(images, names, poses, K).poses, plain.poses)
+    assert model.architecture()["depth_head"] is True
+    assert "depth_head" not in RePOSE({"blob": model.meshes["blob"]}, width=8).architecture()
+    state = model.state_dict()
+    assert {"depth_head.mean", "depth_head.std", "depth_head.gain"} <= set(state)
+    again = RePOSE(dict(model.meshes), channels=3, iterations=2, width=8, depth_head=True)
+    again.load_state_dict(state)
+    assert float(again.depth_head.gain) == 0.0
+    with pytest.raises(ValueError, match="images"):
+        model._apply_depth_head(out, images[:, :, :16], names, K)
+
+
+def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
+    """repose-warp train-depth on a tiny checkpoint: writes depth.pt / depth.json / depth_loss.png; the
+    checkpoint loads (weights_only) with its head and chosen gain, exports and loads as a shipped model, starts
+    a training run's weights (head left out) but is not resumable; reserved seeds and existing outputs are
+    refused."""
+    ckpt = train_tiny_checkpoint(tmp_path / "run")
+    out = tmp_path / "depth"
+    argv = ["--model", str(ckpt), "--data", str(LINEMOD), "--samples", "8", "--validation-samples", "8",
+            "--epochs", "1", "--batch-size", "4", "--device", TEST_DEVICE, "--out", str(out)]
+    assert D.main(argv) == 0
+    record = json.loads((out / "depth.json").read_text())
+    assert record["objects"] == ["ape"] and record["gain"] in D.GAIN_CHOICES and (out / "depth_loss.png").stat().st_size
+    model = pretrained.load(str(out / "depth.pt"), TEST_DEVICE, str(LINEMOD))
+    assert model.depth_head is not None and float(model.depth_head.gain) == record["gain"]
+    assert float(model.depth_head.std.min()) > 0 and not torch.equal(model.depth_head.mean,
+                                                                      torch.zeros_like(model.depth_head.mean))
+    base = pretrained.load(str(ckpt), TEST_DEVICE, str(LINEMOD))
+    for k, v in base.state_dict().items():  # the rest of the model is the checkpoint's
+        assert torch.equal(v, model.state_dict()[k]), k
+    entry = pretrained.export(str(out / "depth.pt"), "tinydepth", str(tmp_path / "shipped"))
+    assert entry["architecture"]["depth_head"] is True
+    shipped = pretrained.load("tinydepth", TEST_DEVICE, str(LINEMOD), folder=str(tmp_path / "shipped"))
+    assert shipped.depth_head is not None and float(shipped.depth_head.gain) == record["gain"]
+    with pytest.raises(FileExistsError, match="depth.pt"):
+        D.main(argv)
+    with pytest.raises(SystemExit):
+        D.main(argv[:-1] + [str(tmp_path / "other"), "--seed", "5000"])
+    from repose_warp import training as T
+
+    cfg = dict(objects=["ape"], data=str(LINEMOD), steps=1, feature_steps=1, batch_size=2, crop=64, image_scale=0.5,
+               width=8, iterations=2, eval_samples=0, calibration_samples=0, device=TEST_DEVICE)
+    with pytest.raises(ValueError, match="optimiser"):
+        T.train(T.TrainConfig(out=str(tmp_path / "resumed"), **cfg), resume=str(out / "depth.pt"), progress=False)
+    model = T.build(T.TrainConfig(out=str(tmp_path / "init"), **cfg))[0]
+    T.load_init_weights(model, str(out / "depth.pt"), str(LINEMOD))
+    assert model.depth_head is None
