@@ -165,7 +165,7 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
     for k, v in base.state_dict().items():  # the rest of the model is the checkpoint's
         assert torch.equal(v, model.state_dict()[k]), k
     entry = pretrained.export(str(out / "depth.pt"), "tinydepth", str(tmp_path / "shipped"))
-    assert entry["architecture"]["depth_head"] is True
+    assert entry["architecture"]["depth_head"] is True and entry["training"]["depth_head"]["gain"] == record["gain"]
     shipped = pretrained.load("tinydepth", TEST_DEVICE, str(LINEMOD), folder=str(tmp_path / "shipped"))
     assert shipped.depth_head is not None and float(shipped.depth_head.gain) == record["gain"]
     with pytest.raises(FileExistsError, match="depth.pt"):

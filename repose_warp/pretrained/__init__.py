@@ -171,8 +171,9 @@ def from_checkpoint(path: str, device=None, models_dir: str | None = None):
 def export(checkpoint: str, name: str, folder: str = HERE, training: dict | None = None,
            evaluation: dict | None = None) -> dict:
     """Write the model of a training checkpoint as shipped weights: float16 state dict in parts of at most
-    16 MiB into ``folder`` and its manifest entry (replacing one of the same name). Files are written
-    atomically; returns the entry."""
+    16 MiB into ``folder`` and its manifest entry (replacing one of the same name). ``training`` (how it was
+    trained) is added to the checkpoint's own record where it has one (a ``repose-warp train-depth`` output keeps
+    its source model's). Files are written atomically; returns the entry."""
     from ..files import atomic_write_bytes
     from ..training.checkpoint import load_checkpoint
 
@@ -195,7 +196,8 @@ def export(checkpoint: str, name: str, folder: str = HERE, training: dict | None
             os.remove(os.path.join(folder, stale))
     entry = {"architecture": state["architecture"], "files": files, "bytes": len(blob),
              "sha256": hashlib.sha256(blob).hexdigest(), "steps": int(state["step"]),
-             "config": state.get("config", {}), "training": training or {}, "evaluation": evaluation or {}}
+             "config": state.get("config", {}), "training": {**state.get("training", {}), **(training or {})},
+             "evaluation": evaluation or {}}
     manifest = _manifest(folder)
     manifest[name] = entry
     atomic_write_bytes(os.path.join(folder, "manifest.json"), (json.dumps(manifest, indent=1) + "\n").encode(),

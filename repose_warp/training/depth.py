@@ -41,11 +41,13 @@ RESERVED_SEEDS = (0, 1000, 3000, 5000, VALIDATION_SEED)
 
 
 @torch.no_grad()
-def collect(model, objects, preset: str, seed: int, samples: int, batch_size: int = 16, progress=None) -> dict:
+def collect(model, objects, preset: str, seed: int, samples: int, batch_size: int = 16, progress=None,
+            backgrounds=()) -> dict:
     """Refine ``samples`` samples of each of ``objects`` (``preset``, seed ``seed``, the model's crop and camera
-    scale) with ``model`` (its depth head off) and return ``x`` (N, C, H, W) float16 the head's inputs
-    (unstandardised), ``y`` (N,) float32 the depth correction needed (percent), ``refined`` / ``truth`` (N,4,4)
-    float64 poses, ``names`` (N object names) and ``diameters`` (N,) metres."""
+    scale, ``backgrounds`` (images, as in training) behind them) with ``model`` (its depth head off) and return
+    ``x`` (N, C, H, W) float16 the head's inputs (unstandardised, on the host), ``y`` (N,) float32 the depth
+    correction needed (percent), ``refined`` / ``truth`` (N,4,4) float64 poses, ``names`` (N object names) and
+    ``diameters`` (N,) metres."""
     from ..data.linemod import LINEMOD_SYMMETRIC
     from ..data.synthetic import SyntheticGenerator
 
@@ -54,8 +56,8 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
     xs, refined, truth, names, diameters = [], [], [], [], []
     try:
         for name in objects:
-            gen = SyntheticGenerator({name: model.meshes[name]}, preset, [], LINEMOD_SYMMETRIC, model.input_crop,
-                                     seed, device, model.input_image_scale)
+            gen = SyntheticGenerator({name: model.meshes[name]}, preset, list(backgrounds), LINEMOD_SYMMETRIC,
+                                     model.input_crop, seed, device, model.input_image_scale)
             done, index = 0, 0
             while done < samples:
                 n = min(batch_size, samples - done)
@@ -154,10 +156,11 @@ def choose_gain(data: dict, percent: torch.Tensor, meshes: dict) -> tuple[float,
 
 def train_depth_head(model, objects=None, samples: int = 6400, validation_samples: int = 256, epochs: int = 10,
                      seed: int = 7000, preset: str = "lm", batch_size: int = 64, lr: float = 2e-3,
-                     progress: bool = True) -> dict:
+                     progress: bool = True, background: str = "") -> dict:
     """Give ``model`` (a :class:`~repose_warp.models.RePOSE`) a new depth head trained on ``samples`` samples of
     each of ``objects`` (default: all the model's), with its gain chosen on ``validation_samples`` each (seed
-    :data:`VALIDATION_SEED`). The rest of the model is not changed; it is left in eval mode. Returns the record
+    :data:`VALIDATION_SEED`); ``background``: an image file whose crops go behind the objects (as in the model's
+    training). The rest of the model is not changed; it is left in eval mode. Returns the record
     of the run (losses, the validation table, the chosen gain, correlations), as written into the checkpoint."""
     from .report import Progress
 
@@ -173,8 +176,11 @@ def train_depth_head(model, objects=None, samples: int = 6400, validation_sample
     per_batch = 16
     bar = Progress(len(objects) * (-(-samples // per_batch) + -(-validation_samples // per_batch))) if progress \
         else None
-    val = collect(model, objects, preset, VALIDATION_SEED, validation_samples, per_batch, bar)
-    train = collect(model, objects, preset, seed, samples, per_batch, bar)
+    from ..images import read_image
+
+    backgrounds = [read_image(background)] if background else []
+    val = collect(model, objects, preset, VALIDATION_SEED, validation_samples, per_batch, bar, backgrounds)
+    train = collect(model, objects, preset, seed, samples, per_batch, bar, backgrounds)
     if bar:
         bar.close()
     collect_s = time.time() - t0
@@ -188,7 +194,8 @@ def train_depth_head(model, objects=None, samples: int = 6400, validation_sample
     gain, table = choose_gain(val, percent, model.meshes)
     head.gain.fill_(gain)
     corr = float(torch.corrcoef(torch.stack([percent, val["y"]]))[0, 1])
-    record = {"objects": objects, "preset": preset, "samples_per_object": samples, "seed": seed,
+    record = {"objects": objects, "preset": preset, "background": background, "samples_per_object": samples,
+              "seed": seed,
               "validation_samples_per_object": validation_samples, "validation_seed": VALIDATION_SEED,
               "epochs": epochs, "batch_size": batch_size, "lr": lr, "gain": gain,
               "validation_correlation": round(corr, 4),
@@ -221,6 +228,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=7000, help=f"training samples' seed (not one of {RESERVED_SEEDS})")
     ap.add_argument("--preset", default="", choices=["", "lm", "lmo"],
                     help="error preset of the samples (default: the one the model was trained on)")
+    ap.add_argument("--background", default="", help="an image whose crops go behind the objects, as in the "
+                                                     "model's training (e.g. a real frame; default: none)")
     ap.add_argument("--data", default="", help="LineMOD models folder (default: the data folder)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--out", required=True, help="folder for depth.pt, depth.json, depth_loss.png (created; "
@@ -241,22 +250,25 @@ def main(argv=None) -> int:
 
     if os.path.isfile(args.model):
         source = load_checkpoint(args.model, map_location="cpu")
-        config, steps = source.get("config", {}), int(source.get("step", 0))
+        config, steps, training = source.get("config", {}), int(source.get("step", 0)), source.get("training", {})
     else:
         entry = pretrained.info(args.model)
-        config, steps = entry.get("config", {}), int(entry.get("steps", 0))
+        config, steps, training = entry.get("config", {}), int(entry.get("steps", 0)), entry.get("training", {})
     model = pretrained.load(args.model, args.device, args.data or None)
     objects = args.objects or model.object_names
     unknown = [o for o in objects if o not in model.meshes]
     if unknown:
         ap.error(f"--objects: {args.model} does not know {unknown} (it refines {sorted(model.meshes)})")
     preset = args.preset or config.get("preset", "lm")
+    if args.background and not os.path.isfile(args.background):
+        raise FileNotFoundError(f"--background: no such file {args.background}")
     record = train_depth_head(model, objects, args.samples, args.validation_samples, args.epochs, args.seed, preset,
-                              args.batch_size, args.lr)
+                              args.batch_size, args.lr, background=args.background)
     record["source"] = args.model
     os.makedirs(args.out, exist_ok=True)
     save_checkpoint({"model": {k: v.cpu() for k, v in model.state_dict().items()},
                      "architecture": model.architecture(), "step": steps, "config": config, "stage": "depth",
+                     "training": {**training, "depth_head": {k: v for k, v in record.items() if k != "losses"}},
                      "depth_head": record}, paths["ckpt"])
     atomic_write_bytes(paths["json"], json.dumps({k: v for k, v in record.items() if k != "losses"},
                                                  indent=1).encode())
