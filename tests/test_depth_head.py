@@ -170,6 +170,18 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
     assert shipped.depth_head is not None and float(shipped.depth_head.gain) == record["gain"]
     with pytest.raises(FileExistsError, match="depth.pt"):
         D.main(argv)
+    refit = tmp_path / "refit"  # --gain-only keeps the head's weights and chooses its gain again
+    assert D.main(["--model", str(out / "depth.pt"), "--gain-only", "--validation-samples", "8", "--data", str(LINEMOD),
+                   "--device", TEST_DEVICE, "--out", str(refit)]) == 0
+    again = json.loads((refit / "depth.json").read_text())
+    assert again["gain_before"] == record["gain"] and again["gain"] in D.GAIN_CHOICES
+    assert again["samples_per_object"] == 8 and (refit / "depth_loss.png").exists()  # the head's own curve
+    refitted = pretrained.load(str(refit / "depth.pt"), TEST_DEVICE, str(LINEMOD))
+    for k, v in refitted.state_dict().items():
+        if k != "depth_head.gain":
+            assert torch.equal(v, model.state_dict()[k]), k
+    with pytest.raises(SystemExit):  # a model without a head has no gain to choose
+        D.main(["--model", str(ckpt), "--gain-only", "--data", str(LINEMOD), "--out", str(tmp_path / "none")])
     with pytest.raises(SystemExit):
         D.main(argv[:-1] + [str(tmp_path / "other"), "--seed", "5000"])
     from repose_warp import training as T

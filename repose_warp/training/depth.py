@@ -33,9 +33,10 @@ from .checkpoint import load_checkpoint, save_checkpoint
 
 logger = logging.getLogger("repose_warp.train")
 
-__all__ = ["collect", "fit_head", "choose_gain", "train_depth_head", "main", "GAIN_CHOICES", "VALIDATION_SEED"]
+__all__ = ["collect", "fit_head", "choose_gain", "validate_gain", "train_depth_head", "main", "GAIN_CHOICES",
+           "VALIDATION_SEED"]
 
-GAIN_CHOICES = (0.0, 0.25, 0.5, 0.75, 1.0)
+GAIN_CHOICES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
 VALIDATION_SEED = 6000
 RESERVED_SEEDS = (0, 1000, 3000, 5000, VALIDATION_SEED)
 
@@ -130,8 +131,9 @@ def predict(head, x: torch.Tensor, chunk: int = 256) -> torch.Tensor:
     return torch.cat([head(x[a:a + chunk].to(device)).float().cpu() for a in range(0, len(x), chunk)])
 
 
-def accuracy(data: dict, poses: torch.Tensor, meshes: dict) -> dict:
-    """``{object: ADD(-S)@0.1d}`` of ``poses`` (N,4,4) against ``data`` (from :func:`collect`)."""
+def accuracy(data: dict, poses: torch.Tensor, meshes: dict, max_points: int | None = None) -> dict:
+    """``{object: ADD(-S)@0.1d}`` of ``poses`` (N,4,4) against ``data`` (from :func:`collect`), over every
+    vertex of each mesh or every k-th, about ``max_points`` of them (ADD-S compares all pairs of points)."""
     from ..data.linemod import LINEMOD_SYMMETRIC
 
     names = data["names"]
@@ -139,6 +141,8 @@ def accuracy(data: dict, poses: torch.Tensor, meshes: dict) -> dict:
     for name in dict.fromkeys(names):
         rows = torch.tensor([i for i, n in enumerate(names) if n == name])
         points = meshes[name].vertices_on("cpu").double()
+        if max_points:
+            points = points[:: max(1, points.shape[0] // max_points)]
         err = M.add_or_add_s(poses[rows], data["truth"][rows], points, name in LINEMOD_SYMMETRIC)
         out[name] = float((err < 0.1 * data["diameters"][rows]).double().mean())
     return out
@@ -146,12 +150,30 @@ def accuracy(data: dict, poses: torch.Tensor, meshes: dict) -> dict:
 
 def choose_gain(data: dict, percent: torch.Tensor, meshes: dict) -> tuple[float, dict]:
     """The gain of :data:`GAIN_CHOICES` whose moved poses score the best mean ADD(-S)@0.1d over the objects of
-    ``data`` (validation samples, :func:`collect`), the smaller on a tie; returns it and ``{gain: {object:
+    ``data`` (validation samples, :func:`collect`; ADD(-S) over about ``FIT_POINTS`` vertices of each mesh, as
+    the step gains are fitted), the smaller on a tie; returns it and ``{gain: {object:
     accuracy}}``."""
-    table = {k: accuracy(data, move_along_ray(data["refined"], k * percent.double()), meshes) for k in GAIN_CHOICES}
+    from .calibrate import FIT_POINTS
+
+    table = {k: accuracy(data, move_along_ray(data["refined"], k * percent.double()), meshes, FIT_POINTS)
+             for k in GAIN_CHOICES}
     mean = {k: sum(v.values()) / len(v) for k, v in table.items()}
     best = max(GAIN_CHOICES, key=lambda k: (round(mean[k], 9), -k))
     return best, table
+
+
+def validate_gain(model, val: dict) -> dict:
+    """Set the gain of ``model``'s depth head by :func:`choose_gain` on validation samples ``val`` (from
+    :func:`collect`); returns ``{"gain", "validation_correlation", "validation_add_0.1d": {gain: {object:
+    accuracy}}}``."""
+    percent = predict(model.depth_head, val["x"])
+    gain, table = choose_gain(val, percent, model.meshes)
+    model.depth_head.gain.fill_(gain)
+    corr = float(torch.corrcoef(torch.stack([percent, val["y"]]))[0, 1])
+    logger.info("depth head: validation correlation %.2f, gain %.2f; ADD(-S)@0.1d at gain 0 -> %.2f: %s", corr,
+                gain, gain, ", ".join(f"{o} {table[0.0][o]:.1%} -> {table[gain][o]:.1%}" for o in table[0.0]))
+    return {"gain": gain, "validation_correlation": round(corr, 4),
+            "validation_add_0.1d": {str(k): {o: round(a, 4) for o, a in v.items()} for k, v in table.items()}}
 
 
 def train_depth_head(model, objects=None, samples: int = 6400, validation_samples: int = 256, epochs: int = 10,
@@ -190,20 +212,11 @@ def train_depth_head(model, objects=None, samples: int = 6400, validation_sample
     losses = fit_head(head, train.pop("x"), train["y"], epochs, batch_size, lr, seed, bar)
     if bar:
         bar.close()
-    percent = predict(head, val["x"])
-    gain, table = choose_gain(val, percent, model.meshes)
-    head.gain.fill_(gain)
-    corr = float(torch.corrcoef(torch.stack([percent, val["y"]]))[0, 1])
+    fit_s = time.time() - t0 - collect_s
     record = {"objects": objects, "preset": preset, "background": background, "samples_per_object": samples,
-              "seed": seed,
-              "validation_samples_per_object": validation_samples, "validation_seed": VALIDATION_SEED,
-              "epochs": epochs, "batch_size": batch_size, "lr": lr, "gain": gain,
-              "validation_correlation": round(corr, 4),
-              "validation_add_0.1d": {str(k): {o: round(a, 4) for o, a in v.items()} for k, v in table.items()},
-              "collect_s": round(collect_s, 1), "fit_s": round(time.time() - t0 - collect_s, 1),
-              "losses": [round(v, 5) for v in losses]}
-    logger.info("depth head: validation correlation %.2f, gain %.2f; ADD(-S)@0.1d at gain 0 -> %.2f: %s", corr,
-                gain, gain, ", ".join(f"{o} {table[0.0][o]:.1%} -> {table[gain][o]:.1%}" for o in objects))
+              "seed": seed, "validation_samples_per_object": validation_samples, "validation_seed": VALIDATION_SEED,
+              "epochs": epochs, "batch_size": batch_size, "lr": lr, **validate_gain(model, val),
+              "collect_s": round(collect_s, 1), "fit_s": round(fit_s, 1), "losses": [round(v, 5) for v in losses]}
     return record
 
 
@@ -230,6 +243,9 @@ def main(argv=None) -> int:
                     help="error preset of the samples (default: the one the model was trained on)")
     ap.add_argument("--background", default="", help="an image whose crops go behind the objects, as in the "
                                                      "model's training (e.g. a real frame; default: none)")
+    ap.add_argument("--gain-only", action="store_true",
+                    help="keep the model's trained depth head and only choose its gain again on the validation "
+                         "samples (e.g. after the gains to choose from changed)")
     ap.add_argument("--data", default="", help="LineMOD models folder (default: the data folder)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--out", required=True, help="folder for depth.pt, depth.json, depth_loss.png (created; "
@@ -251,9 +267,11 @@ def main(argv=None) -> int:
     if os.path.isfile(args.model):
         source = load_checkpoint(args.model, map_location="cpu")
         config, steps, training = source.get("config", {}), int(source.get("step", 0)), source.get("training", {})
+        earlier = source.get("depth_head", training.get("depth_head", {}))
     else:
         entry = pretrained.info(args.model)
         config, steps, training = entry.get("config", {}), int(entry.get("steps", 0)), entry.get("training", {})
+        earlier = training.get("depth_head", {})
     model = pretrained.load(args.model, args.device, args.data or None)
     objects = args.objects or model.object_names
     unknown = [o for o in objects if o not in model.meshes]
@@ -262,9 +280,19 @@ def main(argv=None) -> int:
     preset = args.preset or config.get("preset", "lm")
     if args.background and not os.path.isfile(args.background):
         raise FileNotFoundError(f"--background: no such file {args.background}")
-    record = train_depth_head(model, objects, args.samples, args.validation_samples, args.epochs, args.seed, preset,
-                              args.batch_size, args.lr, background=args.background)
-    record["source"] = args.model
+    if args.gain_only:
+        if model.depth_head is None:
+            ap.error(f"--gain-only: {args.model} has no depth head to choose a gain for; train one first")
+        from ..images import read_image
+
+        val = collect(model, objects, preset, VALIDATION_SEED, args.validation_samples,
+                      backgrounds=[read_image(args.background)] if args.background else [])
+        record = {**earlier, "gain_before": earlier.get("gain", float(model.depth_head.gain)),
+                  "validation_samples_per_object": args.validation_samples, **validate_gain(model, val)}
+    else:
+        record = train_depth_head(model, objects, args.samples, args.validation_samples, args.epochs, args.seed,
+                                  preset, args.batch_size, args.lr, background=args.background)
+        record["source"] = args.model
     os.makedirs(args.out, exist_ok=True)
     save_checkpoint({"model": {k: v.cpu() for k, v in model.state_dict().items()},
                      "architecture": model.architecture(), "step": steps, "config": config, "stage": "depth",
@@ -274,7 +302,9 @@ def main(argv=None) -> int:
                                                  indent=1).encode())
     from ..plots import plot_loss_curve
 
-    plot_loss_curve(record["losses"], paths["png"], title=f"depth head loss ({len(record['losses'])} batches)",
-                    overwrite=False)
-    logger.info("wrote %s, %s, %s", *paths.values())
+    written = [paths["ckpt"], paths["json"]]
+    if record.get("losses"):
+        written.append(plot_loss_curve(record["losses"], paths["png"], overwrite=False,
+                                       title=f"depth head loss ({len(record['losses'])} batches)"))
+    logger.info("wrote %s", ", ".join(written))
     return 0
