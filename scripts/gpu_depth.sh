@@ -3,24 +3,25 @@
 # train-depth), evaluate the model with and without it on the held-out samples (seed 5000), and export it with
 # its head; everything is archived into $OUT/gpu_depth.tgz (and the exported parts into $OUT/pretrained).
 # Usage: MODEL=linemod4_h100 SAMPLES=6400 EPOCHS=10 EVAL=500 bash scripts/gpu_depth.sh DATA_DIR OBJECTS...
+#   (DEVICE=cpu runs it on the CPU, to check the script)
 #   DATA_DIR holds linemod/models and, if the model was trained with it, 000001-color.png (the background).
 set -uo pipefail
 DATA="$1"; shift
 REPO="$(cd "$(dirname "$0")/.." && pwd)"
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 WORK="$(mktemp -d)"
-trap 'tar czf "$OUT/gpu_depth.tgz" -C "$WORK" . ; rm -rf "$WORK"' EXIT
+trap 'tar czf "$OUT/gpu_depth.tgz" --exclude=depth.pt -C "$WORK" . ; rm -rf "$WORK"' EXIT
 source "$REPO/scripts/gpu_setup.sh" "$WORK"
 MODEL="${MODEL:-linemod4_h100}"
 BG=(); [ -f "$DATA/000001-color.png" ] && BG=(--background "$DATA/000001-color.png")
 cd /tmp
 python -m repose_warp.cli train-depth --model "$MODEL" --objects "$@" --data "$DATA/linemod/models" "${BG[@]}" \
-  --samples "${SAMPLES:-6400}" --epochs "${EPOCHS:-10}" --device cuda --out "$WORK/depth" 2>&1 | quiet \
+  --samples "${SAMPLES:-6400}" --epochs "${EPOCHS:-10}" --device "${DEVICE:-cuda}" --out "$WORK/depth" 2>&1 | quiet \
   | grep -v "^\[" | tee "$WORK/train_depth.log"
 for tag in head nohead; do
   extra=(); [ "$tag" = nohead ] && extra=(--no-depth-head)
   python -m repose_warp.cli eval --model "$WORK/depth/depth.pt" --objects "$@" --presets lm lmo \
-    --samples "${EVAL:-500}" --iterations 0 5 --device cuda --data "$DATA/linemod/models" "${BG[@]}" \
+    --samples "${EVAL:-500}" --iterations 0 5 --device "${DEVICE:-cuda}" --data "$DATA/linemod/models" "${BG[@]}" \
     --out "$WORK/eval_$tag" "${extra[@]}" 2>&1 | grep "ADD(-S)" | sed "s/^/$tag /"
 done
 python -m repose_warp.pretrained export "$WORK/depth/depth.pt" --name "$MODEL" --folder "$OUT/pretrained" \
