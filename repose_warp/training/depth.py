@@ -11,8 +11,9 @@ a head that does not help gets gain 0 and moves nothing.
 Seeds: training ``--seed`` (7000 by default), validation 6000; never the evaluation's 5000, the calibration's
 3000 or the training streams' 0 and 1000.
 
-Memory: ``samples x objects x (2 d + 5) x crop^2 x 2`` bytes of inputs (6400 samples of 4 objects of the CPU
-model: 5.2 GB).
+Memory: ``samples x objects x (2 d + 5) x crop^2 x 2`` bytes of inputs, held once (6400 samples of 4 objects
+of the CPU model: 5.2 GB; 12 800 of each took more than this project's 24 GB before the inputs were filled in
+place instead of concatenated).
 """
 
 from __future__ import annotations
@@ -54,7 +55,8 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
 
     device = next(model.parameters()).device
     enabled, model.depth_head_enabled = model.depth_head_enabled, False
-    xs, refined, truth, names, diameters = [], [], [], [], []
+    x, at = None, 0  # the inputs are the run's largest tensor: filled in place, never concatenated (2x memory)
+    refined, truth, names, diameters = [], [], [], []
     try:
         for name in objects:
             gen = SyntheticGenerator({name: model.meshes[name]}, preset, list(backgrounds), LINEMOD_SYMMETRIC,
@@ -64,7 +66,11 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
                 n = min(batch_size, samples - done)
                 b = gen.batch(index, n)
                 out = model(b.images, b.names, b.poses_init, b.K, validate=False)
-                xs.append(model.depth_head_inputs(out, b.images, b.names, b.K).half().cpu())
+                xb = model.depth_head_inputs(out, b.images, b.names, b.K).half().cpu()
+                if x is None:
+                    x = torch.empty((len(objects) * samples, *xb.shape[1:]), dtype=torch.float16)
+                x[at:at + n] = xb
+                at += n
                 refined.append(out.poses.double().cpu())
                 truth.append(b.poses_gt.double().cpu())
                 diameters.append(b.diameters.double().cpu())
@@ -75,7 +81,7 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
     finally:
         model.depth_head_enabled = enabled
     refined, truth = torch.cat(refined), torch.cat(truth)
-    return {"x": torch.cat(xs), "y": depth_target(refined, truth), "refined": refined, "truth": truth,
+    return {"x": x, "y": depth_target(refined, truth), "refined": refined, "truth": truth,
             "names": names, "diameters": torch.cat(diameters)}
 
 
