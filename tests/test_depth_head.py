@@ -112,7 +112,7 @@ def _model_with_head(gain=0.7):
 
 def test_model_with_a_depth_head_moves_its_poses_along_their_rays():
     """forward: the head reads its inputs at the refined pose and moves it by gain x prediction along its ray;
-    switched off, zero iterations or gain 0 leave the poses of the model without a head. refine_frames on frames
+    switched off, in training mode, zero iterations or gain 0 leave the poses of the model without a head. refine_frames on frames
     as large as the crop gives forward's poses. The head travels in the state dict and the architecture."""
     model, images, poses, K = _model_with_head()
     names = ["blob", "blob"]
@@ -131,6 +131,12 @@ def test_model_with_a_depth_head_moves_its_poses_along_their_rays():
     torch.testing.assert_close(out.poses, move_along_ray(plain.poses, 0.7 * out.depth_percent))
     torch.testing.assert_close(frames.poses, out.poses)
     torch.testing.assert_close(frames.depth_percent, out.depth_percent)
+    model.train()  # in training mode the head stays out (and its batch-norm statistics unchanged)
+    stats = model.depth_head.net[0][1].running_mean.clone()
+    with torch.no_grad():
+        assert model(images, names, poses, K).depth_percent is None
+    assert torch.equal(model.depth_head.net[0][1].running_mean, stats)
+    model.eval()
     model.depth_head.gain.fill_(0.0)
     with torch.no_grad():
         torch.testing.assert_close(model(images, names, poses, K).poses, plain.poses)

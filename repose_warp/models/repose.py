@@ -118,9 +118,11 @@ class RePOSE(nn.Module):
     **Depth head.** A model with a ``depth_head`` (:mod:`.depth_head`, trained by ``repose-warp train-depth``)
     moves its refined poses along their viewing rays by the head's gain times its predicted depth correction,
     read from F_inp, the mask head, the RGB crop and the textures rendered at the refined pose (one more render
-    per call). It runs in :meth:`forward` and :meth:`refine_frames` (which have the images) after one or more
-    iterations while ``depth_head_enabled`` is True (an attribute; ``repose-warp eval --no-depth-head`` clears
-    it), and not in :meth:`refine_features` called on its own.
+    per call). It runs in :meth:`forward` and :meth:`refine_frames` (which have the images) in eval mode, after
+    one or more iterations, while ``depth_head_enabled`` is True (an attribute; ``repose-warp eval
+    --no-depth-head`` clears it); not in training mode (it is trained on its own, after the rest of the model,
+    and its batch-norm statistics stay those it was trained with) and not in :meth:`refine_features` called on
+    its own.
     """
 
     def __init__(self, meshes: dict[str, Mesh], channels: int = 3, iterations: int = 5, width: int = 64,
@@ -405,7 +407,7 @@ class RePOSE(nn.Module):
         mask_c = G.gather_windows(target_mask, index, offset, crop) if target_mask is not None else None
         K_c = G.crop_intrinsics(Kb, offset.to(Kb.dtype))
         out = self.refine_features(fmap_c, logits_c, names, poses_init, K_c, iterations, mask_c, mask, validate)
-        if self.depth_head is not None and self.depth_head_enabled and out.refine is not None:
+        if self.depth_head is not None and self.depth_head_enabled and out.refine is not None and not self.training:
             crops = G.gather_windows(frames.permute(0, 2, 3, 1), index, offset, crop).permute(0, 3, 1, 2)
             out = self._apply_depth_head(out, crops, names, K_c)
         if validate == "device" and out.refine is not None:  # an object of no frame keeps its initial pose
@@ -481,9 +483,9 @@ class RePOSE(nn.Module):
     def _apply_depth_head(self, out: RePOSEOutput, images: torch.Tensor, names: list[str],
                           K: torch.Tensor) -> RePOSEOutput:
         """``out`` with its poses moved along their rays by the depth head (see the class docstring); ``out`` as
-        it is without a head, with the head disabled, or for zero iterations. ``images`` (B,3,H,W) the crops
+        it is without a head, with the head disabled, in training mode, or for zero iterations. ``images`` (B,3,H,W) the crops
         refined, ``K`` (B,3,3) their intrinsics."""
-        if self.depth_head is None or not self.depth_head_enabled or out.refine is None:
+        if self.depth_head is None or not self.depth_head_enabled or out.refine is None or self.training:
             return out
         percent = self.depth_head(self.depth_head_inputs(out, images, names, K))
         out.poses_before_depth = out.poses
