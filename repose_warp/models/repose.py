@@ -407,7 +407,7 @@ class RePOSE(nn.Module):
         mask_c = G.gather_windows(target_mask, index, offset, crop) if target_mask is not None else None
         K_c = G.crop_intrinsics(Kb, offset.to(Kb.dtype))
         out = self.refine_features(fmap_c, logits_c, names, poses_init, K_c, iterations, mask_c, mask, validate)
-        if self.depth_head is not None and self.depth_head_enabled and out.refine is not None and not self.training:
+        if self._depth_head_runs(out):
             crops = G.gather_windows(frames.permute(0, 2, 3, 1), index, offset, crop).permute(0, 3, 1, 2)
             out = self._apply_depth_head(out, crops, names, K_c)
         if validate == "device" and out.refine is not None:  # an object of no frame keeps its initial pose
@@ -480,12 +480,17 @@ class RePOSE(nn.Module):
             poses = apply_step_gain(poses_init.to(poses.dtype), poses, gains)
         return RePOSEOutput(poses, res.history, fmap, mask_logits, lm_mask, feats, damping, res, lm_poses=res.poses)
 
+    def _depth_head_runs(self, out: RePOSEOutput) -> bool:
+        """Whether the depth head moves ``out``'s poses: a head, enabled, eval mode, one or more iterations."""
+        return (self.depth_head is not None and self.depth_head_enabled and not self.training
+                and out.refine is not None)
+
     def _apply_depth_head(self, out: RePOSEOutput, images: torch.Tensor, names: list[str],
                           K: torch.Tensor) -> RePOSEOutput:
         """``out`` with its poses moved along their rays by the depth head (see the class docstring); ``out`` as
         it is without a head, with the head disabled, in training mode, or for zero iterations. ``images`` (B,3,H,W) the crops
         refined, ``K`` (B,3,3) their intrinsics."""
-        if self.depth_head is None or not self.depth_head_enabled or out.refine is None or self.training:
+        if not self._depth_head_runs(out):
             return out
         percent = self.depth_head(self.depth_head_inputs(out, images, names, K))
         out.poses_before_depth = out.poses
