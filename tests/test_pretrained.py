@@ -41,6 +41,29 @@ def test_export_splits_checks_and_loads(tiny_checkpoint, tmp_path, monkeypatch):
     assert entry["files"] == ["tiny.pt.000"] and sorted(p.name for p in tmp_path.glob("tiny.pt.*")) == ["tiny.pt.000"]
 
 
+def test_export_command_reads_training_as_text_or_file_and_refuses_what_is_not_a_json_object(
+        tiny_checkpoint, tmp_path, capsys):
+    path, _ = tiny_checkpoint
+    record = tmp_path / "training.json"
+    record.write_text(json.dumps({"card": "from a file"}))
+    base = ["export", str(path), "--name", "tiny", "--folder", str(tmp_path)]
+    assert pretrained.main(base + ["--training", str(record)]) == 0
+    assert pretrained.info("tiny", str(tmp_path))["training"]["card"] == "from a file"
+    assert pretrained.main(base + ["--training", '{"card": "as text"}']) == 0
+    assert pretrained.info("tiny", str(tmp_path))["training"]["card"] == "as text"
+    manifest = (tmp_path / "manifest.json").read_bytes()
+    for args, message in ((["--training", "card: cpu"], "--training: the text is not JSON"),
+                          (["--training", "[1, 2]"], "--training: expected a JSON object, got list"),
+                          (["--evaluation", str(tmp_path / "missing.json")], "--evaluation: no such file"),
+                          (["--evaluation", str(record.with_name("bad.json"))], "--evaluation: the file")):
+        if "bad.json" in args[-1]:
+            record.with_name("bad.json").write_text("{not json")
+        with pytest.raises(SystemExit):
+            pretrained.main(base + args)
+        assert message in capsys.readouterr().err
+        assert (tmp_path / "manifest.json").read_bytes() == manifest  # nothing written on a refused call
+
+
 def test_damaged_or_crafted_weights_are_refused(tiny_checkpoint, tmp_path):
     path, _ = tiny_checkpoint
     pretrained.export(str(path), "tiny", str(tmp_path))

@@ -205,6 +205,28 @@ def export(checkpoint: str, name: str, folder: str = HERE, training: dict | None
     return entry
 
 
+def _json_object(ap, option: str, value: str, file_only: bool) -> dict:
+    """The JSON object ``value`` holds (its text, or a file's path; only a path where ``file_only``), or exit
+    through ``ap.error`` with a message that names ``option``."""
+    if os.path.isfile(value):
+        try:
+            with open(value, encoding="utf-8") as f:
+                text, source = f.read(), f"file {value}"
+        except (OSError, UnicodeDecodeError) as e:
+            ap.error(f"{option}: cannot read {value}: {e}")
+    elif file_only:
+        ap.error(f"{option}: no such file: {value}")
+    else:
+        text, source = value, "text"
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as e:
+        ap.error(f"{option}: the {source} is not JSON ({e}); give a JSON object or a file holding one")
+    if not isinstance(obj, dict):
+        ap.error(f"{option}: expected a JSON object, got {type(obj).__name__} from the {source}")
+    return obj
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m repose_warp.pretrained",
                                  description="List the shipped models, or export a training checkpoint as one.")
@@ -214,7 +236,8 @@ def main(argv=None) -> int:
     ex.add_argument("checkpoint")
     ex.add_argument("--name", required=True, help="model name (letters, digits, underscores)")
     ex.add_argument("--folder", default=HERE, help="where the parts and manifest.json go (default: the package)")
-    ex.add_argument("--training", default="{}", help="JSON: how it was trained (command, card, date)")
+    ex.add_argument("--training", default="{}",
+                    help="how it was trained (command, card, date): a JSON object, or a file holding one")
     ex.add_argument("--evaluation", default="", help="an eval.json of the run to record")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -225,8 +248,9 @@ def main(argv=None) -> int:
             logger.info("%s: %s (%d steps, %.1f MB%s)", name, ", ".join(entry["architecture"]["objects"]),
                         entry["steps"], entry["bytes"] / 1e6, f", for {meant}" if meant else "")
         return 0
-    evaluation = json.load(open(args.evaluation)) if args.evaluation else None
-    entry = export(args.checkpoint, args.name, args.folder, json.loads(args.training), evaluation)
+    training = _json_object(ap, "--training", args.training, file_only=False)
+    evaluation = _json_object(ap, "--evaluation", args.evaluation, file_only=True) if args.evaluation else None
+    entry = export(args.checkpoint, args.name, args.folder, training, evaluation)
     logger.info("wrote %s: %s (%.1f MB)", args.name, ", ".join(entry["files"]), entry["bytes"] / 1e6)
     return 0
 
