@@ -64,25 +64,28 @@ def test_refine_scene_example_learned_from_the_rendered_image(tmp_path):
     assert "scene_image.png" in (out / "scene_true.usda").read_text()
     assert "subLayers" in (out / "scene_refined.usda").read_text()  # a layer over the initial stage
     model = pretrained.load(pretrained.available()[0], "cpu", str(LINEMOD))
-    stages = {k: usd.load_scene(out / f"scene_{k}.usda", width=480) for k in ("true", "initial", "refined")}
+
+    def load_stages(folder):
+        return {k: usd.load_scene(folder / f"scene_{k}.usda", width=480) for k in ("true", "initial", "refined")}
+
+    stages = load_stages(out)
     assert stages["true"].image_size == (360, 480)  # the trained camera's size at its 0.75 scale
     names = [p.rsplit("/", 1)[-1] for p in stages["true"].objects]
     assert sorted(names) == sorted(model.meshes)
     assert not torch.allclose(stages["refined"].poses, stages["initial"].poses)
 
-    def errors(folder):
-        """(initial, refined) ADD(-S) of every object of the run written to ``folder``, from its stages."""
-        stage = {k: usd.load_scene(folder / f"scene_{k}.usda", width=480) for k in ("true", "initial", "refined")}
+    def errors(stage):
+        """(initial, refined) ADD(-S) of every object of a run, from the stages it wrote."""
         objects = [p.rsplit("/", 1)[-1] for p in stage["true"].objects]
         return [[float(metrics.add_or_add_s(stage[k].poses[b : b + 1], stage["true"].poses[b : b + 1],
                                             torch.tensor(model.meshes[n].vertices, dtype=torch.float64),
                                             n in LINEMOD_SYMMETRIC)) for b, n in enumerate(objects)]
                 for k in ("initial", "refined")]
 
-    initial, refined = errors(out)
+    initial, refined = errors(stages)
     for seed in (1, 2, 3):
         assert example.main(["--out", str(tmp_path / f"seed{seed}"), "--seed", str(seed), "--device", TEST_DEVICE]) == 0
-        a, b = errors(tmp_path / f"seed{seed}")
+        a, b = errors(load_stages(tmp_path / f"seed{seed}"))
         initial, refined = initial + a, refined + b
     assert len(refined) == 16 and sum(refined) < sum(initial)
 

@@ -24,6 +24,12 @@ CALIBRATION_SEED = 3000  # training streams use 0 (+ rank strides) and 1000 (hel
 FIT_POINTS = 500  # model points scoring a candidate gain
 
 
+def fit_points(points: torch.Tensor, count: int = FIT_POINTS) -> torch.Tensor:
+    """Every k-th row of ``points`` (N,3), about ``count`` of them: the model points that score a candidate gain
+    (ADD-S compares all pairs of points, so all of a large mesh's would be slow)."""
+    return points[:: max(1, points.shape[0] // count)]
+
+
 @torch.no_grad()
 def calibrate(model, objects=None, preset: str = "lm", samples: int = 256, seed: int = CALIBRATION_SEED,
               crop: int = 256, background: str = "", image_scale: float = 1.0, batch_size: int = 16,
@@ -69,8 +75,7 @@ def calibrate(model, objects=None, preset: str = "lm", samples: int = 256, seed:
                 index, done = index + 1, done + n
                 if bar:
                     bar.update(calibrate=name)
-            vertices = model.meshes[name].vertices_on(device)
-            points = vertices[:: max(1, vertices.shape[0] // FIT_POINTS)]
+            points = fit_points(model.meshes[name].vertices_on(device))
             fitted[name] = []
             for k in counts:
                 gain = fit_step_gain(torch.cat(init), torch.cat(refined[k]), torch.cat(truth), points,

@@ -141,6 +141,7 @@ def accuracy(data: dict, poses: torch.Tensor, meshes: dict, max_points: int | No
     """``{object: ADD(-S)@0.1d}`` of ``poses`` (N,4,4) against ``data`` (from :func:`collect`), over every
     vertex of each mesh or every k-th, about ``max_points`` of them (ADD-S compares all pairs of points)."""
     from ..data.linemod import LINEMOD_SYMMETRIC
+    from .calibrate import fit_points
 
     names = data["names"]
     out = {}
@@ -148,7 +149,7 @@ def accuracy(data: dict, poses: torch.Tensor, meshes: dict, max_points: int | No
         rows = torch.tensor([i for i, n in enumerate(names) if n == name])
         points = meshes[name].vertices_on("cpu").double()
         if max_points:
-            points = points[:: max(1, points.shape[0] // max_points)]
+            points = fit_points(points, max_points)
         err = M.add_or_add_s(poses[rows], data["truth"][rows], points, name in LINEMOD_SYMMETRIC)
         out[name] = float((err < 0.1 * data["diameters"][rows]).double().mean())
     return out
