@@ -151,6 +151,41 @@ def test_model_with_a_depth_head_moves_its_poses_along_their_rays():
         model._apply_depth_head(out, images[:, :, :16], names, K)
 
 
+def test_depth_head_window_reads_the_part_of_the_crop_around_the_refined_pose():
+    """depth_head_window: the inputs are the whole crop's inputs cut to the window centred on the refined pose's
+    projected origin (kept inside the crop), the render made at the window's intrinsics giving the same pixels;
+    a window as large as the crop reads the whole crop; the window travels in the architecture; bad sides are
+    refused."""
+    model, images, poses, K = _model_with_head()
+    names = ["blob", "blob"]
+    poses = poses.clone()
+    poses[1, 0, 3] = 0.12  # far right: its window is pushed back inside the crop
+    with torch.no_grad():
+        model.depth_head_enabled = False
+        plain = model(images, names, poses, K)
+        whole = model.depth_head_inputs(plain, images, names, K)
+        model.depth_head_window = 16
+        part = model.depth_head_inputs(plain, images, names, K)
+        model.depth_head_window = 32
+        same = model.depth_head_inputs(plain, images, names, K)
+    assert part.shape == (2, 11, 16, 16) and torch.equal(same, whole)
+    centre = G.project_points(torch.zeros(2, 1, 3, dtype=torch.float64), plain.poses.double(), K.double())[:, 0]
+    for b in range(2):
+        x0 = int(min(max(round(float(centre[b, 0]) - 8), 0), 16))
+        y0 = int(min(max(round(float(centre[b, 1]) - 8), 0), 16))
+        assert (b == 1) == (x0 == 16)
+        torch.testing.assert_close(part[b], whole[b, :, y0:y0 + 16, x0:x0 + 16], atol=1e-5, rtol=0)
+    assert float(part[:, 7].sum()) > 10  # the render's silhouette lies in the window
+    model.depth_head_window = 16
+    assert model.architecture()["depth_head_window"] == 16
+    assert "depth_head_window" not in RePOSE(dict(model.meshes), width=8, depth_head=True).architecture()
+    head = model.add_depth_head(24)
+    assert model.depth_head_window == 24 and head is model.depth_head
+    for bad in (8, -1, 20.0, True):
+        with pytest.raises(ValueError, match="depth_head_window"):
+            RePOSE(dict(model.meshes), width=8, depth_head=True, depth_head_window=bad)
+
+
 def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
     """repose-warp train-depth on a tiny checkpoint: writes depth.pt / depth.json / depth_loss.png; the
     checkpoint loads (weights_only) with its head and chosen gain, exports and loads as a shipped model, starts
@@ -159,12 +194,14 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
     ckpt = train_tiny_checkpoint(tmp_path / "run")
     out = tmp_path / "depth"
     argv = ["--model", str(ckpt), "--data", str(LINEMOD), "--samples", "8", "--validation-samples", "8",
-            "--epochs", "1", "--batch-size", "4", "--device", TEST_DEVICE, "--out", str(out)]
+            "--epochs", "1", "--batch-size", "4", "--window", "48", "--device", TEST_DEVICE, "--out", str(out)]
     assert D.main(argv) == 0
     record = json.loads((out / "depth.json").read_text())
     assert record["objects"] == ["ape"] and record["gain"] in D.GAIN_CHOICES and (out / "depth_loss.png").stat().st_size
+    assert record["window"] == 48
     model = pretrained.load(str(out / "depth.pt"), TEST_DEVICE, str(LINEMOD))
     assert model.depth_head is not None and float(model.depth_head.gain) == record["gain"]
+    assert model.depth_head_window == 48
     assert float(model.depth_head.std.min()) > 0 and not torch.equal(model.depth_head.mean,
                                                                       torch.zeros_like(model.depth_head.mean))
     base = pretrained.load(str(ckpt), TEST_DEVICE, str(LINEMOD))
@@ -174,6 +211,7 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
     assert entry["architecture"]["depth_head"] is True and entry["training"]["depth_head"]["gain"] == record["gain"]
     shipped = pretrained.load("tinydepth", TEST_DEVICE, str(LINEMOD), folder=str(tmp_path / "shipped"))
     assert shipped.depth_head is not None and float(shipped.depth_head.gain) == record["gain"]
+    assert shipped.depth_head_window == 48
     with pytest.raises(FileExistsError, match="depth.pt"):
         D.main(argv)
     refit = tmp_path / "refit"  # --gain-only keeps the head's weights and chooses its gain again
@@ -190,6 +228,9 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
         D.main(["--model", str(ckpt), "--gain-only", "--data", str(LINEMOD), "--out", str(tmp_path / "none")])
     with pytest.raises(SystemExit):
         D.main(argv[:-1] + [str(tmp_path / "other"), "--seed", "5000"])
+    for bad in (["--window", "8"], ["--window", "32", "--gain-only"]):
+        with pytest.raises(SystemExit):
+            D.main(["--model", str(out / "depth.pt"), "--data", str(LINEMOD), "--out", str(tmp_path / "w")] + bad)
     from repose_warp import training as T
 
     cfg = dict(objects=["ape"], data=str(LINEMOD), steps=1, feature_steps=1, batch_size=2, crop=64, image_scale=0.5,

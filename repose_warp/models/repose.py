@@ -24,6 +24,13 @@ MASK_MODES = ("soft", "hard", "none")
 TEXTURE_INITS = ("coordinates", "colors")
 
 
+def _check_window(window) -> int:
+    """``window`` as an int: 0 (the whole crop) or a side of 16 pixels or more."""
+    if isinstance(window, bool) or not isinstance(window, int) or (window != 0 and window < 16):
+        raise ValueError(f"depth_head_window: expected 0 (the whole crop) or an int >= 16 pixels, got {window!r}")
+    return window
+
+
 def initial_texture(mesh: Mesh, texture_init: str) -> torch.Tensor:
     """(N, 3) float32 starting texture of ``mesh`` for ``texture_init`` (a key of :data:`TEXTURE_INITS`), in
     [-0.5, 0.5]: normalised coordinates or vertex colours (grey where the mesh has none), minus 0.5."""
@@ -98,6 +105,11 @@ class RePOSE(nn.Module):
             reaches with a perfect U-Net"); without them ``interior`` did on the models trained so far.
         depth_head: give the model a :class:`~repose_warp.models.depth_head.DepthHead` (None by default; see
             :meth:`add_depth_head`).
+        depth_head_window: the side in pixels of the square part of each crop the head reads, centred on the
+            refined pose's projected origin and kept inside the crop (0, the default: the whole crop; a window
+            as large as the crop or larger also reads the whole crop). A large crop with a small object (the
+            GPU model's 256 px) holds the object in a smaller window at full resolution, at a fraction of the
+            head's memory and time.
 
     **Step gains.** ``step_gain`` (a buffer, (objects, iterations, 6), ones by default: the LM's pose as it is) holds
     per object, iteration count (row ``k - 1`` for ``k`` iterations; counts beyond the model's use its last row) and
@@ -126,7 +138,8 @@ class RePOSE(nn.Module):
     """
 
     def __init__(self, meshes: dict[str, Mesh], channels: int = 3, iterations: int = 5, width: int = 64,
-                 amp: bool = False, texture_init: str = "colors", depth_head: bool = False, **refine_options):
+                 amp: bool = False, texture_init: str = "colors", depth_head: bool = False,
+                 depth_head_window: int = 0, **refine_options):
         super().__init__()
         if not meshes:
             raise ValueError("meshes: at least one object is needed")
@@ -162,12 +175,16 @@ class RePOSE(nn.Module):
         self._gain_rows = {}  # (names, device) -> rows of step_gain
         self.depth_head = None
         self.depth_head_enabled = True
+        self.depth_head_window = _check_window(depth_head_window)
         if depth_head:
             self.add_depth_head()
 
-    def add_depth_head(self) -> DepthHead:
+    def add_depth_head(self, window: int | None = None) -> DepthHead:
         """Give the model a fresh (untrained, gain 0: it moves nothing) :class:`DepthHead` on the model's device,
-        replacing any it had; returns it."""
+        replacing any it had, reading a ``window`` x ``window`` part of each crop (None: the model's
+        ``depth_head_window`` as it is; see the class's arguments); returns it."""
+        if window is not None:
+            self.depth_head_window = _check_window(window)
         device = self.step_gain.device
         self.depth_head = DepthHead(input_channels(self.channels)).to(device)
         return self.depth_head
@@ -242,6 +259,8 @@ class RePOSE(nn.Module):
                 "refine_options": dict(self.refine_options)}
         if self.depth_head is not None:
             arch["depth_head"] = True
+            if self.depth_head_window:
+                arch["depth_head_window"] = self.depth_head_window
         return arch
 
     def load_encoder_weights(self, source) -> list:
@@ -500,16 +519,30 @@ class RePOSE(nn.Module):
 
     def depth_head_inputs(self, out: RePOSEOutput, images: torch.Tensor, names: list[str],
                           K: torch.Tensor) -> torch.Tensor:
-        """(B, 2d+5, H, W) float32 unstandardised inputs of the depth head at ``out.poses`` (see
+        """(B, 2d+5, S, S) float32 unstandardised inputs of the depth head at ``out.poses`` (see
         :func:`.depth_head.depth_head_inputs`): F_inp, the textures rendered at those poses with intrinsics ``K``
         (B,3,3), the mask head's probability, the render's silhouette and the crops ``images`` (B,3,H,W);
-        detached. What :meth:`forward` feeds the head, and what ``repose-warp train-depth`` trains it on."""
+        detached. ``S`` x ``S``: the whole H x W crop, or the ``depth_head_window`` centred on each refined
+        pose's projected origin (kept inside the crop; rendered directly at the window's intrinsics) when the
+        window is smaller than both sides. What :meth:`forward` feeds the head, and what ``repose-warp
+        train-depth`` trains it on."""
+        from .. import geometry as G
         from ..render import render
 
         B, H, W, _ = out.feature_map.shape
         if images.shape != (B, 3, H, W):
             raise ValueError(f"images: expected ({B}, 3, {H}, {W}) for the depth head, got {tuple(images.shape)}")
+        fmap, logits, size = out.feature_map, out.mask_logits, (H, W)
+        S = self.depth_head_window
+        if 0 < S < min(H, W):
+            with torch.no_grad():
+                offset = G.window_offsets(out.poses.detach().double(), K.double(), S, H, W)
+                rows = torch.arange(B, device=fmap.device)
+                fmap, logits = (G.gather_windows(t, rows, offset, S) for t in (fmap, logits))
+                images = G.gather_windows(images.permute(0, 2, 3, 1), rows, offset, S).permute(0, 3, 1, 2)
+                K = G.crop_intrinsics(K.double(), offset.double())
+            size = (S, S)
         with torch.no_grad():
             rr = render([self.meshes[n] for n in names], out.vertex_features, out.poses.detach().float(),
-                        K.float(), (H, W), validate=False)
-        return depth_head_inputs(out.feature_map, rr.features, out.mask_logits, rr.mask, images)
+                        K.float(), size, validate=False)
+        return depth_head_inputs(fmap, rr.features, logits, rr.mask, images)

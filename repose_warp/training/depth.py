@@ -11,9 +11,9 @@ a head that does not help gets gain 0 and moves nothing.
 Seeds: training ``--seed`` (7000 by default), validation 6000; never the evaluation's 5000, the calibration's
 3000 or the training streams' 0 and 1000.
 
-Memory: ``samples x objects x (2 d + 5) x crop^2 x 2`` bytes of inputs, held once (6400 samples of 4 objects
-of the CPU model: 5.2 GB; 12 800 of each took more than this project's 24 GB before the inputs were filled in
-place instead of concatenated).
+Memory: ``samples x objects x (2 d + 5) x S^2 x 2`` bytes of inputs, held once, ``S`` the crop or the head's
+window (``--window``; 6400 samples of 4 objects of the CPU model's 96 px crops: 5.2 GB; 12 800 of each took more
+than this project's 24 GB before the inputs were filled in place instead of concatenated).
 """
 
 from __future__ import annotations
@@ -185,11 +185,12 @@ def validate_gain(model, val: dict) -> dict:
 
 def train_depth_head(model, objects=None, samples: int = 6400, validation_samples: int = 256, epochs: int = 10,
                      seed: int = 7000, preset: str = "lm", batch_size: int = 64, lr: float = 2e-3,
-                     progress: bool = True, background: str = "") -> dict:
+                     progress: bool = True, background: str = "", window: int | None = None) -> dict:
     """Give ``model`` (a :class:`~repose_warp.models.RePOSE`) a new depth head trained on ``samples`` samples of
     each of ``objects`` (default: all the model's), with its gain chosen on ``validation_samples`` each (seed
     :data:`VALIDATION_SEED`); ``background``: an image file whose crops go behind the objects (as in the model's
-    training). The rest of the model is not changed; it is left in eval mode. Returns the record
+    training); ``window``: the side of the part of each crop the head reads (0: the whole crop; None: the model's
+    ``depth_head_window``). The rest of the model is not changed; it is left in eval mode. Returns the record
     of the run (losses, the validation table, the chosen gain, correlations), as written into the checkpoint."""
     from .report import Progress
 
@@ -200,6 +201,8 @@ def train_depth_head(model, objects=None, samples: int = 6400, validation_sample
         raise ValueError("samples, validation_samples, epochs, batch_size: expected >= 1")
     objects = list(objects or model.object_names)
     model._check_names(objects)
+    if window is not None:  # the inputs are collected at the new head's window
+        model.add_depth_head(window)
     model.eval()
     t0 = time.time()
     per_batch = 16
@@ -221,6 +224,7 @@ def train_depth_head(model, objects=None, samples: int = 6400, validation_sample
         bar.close()
     fit_s = time.time() - t0 - collect_s
     record = {"objects": objects, "preset": preset, "background": background, "samples_per_object": samples,
+              "window": model.depth_head_window,
               "seed": seed, "validation_samples_per_object": validation_samples, "validation_seed": VALIDATION_SEED,
               "epochs": epochs, "batch_size": batch_size, "lr": lr, **validate_gain(model, val),
               "collect_s": round(collect_s, 1), "fit_s": round(fit_s, 1), "losses": [round(v, 5) for v in losses]}
@@ -250,6 +254,10 @@ def main(argv=None) -> int:
                     help="error preset of the samples (default: the one the model was trained on)")
     ap.add_argument("--background", default="", help="an image whose crops go behind the objects, as in the "
                                                      "model's training (e.g. a real frame; default: none)")
+    ap.add_argument("--window", type=int, default=None,
+                    help="side in pixels of the part of each crop the head reads, centred on the refined pose "
+                         "(0: the whole crop; default: the model's, 0 for a model without a head); e.g. 160 for "
+                         "the 256 px crops of linemod4_h100, whose objects span up to about 180 px")
     ap.add_argument("--gain-only", action="store_true",
                     help="keep the model's trained depth head and only choose its gain again on the validation "
                          "samples (e.g. after the gains to choose from changed)")
@@ -264,6 +272,10 @@ def main(argv=None) -> int:
         ap.error(f"--seed {args.seed}: reserved for other sample streams {RESERVED_SEEDS}")
     if min(args.samples, args.validation_samples, args.epochs, args.batch_size) < 1:
         ap.error("--samples, --validation-samples, --epochs and --batch-size: expected >= 1")
+    if args.window is not None and args.window != 0 and args.window < 16:
+        ap.error(f"--window {args.window}: expected 0 (the whole crop) or a side of 16 pixels or more")
+    if args.window is not None and args.gain_only:
+        ap.error("--window: --gain-only keeps the trained head, which reads the window it was trained on")
     paths = {k: os.path.join(args.out, f) for k, f in
              (("ckpt", "depth.pt"), ("json", "depth.json"), ("png", "depth_loss.png"))}
     existing = [p for p in paths.values() if os.path.exists(p)]
@@ -298,7 +310,8 @@ def main(argv=None) -> int:
                   "validation_samples_per_object": args.validation_samples, **validate_gain(model, val)}
     else:
         record = train_depth_head(model, objects, args.samples, args.validation_samples, args.epochs, args.seed,
-                                  preset, args.batch_size, args.lr, background=args.background)
+                                  preset, args.batch_size, args.lr, background=args.background,
+                                  window=args.window)
         record["source"] = args.model
     os.makedirs(args.out, exist_ok=True)
     save_checkpoint({"model": {k: v.cpu() for k, v in model.state_dict().items()},
