@@ -272,8 +272,13 @@ def main(argv=None) -> int:
         ap.error(f"--seed {args.seed}: reserved for other sample streams {RESERVED_SEEDS}")
     if min(args.samples, args.validation_samples, args.epochs, args.batch_size) < 1:
         ap.error("--samples, --validation-samples, --epochs and --batch-size: expected >= 1")
-    if args.window is not None and args.window != 0 and args.window < 16:
-        ap.error(f"--window {args.window}: expected 0 (the whole crop) or a side of 16 pixels or more")
+    if args.window is not None:
+        from ..models.repose import _check_window
+
+        try:
+            _check_window(args.window)
+        except ValueError as exc:
+            ap.error(f"--window {args.window}: {exc}")
     if args.window is not None and args.gain_only:
         ap.error("--window: --gain-only keeps the trained head, which reads the window it was trained on")
     paths = {k: os.path.join(args.out, f) for k, f in
