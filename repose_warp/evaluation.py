@@ -125,6 +125,7 @@ def evaluate_model(model, objects, presets=("lm", "lmo"), samples: int = 200, it
         for name in objects:
             gen = _generator(model.meshes, name, preset, seed, crop, background, device, image_scale)
             acc = {k: ([], [], [], [], []) for k in iterations}
+            applied = {k: [] for k in iterations}  # where a depth head ran: whether it was followed
             done, index = 0, 0
             while done < samples:
                 n = min(batch_size, samples - done)
@@ -144,10 +145,15 @@ def evaluate_model(model, objects, presets=("lm", "lmo"), samples: int = 200, it
                     e, r, t = _errors(model.meshes, batch, res.lm_poses if features == "truth" else res.poses)
                     for lst, v in zip(acc[k], (e, r, t, batch.diameters.cpu(), clock.ms)):
                         lst.append(v)
+                    if getattr(res, "depth_applied", None) is not None:
+                        applied[k].append(res.depth_applied.cpu())
                 index, done = index + 1, done + n
                 if bar:
                     bar.update(preset=preset, object=name)
             out[preset][name] = {k: _summarise(*acc[k]) for k in iterations}
+            for k in iterations:
+                if applied[k]:
+                    out[preset][name][k]["depth_head_acts"] = float(torch.cat(applied[k]).double().mean())
     if bar:
         bar.close()
     return out
@@ -239,6 +245,11 @@ def write_report(results: dict, folder: str, meta: dict) -> list[str]:
                                                    for k in ks) + " |",
                   "| ms per batch | " + " | ".join(f"{_mean([r[k] for r in per_object.values()], 'ms_per_batch'):.1f}"
                                                    for k in ks) + " |", ""]
+        acts = {name: r[final]["depth_head_acts"] for name, r in per_object.items() if "depth_head_acts" in r[final]}
+        if acts:
+            lines += [f"Depth head at {final} iterations, followed for (agreement of predicted mask and render at "
+                      "least its `min_agreement`): " + ", ".join(f"{n} {100 * a:.1f}%" for n, a in acts.items())
+                      + " of the samples.", ""]
     for preset, per_object in results.get("rgb", {}).items():
         lines += [f"## RGB ablation, {preset} (vertex colours against the raw image, no learning)", "",
                   "| object | ADD(-S)@0.1d | mean ADD(-S) mm |", "| --- | --- | --- |"]

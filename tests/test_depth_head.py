@@ -8,8 +8,8 @@ import torch
 from repose_warp import geometry as G
 from repose_warp import pretrained
 from repose_warp.models import RePOSE
-from repose_warp.models.depth_head import (DepthHead, depth_head_inputs, depth_target, input_channels,
-                                           move_along_ray)
+from repose_warp.models.depth_head import (DepthHead, agreement, depth_head_inputs, depth_target,
+                                           input_channels, move_along_ray)
 from repose_warp.training import depth as D
 
 from conftest import LINEMOD, TEST_DEVICE, ellipsoid_mesh, train_tiny_checkpoint
@@ -95,6 +95,48 @@ def test_choose_gain_follows_what_helps():
     assert gain == 0.0 and table[0.0]["blob"] > table[1.0]["blob"]
 
 
+def test_agreement_is_the_soft_iou_of_mask_and_render():
+    """agreement against a float64 loop over the pixels of each sample: sum(p s) / sum(p + s - p s) of the mask
+    probability and silhouette channels; 1 for a mask equal to the silhouette, 0 for disjoint ones and for two
+    empty ones; inputs of the wrong shape are refused."""
+    gen = torch.Generator().manual_seed(4)
+    x = torch.rand(3, 11, 9, 7, generator=gen)
+    x[:, 7] = (x[:, 7] > 0.6).float()  # a silhouette is 0 / 1
+    x[2, 6] = 0.0
+    x[2, 7] = 0.0  # both empty
+    got = agreement(x)
+    for b in range(2):
+        both = union = 0.0
+        for i in range(9):
+            for j in range(7):
+                p, s_ = float(x[b, 6, i, j]), float(x[b, 7, i, j])
+                both += p * s_
+                union += p + s_ - p * s_
+        assert abs(float(got[b]) - both / union) < 1e-6
+    assert float(got[2]) == 0.0
+    same = x[:1].clone()
+    same[:, 6] = same[:, 7]
+    disjoint = same.clone()
+    disjoint[:, 6] = 1 - same[:, 7]
+    assert abs(float(agreement(same)[0]) - 1.0) < 1e-6 and float(agreement(disjoint)[0]) == 0.0
+    for bad in (torch.rand(2, 10, 4, 4), torch.rand(2, 4, 4, 4), torch.rand(11, 4, 4)):
+        with pytest.raises(ValueError, match="agreement"):
+            agreement(bad)
+
+
+def test_min_agreement_is_a_low_quantile_of_the_validation_agreement():
+    """choose_min_agreement: the validation agreement's quantile rounded down to 0.05; 0 for quantile 0;
+    quantiles outside [0, 1) are refused."""
+    val = {"agreement": torch.linspace(0.5, 1.0, 101)}  # 2 % quantile 0.51, 10 %: 0.55, 50 %: 0.75
+    assert D.choose_min_agreement(val, 0.02) == 0.5
+    assert D.choose_min_agreement(val, 0.1) == 0.55
+    assert D.choose_min_agreement(val, 0.5) == 0.75
+    assert D.choose_min_agreement(val, 0.0) == 0.0
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="quantile"):
+            D.choose_min_agreement(val, bad)
+
+
 def _model_with_head(gain=0.7):
     torch.manual_seed(0)
     dev = torch.device(TEST_DEVICE)
@@ -129,6 +171,23 @@ def test_model_with_a_depth_head_moves_its_poses_along_their_rays():
     torch.testing.assert_close(out.depth_percent, model.depth_head(x))
     assert float(out.depth_percent.abs().min()) > 0.1  # the head moved something
     torch.testing.assert_close(out.poses, move_along_ray(plain.poses, 0.7 * out.depth_percent))
+    torch.testing.assert_close(agreement(x), agreement(model.depth_head_inputs(plain, images, names, K)))
+    assert out.depth_applied.tolist() == [True, True] and float(agreement(x).min()) > 0
+    low, high = sorted(range(2), key=lambda i: float(agreement(x)[i]))
+    assert float(agreement(x)[high] - agreement(x)[low]) > 1e-5  # the two samples' renders agree differently
+    model.depth_head.min_agreement.fill_(float(agreement(x).mean()))  # between the two: one abstains
+    with torch.no_grad():
+        gated = model(images, names, poses, K)
+    assert not bool(gated.depth_applied[low]) and bool(gated.depth_applied[high])
+    torch.testing.assert_close(gated.poses[low], plain.poses[low])  # it keeps the pose before the head
+    torch.testing.assert_close(gated.poses[high], out.poses[high])
+    torch.testing.assert_close(gated.depth_percent, out.depth_percent)  # the prediction is still reported
+    model.depth_head.min_agreement.fill_(1.0)  # no input agrees that well: every pose stays
+    with torch.no_grad():
+        none = model(images, names, poses, K)
+    assert not bool(none.depth_applied.any())
+    torch.testing.assert_close(none.poses, plain.poses)
+    model.depth_head.min_agreement.fill_(0.0)
     torch.testing.assert_close(frames.poses, out.poses)
     torch.testing.assert_close(frames.depth_percent, out.depth_percent)
     model.train()  # in training mode the head stays out (and its batch-norm statistics unchanged)
@@ -147,6 +206,12 @@ def test_model_with_a_depth_head_moves_its_poses_along_their_rays():
     again = RePOSE(dict(model.meshes), channels=3, iterations=2, width=8, depth_head=True)
     again.load_state_dict(state)
     assert float(again.depth_head.gain) == 0.0
+    again.depth_head.min_agreement.fill_(0.5)  # a head saved before min_agreement existed acts everywhere
+    older = {k: v for k, v in state.items() if k != "depth_head.min_agreement"}
+    again.load_state_dict(older)
+    assert float(again.depth_head.min_agreement) == 0.0 and "depth_head.min_agreement" in state
+    with pytest.raises(RuntimeError, match="gain"):  # other buffers are still required
+        again.load_state_dict({k: v for k, v in state.items() if k != "depth_head.gain"})
     with pytest.raises(ValueError, match="images"):
         model._apply_depth_head(out, images[:, :, :16], names, K)
 
@@ -202,8 +267,26 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
     model = pretrained.load(str(out / "depth.pt"), TEST_DEVICE, str(LINEMOD))
     assert model.depth_head is not None and float(model.depth_head.gain) == record["gain"]
     assert model.depth_head_window == 48
+    assert record["agreement_quantile"] == D.AGREEMENT_QUANTILE and 0 <= record["min_agreement"] < 1
+    assert float(model.depth_head.min_agreement) == pytest.approx(record["min_agreement"], abs=1e-3)  # float16
     assert float(model.depth_head.std.min()) > 0 and not torch.equal(model.depth_head.mean,
                                                                       torch.zeros_like(model.depth_head.mean))
+    from repose_warp.evaluation import evaluate_model, write_report
+
+    args = dict(objects=["ape"], presets=("lm",), samples=4, iterations=(0, 2), crop=64, batch_size=4,
+                image_scale=0.5, progress=False)
+    scored = evaluate_model(model, **args)["lm"]["ape"]  # eval reports how often the head was followed
+    assert "depth_head_acts" not in scored[0] and 0.0 <= scored[2]["depth_head_acts"] <= 1.0
+    model.depth_head.min_agreement.fill_(1.0)  # nothing agrees that well: the poses before the head
+    abstains = evaluate_model(model, **args)["lm"]["ape"][2]
+    model.depth_head_enabled = False
+    before = evaluate_model(model, **args)["lm"]["ape"][2]
+    model.depth_head_enabled = True
+    model.depth_head.min_agreement.fill_(record["min_agreement"])
+    assert abstains["depth_head_acts"] == 0.0 and "depth_head_acts" not in before
+    assert abstains["mean_add_mm"] == pytest.approx(before["mean_add_mm"], rel=1e-9)
+    write_report({"learned": {"lm": {"ape": scored}}}, str(tmp_path / "report"), {"model": "tiny"})
+    assert "Depth head at 2 iterations, followed for" in (tmp_path / "report" / "eval.md").read_text()
     base = pretrained.load(str(ckpt), TEST_DEVICE, str(LINEMOD))
     for k, v in base.state_dict().items():  # the rest of the model is the checkpoint's
         assert torch.equal(v, model.state_dict()[k]), k
@@ -228,7 +311,7 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
         D.main(["--model", str(ckpt), "--gain-only", "--data", str(LINEMOD), "--out", str(tmp_path / "none")])
     with pytest.raises(SystemExit):
         D.main(argv[:-1] + [str(tmp_path / "other"), "--seed", "5000"])
-    for bad in (["--window", "8"], ["--window", "32", "--gain-only"]):
+    for bad in (["--window", "8"], ["--window", "32", "--gain-only"], ["--agreement-quantile", "1"]):
         with pytest.raises(SystemExit):
             D.main(["--model", str(out / "depth.pt"), "--data", str(LINEMOD), "--out", str(tmp_path / "w")] + bad)
     from repose_warp import training as T

@@ -12,7 +12,12 @@ CNN as a part of the model:
 * the pose moves along its ray by ``gain * p`` (:func:`move_along_ray`): its translation is scaled by
   ``exp(gain * p / 100)``, so the object's image position is kept and only its distance changes. ``gain`` (a
   buffer) is chosen on validation samples when the head is trained (:mod:`repose_warp.training.depth`); 0
-  switches the head off.
+  switches the head off;
+* only where its inputs look like those it was trained on: the :func:`agreement` of the mask head's
+  probability and the render's silhouette (their soft IoU) must be at least ``min_agreement`` (a buffer, set
+  from the validation samples when the head is trained; 0: everywhere). A pose far from the truth, or an object
+  mostly hidden, renders a silhouette that the predicted mask does not match, and there the head's prediction
+  lowered the accuracy (BENCHMARKS.md, "The depth head abstains where mask and render disagree").
 
 The head is trained on its own, with the rest of the model fixed (``repose-warp train-depth``).
 """
@@ -22,7 +27,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["DepthHead", "depth_head_inputs", "depth_target", "move_along_ray", "input_channels"]
+__all__ = ["DepthHead", "depth_head_inputs", "depth_target", "move_along_ray", "input_channels",
+           "agreement"]
 
 
 def input_channels(feature_channels: int) -> int:
@@ -63,6 +69,18 @@ def depth_head_inputs(feature_map: torch.Tensor, rendered: torch.Tensor, mask_lo
                       images.float()], 1).detach()
 
 
+def agreement(x: torch.Tensor) -> torch.Tensor:
+    """(B,) float32 soft IoU, in [0, 1], of the mask head's probability and the render's silhouette in the head's
+    unstandardised inputs ``x`` (B, 2d+5, H, W) (:func:`depth_head_inputs`, channels 2d and 2d+1):
+    ``sum(p s) / sum(p + s - p s)``; 0 where both are empty."""
+    if x.ndim != 4 or x.shape[1] < 5 or (x.shape[1] - 5) % 2:
+        raise ValueError(f"agreement: expected (B, 2d+5, H, W) depth head inputs, got {tuple(x.shape)}")
+    c = x.shape[1] - 5
+    p, s = x[:, c].float(), x[:, c + 1].float()
+    both = (p * s).sum((1, 2))
+    return both / (p.sum((1, 2)) + s.sum((1, 2)) - both).clamp_min(1e-6)
+
+
 def _block(i: int, o: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(i, o, 3, 2, 1), nn.BatchNorm2d(o), nn.ReLU(),
                          nn.Conv2d(o, o, 3, 1, 1), nn.BatchNorm2d(o), nn.ReLU())
@@ -73,7 +91,9 @@ class DepthHead(nn.Module):
     (B, C, H, W) unstandardised inputs (:func:`depth_head_inputs`) -> (B,) predicted depth correction, percent.
 
     Buffers: ``mean`` / ``std`` (C,) the input standardisation (0 / 1 until fitted), ``gain`` () how far
-    :meth:`RePOSE.forward <repose_warp.models.RePOSE.forward>` follows the prediction (0: not at all)."""
+    :meth:`RePOSE.forward <repose_warp.models.RePOSE.forward>` follows the prediction (0: not at all),
+    ``min_agreement`` () the least :func:`agreement` of the inputs for which the prediction is followed (0: all
+    inputs; a state dict saved before this buffer existed loads with 0, which is how such a head acted)."""
 
     def __init__(self, channels: int):
         super().__init__()
@@ -83,6 +103,18 @@ class DepthHead(nn.Module):
         self.register_buffer("mean", torch.zeros(channels))
         self.register_buffer("std", torch.ones(channels))
         self.register_buffer("gain", torch.tensor(0.0))
+        self.register_buffer("min_agreement", torch.tensor(0.0))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        key = prefix + "min_agreement"
+        if key not in state_dict and prefix + "gain" in state_dict:  # saved before the buffer existed
+            state_dict[key] = torch.zeros((), dtype=state_dict[prefix + "gain"].dtype)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def acts(self, x: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: whether the prediction is followed for the unstandardised inputs ``x`` (B, C, H, W), whose
+        :func:`agreement` must be at least ``min_agreement``."""
+        return agreement(x) >= self.min_agreement
 
     def standardise(self, x: torch.Tensor) -> torch.Tensor:
         return (x.float() - self.mean[:, None, None]) / self.std[:, None, None]

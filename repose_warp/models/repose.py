@@ -55,8 +55,9 @@ class RePOSEOutput:
     history (iterations+1,B,4,4) the LM's iterates; feature_map (B,H,W,d) F_inp; mask_logits (B,H,W)
     of the mask head (> 0: the object); target_mask (B,H,W) bool, the LM's target mask ("hard" mode; None
     otherwise); vertex_features: list of B (N_b, d) textures used; damping (B,); refine: the RefineResult;
-    depth_percent (B,) the depth head's prediction (percent, see :mod:`.depth_head`) and poses_before_depth
-    (B,4,4) the poses it moved (both None where no depth head ran)."""
+    depth_percent (B,) the depth head's prediction (percent, see :mod:`.depth_head`), depth_applied (B,) bool
+    whether it was followed (the inputs' agreement at least the head's ``min_agreement``) and
+    poses_before_depth (B,4,4) the poses before it (all None where no depth head ran)."""
 
     poses: torch.Tensor
     history: torch.Tensor
@@ -70,6 +71,7 @@ class RePOSEOutput:
     crop_K: torch.Tensor | None = None  # (B,3,3) intrinsics of the crops refined (refine_frames only)
     crop_offsets: torch.Tensor | None = None  # (B,2) int64 (x0, y0) of each crop in its frame (refine_frames only)
     depth_percent: torch.Tensor | None = None
+    depth_applied: torch.Tensor | None = None
     poses_before_depth: torch.Tensor | None = None
 
 
@@ -130,7 +132,8 @@ class RePOSE(nn.Module):
     **Depth head.** A model with a ``depth_head`` (:mod:`.depth_head`, trained by ``repose-warp train-depth``)
     moves its refined poses along their viewing rays by the head's gain times its predicted depth correction,
     read from F_inp, the mask head, the RGB crop and the textures rendered at the refined pose (one more render
-    per call). It runs in :meth:`forward` and :meth:`refine_frames` (which have the images) in eval mode, after
+    per call), where the predicted mask and that render agree (:func:`.depth_head.agreement`, at least the head's
+    ``min_agreement``; elsewhere the pose stays). It runs in :meth:`forward` and :meth:`refine_frames` (which have the images) in eval mode, after
     one or more iterations, while ``depth_head_enabled`` is True (an attribute; ``repose-warp eval
     --no-depth-head`` clears it); not in training mode (it is trained on its own, after the rest of the model,
     and its batch-norm statistics stay those it was trained with) and not in :meth:`refine_features` called on
@@ -435,6 +438,7 @@ class RePOSE(nn.Module):
             out.poses = torch.where(keep, poses_init, out.poses)
             if out.depth_percent is not None:
                 out.depth_percent = torch.where(bad_index, torch.zeros_like(out.depth_percent), out.depth_percent)
+                out.depth_applied = out.depth_applied & ~bad_index
             out.lm_poses = torch.where(keep, poses_init, out.lm_poses)
         out.crop_K, out.crop_offsets = K_c, offset
         return out
@@ -511,10 +515,11 @@ class RePOSE(nn.Module):
         refined, ``K`` (B,3,3) their intrinsics."""
         if not self._depth_head_runs(out):
             return out
-        percent = self.depth_head(self.depth_head_inputs(out, images, names, K))
+        x = self.depth_head_inputs(out, images, names, K)
+        percent, acts = self.depth_head(x), self.depth_head.acts(x)
         out.poses_before_depth = out.poses
-        out.poses = move_along_ray(out.poses, self.depth_head.gain * percent)
-        out.depth_percent = percent
+        out.poses = move_along_ray(out.poses, self.depth_head.gain * torch.where(acts, percent, 0.0))
+        out.depth_percent, out.depth_applied = percent, acts
         return out
 
     def depth_head_inputs(self, out: RePOSEOutput, images: torch.Tensor, names: list[str],

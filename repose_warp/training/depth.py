@@ -6,7 +6,10 @@ fitted, no depth head); the head's inputs at each refined pose and the depth cor
 epochs). The head trains on them with a smooth L1 loss and a one-cycle schedule, with flips and quarter turns
 of all channels together as augmentation (they keep the scale the target measures). Its gain (how far the
 poses follow it, :data:`GAIN_CHOICES`) is then chosen by ADD(-S)@0.1d on validation samples of another seed;
-a head that does not help gets gain 0 and moves nothing.
+a head that does not help gets gain 0 and moves nothing. Before that, its ``min_agreement`` is set to the
+validation samples' :data:`AGREEMENT_QUANTILE` quantile of :func:`~repose_warp.models.depth_head.agreement`
+(mask against render, :func:`choose_min_agreement`): the head abstains where its inputs are unlike nearly all of
+those it saw.
 
 Seeds: training ``--seed`` (7000 by default), validation 6000; never the evaluation's 5000, the calibration's
 3000 or the training streams' 0 and 1000.
@@ -29,15 +32,16 @@ from torch import nn
 
 from .. import metrics as M
 from ..files import atomic_write_bytes
-from ..models.depth_head import depth_target, move_along_ray
+from ..models.depth_head import agreement, depth_target, move_along_ray
 from .checkpoint import load_checkpoint, save_checkpoint
 
 logger = logging.getLogger("repose_warp.train")
 
-__all__ = ["collect", "fit_head", "choose_gain", "validate_gain", "train_depth_head", "main", "GAIN_CHOICES",
+__all__ = ["collect", "fit_head", "choose_gain", "choose_min_agreement", "validate_gain", "train_depth_head", "main", "GAIN_CHOICES",
            "VALIDATION_SEED"]
 
 GAIN_CHOICES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
+AGREEMENT_QUANTILE = 0.02  # the head abstains below this quantile of its validation samples' agreement
 VALIDATION_SEED = 6000
 RESERVED_SEEDS = (0, 1000, 3000, 5000, VALIDATION_SEED)
 
@@ -47,16 +51,16 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
             backgrounds=()) -> dict:
     """Refine ``samples`` samples of each of ``objects`` (``preset``, seed ``seed``, the model's crop and camera
     scale, ``backgrounds`` (images, as in training) behind them) with ``model`` (its depth head off) and return
-    ``x`` (N, C, H, W) float16 the head's inputs (unstandardised, on the host), ``y`` (N,) float32 the depth
-    correction needed (percent), ``refined`` / ``truth`` (N,4,4) float64 poses, ``names`` (N object names) and
-    ``diameters`` (N,) metres."""
+    ``x`` (N, C, H, W) float16 the head's inputs (unstandardised, on the host), ``agreement`` (N,) float32 their
+    :func:`~repose_warp.models.depth_head.agreement`, ``y`` (N,) float32 the depth correction needed (percent),
+    ``refined`` / ``truth`` (N,4,4) float64 poses, ``names`` (N object names) and ``diameters`` (N,) metres."""
     from ..data.linemod import LINEMOD_SYMMETRIC
     from ..data.synthetic import SyntheticGenerator
 
     device = next(model.parameters()).device
     enabled, model.depth_head_enabled = model.depth_head_enabled, False
     x, at = None, 0  # the inputs are the run's largest tensor: filled in place, never concatenated (2x memory)
-    refined, truth, names, diameters = [], [], [], []
+    refined, truth, names, diameters, agree = [], [], [], [], []
     try:
         for name in objects:
             gen = SyntheticGenerator({name: model.meshes[name]}, preset, list(backgrounds), LINEMOD_SYMMETRIC,
@@ -66,7 +70,9 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
                 n = min(batch_size, samples - done)
                 b = gen.batch(index, n)
                 out = model(b.images, b.names, b.poses_init, b.K, validate=False)
-                xb = model.depth_head_inputs(out, b.images, b.names, b.K).half().cpu()
+                xb = model.depth_head_inputs(out, b.images, b.names, b.K)
+                agree.append(agreement(xb).cpu())
+                xb = xb.half().cpu()
                 if x is None:
                     x = torch.empty((len(objects) * samples, *xb.shape[1:]), dtype=torch.float16)
                 x[at:at + n] = xb
@@ -81,7 +87,7 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
     finally:
         model.depth_head_enabled = enabled
     refined, truth = torch.cat(refined), torch.cat(truth)
-    return {"x": x, "y": depth_target(refined, truth), "refined": refined, "truth": truth,
+    return {"x": x, "agreement": torch.cat(agree), "y": depth_target(refined, truth), "refined": refined, "truth": truth,
             "names": names, "diameters": torch.cat(diameters)}
 
 
@@ -169,28 +175,48 @@ def choose_gain(data: dict, percent: torch.Tensor, meshes: dict) -> tuple[float,
     return best, table
 
 
-def validate_gain(model, val: dict) -> dict:
-    """Set the gain of ``model``'s depth head by :func:`choose_gain` on validation samples ``val`` (from
-    :func:`collect`); returns ``{"gain", "validation_correlation", "validation_add_0.1d": {gain: {object:
-    accuracy}}}``."""
-    percent = predict(model.depth_head, val["x"])
-    gain, table = choose_gain(val, percent, model.meshes)
-    model.depth_head.gain.fill_(gain)
+def choose_min_agreement(val: dict, quantile: float = AGREEMENT_QUANTILE) -> float:
+    """The head's ``min_agreement`` for validation samples ``val`` (from :func:`collect`): their agreement's
+    ``quantile``, rounded down to a multiple of 0.05 (0 for ``quantile`` 0: the head acts everywhere). The head
+    then acts on inputs like all but about that fraction of those of its own preset."""
+    if not 0.0 <= quantile < 1.0:
+        raise ValueError(f"quantile: expected a number in [0, 1), got {quantile!r}")
+    if quantile == 0.0:
+        return 0.0
+    q = float(torch.quantile(val["agreement"].double(), quantile))
+    return round(max(0.0, (q + 1e-9) // 0.05 * 0.05), 2)
+
+
+def validate_gain(model, val: dict, quantile: float = AGREEMENT_QUANTILE) -> dict:
+    """Set the ``min_agreement`` of ``model``'s depth head by :func:`choose_min_agreement`, then its gain by
+    :func:`choose_gain` on validation samples ``val`` (from :func:`collect`), the predictions of the samples
+    below that agreement counted as 0; returns ``{"gain", "min_agreement", "agreement_quantile",
+    "validation_acts", "validation_correlation", "validation_add_0.1d": {gain: {object: accuracy}}}``."""
+    head = model.depth_head
+    head.min_agreement.fill_(choose_min_agreement(val, quantile))
+    percent = predict(head, val["x"])
+    acts = val["agreement"] >= float(head.min_agreement)
+    gain, table = choose_gain(val, torch.where(acts, percent, 0.0), model.meshes)
+    head.gain.fill_(gain)
     corr = float(torch.corrcoef(torch.stack([percent, val["y"]]))[0, 1])
-    logger.info("depth head: validation correlation %.2f, gain %.2f; ADD(-S)@0.1d at gain 0 -> %.2f: %s", corr,
-                gain, gain, ", ".join(f"{o} {table[0.0][o]:.1%} -> {table[gain][o]:.1%}" for o in table[0.0]))
-    return {"gain": gain, "validation_correlation": round(corr, 4),
+    logger.info("depth head: validation correlation %.2f; acts where agreement >= %.2f (%.1f%% of the validation "
+                "samples); gain %.2f; ADD(-S)@0.1d at gain 0 -> %.2f: %s", corr, float(head.min_agreement),
+                100 * float(acts.double().mean()), gain, gain,
+                ", ".join(f"{o} {table[0.0][o]:.1%} -> {table[gain][o]:.1%}" for o in table[0.0]))
+    return {"gain": gain, "min_agreement": float(head.min_agreement), "agreement_quantile": quantile,
+            "validation_acts": round(float(acts.double().mean()), 4), "validation_correlation": round(corr, 4),
             "validation_add_0.1d": {str(k): {o: round(a, 4) for o, a in v.items()} for k, v in table.items()}}
 
 
 def train_depth_head(model, objects=None, samples: int = 6400, validation_samples: int = 256, epochs: int = 10,
                      seed: int = 7000, preset: str = "lm", batch_size: int = 64, lr: float = 2e-3,
-                     progress: bool = True, background: str = "", window: int | None = None) -> dict:
+                     progress: bool = True, background: str = "", window: int | None = None,
+                     agreement_quantile: float = AGREEMENT_QUANTILE) -> dict:
     """Give ``model`` (a :class:`~repose_warp.models.RePOSE`) a new depth head trained on ``samples`` samples of
     each of ``objects`` (default: all the model's), with its gain chosen on ``validation_samples`` each (seed
     :data:`VALIDATION_SEED`); ``background``: an image file whose crops go behind the objects (as in the model's
     training); ``window``: the side of the part of each crop the head reads (0: the whole crop; None: the model's
-    ``depth_head_window``). The rest of the model is not changed; it is left in eval mode. Returns the record
+    ``depth_head_window``); ``agreement_quantile``: see :func:`choose_min_agreement`. The rest of the model is not changed; it is left in eval mode. Returns the record
     of the run (losses, the validation table, the chosen gain, correlations), as written into the checkpoint."""
     from .report import Progress
 
@@ -226,7 +252,7 @@ def train_depth_head(model, objects=None, samples: int = 6400, validation_sample
     record = {"objects": objects, "preset": preset, "background": background, "samples_per_object": samples,
               "window": model.depth_head_window,
               "seed": seed, "validation_samples_per_object": validation_samples, "validation_seed": VALIDATION_SEED,
-              "epochs": epochs, "batch_size": batch_size, "lr": lr, **validate_gain(model, val),
+              "epochs": epochs, "batch_size": batch_size, "lr": lr, **validate_gain(model, val, agreement_quantile),
               "collect_s": round(collect_s, 1), "fit_s": round(fit_s, 1), "losses": [round(v, 5) for v in losses]}
     return record
 
@@ -258,9 +284,12 @@ def main(argv=None) -> int:
                     help="side in pixels of the part of each crop the head reads, centred on the refined pose "
                          "(0: the whole crop; default: the model's, 0 for a model without a head); e.g. 160 for "
                          "the 256 px crops of linemod4_h100, whose objects span up to about 180 px")
+    ap.add_argument("--agreement-quantile", type=float, default=AGREEMENT_QUANTILE,
+                    help="the head abstains for inputs whose agreement of predicted mask and render is below this "
+                         "quantile of the validation samples' (0: it acts on every input)")
     ap.add_argument("--gain-only", action="store_true",
-                    help="keep the model's trained depth head and only choose its gain again on the validation "
-                         "samples (e.g. after the gains to choose from changed)")
+                    help="keep the model's trained depth head and only choose its least agreement and gain again "
+                         "on the validation samples (e.g. after the rules for them changed)")
     ap.add_argument("--data", default="", help="LineMOD models folder (default: the data folder)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--out", required=True, help="folder for depth.pt, depth.json, depth_loss.png (created; "
@@ -272,6 +301,8 @@ def main(argv=None) -> int:
         ap.error(f"--seed {args.seed}: reserved for other sample streams {RESERVED_SEEDS}")
     if min(args.samples, args.validation_samples, args.epochs, args.batch_size) < 1:
         ap.error("--samples, --validation-samples, --epochs and --batch-size: expected >= 1")
+    if not 0.0 <= args.agreement_quantile < 1.0:
+        ap.error(f"--agreement-quantile: expected a number in [0, 1), got {args.agreement_quantile}")
     if args.window is not None:
         from ..models.repose import _check_window
 
@@ -308,15 +339,19 @@ def main(argv=None) -> int:
         if model.depth_head is None:
             ap.error(f"--gain-only: {args.model} has no depth head to choose a gain for; train one first")
         from ..images import read_image
+        from .report import Progress
 
-        val = collect(model, objects, preset, VALIDATION_SEED, args.validation_samples,
-                      backgrounds=[read_image(args.background)] if args.background else [])
+        bar = Progress(len(objects) * -(-args.validation_samples // 16))
+        val = collect(model, objects, preset, VALIDATION_SEED, args.validation_samples, 16, bar,
+                      [read_image(args.background)] if args.background else [])
+        bar.close()
         record = {**earlier, "gain_before": earlier.get("gain", float(model.depth_head.gain)),
-                  "validation_samples_per_object": args.validation_samples, **validate_gain(model, val)}
+                  "validation_samples_per_object": args.validation_samples,
+                  **validate_gain(model, val, args.agreement_quantile)}
     else:
         record = train_depth_head(model, objects, args.samples, args.validation_samples, args.epochs, args.seed,
                                   preset, args.batch_size, args.lr, background=args.background,
-                                  window=args.window)
+                                  window=args.window, agreement_quantile=args.agreement_quantile)
         record["source"] = args.model
     os.makedirs(args.out, exist_ok=True)
     save_checkpoint({"model": {k: v.cpu() for k, v in model.state_dict().items()},
