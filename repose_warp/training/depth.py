@@ -193,7 +193,8 @@ def validate_gain(model, val: dict, quantile: float = AGREEMENT_QUANTILE) -> dic
     below that agreement counted as 0; returns ``{"gain", "min_agreement", "agreement_quantile",
     "validation_acts", "validation_correlation", "validation_add_0.1d": {gain: {object: accuracy}}}``."""
     head = model.depth_head
-    head.min_agreement.fill_(choose_min_agreement(val, quantile))
+    threshold = choose_min_agreement(val, quantile)
+    head.min_agreement.fill_(threshold)
     percent = predict(head, val["x"])
     acts = val["agreement"] >= float(head.min_agreement)
     gain, table = choose_gain(val, torch.where(acts, percent, 0.0), model.meshes)
@@ -203,7 +204,7 @@ def validate_gain(model, val: dict, quantile: float = AGREEMENT_QUANTILE) -> dic
                 "samples); gain %.2f; ADD(-S)@0.1d at gain 0 -> %.2f: %s", corr, float(head.min_agreement),
                 100 * float(acts.double().mean()), gain, gain,
                 ", ".join(f"{o} {table[0.0][o]:.1%} -> {table[gain][o]:.1%}" for o in table[0.0]))
-    return {"gain": gain, "min_agreement": float(head.min_agreement), "agreement_quantile": quantile,
+    return {"gain": gain, "min_agreement": threshold, "agreement_quantile": quantile,
             "validation_acts": round(float(acts.double().mean()), 4), "validation_correlation": round(corr, 4),
             "validation_add_0.1d": {str(k): {o: round(a, 4) for o, a in v.items()} for k, v in table.items()}}
 
