@@ -145,7 +145,7 @@ def evaluate_model(model, objects, presets=("lm", "lmo"), samples: int = 200, it
                     e, r, t = _errors(model.meshes, batch, res.lm_poses if features == "truth" else res.poses)
                     for lst, v in zip(acc[k], (e, r, t, batch.diameters.cpu(), clock.ms)):
                         lst.append(v)
-                    if getattr(res, "depth_applied", None) is not None:
+                    if res.depth_applied is not None:
                         applied[k].append(res.depth_applied.cpu())
                 index, done = index + 1, done + n
                 if bar:

@@ -133,11 +133,11 @@ class RePOSE(nn.Module):
     moves its refined poses along their viewing rays by the head's gain times its predicted depth correction,
     read from F_inp, the mask head, the RGB crop and the textures rendered at the refined pose (one more render
     per call), where the predicted mask and that render agree (:func:`.depth_head.agreement`, at least the head's
-    ``min_agreement``; elsewhere the pose stays). It runs in :meth:`forward` and :meth:`refine_frames` (which have the images) in eval mode, after
-    one or more iterations, while ``depth_head_enabled`` is True (an attribute; ``repose-warp eval
-    --no-depth-head`` clears it); not in training mode (it is trained on its own, after the rest of the model,
-    and its batch-norm statistics stay those it was trained with) and not in :meth:`refine_features` called on
-    its own.
+    ``min_agreement``; elsewhere the pose stays). It runs in :meth:`forward` and :meth:`refine_frames` (which
+    have the images) in eval mode, after one or more iterations, while ``depth_head_enabled`` is True (an
+    attribute; ``repose-warp eval --no-depth-head`` clears it); not in training mode (it is trained on its own,
+    after the rest of the model, and its batch-norm statistics stay those it was trained with) and not in
+    :meth:`refine_features` called on its own.
     """
 
     def __init__(self, meshes: dict[str, Mesh], channels: int = 3, iterations: int = 5, width: int = 64,

@@ -37,7 +37,8 @@ from .checkpoint import load_checkpoint, save_checkpoint
 
 logger = logging.getLogger("repose_warp.train")
 
-__all__ = ["collect", "fit_head", "choose_gain", "choose_min_agreement", "validate_gain", "train_depth_head", "main", "GAIN_CHOICES",
+__all__ = ["collect", "fit_head", "choose_gain", "check_agreement_quantile", "choose_min_agreement", "validate_gain",
+           "train_depth_head", "main", "GAIN_CHOICES",
            "VALIDATION_SEED"]
 
 GAIN_CHOICES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
@@ -87,7 +88,8 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
     finally:
         model.depth_head_enabled = enabled
     refined, truth = torch.cat(refined), torch.cat(truth)
-    return {"x": x, "agreement": torch.cat(agree), "y": depth_target(refined, truth), "refined": refined, "truth": truth,
+    return {"x": x, "agreement": torch.cat(agree), "y": depth_target(refined, truth), "refined": refined,
+            "truth": truth,
             "names": names, "diameters": torch.cat(diameters)}
 
 
@@ -175,13 +177,18 @@ def choose_gain(data: dict, percent: torch.Tensor, meshes: dict) -> tuple[float,
     return best, table
 
 
+def check_agreement_quantile(quantile: float) -> float:
+    """``quantile`` if it is a number in [0, 1) (for :func:`choose_min_agreement`), else ValueError."""
+    if not 0.0 <= quantile < 1.0:
+        raise ValueError(f"quantile: expected a number in [0, 1), got {quantile!r}")
+    return quantile
+
+
 def choose_min_agreement(val: dict, quantile: float = AGREEMENT_QUANTILE) -> float:
     """The head's ``min_agreement`` for validation samples ``val`` (from :func:`collect`): their agreement's
     ``quantile``, rounded down to a multiple of 0.05 (0 for ``quantile`` 0: the head acts everywhere). The head
     then acts on inputs like all but about that fraction of those of its own preset."""
-    if not 0.0 <= quantile < 1.0:
-        raise ValueError(f"quantile: expected a number in [0, 1), got {quantile!r}")
-    if quantile == 0.0:
+    if check_agreement_quantile(quantile) == 0.0:
         return 0.0
     q = float(torch.quantile(val["agreement"].double(), quantile))
     return round(max(0.0, (q + 1e-9) // 0.05 * 0.05), 2)
@@ -217,7 +224,8 @@ def train_depth_head(model, objects=None, samples: int = 6400, validation_sample
     each of ``objects`` (default: all the model's), with its gain chosen on ``validation_samples`` each (seed
     :data:`VALIDATION_SEED`); ``background``: an image file whose crops go behind the objects (as in the model's
     training); ``window``: the side of the part of each crop the head reads (0: the whole crop; None: the model's
-    ``depth_head_window``); ``agreement_quantile``: see :func:`choose_min_agreement`. The rest of the model is not changed; it is left in eval mode. Returns the record
+    ``depth_head_window``); ``agreement_quantile``: see :func:`choose_min_agreement`. The rest of the model is
+    not changed; it is left in eval mode. Returns the record
     of the run (losses, the validation table, the chosen gain, correlations), as written into the checkpoint."""
     from .report import Progress
 
@@ -302,8 +310,10 @@ def main(argv=None) -> int:
         ap.error(f"--seed {args.seed}: reserved for other sample streams {RESERVED_SEEDS}")
     if min(args.samples, args.validation_samples, args.epochs, args.batch_size) < 1:
         ap.error("--samples, --validation-samples, --epochs and --batch-size: expected >= 1")
-    if not 0.0 <= args.agreement_quantile < 1.0:
-        ap.error(f"--agreement-quantile: expected a number in [0, 1), got {args.agreement_quantile}")
+    try:
+        check_agreement_quantile(args.agreement_quantile)
+    except ValueError as exc:
+        ap.error(f"--agreement-quantile: {exc}")
     if args.window is not None:
         from ..models.repose import _check_window
 
