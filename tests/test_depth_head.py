@@ -311,7 +311,8 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
         D.main(["--model", str(ckpt), "--gain-only", "--data", str(LINEMOD), "--out", str(tmp_path / "none")])
     with pytest.raises(SystemExit):
         D.main(argv[:-1] + [str(tmp_path / "other"), "--seed", "5000"])
-    for bad in (["--window", "8"], ["--window", "32", "--gain-only"], ["--agreement-quantile", "1"]):
+    for bad in (["--window", "8"], ["--window", "32", "--gain-only"], ["--agreement-quantile", "1"], ["--jitter", "-1"],
+                ["--jitter", "1", "--jitter-percent", "0"], ["--jitter", "1", "--gain-only"]):
         with pytest.raises(SystemExit):
             D.main(["--model", str(out / "depth.pt"), "--data", str(LINEMOD), "--out", str(tmp_path / "w")] + bad)
     from repose_warp import training as T
@@ -323,3 +324,36 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
     model = T.build(T.TrainConfig(out=str(tmp_path / "init"), **cfg))[0]
     T.load_init_weights(model, str(out / "depth.pt"), str(LINEMOD))
     assert model.depth_head is None
+
+
+def test_collect_jitter_adds_copies_moved_along_the_ray_with_their_own_render():
+    """collect(jitter=k): each refined sample comes with k copies moved along its ray by seeded normal draws; a
+    copy keeps the image side of the inputs (F_inp, mask, RGB), has the render side made again at the moved pose,
+    and its target is the original's less the shift; no jitter gives the
+    originals alone, and the same seed the same draws."""
+    model, _, _, _ = _model_with_head()
+    model.input_crop, model.input_image_scale = 64, 0.5  # small crops of the LineMOD camera
+    d = 3
+    plain = D.collect(model, ["blob"], "lm", 7000, 4, batch_size=4)
+    moved = D.collect(model, ["blob"], "lm", 7000, 4, batch_size=4, jitter=2, jitter_percent=2.0)
+    again = D.collect(model, ["blob"], "lm", 7000, 4, batch_size=4, jitter=2, jitter_percent=2.0)
+    assert plain["x"].shape[0] == 4 and moved["x"].shape[0] == 12 and len(moved["names"]) == 12
+    torch.testing.assert_close(again["refined"], moved["refined"], rtol=0, atol=0)
+    originals = moved["refined"][:4]
+    torch.testing.assert_close(originals, plain["refined"], rtol=0, atol=0)
+    torch.testing.assert_close(moved["x"][:4], plain["x"], rtol=0, atol=0)
+    for copy in (1, 2):
+        rows = slice(4 * copy, 4 * copy + 4)
+        shift = 100 * torch.log(moved["refined"][rows, 2, 3] / originals[:, 2, 3])
+        assert float(shift.abs().min()) > 1e-3 and float(shift.abs().max()) < 5 * 2.0
+        torch.testing.assert_close(moved["refined"][rows], move_along_ray(originals, shift))  # the same ray
+        torch.testing.assert_close(moved["y"][rows], plain["y"] - shift.float(), atol=1e-4, rtol=0)
+        torch.testing.assert_close(moved["truth"][rows], plain["truth"], rtol=0, atol=0)
+        x = moved["x"][rows].float()
+        image_side = [*range(d), 2 * d, 2 * d + 2, 2 * d + 3, 2 * d + 4]
+        torch.testing.assert_close(x[:, image_side], plain["x"][:, image_side].float(), rtol=0, atol=0)
+        assert float((x[:, d:2 * d + 2] - plain["x"][:, d:2 * d + 2].float()).abs().max()) > 1e-3  # rendered anew
+    shifts = 100 * torch.log(moved["refined"][4:, 2, 3] / originals.repeat(2, 1, 1)[:, 2, 3])
+    assert not torch.allclose(shifts[:4], shifts[4:])  # each copy its own draw
+    with pytest.raises(ValueError, match="jitter"):
+        D.train_depth_head(model, ["blob"], samples=4, validation_samples=4, epochs=1, jitter=-1, progress=False)

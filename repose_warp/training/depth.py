@@ -4,8 +4,10 @@ The rest of the model is fixed. The model refines synthetic samples of its own e
 fitted, no depth head); the head's inputs at each refined pose and the depth correction still needed,
 ``100 log(z_true / z_refined)``, are kept (float16 on the host, so the data is made once and read for several
 epochs). The head trains on them with a smooth L1 loss and a one-cycle schedule, with flips and quarter turns
-of all channels together as augmentation (they keep the scale the target measures). Its gain (how far the
-poses follow it, :data:`GAIN_CHOICES`) is then chosen by ADD(-S)@0.1d on validation samples of another seed;
+of all channels together as augmentation (they keep the scale the target measures); ``--jitter`` adds copies
+of each refined sample moved along its ray and rendered again there, so one refinement gives several samples.
+Its gain (how far the poses follow it, :data:`GAIN_CHOICES`) is then chosen by ADD(-S)@0.1d on validation
+samples of another seed;
 a head that does not help gets gain 0 and moves nothing. Before that, its ``min_agreement`` is set to the
 validation samples' :data:`AGREEMENT_QUANTILE` quantile of :func:`~repose_warp.models.depth_head.agreement`
 (mask against render, :func:`choose_min_agreement`): the head abstains where its inputs are unlike nearly all of
@@ -14,14 +16,15 @@ those it saw.
 Seeds: training ``--seed`` (7000 by default), validation 6000; never the evaluation's 5000, the calibration's
 3000 or the training streams' 0 and 1000.
 
-Memory: ``samples x objects x (2 d + 5) x S^2 x 2`` bytes of inputs, held once, ``S`` the crop or the head's
-window (``--window``; 6400 samples of 4 objects of the CPU model's 96 px crops: 5.2 GB; 12 800 of each took more
-than this project's 24 GB before the inputs were filled in place instead of concatenated).
+Memory: ``samples x (1 + jitter) x objects x (2 d + 5) x S^2 x 2`` bytes of inputs, held once, ``S`` the crop
+or the head's window (``--window``; 6400 samples of 4 objects of the CPU model's 96 px crops: 5.2 GB; 12 800 of
+each took more than this project's 24 GB before the inputs were filled in place instead of concatenated).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -42,6 +45,7 @@ __all__ = ["collect", "fit_head", "choose_gain", "check_agreement_quantile", "ch
            "VALIDATION_SEED"]
 
 GAIN_CHOICES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
+JITTER_PERCENT = 0.5  # spread of the copies' depth shifts (refined lm poses still need a median 0.3-0.55%)
 AGREEMENT_QUANTILE = 0.02  # the head abstains below this quantile of its validation samples' agreement
 VALIDATION_SEED = 6000
 RESERVED_SEEDS = (0, 1000, 3000, 5000, VALIDATION_SEED)
@@ -49,12 +53,17 @@ RESERVED_SEEDS = (0, 1000, 3000, 5000, VALIDATION_SEED)
 
 @torch.no_grad()
 def collect(model, objects, preset: str, seed: int, samples: int, batch_size: int = 16, progress=None,
-            backgrounds=()) -> dict:
+            backgrounds=(), jitter: int = 0, jitter_percent: float = JITTER_PERCENT) -> dict:
     """Refine ``samples`` samples of each of ``objects`` (``preset``, seed ``seed``, the model's crop and camera
     scale, ``backgrounds`` (images, as in training) behind them) with ``model`` (its depth head off) and return
     ``x`` (N, C, H, W) float16 the head's inputs (unstandardised, on the host), ``agreement`` (N,) float32 their
     :func:`~repose_warp.models.depth_head.agreement`, ``y`` (N,) float32 the depth correction needed (percent),
-    ``refined`` / ``truth`` (N,4,4) float64 poses, ``names`` (N object names) and ``diameters`` (N,) metres."""
+    ``refined`` / ``truth`` (N,4,4) float64 poses, ``names`` (N object names) and ``diameters`` (N,) metres.
+
+    ``jitter`` > 0 adds that many copies of each refined sample, each moved along its ray by a normal draw of
+    ``jitter_percent`` percent (seeded by ``seed``) and the head's render-side inputs made again there: the image
+    side (F_inp, mask, RGB) is the same, only the pose the head must correct differs. One refinement then gives
+    ``1 + jitter`` samples, in that order per batch (``refined`` holds the moved poses)."""
     from ..data.linemod import LINEMOD_SYMMETRIC
     from ..data.synthetic import SyntheticGenerator
 
@@ -62,6 +71,7 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
     enabled, model.depth_head_enabled = model.depth_head_enabled, False
     x, at = None, 0  # the inputs are the run's largest tensor: filled in place, never concatenated (2x memory)
     refined, truth, names, diameters, agree = [], [], [], [], []
+    draws = torch.Generator().manual_seed(seed)
     try:
         for name in objects:
             gen = SyntheticGenerator({name: model.meshes[name]}, preset, list(backgrounds), LINEMOD_SYMMETRIC,
@@ -71,17 +81,24 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
                 n = min(batch_size, samples - done)
                 b = gen.batch(index, n)
                 out = model(b.images, b.names, b.poses_init, b.K, validate=False)
-                xb = model.depth_head_inputs(out, b.images, b.names, b.K)
-                agree.append(agreement(xb).cpu())
-                xb = xb.half().cpu()
-                if x is None:
-                    x = torch.empty((len(objects) * samples, *xb.shape[1:]), dtype=torch.float16)
-                x[at:at + n] = xb
-                at += n
-                refined.append(out.poses.double().cpu())
-                truth.append(b.poses_gt.double().cpu())
-                diameters.append(b.diameters.double().cpu())
-                names += list(b.names)
+                for copy in range(1 + jitter):
+                    if copy:
+                        shift = torch.randn(n, generator=draws, dtype=torch.float64) * jitter_percent
+                        moved = dataclasses.replace(out, poses=move_along_ray(out.poses.detach().double(),
+                                                                             shift.to(device)).to(out.poses.dtype))
+                    else:
+                        moved = out
+                    xb = model.depth_head_inputs(moved, b.images, b.names, b.K)
+                    agree.append(agreement(xb).cpu())
+                    xb = xb.half().cpu()
+                    if x is None:
+                        x = torch.empty((len(objects) * samples * (1 + jitter), *xb.shape[1:]), dtype=torch.float16)
+                    x[at:at + n] = xb
+                    at += n
+                    refined.append(moved.poses.double().cpu())
+                    truth.append(b.poses_gt.double().cpu())
+                    diameters.append(b.diameters.double().cpu())
+                    names += list(b.names)
                 done, index = done + n, index + 1
                 if progress:
                     progress.update(collect=name)
@@ -219,12 +236,15 @@ def validate_gain(model, val: dict, quantile: float = AGREEMENT_QUANTILE) -> dic
 def train_depth_head(model, objects=None, samples: int = 6400, validation_samples: int = 256, epochs: int = 10,
                      seed: int = 7000, preset: str = "lm", batch_size: int = 64, lr: float = 2e-3,
                      progress: bool = True, background: str = "", window: int | None = None,
-                     agreement_quantile: float = AGREEMENT_QUANTILE) -> dict:
+                     agreement_quantile: float = AGREEMENT_QUANTILE, jitter: int = 0,
+                     jitter_percent: float = JITTER_PERCENT) -> dict:
     """Give ``model`` (a :class:`~repose_warp.models.RePOSE`) a new depth head trained on ``samples`` samples of
     each of ``objects`` (default: all the model's), with its gain chosen on ``validation_samples`` each (seed
     :data:`VALIDATION_SEED`); ``background``: an image file whose crops go behind the objects (as in the model's
     training); ``window``: the side of the part of each crop the head reads (0: the whole crop; None: the model's
-    ``depth_head_window``); ``agreement_quantile``: see :func:`choose_min_agreement`. The rest of the model is
+    ``depth_head_window``); ``agreement_quantile``: see :func:`choose_min_agreement`; ``jitter`` /
+    ``jitter_percent``: moved copies of each training sample (:func:`collect`; the validation samples are never
+    moved). The rest of the model is
     not changed; it is left in eval mode. Returns the record
     of the run (losses, the validation table, the chosen gain, correlations), as written into the checkpoint."""
     from .report import Progress
@@ -234,6 +254,8 @@ def train_depth_head(model, objects=None, samples: int = 6400, validation_sample
                          "calibration, validation, evaluation); pick another")
     if min(samples, validation_samples, epochs, batch_size) < 1:
         raise ValueError("samples, validation_samples, epochs, batch_size: expected >= 1")
+    if jitter < 0 or not jitter_percent > 0:
+        raise ValueError(f"jitter, jitter_percent: expected >= 0 and > 0, got {jitter}, {jitter_percent}")
     objects = list(objects or model.object_names)
     model._check_names(objects)
     if window is not None:  # the inputs are collected at the new head's window
@@ -247,7 +269,7 @@ def train_depth_head(model, objects=None, samples: int = 6400, validation_sample
 
     backgrounds = [read_image(background)] if background else []
     val = collect(model, objects, preset, VALIDATION_SEED, validation_samples, per_batch, bar, backgrounds)
-    train = collect(model, objects, preset, seed, samples, per_batch, bar, backgrounds)
+    train = collect(model, objects, preset, seed, samples, per_batch, bar, backgrounds, jitter, jitter_percent)
     if bar:
         bar.close()
     collect_s = time.time() - t0
@@ -259,7 +281,7 @@ def train_depth_head(model, objects=None, samples: int = 6400, validation_sample
         bar.close()
     fit_s = time.time() - t0 - collect_s
     record = {"objects": objects, "preset": preset, "background": background, "samples_per_object": samples,
-              "window": model.depth_head_window,
+              "jitter": jitter, "jitter_percent": jitter_percent if jitter else 0.0, "window": model.depth_head_window,
               "seed": seed, "validation_samples_per_object": validation_samples, "validation_seed": VALIDATION_SEED,
               "epochs": epochs, "batch_size": batch_size, "lr": lr, **validate_gain(model, val, agreement_quantile),
               "collect_s": round(collect_s, 1), "fit_s": round(fit_s, 1), "losses": [round(v, 5) for v in losses]}
@@ -293,6 +315,12 @@ def main(argv=None) -> int:
                     help="side in pixels of the part of each crop the head reads, centred on the refined pose "
                          "(0: the whole crop; default: the model's, 0 for a model without a head); e.g. 160 for "
                          "the 256 px crops of linemod4_h100, whose objects span up to about 180 px")
+    ap.add_argument("--jitter", type=int, default=0,
+                    help="moved copies of each training sample: the refined pose shifted along its ray and the "
+                         "render made again there, so one refinement gives 1 + JITTER samples (memory and training "
+                         "time grow with them; the refinement, the costly part on a CPU, does not)")
+    ap.add_argument("--jitter-percent", type=float, default=JITTER_PERCENT,
+                    help="standard deviation of the copies' depth shifts, percent of the distance")
     ap.add_argument("--agreement-quantile", type=float, default=AGREEMENT_QUANTILE,
                     help="the head abstains for inputs whose agreement of predicted mask and render is below this "
                          "quantile of the validation samples' (0: it acts on every input)")
@@ -310,6 +338,10 @@ def main(argv=None) -> int:
         ap.error(f"--seed {args.seed}: reserved for other sample streams {RESERVED_SEEDS}")
     if min(args.samples, args.validation_samples, args.epochs, args.batch_size) < 1:
         ap.error("--samples, --validation-samples, --epochs and --batch-size: expected >= 1")
+    if args.jitter < 0 or not args.jitter_percent > 0:
+        ap.error(f"--jitter {args.jitter}, --jitter-percent {args.jitter_percent}: expected >= 0 and > 0")
+    if args.jitter and args.gain_only:
+        ap.error("--jitter: --gain-only trains nothing")
     try:
         check_agreement_quantile(args.agreement_quantile)
     except ValueError as exc:
@@ -362,7 +394,8 @@ def main(argv=None) -> int:
     else:
         record = train_depth_head(model, objects, args.samples, args.validation_samples, args.epochs, args.seed,
                                   preset, args.batch_size, args.lr, background=args.background,
-                                  window=args.window, agreement_quantile=args.agreement_quantile)
+                                  window=args.window, agreement_quantile=args.agreement_quantile,
+                                  jitter=args.jitter, jitter_percent=args.jitter_percent)
         record["source"] = args.model
     os.makedirs(args.out, exist_ok=True)
     save_checkpoint({"model": {k: v.cpu() for k, v in model.state_dict().items()},
