@@ -311,8 +311,8 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
         D.main(["--model", str(ckpt), "--gain-only", "--data", str(LINEMOD), "--out", str(tmp_path / "none")])
     with pytest.raises(SystemExit):
         D.main(argv[:-1] + [str(tmp_path / "other"), "--seed", "5000"])
-    for bad in (["--window", "8"], ["--window", "32", "--gain-only"], ["--agreement-quantile", "1"], ["--jitter", "-1"],
-                ["--jitter", "1", "--jitter-percent", "0"], ["--jitter", "1", "--gain-only"]):
+    for bad in (["--window", "8"], ["--window", "32", "--gain-only"], ["--agreement-quantile", "1"],
+                ["--jitter", "-1"], ["--jitter", "1", "--jitter-percent", "0"], ["--jitter", "1", "--gain-only"]):
         with pytest.raises(SystemExit):
             D.main(["--model", str(out / "depth.pt"), "--data", str(LINEMOD), "--out", str(tmp_path / "w")] + bad)
     from repose_warp import training as T
@@ -329,8 +329,8 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
 def test_collect_jitter_adds_copies_moved_along_the_ray_with_their_own_render():
     """collect(jitter=k): each refined sample comes with k copies moved along its ray by seeded normal draws; a
     copy keeps the image side of the inputs (F_inp, mask, RGB), has the render side made again at the moved pose,
-    and its target is the original's less the shift; no jitter gives the
-    originals alone, and the same seed the same draws."""
+    and its target is the original's less the shift; no jitter gives the originals alone, and the same seed the
+    same draws."""
     model, _, _, _ = _model_with_head()
     model.input_crop, model.input_image_scale = 64, 0.5  # small crops of the LineMOD camera
     d = 3

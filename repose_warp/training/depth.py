@@ -40,8 +40,8 @@ from .checkpoint import load_checkpoint, save_checkpoint
 
 logger = logging.getLogger("repose_warp.train")
 
-__all__ = ["collect", "fit_head", "choose_gain", "check_agreement_quantile", "choose_min_agreement", "validate_gain",
-           "train_depth_head", "main", "GAIN_CHOICES",
+__all__ = ["collect", "fit_head", "choose_gain", "check_agreement_quantile", "check_jitter", "choose_min_agreement",
+           "validate_gain", "train_depth_head", "main", "GAIN_CHOICES",
            "VALIDATION_SEED"]
 
 GAIN_CHOICES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
@@ -92,7 +92,8 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
                     agree.append(agreement(xb).cpu())
                     xb = xb.half().cpu()
                     if x is None:
-                        x = torch.empty((len(objects) * samples * (1 + jitter), *xb.shape[1:]), dtype=torch.float16)
+                        x = torch.empty((len(objects) * samples * (1 + jitter), *xb.shape[1:]),
+                                        dtype=torch.float16)
                     x[at:at + n] = xb
                     at += n
                     refined.append(moved.poses.double().cpu())
@@ -201,6 +202,12 @@ def check_agreement_quantile(quantile: float) -> float:
     return quantile
 
 
+def check_jitter(jitter: int, jitter_percent: float) -> None:
+    """ValueError unless ``jitter`` (moved copies per sample, :func:`collect`) is >= 0 and ``jitter_percent`` > 0."""
+    if jitter < 0 or not jitter_percent > 0:
+        raise ValueError(f"jitter, jitter_percent: expected >= 0 and > 0, got {jitter}, {jitter_percent}")
+
+
 def choose_min_agreement(val: dict, quantile: float = AGREEMENT_QUANTILE) -> float:
     """The head's ``min_agreement`` for validation samples ``val`` (from :func:`collect`): their agreement's
     ``quantile``, rounded down to a multiple of 0.05 (0 for ``quantile`` 0: the head acts everywhere). The head
@@ -254,8 +261,7 @@ def train_depth_head(model, objects=None, samples: int = 6400, validation_sample
                          "calibration, validation, evaluation); pick another")
     if min(samples, validation_samples, epochs, batch_size) < 1:
         raise ValueError("samples, validation_samples, epochs, batch_size: expected >= 1")
-    if jitter < 0 or not jitter_percent > 0:
-        raise ValueError(f"jitter, jitter_percent: expected >= 0 and > 0, got {jitter}, {jitter_percent}")
+    check_jitter(jitter, jitter_percent)
     objects = list(objects or model.object_names)
     model._check_names(objects)
     if window is not None:  # the inputs are collected at the new head's window
@@ -281,7 +287,8 @@ def train_depth_head(model, objects=None, samples: int = 6400, validation_sample
         bar.close()
     fit_s = time.time() - t0 - collect_s
     record = {"objects": objects, "preset": preset, "background": background, "samples_per_object": samples,
-              "jitter": jitter, "jitter_percent": jitter_percent if jitter else 0.0, "window": model.depth_head_window,
+              "jitter": jitter, "jitter_percent": jitter_percent if jitter else 0.0,
+              "window": model.depth_head_window,
               "seed": seed, "validation_samples_per_object": validation_samples, "validation_seed": VALIDATION_SEED,
               "epochs": epochs, "batch_size": batch_size, "lr": lr, **validate_gain(model, val, agreement_quantile),
               "collect_s": round(collect_s, 1), "fit_s": round(fit_s, 1), "losses": [round(v, 5) for v in losses]}
@@ -338,8 +345,10 @@ def main(argv=None) -> int:
         ap.error(f"--seed {args.seed}: reserved for other sample streams {RESERVED_SEEDS}")
     if min(args.samples, args.validation_samples, args.epochs, args.batch_size) < 1:
         ap.error("--samples, --validation-samples, --epochs and --batch-size: expected >= 1")
-    if args.jitter < 0 or not args.jitter_percent > 0:
-        ap.error(f"--jitter {args.jitter}, --jitter-percent {args.jitter_percent}: expected >= 0 and > 0")
+    try:
+        check_jitter(args.jitter, args.jitter_percent)
+    except ValueError as exc:
+        ap.error(f"--jitter / --jitter-percent: {exc}")
     if args.jitter and args.gain_only:
         ap.error("--jitter: --gain-only trains nothing")
     try:
