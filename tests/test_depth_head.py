@@ -326,6 +326,36 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
     assert model.depth_head is None
 
 
+def test_head_inputs_store_the_image_side_once_and_assemble_the_head_channel_order():
+    """HeadInputs: samples sharing an image row assemble to depth_head_inputs' channel order with that row's
+    F_inp, mask and RGB and their own render and silhouette; indexing by int, slice and index tensor agree; its
+    in-place standardisation equals standardising the assembled inputs; bad parts are refused."""
+    d, gen = 3, torch.Generator().manual_seed(0)
+    full = [depth_head_inputs(torch.rand(2, 8, 8, d, generator=gen), torch.rand(2, 8, 8, d, generator=gen),
+                              torch.randn(2, 8, 8, generator=gen), torch.rand(2, 8, 8, generator=gen) > 0.5,
+                              torch.rand(2, 3, 8, 8, generator=gen)).half() for _ in range(3)]
+    x = D.HeadInputs.empty(2, 6, 2 * d + 5, (8, 8))
+    for copy, xb in enumerate(full):  # three copies of two refinements, stored as collect stores them
+        x.put(slice(2 * copy, 2 * copy + 2), slice(0, 2), xb, copy == 0)
+    assert len(x) == 6 and x.shape == (6, 11, 8, 8) and x.image.shape == (2, 7, 8, 8) and x.render.shape[1] == 4
+    image_side = [*range(d), 2 * d, 2 * d + 2, 2 * d + 3, 2 * d + 4]
+    render_side = [*range(d, 2 * d), 2 * d + 1]
+    for copy, xb in enumerate(full):
+        got = x[2 * copy:2 * copy + 2]
+        torch.testing.assert_close(got[:, render_side], xb[:, render_side], rtol=0, atol=0)
+        torch.testing.assert_close(got[:, image_side], full[0][:, image_side], rtol=0, atol=0)  # the first's
+    torch.testing.assert_close(x[3], x[torch.tensor([3])], rtol=0, atol=0)
+    torch.testing.assert_close(x[-1], x[5:6], rtol=0, atol=0)
+    whole = x[:].float()
+    mean, std = whole.mean((0, 2, 3)), whole.std((0, 2, 3)) + 0.1
+    expected = D._standardise_(x[:], mean, std)
+    torch.testing.assert_close(x.standardise_(mean, std)[:], expected, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="image, render"):
+        D.HeadInputs(torch.zeros(2, 6, 8, 8, dtype=torch.float16), x.render, x.source)
+    with pytest.raises(ValueError, match="source"):
+        D.HeadInputs(x.image, x.render, x.source + 2)
+
+
 def test_collect_jitter_adds_copies_moved_along_the_ray_with_their_own_render():
     """collect(jitter=k): each refined sample comes with k copies moved along its ray by seeded normal draws; a
     copy keeps the image side of the inputs (F_inp, mask, RGB), has the render side made again at the moved pose,
@@ -338,10 +368,11 @@ def test_collect_jitter_adds_copies_moved_along_the_ray_with_their_own_render():
     moved = D.collect(model, ["blob"], "lm", 7000, 4, batch_size=4, jitter=2, jitter_percent=2.0)
     again = D.collect(model, ["blob"], "lm", 7000, 4, batch_size=4, jitter=2, jitter_percent=2.0)
     assert plain["x"].shape[0] == 4 and moved["x"].shape[0] == 12 and len(moved["names"]) == 12
+    assert len(moved["x"].image) == 4 and moved["x"].source.tolist() == [0, 1, 2, 3] * 3  # image side held once
     torch.testing.assert_close(again["refined"], moved["refined"], rtol=0, atol=0)
     originals = moved["refined"][:4]
     torch.testing.assert_close(originals, plain["refined"], rtol=0, atol=0)
-    torch.testing.assert_close(moved["x"][:4], plain["x"], rtol=0, atol=0)
+    torch.testing.assert_close(moved["x"][:4], plain["x"][:], rtol=0, atol=0)
     for copy in (1, 2):
         rows = slice(4 * copy, 4 * copy + 4)
         shift = 100 * torch.log(moved["refined"][rows, 2, 3] / originals[:, 2, 3])
@@ -351,8 +382,8 @@ def test_collect_jitter_adds_copies_moved_along_the_ray_with_their_own_render():
         torch.testing.assert_close(moved["truth"][rows], plain["truth"], rtol=0, atol=0)
         x = moved["x"][rows].float()
         image_side = [*range(d), 2 * d, 2 * d + 2, 2 * d + 3, 2 * d + 4]
-        torch.testing.assert_close(x[:, image_side], plain["x"][:, image_side].float(), rtol=0, atol=0)
-        assert float((x[:, d:2 * d + 2] - plain["x"][:, d:2 * d + 2].float()).abs().max()) > 1e-3  # rendered anew
+        torch.testing.assert_close(x[:, image_side], plain["x"][:][:, image_side].float(), rtol=0, atol=0)
+        assert float((x[:, d:2 * d + 2] - plain["x"][:][:, d:2 * d + 2].float()).abs().max()) > 1e-3  # new render
     shifts = 100 * torch.log(moved["refined"][4:, 2, 3] / originals.repeat(2, 1, 1)[:, 2, 3])
     assert not torch.allclose(shifts[:4], shifts[4:])  # each copy its own draw
     with pytest.raises(ValueError, match="jitter"):

@@ -16,9 +16,10 @@ those it saw.
 Seeds: training ``--seed`` (7000 by default), validation 6000; never the evaluation's 5000, the calibration's
 3000 or the training streams' 0 and 1000.
 
-Memory: ``samples x (1 + jitter) x objects x (2 d + 5) x S^2 x 2`` bytes of inputs, held once, ``S`` the crop
-or the head's window (``--window``; 6400 samples of 4 objects of the CPU model's 96 px crops: 5.2 GB; 12 800 of
-each took more than this project's 24 GB before the inputs were filled in place instead of concatenated).
+Memory: ``samples x objects x ((d + 4) + (1 + jitter) (d + 1)) x S^2 x 2`` bytes of inputs, held once
+(:class:`HeadInputs`: a refinement's image side, F_inp, mask and RGB, is stored once for all its moved copies),
+``S`` the crop or the head's window (``--window``; 6400 samples of 4 objects of the CPU model's 96 px crops: 5.2
+GB; 3200 with 3 copies each: 5.4 GB instead of 10.4 GB when every copy held all its channels).
 """
 
 from __future__ import annotations
@@ -40,8 +41,8 @@ from .checkpoint import load_checkpoint, save_checkpoint
 
 logger = logging.getLogger("repose_warp.train")
 
-__all__ = ["collect", "fit_head", "choose_gain", "check_agreement_quantile", "check_jitter", "choose_min_agreement",
-           "validate_gain", "train_depth_head", "main", "GAIN_CHOICES",
+__all__ = ["HeadInputs", "collect", "fit_head", "choose_gain", "check_agreement_quantile", "check_jitter",
+           "choose_min_agreement", "validate_gain", "train_depth_head", "main", "GAIN_CHOICES",
            "VALIDATION_SEED"]
 
 GAIN_CHOICES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
@@ -51,25 +52,95 @@ VALIDATION_SEED = 6000
 RESERVED_SEEDS = (0, 1000, 3000, 5000, VALIDATION_SEED)
 
 
+class HeadInputs:
+    """The depth head's unstandardised inputs of N samples (:func:`~repose_warp.models.depth_head.depth_head_inputs`,
+    (N, 2d+5, H, W)), float16 on the host, stored in two parts so that moved copies of a refinement
+    (:func:`collect`'s ``jitter``) share its image side:
+
+    - ``image`` (M, d+4, H, W): F_inp, the mask head's probability and the RGB crop, one row per refinement;
+    - ``render`` (N, d+1, H, W): the textures rendered at the sample's pose and its silhouette, one row per sample;
+    - ``source`` (N,) int64: the ``image`` row of each sample.
+
+    ``x[idx]`` (an int, a slice or an index tensor) assembles those samples' (n, 2d+5, H, W) float16 inputs in the
+    head's channel order; ``len(x)`` is N and ``x.shape`` (N, 2d+5, H, W)."""
+
+    def __init__(self, image: torch.Tensor, render: torch.Tensor, source: torch.Tensor):
+        if image.ndim != 4 or render.ndim != 4 or image.shape[1] - render.shape[1] != 3 or render.shape[1] < 2 \
+                or image.shape[2:] != render.shape[2:]:
+            raise ValueError(f"image, render: expected (M, d+4, H, W) and (N, d+1, H, W), got "
+                             f"{tuple(image.shape)}, {tuple(render.shape)}")
+        if source.shape != (len(render),) or source.dtype != torch.int64 or \
+                (len(source) and not 0 <= int(source.min()) <= int(source.max()) < len(image)):
+            raise ValueError(f"source: expected ({len(render)},) int64 rows of image (0..{len(image) - 1})")
+        self.image, self.render, self.source = image, render, source
+        self.d = render.shape[1] - 1
+
+    @classmethod
+    def empty(cls, refinements: int, samples: int, channels: int, size) -> "HeadInputs":
+        """Room for ``samples`` samples of ``refinements`` refinements, inputs of ``channels`` = 2d+5 channels of
+        ``size`` (H, W); to be filled with :meth:`put`."""
+        d = (channels - 5) // 2
+        return cls(torch.empty((refinements, d + 4, *size), dtype=torch.float16),
+                   torch.empty((samples, d + 1, *size), dtype=torch.float16), torch.zeros(samples, dtype=torch.int64))
+
+    def split(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The image side (B, d+4, H, W) and render side (B, d+1, H, W) of full inputs ``x`` (B, 2d+5, H, W)."""
+        d = self.d
+        return (torch.cat([x[:, :d], x[:, 2 * d:2 * d + 1], x[:, 2 * d + 2:]], 1),
+                torch.cat([x[:, d:2 * d], x[:, 2 * d + 1:2 * d + 2]], 1))
+
+    def put(self, rows: slice, image_rows: slice, x: torch.Tensor, with_image: bool) -> None:
+        """Store full inputs ``x`` (B, 2d+5, H, W) as samples ``rows`` drawn from refinements ``image_rows``; their
+        image side is written only when ``with_image`` (the first of a refinement's copies)."""
+        image, render = self.split(x)
+        if with_image:
+            self.image[image_rows] = image.half()
+        self.render[rows] = render.half()
+        self.source[rows] = torch.arange(image_rows.start, image_rows.stop)
+
+    def __len__(self) -> int:
+        return len(self.render)
+
+    @property
+    def shape(self) -> tuple:
+        return (len(self.render), 2 * self.d + 5, *self.render.shape[2:])
+
+    def __getitem__(self, idx) -> torch.Tensor:
+        if isinstance(idx, int):
+            idx = slice(idx, idx + 1 if idx != -1 else None)
+        image, render = self.image[self.source[idx]], self.render[idx]
+        d = self.d
+        return torch.cat([image[:, :d], render[:, :d], image[:, d:d + 1], render[:, d:], image[:, d + 1:]], 1)
+
+    def standardise_(self, mean: torch.Tensor, std: torch.Tensor, chunk: int = 2000) -> "HeadInputs":
+        """Standardise in place by the per-channel ``mean`` / ``std`` (2d+5,) of the full inputs."""
+        mi, mr = self.split(mean[None, :, None, None])
+        si, sr = self.split(std[None, :, None, None])
+        for part, m, sd in ((self.image, mi, si), (self.render, mr, sr)):
+            _standardise_(part, m[0, :, 0, 0], sd[0, :, 0, 0], chunk)
+        return self
+
+
 @torch.no_grad()
 def collect(model, objects, preset: str, seed: int, samples: int, batch_size: int = 16, progress=None,
             backgrounds=(), jitter: int = 0, jitter_percent: float = JITTER_PERCENT) -> dict:
     """Refine ``samples`` samples of each of ``objects`` (``preset``, seed ``seed``, the model's crop and camera
     scale, ``backgrounds`` (images, as in training) behind them) with ``model`` (its depth head off) and return
-    ``x`` (N, C, H, W) float16 the head's inputs (unstandardised, on the host), ``agreement`` (N,) float32 their
-    :func:`~repose_warp.models.depth_head.agreement`, ``y`` (N,) float32 the depth correction needed (percent),
+    ``x`` the head's inputs, (N, C, H, W) float16 unstandardised on the host, as a :class:`HeadInputs`,
+    ``agreement`` (N,) float32 their :func:`~repose_warp.models.depth_head.agreement`, ``y`` (N,) float32 the
+    depth correction needed (percent),
     ``refined`` / ``truth`` (N,4,4) float64 poses, ``names`` (N object names) and ``diameters`` (N,) metres.
 
     ``jitter`` > 0 adds that many copies of each refined sample, each moved along its ray by a normal draw of
     ``jitter_percent`` percent (seeded by ``seed``) and the head's render-side inputs made again there: the image
-    side (F_inp, mask, RGB) is the same, only the pose the head must correct differs. One refinement then gives
-    ``1 + jitter`` samples, in that order per batch (``refined`` holds the moved poses)."""
+    side (F_inp, mask, RGB) is the same and stored once, only the pose the head must correct differs. One
+    refinement then gives ``1 + jitter`` samples, in that order per batch (``refined`` holds the moved poses)."""
     from ..data.linemod import LINEMOD_SYMMETRIC
     from ..data.synthetic import SyntheticGenerator
 
     device = next(model.parameters()).device
     enabled, model.depth_head_enabled = model.depth_head_enabled, False
-    x, at = None, 0  # the inputs are the run's largest tensor: filled in place, never concatenated (2x memory)
+    x, at, made = None, 0, 0  # the inputs are the run's largest tensors: filled in place, never concatenated
     refined, truth, names, diameters, agree = [], [], [], [], []
     draws = torch.Generator().manual_seed(seed)
     try:
@@ -90,17 +161,16 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
                         moved = out
                     xb = model.depth_head_inputs(moved, b.images, b.names, b.K)
                     agree.append(agreement(xb).cpu())
-                    xb = xb.half().cpu()
                     if x is None:
-                        x = torch.empty((len(objects) * samples * (1 + jitter), *xb.shape[1:]),
-                                        dtype=torch.float16)
-                    x[at:at + n] = xb
+                        x = HeadInputs.empty(len(objects) * samples, len(objects) * samples * (1 + jitter),
+                                             xb.shape[1], xb.shape[2:])
+                    x.put(slice(at, at + n), slice(made, made + n), xb.half().cpu(), copy == 0)
                     at += n
                     refined.append(moved.poses.double().cpu())
                     truth.append(b.poses_gt.double().cpu())
                     diameters.append(b.diameters.double().cpu())
                     names += list(b.names)
-                done, index = done + n, index + 1
+                done, index, made = done + n, index + 1, made + n
                 if progress:
                     progress.update(collect=name)
     finally:
@@ -120,16 +190,20 @@ def _standardise_(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, chunk:
 def fit_head(head, x: torch.Tensor, y: torch.Tensor, epochs: int, batch_size: int = 64, lr: float = 2e-3,
              seed: int = 0, progress=None) -> list[float]:
     """Train ``head`` (a :class:`~repose_warp.models.depth_head.DepthHead`, on the CPU or a GPU) on inputs ``x``
-    (N, C, H, W) float16 and targets ``y`` (N,): its ``mean`` / ``std`` are set from ``x`` (first 2000 samples),
-    ``x`` is standardised in place, then AdamW (weight decay 1e-4) with a one-cycle schedule peaking at ``lr``,
-    smooth L1 loss (beta 0.3), a random horizontal flip and quarter turn per batch. Returns the batch losses; the
+    (N, C, H, W) float16 (a tensor or :class:`HeadInputs`) and targets ``y`` (N,): its ``mean`` / ``std`` are set
+    from ``x`` (first 2000 samples), ``x`` is standardised in place, then AdamW (weight decay 1e-4) with a
+    one-cycle schedule peaking at ``lr``, smooth L1 loss (beta 0.3), a random horizontal flip and quarter turn per
+    batch. Returns the batch losses; the
     head is left in eval mode."""
     device = head.mean.device
     sample = x[:2000].float()
     mean, std = sample.mean((0, 2, 3)), sample.std((0, 2, 3)) + 1e-3
     head.mean.copy_(mean.to(device))
     head.std.copy_(std.to(device))
-    _standardise_(x, mean, std)
+    if isinstance(x, HeadInputs):
+        x.standardise_(mean, std)
+    else:
+        _standardise_(x, mean, std)
     torch.manual_seed(seed)
     head.train()
     opt = torch.optim.AdamW(head.parameters(), lr, weight_decay=1e-4)
@@ -158,7 +232,8 @@ def fit_head(head, x: torch.Tensor, y: torch.Tensor, epochs: int, batch_size: in
 
 @torch.no_grad()
 def predict(head, x: torch.Tensor, chunk: int = 256) -> torch.Tensor:
-    """(N,) the head's predictions (percent) for unstandardised inputs ``x`` (N, C, H, W), on the host."""
+    """(N,) the head's predictions (percent) for unstandardised inputs ``x`` (N, C, H, W; a tensor or
+    :class:`HeadInputs`), on the host."""
     device = head.mean.device
     return torch.cat([head(x[a:a + chunk].to(device)).float().cpu() for a in range(0, len(x), chunk)])
 
