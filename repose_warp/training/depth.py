@@ -121,6 +121,20 @@ class HeadInputs:
         return self
 
 
+def _return_freed_host_memory() -> None:
+    """Hand the C heap's freed pages back to the system (glibc's ``malloc_trim``; nothing elsewhere). Each refined
+    batch frees large temporaries between the growing input buffers, and glibc keeps them: measured on this
+    project's CPU (``linemod4_h100``, 160 px window, 3 copies), the process grew by 32 MB per batch of 16 for 18 MB
+    of inputs, and a run of 1600 samples per object ran out of 24 GB; trimmed after each batch it grows by the
+    inputs alone."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 @torch.no_grad()
 def collect(model, objects, preset: str, seed: int, samples: int, batch_size: int = 16, progress=None,
             backgrounds=(), jitter: int = 0, jitter_percent: float = JITTER_PERCENT) -> dict:
@@ -171,6 +185,8 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
                     diameters.append(b.diameters.double().cpu())
                     names += list(b.names)
                 done, index, made = done + n, index + 1, made + n
+                if device.type == "cpu":
+                    _return_freed_host_memory()
                 if progress:
                     progress.update(collect=name)
     finally:
