@@ -75,9 +75,9 @@ def main(argv=None) -> int:
               "test_samples": args.test_samples, "epochs": args.epochs,
               "correlation": float(torch.corrcoef(torch.stack([pred, y]))[0, 1]),
               "needed_median_pct": float(y.abs().median()), "residual_median_pct": float((y - pred).abs().median()),
-              "add_0.1d": {str(k): accuracy_of(moved_along_ray(test["refined"], k * pred.double()))
+              "add_0.1d": {str(k): accuracy_of(move_along_ray(test["refined"], k * pred.double()))
                            for k in (0.0, 0.5, 1.0)},
-              "add_0.1d_true_depth": accuracy_of(moved_along_ray(test["refined"], y.double()))}
+              "add_0.1d_true_depth": accuracy_of(move_along_ray(test["refined"], y.double()))}
     logger.info("%s, %s, %d training samples, %d epochs: correlation %.2f; |correction needed| median %.3f%%, "
                 "after the probe %.3f%%; ADD(-S)@0.1d %s (k: 0 / 0.5 / 1), with the true depth %.1f%%",
                 args.model, args.object, args.train_samples, args.epochs, result["correlation"],

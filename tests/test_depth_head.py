@@ -12,7 +12,7 @@ from repose_warp.models.depth_head import (DepthHead, agreement, depth_head_inpu
                                            input_channels, move_along_ray)
 from repose_warp.training import depth as D
 
-from conftest import LINEMOD, TEST_DEVICE, ellipsoid_mesh, train_tiny_checkpoint
+from conftest import LINEMOD, TEST_DEVICE, ellipsoid_mesh, linemod_path, train_tiny_checkpoint
 
 
 def _poses(n, seed=3):
@@ -388,3 +388,20 @@ def test_collect_jitter_adds_copies_moved_along_the_ray_with_their_own_render():
     assert not torch.allclose(shifts[:4], shifts[4:])  # each copy its own draw
     with pytest.raises(ValueError, match="jitter"):
         D.train_depth_head(model, ["blob"], samples=4, validation_samples=4, epochs=1, jitter=-1, progress=False)
+
+
+def test_depth_probe_script_runs_end_to_end_on_the_shipped_cpu_model(tmp_path):
+    """benchmarks/depth_probe.py (collect, fit_head on HeadInputs, predict, the ray moves): a tiny run on the
+    shipped CPU model writes its JSON; moving the refined poses to the true depth scores at least the refined
+    poses, and k = 0 leaves them as they are."""
+    from test_models import _benchmark_module
+
+    linemod_path(1)
+    module = _benchmark_module("depth_probe")
+    out = tmp_path / "probe.json"
+    assert module.main(["--model", "linemod4_cpu96", "--object", "ape", "--train-samples", "16", "--test-samples",
+                        "16", "--epochs", "1", "--data", str(LINEMOD), "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert set(result["add_0.1d"]) == {"0.0", "0.5", "1.0"} and result["needed_median_pct"] > 0
+    assert -1.0 <= result["correlation"] <= 1.0
+    assert result["add_0.1d_true_depth"] >= result["add_0.1d"]["0.0"]
