@@ -107,7 +107,7 @@ class HeadInputs:
 
     def __getitem__(self, idx) -> torch.Tensor:
         if isinstance(idx, int):
-            idx = slice(idx, idx + 1 if idx != -1 else None)
+            idx = [idx]  # one sample, kept as a batch of one
         image, render = self.image[self.source[idx]], self.render[idx]
         d = self.d
         return torch.cat([image[:, :d], render[:, :d], image[:, d:d + 1], render[:, d:], image[:, d + 1:]], 1)
@@ -142,8 +142,8 @@ def collect(model, objects, preset: str, seed: int, samples: int, batch_size: in
     scale, ``backgrounds`` (images, as in training) behind them) with ``model`` (its depth head off) and return
     ``x`` the head's inputs, (N, C, H, W) float16 unstandardised on the host, as a :class:`HeadInputs`,
     ``agreement`` (N,) float32 their :func:`~repose_warp.models.depth_head.agreement`, ``y`` (N,) float32 the
-    depth correction needed (percent),
-    ``refined`` / ``truth`` (N,4,4) float64 poses, ``names`` (N object names) and ``diameters`` (N,) metres.
+    depth correction needed (percent), ``refined`` / ``truth`` (N,4,4) float64 poses, ``names`` (N object names)
+    and ``diameters`` (N,) metres.
 
     ``jitter`` > 0 adds that many copies of each refined sample, each moved along its ray by a normal draw of
     ``jitter_percent`` percent (seeded by ``seed``) and the head's render-side inputs made again there: the image
