@@ -341,13 +341,16 @@ def plot_scaling(rows: list, path: str, title: str) -> None:
 
 
 def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, device, warmup, repeats, width=64,
-                   frames: int = 1):
+                   frames: int = 1, depth_window: int | None = None):
     """The whole RePOSE inference on ``frames`` frames in one call: the U-Net once per (H, W) frame (untrained
     weights, bf16 + channels-last on CUDA), then ``objects`` objects per frame refined against windows of its
     features (:meth:`RePOSE.refine_frames`); eager and with the U-Net replayed as a CUDA graph
     (``RePOSE.unet_graph``, CUDA only; then also without host synchronisation: frame indices on the device and
     ``validate="device"``); also the U-Net alone and the old per-object call (the U-Net once per object on its
-    own crop)."""
+    own crop). ``depth_window``: also time the pipeline with an (untrained) depth head reading that window of each
+    crop (0: the whole crop), eager and, on CUDA, with the U-Net graph: ``pipeline_head_ms``,
+    ``pipeline_head_graph_ms``; the head's input rendering and network run in full whatever its weights, so
+    the difference to ``pipeline_ms`` / ``pipeline_graph_ms`` is its cost."""
     from . import geometry as G
     from .models import RePOSE
 
@@ -388,6 +391,19 @@ def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, devic
             Kc = G.crop_intrinsics(K.expand(objects, 3, 3), (centre - side / 2).round())
             crops = torch.rand(objects, 3, side, side, generator=gen).to(device)
             row["per_object_crops_ms"] = timer(lambda: model(crops, names, poses, Kc), warmup, repeats)
+        if depth_window is not None:
+            head = model.add_depth_head(window=depth_window)
+            head.min_agreement.fill_(0.0)  # it acts on every object, as a trained head does on most
+            head.eval()
+            row["depth_window"] = depth_window
+            row["pipeline_head_ms"] = timer(lambda: model.refine_frames(frame, index, names, poses, Kf, crop=side),
+                                            warmup, repeats)
+            if device.type == "cuda":
+                model.unet_graph = True
+                row["pipeline_head_graph_ms"] = timer(
+                    lambda: model.refine_frames(frame, index, names, poses, Kf, crop=side), warmup, repeats)
+                model.unet_graph = False
+            model.depth_head = None
     best = min(row[k] for k in ("pipeline_ms", "pipeline_graph_ms", "pipeline_graph_device_ms") if k in row)
     row["frames_per_s"] = frames * 1e3 / best
     row["objects_per_s"] = count * 1e3 / best
@@ -415,6 +431,10 @@ def main(argv=None) -> int:
                     help="time the whole RePOSE inference instead (U-Net once per frame + the objects' refinement, "
                          "untrained weights): --batches objects per frame, --sizes frame sizes")
     ap.add_argument("--crop", type=int, default=256, help="--pipeline: window of features per object")
+    ap.add_argument("--depth-head", type=int, metavar="WINDOW", default=None,
+                    help="--pipeline: also time it with a depth head reading a WINDOW px square of each crop (0: the "
+                         "whole crop; linemod4_h100 uses 160), its weights untrained (its cost does not depend on "
+                         "them): columns pipeline_head_ms and, on CUDA, pipeline_head_graph_ms")
     ap.add_argument("--frames", type=int, nargs="+", default=[1],
                     help="--pipeline: frames per call (throughput mode: several frames in one batched call)")
     ap.add_argument("--scaling", action="store_true",
@@ -464,7 +484,8 @@ def main(argv=None) -> int:
             logger.info("timing %s %d at %dx%d ...", "objects" if args.pipeline else "batch", batch, size[1], size[0])
             if args.pipeline:
                 rows += [bench_pipeline(meshes, batch, size, args.iterations, args.crop, device, args.warmup,
-                                        args.repeats, frames=f) for f in args.frames]
+                                        args.repeats, frames=f, depth_window=args.depth_head)
+                         for f in args.frames]
             else:
                 rows.append(bench_case(meshes, batch, size, args.iterations, device, args.warmup, args.repeats))
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
@@ -496,6 +517,8 @@ def main(argv=None) -> int:
         if device.type == "cuda":
             cols[6:6] = ["unet_graph_ms", "pipeline_graph_ms", "pipeline_graph_device_ms"]
         cols.append("per_object_crops_ms")
+        if args.depth_head is not None:
+            cols += ["pipeline_head_ms"] + (["pipeline_head_graph_ms"] if device.type == "cuda" else [])
     else:
         cols = ["batch", "height", "width", "pixels_per_object", "render_ms", "iteration_nograph_ms",
                 "loop_nograph_ms", "refine_call_nograph_ms"]

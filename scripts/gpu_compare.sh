@@ -8,7 +8,8 @@
 #   (inside the working tree, untracked and not ignored, so that it travels to the device machine).
 #   REFERENCE_DIR "-": time this tree only (the shortest run that still gives every number of the loop).
 #   TESTS (default: test_cuda.py test_render.py test_step_control.py test_jacobian.py), TT (their time limit, s),
-#   REP (bench repeats, default 30), BT (each bench's time limit, s), PIPE=1 (also `bench --pipeline`),
+#   REP (bench repeats, default 30), BT (each bench's time limit, s), PIPE=1 (also `bench --pipeline`, with and
+#   without a depth head reading a 160 px window),
 #   STEP=1 (then benchmarks/bench_train_step.py, refine stage, batch 16: eager, --unet-graph, and --unet-graph
 #   --lm-graph with --profile; ST: each one's time limit, s, default 120),
 #   AGREE=ref.pt (first `scripts/cpu_cuda_agreement.py check` against a reference saved on a CPU machine with
@@ -41,7 +42,7 @@ for tree in "${trees[@]}"; do
 done
 if [ "${PIPE:-0}" = 1 ]; then
   timeout 200 python -m repose_warp.bench --pipeline --device cuda --data "$DATA/linemod/models" --batches 1 5 \
-    --sizes 480x640 --frames 1 4 --repeats 30 --json "$WORK/pipeline.json" 2>&1 | quiet > "$WORK/pipeline.log"
+    --sizes 480x640 --frames 1 4 --depth-head 160 --repeats 30 --json "$WORK/pipeline.json" 2>&1 | quiet > "$WORK/pipeline.log"
   tail -6 "$WORK/pipeline.log"
 fi
 if [ "${STEP:-0}" = 1 ]; then  # a training step's parts, eager and with the opt-in CUDA graphs (profiled last)
