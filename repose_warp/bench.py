@@ -392,9 +392,7 @@ def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, devic
             crops = torch.rand(objects, 3, side, side, generator=gen).to(device)
             row["per_object_crops_ms"] = timer(lambda: model(crops, names, poses, Kc), warmup, repeats)
         if depth_window is not None:
-            head = model.add_depth_head(window=depth_window)
-            head.min_agreement.fill_(0.0)  # it acts on every object, as a trained head does on most
-            head.eval()
+            model.add_depth_head(window=depth_window).eval()  # a new head's min_agreement 0: it acts on every object
             row["depth_window"] = depth_window
             row["pipeline_head_ms"] = timer(lambda: model.refine_frames(frame, index, names, poses, Kf, crop=side),
                                             warmup, repeats)
