@@ -341,7 +341,7 @@ def plot_scaling(rows: list, path: str, title: str) -> None:
 
 
 def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, device, warmup, repeats, width=64,
-                   frames: int = 1, depth_window: int | None = None):
+                   frames: int = 1, depth_window: int | None = None, depth_views: int = 1):
     """The whole RePOSE inference on ``frames`` frames in one call: the U-Net once per (H, W) frame (untrained
     weights, bf16 + channels-last on CUDA), then ``objects`` objects per frame refined against windows of its
     features (:meth:`RePOSE.refine_frames`); eager and with the U-Net replayed as a CUDA graph
@@ -350,7 +350,8 @@ def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, devic
     own crop). ``depth_window``: also time the pipeline with an (untrained) depth head reading that window of each
     crop (0: the whole crop), eager and, on CUDA, with the U-Net graph: ``pipeline_head_ms``,
     ``pipeline_head_graph_ms``; the head's input rendering and network run in full whatever its weights, so
-    the difference to ``pipeline_ms`` / ``pipeline_graph_ms`` is its cost."""
+    the difference to ``pipeline_ms`` / ``pipeline_graph_ms`` is its cost; ``depth_views``: the head's views (1, or
+    8: its network on the 8 flips and quarter turns of its inputs, as ``RePOSE.depth_head_views``)."""
     from . import geometry as G
     from .models import RePOSE
 
@@ -392,8 +393,9 @@ def bench_pipeline(meshes, objects: int, size, iterations: int, crop: int, devic
             crops = torch.rand(objects, 3, side, side, generator=gen).to(device)
             row["per_object_crops_ms"] = timer(lambda: model(crops, names, poses, Kc), warmup, repeats)
         if depth_window is not None:
-            model.add_depth_head(window=depth_window).eval()  # a new head's min_agreement 0: it acts on every object
-            row["depth_window"] = depth_window
+            # a new head's min_agreement 0: it acts on every object
+            model.add_depth_head(window=depth_window, views=depth_views).eval()
+            row["depth_window"], row["depth_views"] = depth_window, depth_views
             row["pipeline_head_ms"] = timer(lambda: model.refine_frames(frame, index, names, poses, Kf, crop=side),
                                             warmup, repeats)
             if device.type == "cuda":
@@ -433,6 +435,9 @@ def main(argv=None) -> int:
                     help="--pipeline: also time it with a depth head reading a WINDOW px square of each crop (0: the "
                          "whole crop; linemod4_h100 uses 160), its weights untrained (its cost does not depend on "
                          "them): columns pipeline_head_ms and, on CUDA, pipeline_head_graph_ms")
+    ap.add_argument("--depth-head-views", type=int, choices=[1, 8], default=1,
+                    help="--depth-head: the head's views, 1 or 8 (its network on the 8 flips and quarter turns of "
+                         "its inputs, as linemod4_cpu96's head)")
     ap.add_argument("--frames", type=int, nargs="+", default=[1],
                     help="--pipeline: frames per call (throughput mode: several frames in one batched call)")
     ap.add_argument("--scaling", action="store_true",
@@ -482,7 +487,8 @@ def main(argv=None) -> int:
             logger.info("timing %s %d at %dx%d ...", "objects" if args.pipeline else "batch", batch, size[1], size[0])
             if args.pipeline:
                 rows += [bench_pipeline(meshes, batch, size, args.iterations, args.crop, device, args.warmup,
-                                        args.repeats, frames=f, depth_window=args.depth_head)
+                                        args.repeats, frames=f, depth_window=args.depth_head,
+                                        depth_views=args.depth_head_views)
                          for f in args.frames]
             else:
                 rows.append(bench_case(meshes, batch, size, args.iterations, device, args.warmup, args.repeats))

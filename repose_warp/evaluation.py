@@ -196,6 +196,16 @@ def _mean(rows, key):
     return float(np.mean([r[key] for r in rows]))
 
 
+def _head_settings(head: dict | None) -> str:
+    """`` Its gain ..., ...`` for the report line of a depth head's settings ``head`` (eval's meta), or ''."""
+    if not head:
+        return ""
+    window = f"a {head['window']} px window" if head.get("window") else "the whole crop"
+    views = head.get("views", 1)
+    return (f" Its gain {head['gain']:g}, min_agreement {head['min_agreement']:.2f}, {window}, "
+            f"{'8 views (the mean over its inputs flipped and turned)' if views == 8 else '1 view'}.")
+
+
 def write_report(results: dict, folder: str, meta: dict) -> list[str]:
     """``eval.json``, ``eval.md`` and ``accuracy_vs_iterations.png`` of ``results`` (from :func:`main`) in
     ``folder`` (replacing earlier ones of the same run folder); returns the paths."""
@@ -249,7 +259,7 @@ def write_report(results: dict, folder: str, meta: dict) -> list[str]:
         if acts:
             lines += [f"Depth head at {final} iterations, followed for (agreement of predicted mask and render at "
                       "least its `min_agreement`): " + ", ".join(f"{n} {100 * a:.1f}%" for n, a in acts.items())
-                      + " of the samples.", ""]
+                      + " of the samples." + _head_settings(meta.get("depth_head")), ""]
     for preset, per_object in results.get("rgb", {}).items():
         lines += [f"## RGB ablation, {preset} (vertex colours against the raw image, no learning)", "",
                   "| object | ADD(-S)@0.1d | mean ADD(-S) mm |", "| --- | --- | --- |"]
@@ -366,6 +376,10 @@ def main(argv=None) -> int:
             "step_gain": model.step_gains(),
             "refine_options": {k: list(v) if isinstance(v, tuple) else v for k, v in model.refine_options.items()},
             "command": "repose-warp eval " + " ".join(argv if argv is not None else sys.argv[1:])}
+    if model.depth_head is not None and model.depth_head_enabled:
+        meta["depth_head"] = {"gain": round(float(model.depth_head.gain), 4),
+                              "min_agreement": round(float(model.depth_head.min_agreement), 4),
+                              "window": model.depth_head_window, "views": model.depth_head_views}
     paths = write_report(results, args.out, meta)
     for preset, per_object in results["learned"].items():
         ks = sorted(next(iter(per_object.values())).keys())

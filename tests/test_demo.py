@@ -37,22 +37,25 @@ def test_bench_quick_cpu(tmp_path):
 def test_bench_pipeline_smoke(tmp_path, monkeypatch):
     """--pipeline times the U-Net once per frame plus the objects' refinement and writes one row per
     configuration (no timing is compared: a loaded machine may reorder them); with --depth-head the pipeline is
-    timed again with a depth head that really runs, on every object of each call, at the window asked for."""
+    timed again with a depth head that really runs, on every object of each call, at the window and views asked
+    for."""
     from repose_warp.models import depth_head
 
     seen = []
     forward = depth_head.DepthHead.forward
-    monkeypatch.setattr(depth_head.DepthHead, "forward", lambda self, x: seen.append(tuple(x.shape)) or forward(self, x))
+    monkeypatch.setattr(depth_head.DepthHead, "forward",
+                        lambda self, x, views=1: seen.append((tuple(x.shape), views)) or forward(self, x, views=views))
     path = tmp_path / "p.json"
     assert bench.main(["--device", TEST_DEVICE, "--pipeline", "--batches", "3", "--sizes", "128x160", "--crop", "64",
-                       "--warmup", "1", "--repeats", "2", "--depth-head", "48", "--json", str(path),
+                       "--warmup", "1", "--repeats", "2", "--depth-head", "48", "--depth-head-views", "8",
+                       "--json", str(path),
                        "--data", str(linemod_path(1).parent)]) == 0
     row = json.loads(path.read_text())["rows"][0]
     assert row["objects"] == 3 and row["crop"] == 64 and row["pipeline_ms"] > 0 and row["unet_ms"] > 0
     assert row["frames_per_s"] == pytest.approx(1e3 / row["pipeline_ms"])
-    assert row["depth_window"] == 48 and row["pipeline_head_ms"] > 0
+    assert row["depth_window"] == 48 and row["depth_views"] == 8 and row["pipeline_head_ms"] > 0
     runs = 3 if TEST_DEVICE == "cpu" else 6  # warm-up + repeats, eager (and with the U-Net graph on CUDA)
-    assert seen == [(3, depth_head.input_channels(3), 48, 48)] * runs
+    assert seen == [((3, depth_head.input_channels(3), 48, 48), 8)] * runs
 
 
 def test_bench_scaling_and_profile_smoke(tmp_path):

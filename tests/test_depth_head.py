@@ -9,7 +9,7 @@ from repose_warp import geometry as G
 from repose_warp import pretrained
 from repose_warp.models import RePOSE
 from repose_warp.models.depth_head import (DepthHead, agreement, depth_head_inputs, depth_target,
-                                           input_channels, move_along_ray)
+                                           dihedral_views, input_channels, move_along_ray)
 from repose_warp.training import depth as D
 
 from conftest import LINEMOD, TEST_DEVICE, ellipsoid_mesh, linemod_path, train_tiny_checkpoint
@@ -152,6 +152,47 @@ def _model_with_head(gain=0.7):
         G.pinhole_intrinsics(32, 32, 60.0).to(dev).expand(2, 3, 3).clone()
 
 
+def test_views_average_the_predictions_of_the_grid_symmetries_of_the_inputs():
+    """views=8: the mean of the head's predictions for the 8 symmetries of a square input, each made here pixel by
+    pixel by index arithmetic; 4 of them (those that keep the shape) for a crop that is not square; the views are
+    the same samples' pixels (a permutation each) and differ from one another; other counts are refused."""
+    torch.manual_seed(0)
+    head = DepthHead(input_channels(3)).eval()
+    head.mean.copy_(torch.rand(11))
+    head.std.copy_(torch.rand(11) + 0.5)
+    with torch.no_grad():  # an untrained head's output barely depends on its input: make the views tell apart
+        head.net[-1].weight.mul_(1000)
+    x = torch.rand(3, 11, 12, 12)
+    S = 12
+    i, j = torch.meshgrid(torch.arange(S), torch.arange(S), indexing="ij")
+    # (row, column) of the input each output pixel reads, for the 8 maps of the square grid
+    maps = [(i, j), (j, S - 1 - i), (S - 1 - i, S - 1 - j), (S - 1 - j, i),
+            (i, S - 1 - j), (j, i), (S - 1 - i, j), (S - 1 - j, S - 1 - i)]
+    views = [x[:, :, r, c] for r, c in maps]
+    with torch.no_grad():
+        want = torch.stack([head(v) for v in views]).mean(0)
+        got = head(x, views=8)
+        plain = head(x)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert float((got - plain).abs().min()) > 1e-3  # the head is not invariant: the mean differs
+    stacked = dihedral_views(x)
+    assert stacked.shape == (24, 11, 12, 12)
+    flat = stacked.view(8, 3, 11, -1)
+    for v in range(8):  # each view holds its sample's values, rearranged
+        torch.testing.assert_close(flat[v].sort(-1).values, x.view(3, 11, -1).sort(-1).values)
+        for w in range(v):
+            assert not torch.equal(flat[v], flat[w])
+    assert {tuple(map(float, s)) for s in [stacked[v * 3, 0, 0, :2] for v in range(8)]} == \
+        {tuple(map(float, v[0, 0, 0, :2])) for v in views}  # the same 8 maps, in some order
+    wide = torch.rand(2, 11, 8, 12)
+    with torch.no_grad():
+        want = torch.stack([head(wide), head(wide.flip(2, 3)), head(wide.flip(3)), head(wide.flip(2))]).mean(0)
+        torch.testing.assert_close(head(wide, views=8), want, atol=1e-5, rtol=1e-5)
+    for bad in (2, 0, 4):
+        with pytest.raises(ValueError, match="views"):
+            head(x, views=bad)
+
+
 def test_model_with_a_depth_head_moves_its_poses_along_their_rays():
     """forward: the head reads its inputs at the refined pose and moves it by gain x prediction along its ray;
     switched off, in training mode, zero iterations or gain 0 leave the poses of the model without a head. refine_frames on frames
@@ -214,6 +255,24 @@ def test_model_with_a_depth_head_moves_its_poses_along_their_rays():
         again.load_state_dict({k: v for k, v in state.items() if k != "depth_head.gain"})
     with pytest.raises(ValueError, match="images"):
         model._apply_depth_head(out, images[:, :, :16], names, K)
+    assert "depth_head_views" not in model.architecture()
+    model.depth_head.gain.fill_(0.7)
+    with torch.no_grad():  # make the head's answer depend on its input's orientation clearly
+        model.depth_head.net[-1].weight.mul_(1000)
+        one = model(images, names, poses, K)
+        model.depth_head_views = 8  # the mean over the inputs' 8 symmetries moves the poses
+        eight = model(images, names, poses, K)
+        torch.testing.assert_close(eight.depth_percent, model.depth_head(x, views=8), rtol=1e-3, atol=1e-3)
+    torch.testing.assert_close(eight.poses, move_along_ray(plain.poses, 0.7 * eight.depth_percent))
+    assert float((eight.depth_percent - one.depth_percent).abs().min()) > 1e-3
+    assert model.architecture()["depth_head_views"] == 8
+    model.add_depth_head()  # a fresh head keeps the model's views unless given others
+    assert model.depth_head_views == 8
+    model.add_depth_head(views=1)
+    assert model.depth_head_views == 1
+    for bad in (2, 8.0, True):
+        with pytest.raises(ValueError, match="depth_head_views"):
+            RePOSE(dict(model.meshes), width=8, depth_head=True, depth_head_views=bad)
 
 
 def test_depth_head_window_reads_the_part_of_the_crop_around_the_refined_pose():
@@ -264,9 +323,14 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
     record = json.loads((out / "depth.json").read_text())
     assert record["objects"] == ["ape"] and record["gain"] in D.GAIN_CHOICES and (out / "depth_loss.png").stat().st_size
     assert record["window"] == 48
+    tried = record["validation_views"]  # both view counts tried; the better mean chosen, the fewer on a tie
+    assert set(tried) == {"1", "8"} and record["views"] in (1, 8)
+    assert tried[str(record["views"])]["mean"] == max(t["mean"] for t in tried.values())
+    assert record["views"] == 1 or tried["8"]["mean"] > tried["1"]["mean"]
+    assert record["gain"] == tried[str(record["views"])]["gain"]
     model = pretrained.load(str(out / "depth.pt"), TEST_DEVICE, str(LINEMOD))
     assert model.depth_head is not None and float(model.depth_head.gain) == record["gain"]
-    assert model.depth_head_window == 48
+    assert model.depth_head_window == 48 and model.depth_head_views == record["views"]
     assert record["agreement_quantile"] == D.AGREEMENT_QUANTILE and 0 <= record["min_agreement"] < 1
     assert float(model.depth_head.min_agreement) == pytest.approx(record["min_agreement"], abs=1e-3)  # float16
     assert float(model.depth_head.std.min()) > 0 and not torch.equal(model.depth_head.mean,
@@ -287,6 +351,9 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
     assert abstains["mean_add_mm"] == pytest.approx(before["mean_add_mm"], rel=1e-9)
     write_report({"learned": {"lm": {"ape": scored}}}, str(tmp_path / "report"), {"model": "tiny"})
     assert "Depth head at 2 iterations, followed for" in (tmp_path / "report" / "eval.md").read_text()
+    write_report({"learned": {"lm": {"ape": scored}}}, str(tmp_path / "report8"),
+                 {"model": "tiny", "depth_head": {"gain": 0.5, "min_agreement": 0.7, "window": 48, "views": 8}})
+    assert "Its gain 0.5, min_agreement 0.70, a 48 px window, 8 views" in (tmp_path / "report8" / "eval.md").read_text()
     base = pretrained.load(str(ckpt), TEST_DEVICE, str(LINEMOD))
     for k, v in base.state_dict().items():  # the rest of the model is the checkpoint's
         assert torch.equal(v, model.state_dict()[k]), k
@@ -299,11 +366,13 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
         D.main(argv)
     refit = tmp_path / "refit"  # --gain-only keeps the head's weights and chooses its gain again
     assert D.main(["--model", str(out / "depth.pt"), "--gain-only", "--validation-samples", "8", "--data", str(LINEMOD),
-                   "--device", TEST_DEVICE, "--out", str(refit)]) == 0
+                   "--views", "8", "--device", TEST_DEVICE, "--out", str(refit)]) == 0
     again = json.loads((refit / "depth.json").read_text())
+    assert again["views"] == 8 and set(again["validation_views"]) == {"8"}  # --views: that count only
     assert again["gain_before"] == record["gain"] and again["gain"] in D.GAIN_CHOICES
     assert again["samples_per_object"] == 8 and (refit / "depth_loss.png").exists()  # the head's own curve
     refitted = pretrained.load(str(refit / "depth.pt"), TEST_DEVICE, str(LINEMOD))
+    assert refitted.depth_head_views == 8
     for k, v in refitted.state_dict().items():
         if k != "depth_head.gain":
             assert torch.equal(v, model.state_dict()[k]), k
@@ -312,7 +381,8 @@ def test_train_depth_command_writes_a_model_that_loads_with_its_head(tmp_path):
     with pytest.raises(SystemExit):
         D.main(argv[:-1] + [str(tmp_path / "other"), "--seed", "5000"])
     for bad in (["--window", "8"], ["--window", "32", "--gain-only"], ["--agreement-quantile", "1"],
-                ["--jitter", "-1"], ["--jitter", "1", "--jitter-percent", "0"], ["--jitter", "1", "--gain-only"]):
+                ["--jitter", "-1"], ["--jitter", "1", "--jitter-percent", "0"], ["--jitter", "1", "--gain-only"],
+                ["--views", "4"]):
         with pytest.raises(SystemExit):
             D.main(["--model", str(out / "depth.pt"), "--data", str(LINEMOD), "--out", str(tmp_path / "w")] + bad)
     from repose_warp import training as T

@@ -9,6 +9,10 @@ CNN as a part of the model:
   at the refined pose, the mask head's probability, the render's silhouette and the RGB crop, each channel
   standardised by the head's buffers ``mean`` / ``std`` (C,), fitted on its training inputs;
 * output: ``p``, the relative depth correction in percent, ``100 log(z_true / z_refined)``;
+* ``views``: the prediction is that of the inputs as they are (1), or the mean over the 8 flips and quarter
+  turns of all channels together (:func:`dihedral_views`; the 4 that keep the shape of a crop that is not
+  square), the augmentation it was trained with; the model's
+  ``depth_head_views``, chosen on validation samples with the gain;
 * the pose moves along its ray by ``gain * p`` (:func:`move_along_ray`): its translation is scaled by
   ``exp(gain * p / 100)``, so the object's image position is kept and only its distance changes. ``gain`` (a
   buffer) is chosen on validation samples when the head is trained (:mod:`repose_warp.training.depth`); 0
@@ -28,7 +32,9 @@ import torch
 from torch import nn
 
 __all__ = ["DepthHead", "depth_head_inputs", "depth_target", "move_along_ray", "input_channels",
-           "agreement"]
+           "agreement", "dihedral_views", "VIEWS"]
+
+VIEWS = (1, 8)  # predictions averaged over: the inputs as they are, or all 8 flips and quarter turns
 
 
 def input_channels(feature_channels: int) -> int:
@@ -81,6 +87,21 @@ def agreement(x: torch.Tensor) -> torch.Tensor:
     return both / (p.sum((1, 2)) + s.sum((1, 2)) - both).clamp_min(1e-6)
 
 
+def dihedral_views(x: torch.Tensor) -> torch.Tensor:
+    """The symmetries of the image grid applied to all channels of ``x`` (B, C, H, W) together, stacked along the
+    batch (view ``v`` of sample ``b`` is row ``v B + b``): for square inputs the 8 of a square (``x``, then 1, 2 and 3
+    quarter turns, then the same four of ``x`` flipped left to right), otherwise the 4 that keep the shape (``x``,
+    a half turn, the left-right and the up-down flip). They keep the object's image size, the scale the depth head
+    reads."""
+    if x.ndim != 4:
+        raise ValueError(f"dihedral views: expected (B, C, H, W) inputs, got {tuple(x.shape)}")
+    if x.shape[2] != x.shape[3]:
+        return torch.cat([x, torch.rot90(x, 2, (2, 3)), x.flip(3), x.flip(2)])
+    flipped = x.flip(3)
+    return torch.cat([torch.rot90(x, k, (2, 3)) for k in range(4)] + [torch.rot90(flipped, k, (2, 3))
+                                                                      for k in range(4)])
+
+
 def _block(i: int, o: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(i, o, 3, 2, 1), nn.BatchNorm2d(o), nn.ReLU(),
                          nn.Conv2d(o, o, 3, 1, 1), nn.BatchNorm2d(o), nn.ReLU())
@@ -119,7 +140,15 @@ class DepthHead(nn.Module):
     def standardise(self, x: torch.Tensor) -> torch.Tensor:
         return (x.float() - self.mean[:, None, None]) / self.std[:, None, None]
 
-    def forward(self, x: torch.Tensor, standardised: bool = False) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, standardised: bool = False, views: int = 1) -> torch.Tensor:
+        """(B,) predictions (percent) for inputs ``x`` (B, C, H, W), unstandardised unless ``standardised``;
+        ``views`` 1: of ``x`` as it is, 8: the mean over its :func:`dihedral_views` (one pass of 8 B rows; 4 B
+        where H != W)."""
         if x.ndim != 4 or x.shape[1] != self.channels:
             raise ValueError(f"depth head: expected (B, {self.channels}, H, W) inputs, got {tuple(x.shape)}")
-        return self.net(x.float() if standardised else self.standardise(x)).squeeze(1)
+        if views not in VIEWS:
+            raise ValueError(f"depth head: views must be one of {VIEWS}, got {views!r}")
+        x = x.float() if standardised else self.standardise(x)
+        if views == 1:
+            return self.net(x).squeeze(1)
+        return self.net(dihedral_views(x)).squeeze(1).view(-1, x.shape[0]).mean(0)

@@ -13,7 +13,7 @@ from ..lm import LMOptions
 from ..mesh import Mesh
 from ..refiner import Refiner
 from .damping import LearnedDamping
-from .depth_head import DepthHead, depth_head_inputs, input_channels, move_along_ray
+from .depth_head import VIEWS, DepthHead, depth_head_inputs, input_channels, move_along_ray
 from .step_gain import apply_step_gain
 from .texture import TextureNet
 from .unet import UNet
@@ -29,6 +29,13 @@ def _check_window(window) -> int:
     if isinstance(window, bool) or not isinstance(window, int) or (window != 0 and window < 16):
         raise ValueError(f"depth_head_window: expected 0 (the whole crop) or an int >= 16 pixels, got {window!r}")
     return window
+
+
+def _check_views(views) -> int:
+    """``views`` as an int of :data:`.depth_head.VIEWS`."""
+    if isinstance(views, bool) or not isinstance(views, int) or views not in VIEWS:
+        raise ValueError(f"depth_head_views: expected one of {VIEWS}, got {views!r}")
+    return views
 
 
 def initial_texture(mesh: Mesh, texture_init: str) -> torch.Tensor:
@@ -112,6 +119,10 @@ class RePOSE(nn.Module):
             as large as the crop or larger also reads the whole crop). A large crop with a small object (the
             GPU model's 256 px) holds the object in a smaller window at full resolution, at a fraction of the
             head's memory and time.
+        depth_head_views: 1 (the default): the head's prediction for its inputs as they are; 8: the mean of its
+            predictions for the 8 flips and quarter turns of the inputs (:func:`.depth_head.dihedral_views`; 8
+            times the head's network, not its render). ``repose-warp train-depth`` chooses it on validation
+            samples; the shipped models record theirs in their architecture.
 
     **Step gains.** ``step_gain`` (a buffer, (objects, iterations, 6), ones by default: the LM's pose as it is) holds
     per object, iteration count (row ``k - 1`` for ``k`` iterations; counts beyond the model's use its last row) and
@@ -142,7 +153,7 @@ class RePOSE(nn.Module):
 
     def __init__(self, meshes: dict[str, Mesh], channels: int = 3, iterations: int = 5, width: int = 64,
                  amp: bool = False, texture_init: str = "colors", depth_head: bool = False,
-                 depth_head_window: int = 0, **refine_options):
+                 depth_head_window: int = 0, depth_head_views: int = 1, **refine_options):
         super().__init__()
         if not meshes:
             raise ValueError("meshes: at least one object is needed")
@@ -179,15 +190,19 @@ class RePOSE(nn.Module):
         self.depth_head = None
         self.depth_head_enabled = True
         self.depth_head_window = _check_window(depth_head_window)
+        self.depth_head_views = _check_views(depth_head_views)
         if depth_head:
             self.add_depth_head()
 
-    def add_depth_head(self, window: int | None = None) -> DepthHead:
+    def add_depth_head(self, window: int | None = None, views: int | None = None) -> DepthHead:
         """Give the model a fresh (untrained, gain 0: it moves nothing) :class:`DepthHead` on the model's device,
         replacing any it had, reading a ``window`` x ``window`` part of each crop (None: the model's
-        ``depth_head_window`` as it is; see the class's arguments); returns it."""
+        ``depth_head_window`` as it is; see the class's arguments), with ``views`` (None: the model's
+        ``depth_head_views`` as it is); returns it."""
         if window is not None:
             self.depth_head_window = _check_window(window)
+        if views is not None:
+            self.depth_head_views = _check_views(views)
         device = self.step_gain.device
         self.depth_head = DepthHead(input_channels(self.channels)).to(device)
         return self.depth_head
@@ -264,6 +279,8 @@ class RePOSE(nn.Module):
             arch["depth_head"] = True
             if self.depth_head_window:
                 arch["depth_head_window"] = self.depth_head_window
+            if self.depth_head_views != 1:
+                arch["depth_head_views"] = self.depth_head_views
         return arch
 
     def load_encoder_weights(self, source) -> list:
@@ -516,7 +533,7 @@ class RePOSE(nn.Module):
         if not self._depth_head_runs(out):
             return out
         x = self.depth_head_inputs(out, images, names, K)
-        percent, acts = self.depth_head(x), self.depth_head.acts(x)
+        percent, acts = self.depth_head(x, views=self.depth_head_views), self.depth_head.acts(x)
         out.poses_before_depth = out.poses
         out.poses = move_along_ray(out.poses, self.depth_head.gain * torch.where(acts, percent, 0.0))
         out.depth_percent, out.depth_applied = percent, acts

@@ -144,7 +144,8 @@ def _build(arch: dict, state: dict, device, models_dir, what: str, config: dict)
     model = RePOSE(meshes, channels=arch["channels"], iterations=arch["iterations"], width=arch["width"],
                    amp=device.type == "cuda", texture_init=arch.get("texture_init", "coordinates"),
                    depth_head=bool(arch.get("depth_head", False)),
-                   depth_head_window=int(arch.get("depth_head_window", 0)), **arch.get("refine_options", {}))
+                   depth_head_window=int(arch.get("depth_head_window", 0)),
+                   depth_head_views=int(arch.get("depth_head_views", 1)), **arch.get("refine_options", {}))
     try:
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
     except RuntimeError as exc:

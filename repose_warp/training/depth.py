@@ -6,8 +6,9 @@ fitted, no depth head); the head's inputs at each refined pose and the depth cor
 epochs). The head trains on them with a smooth L1 loss and a one-cycle schedule, with flips and quarter turns
 of all channels together as augmentation (they keep the scale the target measures); ``--jitter`` adds copies
 of each refined sample moved along its ray and rendered again there, so one refinement gives several samples.
-Its gain (how far the poses follow it, :data:`GAIN_CHOICES`) is then chosen by ADD(-S)@0.1d on validation
-samples of another seed;
+Its gain (how far the poses follow it, :data:`GAIN_CHOICES`) and its views (its prediction for the inputs as they
+are, or the mean over their 8 flips and quarter turns) are then chosen by ADD(-S)@0.1d on validation samples of
+another seed;
 a head that does not help gets gain 0 and moves nothing. Before that, its ``min_agreement`` is set to the
 validation samples' :data:`AGREEMENT_QUANTILE` quantile of :func:`~repose_warp.models.depth_head.agreement`
 (mask against render, :func:`choose_min_agreement`): the head abstains where its inputs are unlike nearly all of
@@ -247,11 +248,11 @@ def fit_head(head, x: torch.Tensor, y: torch.Tensor, epochs: int, batch_size: in
 
 
 @torch.no_grad()
-def predict(head, x: torch.Tensor, chunk: int = 256) -> torch.Tensor:
+def predict(head, x: torch.Tensor, chunk: int = 256, views: int = 1) -> torch.Tensor:
     """(N,) the head's predictions (percent) for unstandardised inputs ``x`` (N, C, H, W; a tensor or
-    :class:`HeadInputs`), on the host."""
+    :class:`HeadInputs`), on the host; ``views`` as in :meth:`~repose_warp.models.depth_head.DepthHead.forward`."""
     device = head.mean.device
-    return torch.cat([head(x[a:a + chunk].to(device)).float().cpu() for a in range(0, len(x), chunk)])
+    return torch.cat([head(x[a:a + chunk].to(device), views=views).float().cpu() for a in range(0, len(x), chunk)])
 
 
 def accuracy(data: dict, poses: torch.Tensor, meshes: dict, max_points: int | None = None) -> dict:
@@ -309,41 +310,56 @@ def choose_min_agreement(val: dict, quantile: float = AGREEMENT_QUANTILE) -> flo
     return round(max(0.0, (q + 1e-9) // 0.05 * 0.05), 2)
 
 
-def validate_gain(model, val: dict, quantile: float = AGREEMENT_QUANTILE) -> dict:
+def validate_gain(model, val: dict, quantile: float = AGREEMENT_QUANTILE, views: int | None = None) -> dict:
     """Set the ``min_agreement`` of ``model``'s depth head by :func:`choose_min_agreement`, then its gain by
     :func:`choose_gain` on validation samples ``val`` (from :func:`collect`), the predictions of the samples
-    below that agreement counted as 0; returns ``{"gain", "min_agreement", "agreement_quantile",
-    "validation_acts", "validation_correlation", "validation_add_0.1d": {gain: {object: accuracy}}}``."""
+    below that agreement counted as 0, for the predictions of each of
+    :data:`~repose_warp.models.depth_head.VIEWS` (``views`` None) or of ``views`` alone; the views whose best gain
+    scores the best mean ADD(-S)@0.1d (the fewer on a tie) become the model's ``depth_head_views``. Returns
+    ``{"gain", "views", "min_agreement", "agreement_quantile", "validation_acts", "validation_correlation",
+    "validation_add_0.1d": {gain: {object: accuracy}}, "validation_views": {views: {"gain", "mean",
+    "correlation"}}}``, the tables and correlation of the chosen views."""
+    from ..models.depth_head import VIEWS
+
     head = model.depth_head
     threshold = choose_min_agreement(val, quantile)
     head.min_agreement.fill_(threshold)
-    percent = predict(head, val["x"])
     acts = val["agreement"] >= float(head.min_agreement)
-    gain, table = choose_gain(val, torch.where(acts, percent, 0.0), model.meshes)
+    trials = {}
+    for v in (VIEWS if views is None else (views,)):
+        percent = predict(head, val["x"], views=v)
+        gain, table = choose_gain(val, torch.where(acts, percent, 0.0), model.meshes)
+        corr = float(torch.corrcoef(torch.stack([percent, val["y"]]))[0, 1])
+        trials[v] = (gain, table, corr, sum(table[gain].values()) / len(table[gain]))
+    best = max(trials, key=lambda v: (round(trials[v][3], 9), -v))
+    gain, table, corr, _ = trials[best]
     head.gain.fill_(gain)
-    corr = float(torch.corrcoef(torch.stack([percent, val["y"]]))[0, 1])
+    model.depth_head_views = best
     logger.info("depth head: validation correlation %.2f; acts where agreement >= %.2f (%.1f%% of the validation "
-                "samples); gain %.2f; ADD(-S)@0.1d at gain 0 -> %.2f: %s", corr, float(head.min_agreement),
-                100 * float(acts.double().mean()), gain, gain,
+                "samples); %d view(s) (%s); gain %.2f; ADD(-S)@0.1d at gain 0 -> %.2f: %s", corr,
+                float(head.min_agreement), 100 * float(acts.double().mean()), best,
+                ", ".join(f"{v}: mean {t[3]:.2%} at gain {t[0]:.2f}" for v, t in trials.items()), gain, gain,
                 ", ".join(f"{o} {table[0.0][o]:.1%} -> {table[gain][o]:.1%}" for o in table[0.0]))
-    return {"gain": gain, "min_agreement": threshold, "agreement_quantile": quantile,
+    return {"gain": gain, "views": best, "min_agreement": threshold, "agreement_quantile": quantile,
             "validation_acts": round(float(acts.double().mean()), 4), "validation_correlation": round(corr, 4),
-            "validation_add_0.1d": {str(k): {o: round(a, 4) for o, a in v.items()} for k, v in table.items()}}
+            "validation_add_0.1d": {str(k): {o: round(a, 4) for o, a in v.items()} for k, v in table.items()},
+            "validation_views": {str(v): {"gain": t[0], "mean": round(t[3], 4), "correlation": round(t[2], 4)}
+                                 for v, t in trials.items()}}
 
 
 def train_depth_head(model, objects=None, samples: int = 6400, validation_samples: int = 256, epochs: int = 10,
                      seed: int = 7000, preset: str = "lm", batch_size: int = 64, lr: float = 2e-3,
                      progress: bool = True, background: str = "", window: int | None = None,
                      agreement_quantile: float = AGREEMENT_QUANTILE, jitter: int = 0,
-                     jitter_percent: float = JITTER_PERCENT) -> dict:
+                     jitter_percent: float = JITTER_PERCENT, views: int | None = None) -> dict:
     """Give ``model`` (a :class:`~repose_warp.models.RePOSE`) a new depth head trained on ``samples`` samples of
     each of ``objects`` (default: all the model's), with its gain chosen on ``validation_samples`` each (seed
     :data:`VALIDATION_SEED`); ``background``: an image file whose crops go behind the objects (as in the model's
     training); ``window``: the side of the part of each crop the head reads (0: the whole crop; None: the model's
     ``depth_head_window``); ``agreement_quantile``: see :func:`choose_min_agreement`; ``jitter`` /
     ``jitter_percent``: moved copies of each training sample (:func:`collect`; the validation samples are never
-    moved). The rest of the model is
-    not changed; it is left in eval mode. Returns the record
+    moved); ``views``: the head's views (1 or 8; None: chosen on the validation samples, :func:`validate_gain`).
+    The rest of the model is not changed; it is left in eval mode. Returns the record
     of the run (losses, the validation table, the chosen gain, correlations), as written into the checkpoint."""
     from .report import Progress
 
@@ -381,7 +397,8 @@ def train_depth_head(model, objects=None, samples: int = 6400, validation_sample
               "jitter": jitter, "jitter_percent": jitter_percent if jitter else 0.0,
               "window": model.depth_head_window,
               "seed": seed, "validation_samples_per_object": validation_samples, "validation_seed": VALIDATION_SEED,
-              "epochs": epochs, "batch_size": batch_size, "lr": lr, **validate_gain(model, val, agreement_quantile),
+              "epochs": epochs, "batch_size": batch_size, "lr": lr,
+              **validate_gain(model, val, agreement_quantile, views),
               "collect_s": round(collect_s, 1), "fit_s": round(fit_s, 1), "losses": [round(v, 5) for v in losses]}
     return record
 
@@ -422,9 +439,13 @@ def main(argv=None) -> int:
     ap.add_argument("--agreement-quantile", type=float, default=AGREEMENT_QUANTILE,
                     help="the head abstains for inputs whose agreement of predicted mask and render is below this "
                          "quantile of the validation samples' (0: it acts on every input)")
+    ap.add_argument("--views", type=int, choices=[1, 8], default=None,
+                    help="predict from the inputs as they are (1) or average the predictions of their 8 flips and "
+                         "quarter turns (8: the head's network runs 8 times); default: whichever scores better on "
+                         "the validation samples, 1 on a tie")
     ap.add_argument("--gain-only", action="store_true",
-                    help="keep the model's trained depth head and only choose its least agreement and gain again "
-                         "on the validation samples (e.g. after the rules for them changed)")
+                    help="keep the model's trained depth head and only choose its least agreement, views and gain "
+                         "again on the validation samples (e.g. after the rules for them changed)")
     ap.add_argument("--data", default="", help="LineMOD models folder (default: the data folder)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--out", required=True, help="folder for depth.pt, depth.json, depth_loss.png (created; "
@@ -489,13 +510,14 @@ def main(argv=None) -> int:
                       [read_image(args.background)] if args.background else [])
         bar.close()
         record = {**earlier, "gain_before": earlier.get("gain", float(model.depth_head.gain)),
+                  "views_before": earlier.get("views", model.depth_head_views),
                   "validation_samples_per_object": args.validation_samples,
-                  **validate_gain(model, val, args.agreement_quantile)}
+                  **validate_gain(model, val, args.agreement_quantile, args.views)}
     else:
         record = train_depth_head(model, objects, args.samples, args.validation_samples, args.epochs, args.seed,
                                   preset, args.batch_size, args.lr, background=args.background,
                                   window=args.window, agreement_quantile=args.agreement_quantile,
-                                  jitter=args.jitter, jitter_percent=args.jitter_percent)
+                                  jitter=args.jitter, jitter_percent=args.jitter_percent, views=args.views)
         record["source"] = args.model
     os.makedirs(args.out, exist_ok=True)
     save_checkpoint({"model": {k: v.cpu() for k, v in model.state_dict().items()},
