@@ -37,7 +37,7 @@ from torch import nn
 
 from .. import metrics as M
 from ..files import atomic_write_bytes
-from ..models.depth_head import agreement, depth_target, move_along_ray
+from ..models.depth_head import VIEWS, agreement, depth_target, move_along_ray
 from .checkpoint import load_checkpoint, save_checkpoint
 
 logger = logging.getLogger("repose_warp.train")
@@ -319,8 +319,6 @@ def validate_gain(model, val: dict, quantile: float = AGREEMENT_QUANTILE, views:
     ``{"gain", "views", "min_agreement", "agreement_quantile", "validation_acts", "validation_correlation",
     "validation_add_0.1d": {gain: {object: accuracy}}, "validation_views": {views: {"gain", "mean",
     "correlation"}}}``, the tables and correlation of the chosen views."""
-    from ..models.depth_head import VIEWS
-
     head = model.depth_head
     threshold = choose_min_agreement(val, quantile)
     head.min_agreement.fill_(threshold)
@@ -439,7 +437,7 @@ def main(argv=None) -> int:
     ap.add_argument("--agreement-quantile", type=float, default=AGREEMENT_QUANTILE,
                     help="the head abstains for inputs whose agreement of predicted mask and render is below this "
                          "quantile of the validation samples' (0: it acts on every input)")
-    ap.add_argument("--views", type=int, choices=[1, 8], default=None,
+    ap.add_argument("--views", type=int, choices=list(VIEWS), default=None,
                     help="predict from the inputs as they are (1) or average the predictions of their 8 flips and "
                          "quarter turns (8: the head's network runs 8 times); default: whichever scores better on "
                          "the validation samples, 1 on a tie")
