@@ -11,7 +11,7 @@
 #   q1/ref.pt             the CPU side of scripts/cpu_cuda_agreement.py (saved here, checked there).
 # Usage, from the project root, with the venv made (scripts/bootstrap.sh):
 #   bash scripts/gpu_bundle.sh [DATA_DIR (default ../shared/data)] [WARP_VERSION (default 1.20.1)]
-# About 10 minutes on 2 cores. Then, with the weight files moved out of the tree (they would not fit beside q0):
+# About 7 minutes on 2 cores (measured here once). Then, with the weight files moved out of the tree (they would not fit beside q0):
 #   run(command="bash .device/q0/stage.sh", carry=[".device/q0"])
 #   run(command="bash .device/q1/stage.sh | tail -1; mkdir -p /tmp/gpudata && tar -C /tmp/gpudata -xJf .device/q1/gd.tar.xz; ...",
 #       carry=[".device/q1"])
