@@ -79,8 +79,18 @@ def test_unet_graph_replays_the_eager_unet():
     assert model.features(a)[0].requires_grad  # training calls stay eager (autograd)
 
 
+@pytest.fixture
+def no_tf32():
+    """True float32 convolutions and matrix products for the test (torch lets cuDNN use TF32 by default, whose
+    10-bit mantissa differs between algorithms by more than a float32 tolerance); the settings are restored."""
+    saved = torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
+    yield
+    torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = saved
+
+
 @pytest.mark.parametrize("amp", [False, True])
-def test_unet_train_graph_gives_the_eager_outputs_and_gradients(amp):
+def test_unet_train_graph_gives_the_eager_outputs_and_gradients(amp, no_tf32):
     """RePOSE.unet_train_graph: a training-mode call runs the U-Net's forward and backward as CUDA graphs whose
     outputs and parameter gradients equal the eager model's (a copy with the same weights), also after an
     optimiser step changed the weights in place and for a new batch; the state dict is unchanged."""
@@ -110,10 +120,12 @@ def test_unet_train_graph_gives_the_eager_outputs_and_gradients(amp):
                          [p.grad.clone() for p in model.unet.parameters()]))
             opt.step()
         (fe, le, ge), (fg, lg, gg) = outs
-        assert (fe - fg).abs().max() < tol * (1 + fe.abs().max())
-        assert (le - lg).abs().max() < tol * (1 + le.abs().max())
-        for a, b in zip(ge, gg):
-            assert (a - b).abs().max() <= tol * (a.abs().max() + 1e-6)
+        assert (fe - fg).abs().max() < tol * (1 + fe.abs().max()), f"features differ by {(fe - fg).abs().max()}"
+        assert (le - lg).abs().max() < tol * (1 + le.abs().max()), f"mask logits differ by {(le - lg).abs().max()}"
+        names = [n for n, _ in eager.unet.named_parameters()]
+        for name, a, b in zip(names, ge, gg):
+            assert (a - b).abs().max() <= tol * (a.abs().max() + 1e-6), (
+                f"{name}: gradients differ by {(a - b).abs().max():.3g} (largest {a.abs().max():.3g})")
     assert len(graphed._unet_train_graphs) == 1 and list(graphed.state_dict()) == keys
     graphed.eval()
     with torch.no_grad():  # eval mode is the eager U-Net again
