@@ -108,6 +108,7 @@ def test_unet_train_graph_gives_the_eager_outputs_and_gradients(amp, no_tf32):
     keys = list(graphed.state_dict())
     tol = 3e-2 if amp else 2e-3
     opts = [torch.optim.SGD(m.parameters(), lr=0.1) for m in (eager, graphed)]
+    names = [n for n, _ in eager.unet.named_parameters()]  # the order of unet.parameters(), for the messages
     gen = torch.Generator().manual_seed(0)
     for _ in range(2):
         images = torch.rand(2, 3, 64, 80, generator=gen).cuda()
@@ -122,7 +123,6 @@ def test_unet_train_graph_gives_the_eager_outputs_and_gradients(amp, no_tf32):
         (fe, le, ge), (fg, lg, gg) = outs
         assert (fe - fg).abs().max() < tol * (1 + fe.abs().max()), f"features differ by {(fe - fg).abs().max()}"
         assert (le - lg).abs().max() < tol * (1 + le.abs().max()), f"mask logits differ by {(le - lg).abs().max()}"
-        names = [n for n, _ in eager.unet.named_parameters()]
         for name, a, b in zip(names, ge, gg):
             assert (a - b).abs().max() <= tol * (a.abs().max() + 1e-6), (
                 f"{name}: gradients differ by {(a - b).abs().max():.3g} (largest {a.abs().max():.3g})")
