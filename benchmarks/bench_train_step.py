@@ -137,11 +137,17 @@ def main(argv=None) -> int:
                         batch_size=args.batch_size, crop=args.crop, width=args.width, iterations=args.iterations,
                         eval_samples=0, amp=args.amp, stage=args.stage,
                         unet_graph=args.unet_graph, lm_graph=args.lm_graph)
+    start = time.perf_counter()
     model, gen, _ = T.build(cfg)
     model.train()
     opt = T.make_optimizer(model, cfg.lr, args.device)
-    for i in range(args.warmup):
+    logging.info("built the model and the batch generator in %.1f s", time.perf_counter() - start)
+    for i in range(args.warmup):  # the first steps compile Warp's modules and capture any graphs: say how long
+        start = time.perf_counter()
         one_step(model, opt, gen, cfg, args.stage, i)
+        if torch.device(args.device).type == "cuda":
+            torch.cuda.synchronize()
+        logging.info("warm-up step %d/%d: %.2f s", i + 1, args.warmup, time.perf_counter() - start)
     parts = {"data": [], "forward": [], "backward": [], "optimizer": [], "step": []}
     for i in range(args.repeats):
         clock = Clock(args.device)
