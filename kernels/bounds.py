@@ -111,23 +111,25 @@ def object_rects(
                 y_hi = wp.max(y_hi, p[1])
             else:
                 behind += 1
-    x_lo_all = wp.tile_min(wp.tile(x_lo))
-    y_lo_all = wp.tile_min(wp.tile(y_lo))
-    x_hi_all = wp.tile_max(wp.tile(x_hi))
-    y_hi_all = wp.tile_max(wp.tile(y_hi))
-    front_all = wp.tile_sum(wp.tile(in_front))
-    behind_all = wp.tile_sum(wp.tile(behind))
+    # every thread reads the block's results, outside the branch (the rule of every tile kernel here: on CUDA
+    # the adjoint of a tile read synchronises the block)
+    x_lo_all = wp.tile_min(wp.tile(x_lo))[0]
+    y_lo_all = wp.tile_min(wp.tile(y_lo))[0]
+    x_hi_all = wp.tile_max(wp.tile(x_hi))[0]
+    y_hi_all = wp.tile_max(wp.tile(y_hi))[0]
+    front_all = wp.tile_sum(wp.tile(in_front))[0]
+    behind_all = wp.tile_sum(wp.tile(behind))[0]
     if lane == 0:
         previous[b] = rects[b]
         r = EMPTY_RECT
-        if behind_all[0] == 0 and front_all[0] > 0:
+        if behind_all == 0 and front_all > 0:
             # clamp in floating point before int(), as the rasteriser does (coordinates beyond 2^31 stay safe)
-            x0 = wp.max(x_lo_all[0] - 1.0, 0.0)
-            y0 = wp.max(y_lo_all[0] - 1.0, 0.0)
-            x1 = wp.min(x_hi_all[0] + 1.0, float(width - 1))
-            y1 = wp.min(y_hi_all[0] + 1.0, float(height - 1))
+            x0 = wp.max(x_lo_all - 1.0, 0.0)
+            y0 = wp.max(y_lo_all - 1.0, 0.0)
+            x1 = wp.min(x_hi_all + 1.0, float(width - 1))
+            y1 = wp.min(y_hi_all + 1.0, float(height - 1))
             if x0 <= x1 and y0 <= y1:
                 r = wp.vec4i(int(wp.ceil(x0)), int(wp.ceil(y0)), int(wp.floor(x1)), int(wp.floor(y1)))
-        elif front_all[0] > 0:
+        elif front_all > 0:
             r = full_rect(height, width)
         rects[b] = r

@@ -317,12 +317,13 @@ def make_image_baseline_kernel(channels: int, pixels_per_thread: int = 1):
                 if use_target_mask == 0 or target_mask[i] != wp.uint8(0):
                     cost += wp.float64(image_cost_term(target, i, wp.static(channels), robust, robust_scale))
                     count += wp.float64(1.0)
-        cost_sum = wp.tile_sum(wp.tile(cost))
-        count_sum = wp.tile_sum(wp.tile(count))
+        # every thread reads the block's sums (on CUDA the adjoint of a tile read synchronises the block)
+        cost_sum = wp.tile_sum(wp.tile(cost))[0]
+        count_sum = wp.tile_sum(wp.tile(count))[0]
         if t % wp.block_dim() == 0:  # one thread of each launched block (on the CPU a block is one thread)
             for r in range(rows.shape[0]):
-                wp.atomic_add(rows, r, b, 0, cost_sum[0])
-                wp.atomic_add(rows, r, b, 1, count_sum[0])
+                wp.atomic_add(rows, r, b, 0, cost_sum)
+                wp.atomic_add(rows, r, b, 1, count_sum)
 
     return image_baseline
 
@@ -435,8 +436,10 @@ def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1):
                             out[INFORMATIVE_INDEX] += 1.0
         block_sum = wp.tile_sum(wp.tile(out, preserve_type=True))
         wp.tile_atomic_add(normal_eqs, block_sum, offset=b)
-        change_sum = wp.tile_sum(wp.tile(cost_change))
+        # every thread reads the block's sum: on CUDA the adjoint of a tile read synchronises the block, so a
+        # read inside the branch below hung the taped loop's backward (H200, 2026-12-21)
+        change_sum = wp.tile_sum(wp.tile(cost_change))[0]
         if t % wp.block_dim() == 0:  # one thread of each launched block (on the CPU a block is one thread)
-            wp.atomic_add(image_cost, b, 0, change_sum[0])
+            wp.atomic_add(image_cost, b, 0, change_sum)
 
     return accumulate_normal_equations

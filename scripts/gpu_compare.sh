@@ -7,15 +7,17 @@
 #   here before the call, e.g.  git worktree add /tmp/ref <commit> && mkdir ref && cp -rL /tmp/ref/repose_warp ref/
 #   (inside the working tree, untracked and not ignored, so that it travels to the device machine).
 #   REFERENCE_DIR "-": time this tree only (the shortest run that still gives every number of the loop).
-#   TESTS (default: test_cuda.py test_render.py test_step_control.py test_jacobian.py), TT (their time limit, s,
-#   default 400: on a fresh machine Warp compiles every module for CUDA first, and 200 s ran only 5 tests on
-#   2026-12-21),
+#   TESTS (default: test_cuda.py test_render.py test_step_control.py test_jacobian.py; one pytest each), TT (their
+#   time limit, s, shared evenly between the files, default 400: on a fresh machine Warp compiles every module for
+#   CUDA first, and 200 s ran only 5 tests on 2026-12-21), FH (a test's time after which pytest dumps the stacks,
+#   default 100),
 #   REP (bench repeats, default 30), BT (each bench's time limit, s), PIPE=1 (also `bench --pipeline`, with and
 #   without a depth head reading a 160 px window),
 #   STEP=1 (then benchmarks/bench_train_step.py, refine stage, batch 16: eager, --unet-graph, and --unet-graph
 #   --lm-graph with --profile; ST: each one's time limit, s, default 240;
-#   each of 130 s and 200 s ended without a result on a fresh H100 on 2026-12-21),
-#   Time limits send SIGINT first, so pytest still prints its failures and a stopped script where it was.
+#   on 2026-12-21 every run hung in its first backward: a tile read in a branch of the reduction, since fixed),
+#   The tests' limits send SIGINT first, so pytest still prints its failures; a step bench at its limit gets SIGABRT
+#   with Python's fault handler on, which prints every thread's stack even when one waits inside a CUDA call.
 #   AGREE=ref.pt (first `scripts/cpu_cuda_agreement.py check` against a reference saved on a CPU machine with
 #   `scripts/cpu_cuda_agreement.py save ref.pt --mesh obj_000009.ply`).
 set -uo pipefail
@@ -31,11 +33,21 @@ if [ -n "${AGREE:-}" ]; then
   tail -3 "$WORK/agreement.log"
 fi
 rm -rf /tmp/rw_tests && cp -r "$REPO/tests" /tmp/rw_tests
-# shellcheck disable=SC2086
-(cd /tmp/rw_tests && REPOSE_WARP_TEST_DEVICE=cuda REPOSE_WARP_DATA="$DATA" timeout -s INT -k 20 "${TT:-400}" python -m pytest -q \
-  -p no:cacheprovider ${TESTS:-test_cuda.py test_render.py test_step_control.py test_jacobian.py} 2>&1 | quiet \
-  > "$WORK/tests_cuda.log")
-grep -E "^(FAILED|ERROR)|passed|failed" "$WORK/tests_cuda.log" | tail -6
+# one pytest per file, each with its share of TT, so that a hung test stops its own file only; a test running
+# longer than FH seconds gets every thread's Python stack dumped into the log (pytest's faulthandler_timeout),
+# which also shows a test blocked inside a CUDA call, where SIGINT cannot reach it
+files=(${TESTS:-test_cuda.py test_render.py test_step_control.py test_jacobian.py})
+: > "$WORK/tests_cuda.log"
+for f in "${files[@]}"; do
+  (cd /tmp/rw_tests && REPOSE_WARP_TEST_DEVICE=cuda REPOSE_WARP_DATA="$DATA" \
+    timeout -s INT -k 20 "$(( ${TT:-400} / ${#files[@]} ))" python -m pytest -q -p no:cacheprovider \
+    -o faulthandler_timeout="${FH:-100}" "$f" 2>&1 | quiet > "$WORK/tests_file.log")
+  summary="$(grep -E "passed|failed|error|no tests ran" "$WORK/tests_file.log" | tail -1)"
+  echo "== $f: ${summary:-no summary (stopped at its limit): $(head -c 200 "$WORK/tests_file.log" | head -1)}"
+  { echo "== $f"; cat "$WORK/tests_file.log"; } >> "$WORK/tests_cuda.log"
+done
+rm -f "$WORK/tests_file.log"
+grep -E "^(FAILED|ERROR)|^Timeout" "$WORK/tests_cuda.log" | head -10
 cd /tmp
 trees=(this); [ "$REF" != - ] && trees+=(reference)
 for tree in "${trees[@]}"; do
@@ -54,10 +66,10 @@ if [ "${STEP:-0}" = 1 ]; then  # a training step's parts, eager and with the opt
   for variant in eager:"" unet:"--unet-graph" both:"--unet-graph --lm-graph --profile"; do
     tag="${variant%%:*}"
     # shellcheck disable=SC2086
-    timeout -s INT -k 20 "${ST:-240}" python "$REPO/benchmarks/bench_train_step.py" --device cuda --batch-size 16 --stage refine \
+    PYTHONFAULTHANDLER=1 timeout -s ABRT -k 20 "${ST:-240}" python "$REPO/benchmarks/bench_train_step.py" --device cuda --batch-size 16 --stage refine \
       --data "$DATA/linemod/models" "${BG[@]}" ${variant#*:} --json "$WORK/step_$tag.json" 2>&1 | quiet \
       | grep -v "^USDT" > "$WORK/step_$tag.log"
     echo "== step ($tag)"; grep -E "^\| (data|forward|backward|optimizer|step) |^stream" "$WORK/step_$tag.log" | head -7
-    grep -q "^stream" "$WORK/step_$tag.log" || tail -4 "$WORK/step_$tag.log"  # no result: where it stopped
+    grep -q "^stream" "$WORK/step_$tag.log" || grep -v "^Extension modules" "$WORK/step_$tag.log" | tail -8  # where it stopped
   done
 fi

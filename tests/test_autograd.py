@@ -202,3 +202,52 @@ def test_a_reused_refiner_gives_the_same_gradients_every_call(problem):
     for _ in range(3):
         for got, want in zip(gradients(kept), reference):
             assert torch.allclose(got, want, rtol=1e-4, atol=1e-7)
+
+
+def _tile_reads_in_branches(source: str) -> list[str]:
+    """``kernel:line`` of each element read of a tile (a name bound to a ``wp.tile*`` call, or such a call
+    itself) under an ``if`` or ``while`` in the Warp kernels of ``source``."""
+    import ast
+
+    found = []
+
+    def visit(node, tiles, in_branch, kernel):
+        if isinstance(node, ast.FunctionDef):
+            kernel, tiles = node.name, set()
+        if isinstance(node, ast.Assign) and isinstance(node.value, ast.Call):
+            func = node.value.func
+            if isinstance(func, ast.Attribute) and func.attr.startswith("tile"):
+                tiles |= {t.id for t in node.targets if isinstance(t, ast.Name)}
+        if in_branch and isinstance(node, ast.Subscript):
+            value = node.value
+            if (isinstance(value, ast.Name) and value.id in tiles) or (
+                    isinstance(value, ast.Call) and isinstance(value.func, ast.Attribute)
+                    and value.func.attr.startswith("tile")):
+                found.append(f"{kernel}:{node.lineno}")
+        branch = isinstance(node, (ast.If, ast.While))
+        for child in ast.iter_child_nodes(node):
+            under = in_branch or (branch and child is not getattr(node, "test", None))
+            visit(child, tiles, under, kernel)
+
+    visit(ast.parse(source), set(), False, "")
+    return found
+
+
+def test_tile_elements_are_read_by_every_thread_of_a_block():
+    """On CUDA the adjoint of reading one element of a shared tile (``total[0]``) synchronises the block
+    (``__syncthreads``), so such a read inside a branch that only some threads take never returns in the
+    backward pass (measured on an H200, 2026-12-21: the taped refiner's backward hung in the normal-equation
+    reduction until it was stopped). The CPU, where a block is one thread, cannot show it, so the kernels'
+    sources are checked: every tile element is read outside ``if``/``while`` bodies. The checker itself is
+    checked on a kernel that breaks the rule."""
+    import pathlib
+
+    import repose_warp.kernels as kernels
+
+    broken = ("def k():\n    s = wp.tile_sum(wp.tile(x))\n    v = s[0] + wp.tile_max(wp.tile(x))[0]\n"
+              "    if lane == 0:\n        wp.atomic_add(out, 0, s[0])\n    while v > 0:\n"
+              "        v -= wp.tile_min(wp.tile(x))[0]\n")
+    assert _tile_reads_in_branches(broken) == ["k:5", "k:7"]
+    folder = pathlib.Path(kernels.__file__).parent
+    offenders = {f.name: _tile_reads_in_branches(f.read_text()) for f in sorted(folder.glob("*.py"))}
+    assert not {name: lines for name, lines in offenders.items() if lines}
