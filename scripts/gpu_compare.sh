@@ -9,7 +9,7 @@
 #   REFERENCE_DIR "-": time this tree only (the shortest run that still gives every number of the loop).
 #   TESTS (default: test_cuda.py test_render.py test_step_control.py test_jacobian.py; one pytest each), TT (their
 #   time limit, s, shared evenly between the files, default 400: on a fresh machine Warp compiles every module for
-#   CUDA first, and 200 s ran only 5 tests on 2026-12-21), FH (a test's time after which pytest dumps the stacks,
+#   CUDA first), FH (a test's time after which pytest dumps the stacks,
 #   default 100),
 #   REP (bench repeats, default 30), BT (each bench's time limit, s), PIPE=1 (also `bench --pipeline`, with and
 #   without a depth head reading a 160 px window),

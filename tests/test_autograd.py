@@ -211,19 +211,17 @@ def _tile_reads_in_branches(source: str) -> list[str]:
 
     found = []
 
+    def tile_call(node):
+        return isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr.startswith("tile")
+
     def visit(node, tiles, in_branch, kernel):
         if isinstance(node, ast.FunctionDef):
             kernel, tiles = node.name, set()
-        if isinstance(node, ast.Assign) and isinstance(node.value, ast.Call):
-            func = node.value.func
-            if isinstance(func, ast.Attribute) and func.attr.startswith("tile"):
-                tiles |= {t.id for t in node.targets if isinstance(t, ast.Name)}
-        if in_branch and isinstance(node, ast.Subscript):
-            value = node.value
-            if (isinstance(value, ast.Name) and value.id in tiles) or (
-                    isinstance(value, ast.Call) and isinstance(value.func, ast.Attribute)
-                    and value.func.attr.startswith("tile")):
-                found.append(f"{kernel}:{node.lineno}")
+        if isinstance(node, ast.Assign) and tile_call(node.value):
+            tiles |= {t.id for t in node.targets if isinstance(t, ast.Name)}
+        if in_branch and isinstance(node, ast.Subscript) and (
+                tile_call(node.value) or (isinstance(node.value, ast.Name) and node.value.id in tiles)):
+            found.append(f"{kernel}:{node.lineno}")
         branch = isinstance(node, (ast.If, ast.While))
         for child in ast.iter_child_nodes(node):
             under = in_branch or (branch and child is not getattr(node, "test", None))
