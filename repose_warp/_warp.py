@@ -74,6 +74,15 @@ def on_stream(device: torch.device, stream=None):
     return wp.ScopedStream(stream if stream is not None else torch_stream(device))
 
 
+def active_tape():
+    """The Warp tape recording launches now (``with wp.Tape():``), or None."""
+    try:
+        from warp._src.context import runtime
+    except ImportError:  # Warp releases before the _src layout
+        from warp.context import runtime
+    return runtime.tape
+
+
 def wp_view(t: torch.Tensor, dtype=None, grad: torch.Tensor | None = None):
     """Zero-copy Warp view of a contiguous torch tensor (and of its gradient buffer, for Warp's tape)."""
     if not t.is_contiguous():

@@ -80,6 +80,7 @@ class MeshBatch:
         self.face_object = torch.repeat_interleave(index, host_to_device(face_counts, torch.int64, device),
                                                    output_size=sum(face_counts))
         self.face_offsets = host_to_device(self.face_offsets_host, torch.int32, device)
+        self.vertex_offsets_device = host_to_device(self.vertex_offsets, torch.int32, device)
         boxes = [m.cell_boxes() for m in meshes]
         self.box_offsets_host = [0]
         for bx in boxes:
@@ -92,6 +93,7 @@ class MeshBatch:
         self.wp_vertex_object = wp_view(self.vertex_object)
         self.wp_boxes = wp_view(self.boxes.view(-1, 3), wp.vec3)
         self.wp_box_offsets = wp_view(self.box_offsets)
+        self.wp_vertex_offsets = wp_view(self.vertex_offsets_device)
         self.wp_face_object = wp_view(self.face_object)
 
     @property

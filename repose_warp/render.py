@@ -13,7 +13,7 @@ import torch
 import warp as wp
 
 from . import _checks
-from ._warp import DeviceArray, on_stream, warp_session, wp_device, wp_view
+from ._warp import DeviceArray, active_tape, on_stream, warp_session, wp_device, wp_view
 from .batch import MeshBatch, as_mesh_batch
 from .kernels import bounds, project, rasterize
 
@@ -109,9 +109,22 @@ class RenderBuffers:
             raise ValueError("a bounded render keeps background 0 outside its rectangles; got background "
                              f"{background}")
         p, dev = self.batch, wp_device(self.batch.device)
-        wp.launch(project.transform_and_project, dim=p.num_vertices, device=dev,
+        tape = active_tape() if self.differentiable else None
+        # under a tape the pose adjoint is the block-reduced kernel below, not Warp's generated one (whose
+        # per-vertex atomics on the same 16 pose entries serialise)
+        wp.launch(project.transform_and_project, dim=p.num_vertices, device=dev, record_tape=tape is None,
                   inputs=[p.wp_vertices, p.wp_vertex_object, poses, intrinsics, self.vertices_cam.w,
                           self.vertices_px.w])
+        if tape is not None and poses.grad is not None:
+            cam, px = self.vertices_cam.w, self.vertices_px.w
+
+            def pose_adjoint():
+                wp.launch_tiled(project.transform_and_project_adjoint, dim=[p.batch], block_dim=project.ADJOINT_BLOCK,
+                                device=dev, record_tape=False,
+                                inputs=[p.wp_vertices, p.wp_vertex_offsets, poses, intrinsics, cam.grad, px.grad,
+                                        poses.grad])
+
+            tape.record_func(pose_adjoint, [poses, cam, px])
         # rectangles and z-buffer keys are integers (no gradient): keep these launches off the tape
         if self.bounded:
             wp.launch_tiled(bounds.object_rects, dim=[p.batch], block_dim=bounds.RECT_BLOCK, device=dev,

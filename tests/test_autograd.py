@@ -249,3 +249,51 @@ def test_tile_elements_are_read_by_every_thread_of_a_block():
     folder = pathlib.Path(kernels.__file__).parent
     offenders = {f.name: _tile_reads_in_branches(f.read_text()) for f in sorted(folder.glob("*.py"))}
     assert not {name: lines for name, lines in offenders.items() if lines}
+
+
+def test_pose_adjoint_of_the_vertex_projection_matches_torch_autograd():
+    """kernels.project.transform_and_project_adjoint (the block-reduced pose adjoint the taped render uses)
+    against torch autograd of the same transform and projection in float64: three objects of different vertex
+    counts (one with vertices behind the camera, whose pixel coordinates are constant), random adjoints."""
+    import warp as wp
+    from conftest import TEST_DEVICE
+    from repose_warp._warp import warp_session, wp_device, wp_view
+    from repose_warp.kernels import project
+
+    gen = torch.Generator().manual_seed(5)
+    counts = [7, 300, 41]
+    offsets = torch.tensor(np.concatenate([[0], np.cumsum(counts)]), dtype=torch.int32)
+    x = (torch.rand(sum(counts), 3, generator=gen, dtype=torch.float64) - 0.5) * 0.2
+    poses = torch.stack([G.look_at_pose([0.1 * k, -0.05, 0.5], up=(0.0, 1.0, 0.0)) for k in range(3)]).double()
+    poses[2, 2, 3] = 0.02  # the third object straddles the camera plane: some z <= 0
+    Ks = torch.stack([K, K * 1.1, K]).double()
+    Ks[:, 2, 2] = 1.0
+    Ks[1, 0, 1] = 3.0  # a skew term
+    adj_cam = torch.randn(x.shape, generator=gen, dtype=torch.float64)
+    adj_px = torch.randn(x.shape, generator=gen, dtype=torch.float64)
+
+    obj = torch.repeat_interleave(torch.arange(3), torch.tensor(counts))
+    T = poses.clone().requires_grad_(True)
+    xc = torch.einsum("nij,nj->ni", T[obj, :3, :3], x) + T[obj, :3, 3]
+    p = torch.einsum("nij,nj->ni", Ks[obj], xc)
+    z = xc[:, 2]
+    front = z > 0
+    assert front.any() and (~front).any()
+    inv_z = torch.where(front, 1.0 / torch.where(front, z, torch.ones_like(z)), torch.zeros_like(z))
+    px = torch.stack([p[:, 0] * inv_z, p[:, 1] * inv_z, z], 1)
+    ((adj_cam * xc).sum() + (adj_px * px).sum()).backward()
+    want = T.grad
+
+    dev = torch.device(TEST_DEVICE)
+    f32 = lambda t: t.to(dev, torch.float32).contiguous()  # noqa: E731
+    got = torch.zeros(3, 4, 4, device=dev)
+    with warp_session():
+        wp.launch_tiled(project.transform_and_project_adjoint, dim=[3], block_dim=project.ADJOINT_BLOCK,
+                        device=wp_device(dev),
+                        inputs=[wp_view(f32(x), wp.vec3), wp_view(offsets.to(dev)), wp_view(f32(poses), wp.mat44),
+                                wp_view(f32(Ks), wp.mat33), wp_view(f32(adj_cam), wp.vec3), wp_view(f32(adj_px), wp.vec3),
+                                wp_view(got, wp.mat44)])
+    got = got.cpu().double()
+    assert want[:, :3].abs().max() > 1.0
+    assert torch.allclose(got[:, 3], torch.zeros(3, 4, dtype=torch.float64))
+    assert torch.allclose(got[:, :3], want[:, :3], rtol=1e-4, atol=1e-4 * float(want.abs().max())), (got, want)
