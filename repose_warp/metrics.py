@@ -125,8 +125,15 @@ def _mean_nearest(pred: torch.Tensor, gt: torch.Tensor, chunk: int, max_elements
     out = []
     for b0 in range(0, B, per_sample):
         p, g = pred[b0 : b0 + per_sample], gt[b0 : b0 + per_sample]
-        nearest = torch.cat([torch.cdist(p[:, s : s + chunk], g).amin(-1) for s in range(0, N, chunk)], 1)
-        out.append(nearest.mean(-1))
+        # the nearest points from distances taken about the true points' centre: on a GPU torch.cdist expands
+        # |a - b|^2 = |a|^2 + |b|^2 - 2 a.b, whose float32 rounding grows with |a|^2 (an object 0.8 m away: ~1e-5 m
+        # on a 4 mm distance); the distances themselves are then exact differences of the matched points
+        with torch.no_grad():
+            centre = g.detach().mean(1, keepdim=True)
+            pc, gc = p.detach() - centre, g.detach() - centre
+            nearest = torch.cat([torch.cdist(pc[:, s : s + chunk], gc).argmin(-1) for s in range(0, N, chunk)], 1)
+        matched = torch.gather(g, 1, nearest[..., None].expand(-1, -1, g.shape[-1]))
+        out.append((p - matched).norm(dim=-1).mean(-1))
     return torch.cat(out)
 
 

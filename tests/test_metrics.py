@@ -107,3 +107,22 @@ def test_add_s_clustered_path_equals_brute_force_and_gradients():
     assert grads[0][0].abs().sum() > 0
     with pytest.raises(ValueError, match="non-empty"):
         M.NearestPoints(torch.zeros(0, 3))
+
+
+def test_add_s_is_exact_in_float32_far_from_the_camera():
+    """ADD-S of objects 0.8 m away, millimetres off, in float32 (the blocked path, as on a GPU): within 1e-7 m of
+    float64. Distances read from torch.cdist's |a|^2 + |b|^2 - 2 a.b expansion in the camera frame were 2e-6 m
+    off here (1e-5 m on an H100); the nearest points are now found about the true points' centre and the
+    distances taken as differences of the matched points."""
+    gen = torch.Generator().manual_seed(0)
+    pts = (torch.rand(800, 3, generator=gen) - 0.5) * 0.1  # below CLUSTERED_MIN_POINTS: the blocked path
+    gt = torch.eye(4).repeat(4, 1, 1)
+    gt[:, 2, 3] = 0.8
+    gt[:, 0, 3] = torch.tensor([-0.3, 0.0, 0.2, 0.3])
+    pred = gt.clone()
+    pred[:, 0, 3] += torch.tensor([0.004, 0.001, 0.0005, 0.01])
+    pred[1, :3, :3] = G.so3_exp(torch.tensor([0.0, 0.02, 0.0]))
+    got = M.add_s(pred, gt, pts).double()
+    want = M.add_s(pred.double(), gt.double(), pts.double())
+    assert want.min() > 1e-4
+    assert (got - want).abs().max() < 1e-7, (got, want)
