@@ -198,10 +198,14 @@ def test_a_reused_refiner_gives_the_same_gradients_every_call(problem):
 
     reference = gradients(fresh())
     assert all(float(g.abs().max()) > 0 for g in reference)
+    # on CUDA the adjoints' atomic sums come in a varying order: float32 rounding, amplified through three
+    # iterations, moves a gradient by up to ~2e-5 of its largest entry (an H100, 2026-12-21); a buffer left
+    # unzeroed would add a whole previous gradient
+    scale = 1e-7 if dev.type == "cpu" else 1e-4
     kept = fresh()
     for _ in range(3):
         for got, want in zip(gradients(kept), reference):
-            assert torch.allclose(got, want, rtol=1e-4, atol=1e-7)
+            assert torch.allclose(got, want, rtol=1e-4, atol=scale * float(want.abs().max()))
 
 
 def _tile_reads_in_branches(source: str) -> list[str]:

@@ -93,7 +93,11 @@ def no_tf32():
 def test_unet_train_graph_gives_the_eager_outputs_and_gradients(amp, no_tf32):
     """RePOSE.unet_train_graph: a training-mode call runs the U-Net's forward and backward as CUDA graphs whose
     outputs and parameter gradients equal the eager model's (a copy with the same weights), also after an
-    optimiser step changed the weights in place and for a new batch; the state dict is unchanged."""
+    optimiser step changed the weights in place and for a new batch; the state dict is unchanged.
+
+    After the step the eager model's weights are copied into the graphed one, in place: two eager copies of the
+    model, each stepped on its own gradients, differ after one step by up to 2% of a gradient (an H200,
+    2026-12-21: cuDNN's float32 rounding, amplified by the step), which is no test of the graphs."""
     import copy
 
     from repose_warp.models import RePOSE
@@ -120,6 +124,9 @@ def test_unet_train_graph_gives_the_eager_outputs_and_gradients(amp, no_tf32):
             outs.append((fmap.detach(), logits.detach(),
                          [p.grad.clone() for p in model.unet.parameters()]))
             opt.step()
+        with torch.no_grad():  # the same weights for the next batch, written into the graphed model's tensors
+            for a, b in zip(eager.state_dict().values(), graphed.state_dict().values()):
+                b.copy_(a)
         (fe, le, ge), (fg, lg, gg) = outs
         assert (fe - fg).abs().max() < tol * (1 + fe.abs().max()), f"features differ by {(fe - fg).abs().max()}"
         assert (le - lg).abs().max() < tol * (1 + le.abs().max()), f"mask logits differ by {(le - lg).abs().max()}"

@@ -436,10 +436,11 @@ def test_result_records_are_the_loop_buffers_read_in_torch(duck, ape, pyramid, w
     gt = random_poses(4, gen, dist=(0.45, 0.7)).float()
     meshes = [duck, ape, duck, ape]
     feats = [torch.from_numpy(m.normalized_coordinates()) for m in meshes]
-    target = rw.render(meshes, feats, gt, K, SIZE)
+    dev = torch.device(TEST_DEVICE)
+    # rendered on the test device: a GPU machine's Warp may have no CPU compiler
+    target = rw.render(meshes, [f.to(dev) for f in feats], gt.to(dev), K.to(dev), SIZE)
     init = G.perturb_poses(gt, 4.0, 0.02, generator=gen, exact=True)
     init[3, 0, 3] = 5.0  # off screen: empty steps
-    dev = torch.device(TEST_DEVICE)
     refiner = rw.Refiner(meshes, SIZE, 3, rw.LMOptions(iterations=6, pyramid=pyramid), device=dev)
     res = refiner(target.features.to(dev), [f.to(dev) for f in feats], init.to(dev), K.to(dev),
                   target_mask=target.mask.to(dev) if with_mask else None)

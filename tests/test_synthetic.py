@@ -100,7 +100,7 @@ def test_batched_views_are_the_per_sample_draws():
     held-out sets are the samples they were."""
     linemod_path(1), linemod_path(5), linemod_path(9)
     meshes, _ = linemod_meshes(LINEMOD, ["ape", "cat", "duck"])
-    gen = SyntheticGenerator(meshes, "lmo", crop=64, seed=5000, image_scale=0.25)
+    gen = SyntheticGenerator(meshes, "lmo", crop=64, seed=5000, image_scale=0.25, device=TEST_DEVICE)
     for index, size in ((0, 1), (3, 5), (8, 16), (2, 33)):
         batch = gen.batch(index, size)
         names, poses = _per_sample_views(gen.names, 5000, index, size)
@@ -150,7 +150,8 @@ def test_background_crops_are_slices_of_their_frames():
         assert 0 <= y <= max(frame.shape[2] - S, 0) and 0 <= x <= max(frame.shape[3] - S, 0)
         piece = frame[:, :, y: y + S, x: x + S]
         ref = torch.nn.functional.pad(piece, (0, S - piece.shape[3], 0, S - piece.shape[2]), mode="replicate")
-        assert torch.equal(images[b], ref[0].permute(1, 2, 0)), b
+        # (a GPU's division by 255 may round differently from the CPU's)
+        assert torch.allclose(images[b], ref[0].permute(1, 2, 0), rtol=0, atol=1e-6), b
 
 
 def test_backgrounds_must_be_rgb_uint8_images():
@@ -163,3 +164,4 @@ def test_backgrounds_must_be_rgb_uint8_images():
                 np.zeros((0, 50, 3), np.uint8)):
         with pytest.raises(ValueError, match=r"backgrounds\[1\]: expected an \(H, W, 3\) uint8"):
             SyntheticGenerator(meshes, "lm", [np.zeros((40, 50, 3), np.uint8), bad], crop=32)
+
