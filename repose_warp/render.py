@@ -86,9 +86,13 @@ class RenderBuffers:
         self.points = array((n, 3), fill=blank)
         # (x0, y0, x1, y1) per object, inclusive; a bounded render starts from empty ones, an unbounded one keeps
         # the whole image
-        rect = [0, 0, -1, -1] if bounded else [0, 0, width - 1, height - 1]
+        # (filled column by column: a copy from a host tensor would wait for the device)
         self.rects = DeviceArray((batch.batch, 4), dev, dtype=torch.int32, wp_dtype=wp.vec4i, fill=0)
-        self.rects.t.copy_(torch.tensor(rect, dtype=torch.int32).expand(batch.batch, 4))
+        if bounded:
+            self.rects.t[:, 2:].fill_(-1)
+        else:
+            self.rects.t[:, 2].fill_(width - 1)
+            self.rects.t[:, 3].fill_(height - 1)
         self.previous_rects = DeviceArray((batch.batch, 4), dev, dtype=torch.int32, wp_dtype=wp.vec4i, fill=0)
         self.previous_rects.t.copy_(self.rects.t)
 
@@ -203,7 +207,7 @@ def render(meshes, vertex_features, poses, K, image_size, near: float = 0.01, ba
     return buffers.result()
 
 
-def interpolate_features(result: RenderResult, meshes, vertex_features) -> torch.Tensor:
+def interpolate_features(result: RenderResult, meshes, vertex_features, validate: bool = True) -> torch.Tensor:
     """Differentiable (torch) re-interpolation of vertex features on a finished render.
 
     Face ids and barycentrics of ``result`` are taken as constants (they are piecewise constant in the
@@ -214,6 +218,8 @@ def interpolate_features(result: RenderResult, meshes, vertex_features) -> torch
         result: a :class:`RenderResult` of B objects.
         meshes: the Mesh, the B meshes or the MeshBatch it was rendered with.
         vertex_features: (N, d) or list of B (N_b, d).
+        validate: check that the features are finite, which waits for the device once; ``False`` keeps only the
+            checks of shapes, dtypes and devices (a training loss: no host synchronisation).
 
     Returns:
         (B, H, W, d) float32, ``0`` outside the mask.
@@ -221,7 +227,9 @@ def interpolate_features(result: RenderResult, meshes, vertex_features) -> torch
     B, H, W = result.face_id.shape
     device = result.face_id.device
     batch = as_mesh_batch(meshes, B, device, _batch_cache())
-    feats = _checks.as_feature_list(vertex_features, list(batch.meshes), device)
+    pending = _checks.Pending(enabled=bool(validate))
+    feats = _checks.as_feature_list(vertex_features, list(batch.meshes), device, pending=pending)
+    pending.flush()
     d = feats[0].shape[1]
     # every pixel of every object at once, with no host synchronisation: the objects' features concatenated in
     # batch order (rows numbered as the batch's vertices), so that each object's gradient is accumulated in rows

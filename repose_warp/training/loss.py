@@ -142,7 +142,7 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     with torch.no_grad():
         at_gt = render(meshes, [f.detach() for f in out.vertex_features], batch.poses_gt, batch.K,
                        out.feature_map.shape[1:3], validate=False)
-    f_gt = interpolate_features(at_gt, meshes, out.vertex_features)
+    f_gt = interpolate_features(at_gt, meshes, out.vertex_features, validate=False)
     l_diff = _masked_mean_sq(out.feature_map, f_gt, diff_mask(batch.masks, at_gt.mask, diff_region))
     l_mask = mask_loss(out.mask_logits, batch.masks)
     # non-finite refinements (diverged poses) must not poison the optimiser: they are skipped
