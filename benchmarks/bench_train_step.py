@@ -4,10 +4,13 @@ Two measurements, both after ``--warmup`` steps:
 
 * **parts** (per step, medians over ``--repeats`` steps): synthetic batch, forward (U-Net, and for the refine
   stage the unrolled LM and the loss), backward, optimiser step. On CUDA each part is bracketed by CUDA events
-  recorded on the stream, with no synchronisation inside the step; on the CPU by the host clock.
+  recorded on the stream, with no synchronisation inside the step; on the CPU by the host clock. On CUDA the
+  host clock is read at the same marks: the host's time to issue each part (it waits for the GPU only where a
+  part synchronises, or where the launch queue is full).
 * **stream**: ``--repeats`` steps back to back, timed by one pair of CUDA events around all of them (host clock on
   the CPU): the time a step adds to a training run, with host and device work overlapping as they do in
-  ``repose-warp train``.
+  ``repose-warp train``. The host's time to issue them is given too: where it is close to the stream time the
+  step is bound by the host (Python, torch dispatch, launches), not by the GPU.
 * ``--profile``: one more step under ``torch.profiler``, each part in its own window closed by a synchronisation:
   per part its wall time, the GPU's busy time (every kernel, Warp's included), the launches and torch operators,
   and the kernels with the most GPU time. A part whose GPU time is far below its wall time is bound by the host.
@@ -26,6 +29,7 @@ import torch
 
 from repose_warp import training as T
 from repose_warp.files import atomic_write_bytes
+from repose_warp.training.prefetch import BatchPrefetcher
 
 
 class Clock:
@@ -33,7 +37,7 @@ class Clock:
 
     def __init__(self, device):
         self.cuda = torch.device(device).type == "cuda"
-        self.marks = []
+        self.marks, self.host = [], []
 
     def mark(self):
         if self.cuda:
@@ -42,6 +46,10 @@ class Clock:
             self.marks.append(e)
         else:
             self.marks.append(time.perf_counter())
+        self.host.append(time.perf_counter())
+
+    def host_intervals_ms(self):
+        return [1e3 * (b - a) for a, b in zip(self.host, self.host[1:])]
 
     def intervals_ms(self):
         if self.cuda:
@@ -50,22 +58,36 @@ class Clock:
         return [1e3 * (b - a) for a, b in zip(self.marks, self.marks[1:])]
 
 
-def one_step(model, opt, gen, cfg, stage, index, clock=None):
+def one_step(model, opt, batches, cfg, stage, index, clock=None):
+    """One training step as ``repose-warp train`` runs it (batch from the prefetcher, loss, backward, clipped
+    and guarded Adam step)."""
     mark = clock.mark if clock else (lambda: None)
     mark()
-    batch = gen.batch(index, cfg.batch_size)
+    batch = batches.get(index)
     mark()
     loss, _ = T.stage_loss(model, batch, cfg, stage)
     mark()
     opt.zero_grad(set_to_none=True)
     loss.backward()
     mark()
-    torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-    opt.step()
+    T.apply_gradients(model, opt)
     mark()
 
 
-def profile_step(model, opt, gen, cfg, stage, index, top=12) -> dict:
+class InLine:
+    """Batches made in line, when asked for (``--no-prefetch``)."""
+
+    def __init__(self, gen, size):
+        self.gen, self.size = gen, size
+
+    def get(self, index):
+        return self.gen.batch(index, self.size)
+
+    def close(self):
+        pass
+
+
+def profile_step(model, opt, batches, cfg, stage, index, top=12) -> dict:
     """One step, each part profiled in its own window (see the module docstring); returns
     ``{part: {"wall_ms", "gpu_total_us", "gpu_launches", "launch_calls", "torch_op_calls", "gpu", ...}}``."""
     from repose_warp.bench import profile_window
@@ -74,7 +96,7 @@ def profile_step(model, opt, gen, cfg, stage, index, top=12) -> dict:
     state = {}
 
     def data():
-        state["batch"] = gen.batch(index, cfg.batch_size)
+        state["batch"] = batches.get(index)
 
     def forward():
         state["loss"] = T.stage_loss(model, state["batch"], cfg, stage)[0]
@@ -84,8 +106,7 @@ def profile_step(model, opt, gen, cfg, stage, index, top=12) -> dict:
         state["loss"].backward()
 
     def optimizer():
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-        opt.step()
+        T.apply_gradients(model, opt)
 
     out = {}
     parts = (("data", data), ("forward", forward), ("backward", backward), ("optimizer", optimizer))
@@ -126,6 +147,8 @@ def main(argv=None) -> int:
                     help="the U-Net's forward and backward as CUDA graphs (repose-warp train --unet-graph)")
     ap.add_argument("--lm-graph", action="store_true",
                     help="the differentiable LM and its backward as CUDA graphs (repose-warp train --lm-graph)")
+    ap.add_argument("--prefetch", action=argparse.BooleanOptionalAction, default=True,
+                    help="make the next batch on a side stream during the step, as repose-warp train does on CUDA")
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--json", help="write the results (milliseconds) to this file")
@@ -139,39 +162,52 @@ def main(argv=None) -> int:
                         unet_graph=args.unet_graph, lm_graph=args.lm_graph)
     start = time.perf_counter()
     model, gen, _ = T.build(cfg)
+    # consecutive batch indices from 0: warm-up, parts, stream, profile
+    batches = BatchPrefetcher(gen, cfg.batch_size) if args.prefetch else InLine(gen, cfg.batch_size)
+    counter = iter(range(1 << 30))
     model.train()
     opt = T.make_optimizer(model, cfg.lr, args.device)
     logging.info("built the model and the batch generator in %.1f s", time.perf_counter() - start)
     for i in range(args.warmup):  # the first steps compile Warp's modules and capture any graphs: say how long
         start = time.perf_counter()
-        one_step(model, opt, gen, cfg, args.stage, i)
+        one_step(model, opt, batches, cfg, args.stage, next(counter))
         if torch.device(args.device).type == "cuda":
             torch.cuda.synchronize()
         logging.info("warm-up step %d/%d: %.2f s", i + 1, args.warmup, time.perf_counter() - start)
     parts = {"data": [], "forward": [], "backward": [], "optimizer": [], "step": []}
+    host = {k: [] for k in parts}
     for i in range(args.repeats):
         clock = Clock(args.device)
-        one_step(model, opt, gen, cfg, args.stage, args.warmup + i, clock)
+        one_step(model, opt, batches, cfg, args.stage, next(counter), clock)
+        host_times = clock.host_intervals_ms()
         times = clock.intervals_ms()
-        for key, value in zip(parts, times + [sum(times)]):
+        for key, value, h in zip(parts, times + [sum(times)], host_times + [sum(host_times)]):
             parts[key].append(value)
+            host[key].append(h)
     medians = {k: statistics.median(v) for k, v in parts.items()}
+    host_medians = {k: statistics.median(v) for k, v in host.items()}
     clock = Clock(args.device)
     clock.mark()
     for i in range(args.repeats):
-        one_step(model, opt, gen, cfg, args.stage, 10_000 + i)
+        one_step(model, opt, batches, cfg, args.stage, next(counter))
     clock.mark()
+    host_stream_ms = clock.host_intervals_ms()[0] / args.repeats
     stream_ms = clock.intervals_ms()[0] / args.repeats
     card = torch.cuda.get_device_name() if clock.cuda else "cpu"
-    logging.info("%s, stage %s, batch %d, crop %d, %d iterations, amp %s, U-Net graph %s, LM graph %s", card,
-                 args.stage, args.batch_size, args.crop, args.iterations, args.amp, args.unet_graph, args.lm_graph)
-    logging.info("| part | median ms |\n| --- | --- |\n%s", "\n".join(f"| {k} | {v:.2f} |" for k, v in medians.items()))
-    logging.info("stream: %.2f ms a step (%d steps back to back) -> %.1f steps/s, %.0f samples/s", stream_ms,
-                 args.repeats, 1e3 / stream_ms, 1e3 * args.batch_size / stream_ms)
-    result = {"card": card, "args": vars(args), "median_ms": medians, "stream_ms": stream_ms}
+    logging.info("%s, stage %s, batch %d, crop %d, %d iterations, amp %s, U-Net graph %s, LM graph %s, prefetch %s",
+                 card, args.stage, args.batch_size, args.crop, args.iterations, args.amp, args.unet_graph, args.lm_graph,
+                 args.prefetch)
+    logging.info("| part | median ms | host ms (issue) |\n| --- | --- | --- |\n%s",
+                 "\n".join(f"| {k} | {v:.2f} | {host_medians[k]:.2f} |" for k, v in medians.items()))
+    logging.info("stream: %.2f ms a step (%d steps back to back) -> %.1f steps/s, %.0f samples/s; the host issued "
+                 "them in %.2f ms a step", stream_ms, args.repeats, 1e3 / stream_ms, 1e3 * args.batch_size / stream_ms,
+                 host_stream_ms)
+    result = {"card": card, "args": vars(args), "median_ms": medians, "host_median_ms": host_medians,
+              "stream_ms": stream_ms, "host_stream_ms": host_stream_ms}
     if args.profile:
-        result["profile"] = profile_step(model, opt, gen, cfg, args.stage, 20_000)
+        result["profile"] = profile_step(model, opt, batches, cfg, args.stage, next(counter))
         print_step_profile(result["profile"])
+    batches.close()
     if args.json:
         atomic_write_bytes(args.json, json.dumps(result, indent=1).encode(), overwrite=True)
     return 0

@@ -14,7 +14,9 @@
 #   REP (bench repeats, default 30), BT (each bench's time limit, s), PIPE=1 (also `bench --pipeline`, with and
 #   without a depth head reading a 160 px window),
 #   STEP=1 (then benchmarks/bench_train_step.py, refine stage, batch 16: eager, --unet-graph, and --unet-graph
-#   --lm-graph with --profile; ST: each one's time limit, s, default 240;
+#   --lm-graph with --profile; ST: each one's time limit, s, default 240; STEPV: the variants, default
+#   "eager unet both"; "both-inline" is "both" with the batches made in line (--no-prefetch), "ref-both" the
+#   last one with REFERENCE_DIR's package, in the same call);
 #   on 2026-12-21 every run hung in its first backward: a tile read in a branch of the reduction, since fixed),
 #   The tests' limits send SIGINT first, so pytest still prints its failures; a step bench at its limit gets SIGABRT
 #   with Python's fault handler on, which prints every thread's stack even when one waits inside a CUDA call.
@@ -63,11 +65,17 @@ if [ "${PIPE:-0}" = 1 ]; then
 fi
 if [ "${STEP:-0}" = 1 ]; then  # a training step's parts, eager and with the opt-in CUDA graphs (profiled last)
   BG=(); [ -f "$DATA/000001-color.png" ] && BG=(--background "$DATA/000001-color.png")
-  for variant in eager:"" unet:"--unet-graph" both:"--unet-graph --lm-graph --profile"; do
-    tag="${variant%%:*}"
+  declare -A flags=([eager]="" [unet]="--unet-graph" [both]="--unet-graph --lm-graph --profile"
+                    [ref-both]="--unet-graph --lm-graph --profile" [both-inline]="--unet-graph --lm-graph --no-prefetch")
+  for tag in ${STEPV:-eager unet both}; do
+    path="$PYTHONPATH"
+    if [ "${tag#ref-}" != "$tag" ]; then
+      [ "$REF" = - ] && { echo "== step ($tag): no REFERENCE_DIR"; continue; }
+      path="$REF:$PYTHONPATH"
+    fi
     # shellcheck disable=SC2086
-    PYTHONFAULTHANDLER=1 timeout -s ABRT -k 20 "${ST:-240}" python "$REPO/benchmarks/bench_train_step.py" --device cuda --batch-size 16 --stage refine \
-      --data "$DATA/linemod/models" "${BG[@]}" ${variant#*:} --json "$WORK/step_$tag.json" 2>&1 | quiet \
+    PYTHONPATH="$path" PYTHONFAULTHANDLER=1 timeout -s ABRT -k 20 "${ST:-240}" python "$REPO/benchmarks/bench_train_step.py" --device cuda --batch-size 16 --stage refine \
+      --data "$DATA/linemod/models" "${BG[@]}" ${flags[$tag]} --json "$WORK/step_$tag.json" 2>&1 | quiet \
       | grep -v "^USDT" > "$WORK/step_$tag.log"
     echo "== step ($tag)"; grep -E "^\| (data|forward|backward|optimizer|step) |^stream" "$WORK/step_$tag.log" | head -7
     grep -q "^stream" "$WORK/step_$tag.log" || grep -v "^Extension modules" "$WORK/step_$tag.log" | tail -8  # where it stopped

@@ -1,5 +1,6 @@
 """Synthetic data: determinism, crops, and the calibration of the initial-pose presets."""
 
+import pytest
 import torch
 
 from repose_warp import geometry as G
@@ -165,3 +166,36 @@ def test_backgrounds_must_be_rgb_uint8_images():
         with pytest.raises(ValueError, match=r"backgrounds\[1\]: expected an \(H, W, 3\) uint8"):
             SyntheticGenerator(meshes, "lm", [np.zeros((40, 50, 3), np.uint8), bad], crop=32)
 
+
+def test_prefetched_batches_equal_the_generators_and_errors_reach_the_caller():
+    """BatchPrefetcher (the training loop's batches, made ahead by a worker thread; here forced on the test device):
+    the same batches as the generator's in line, asked for in order only; a failing batch raises in the caller;
+    close() stops the worker."""
+    from repose_warp.training.prefetch import BatchPrefetcher
+
+    linemod_path(1)
+    meshes, sym = linemod_meshes(LINEMOD, ["ape"])
+    gen = SyntheticGenerator(meshes, "lm", symmetric=sym, crop=64, seed=9, device=TEST_DEVICE)
+    with BatchPrefetcher(gen, 2, start=3, depth=2, threaded=True) as batches:
+        for index in (3, 4, 5):
+            got, want = batches.get(index), gen.batch(index, 2)
+            assert got.names == want.names
+            for name in ("images", "poses_gt", "poses_init", "K", "masks"):
+                assert torch.equal(getattr(got, name), getattr(want, name)), name
+        with pytest.raises(ValueError, match="asked for batch 9, the next one is 6"):
+            batches.get(9)
+        thread = batches._thread
+    assert not thread.is_alive()
+
+    class Failing:
+        device = torch.device(TEST_DEVICE)
+
+        def batch(self, index, size):
+            if index == 1:
+                raise RuntimeError("no batch 1")
+            return gen.batch(index, size)
+
+    with BatchPrefetcher(Failing(), 2, threaded=True) as batches:
+        assert batches.get(0).images.shape == (2, 3, 64, 64)
+        with pytest.raises(RuntimeError, match="no batch 1"):
+            batches.get(1)

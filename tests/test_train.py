@@ -262,3 +262,27 @@ def test_add_errors_from_names_equal_the_per_sample_metrics():
     assert torch.allclose(mixed[0], per_sample[0]) and torch.allclose(mixed[3], M.add(pred[3:4], gt[3:4], pts["eggbox"])[0])
     with pytest.raises(ValueError, match="symmetric: 4 flags for 5 samples"):
         T.add_errors(meshes, names, pred, gt, torch.zeros(4, dtype=torch.bool))
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_a_non_finite_gradient_skips_the_optimiser_step(fused):
+    """apply_gradients (the training step's optimiser part): a NaN gradient leaves the weights, Adam's moments and
+    its step count as they were, for the fused Adam (the device flag read by its kernel, as on CUDA) and the
+    plain one; the next finite gradient steps again."""
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 2)
+    opt = torch.optim.Adam(model.parameters(), lr=0.1, fused=fused)
+    model(torch.randn(4, 3)).sum().backward()
+    T.apply_gradients(model, opt)
+    weights = [p.detach().clone() for p in model.parameters()]
+    state = {k: v.clone() for k, v in opt.state[model.weight].items()}
+    opt.zero_grad()
+    (model(torch.randn(4, 3)).sum() * float("nan")).backward()
+    T.apply_gradients(model, opt)
+    assert all(torch.equal(a, p) for a, p in zip(weights, model.parameters()))
+    assert all(torch.equal(v, opt.state[model.weight][k]) for k, v in state.items())
+    assert not hasattr(opt, "found_inf")
+    opt.zero_grad()
+    model(torch.randn(4, 3)).sum().backward()
+    T.apply_gradients(model, opt)
+    assert not torch.equal(weights[0], model.weight) and float(opt.state[model.weight]["step"]) == 2.0

@@ -11,9 +11,9 @@ curve), :mod:`.loop` (``build``, ``train``), :mod:`.cli` (``repose-warp train``)
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import FIELD_HELP, TrainConfig
-from .loop import build, load_init_weights, make_optimizer, train
+from .loop import apply_gradients, build, load_init_weights, make_optimizer, train
 from .loss import add_errors, add_loss_weights, compute_loss, diff_mask, feature_stage_loss, mask_loss, stage_loss
 from .report import Progress, evaluate, save_overlays
 
-__all__ = ["TrainConfig", "FIELD_HELP", "build", "load_init_weights", "make_optimizer", "train", "compute_loss", "add_errors", "add_loss_weights",
+__all__ = ["TrainConfig", "FIELD_HELP", "apply_gradients", "build", "load_init_weights", "make_optimizer", "train", "compute_loss", "add_errors", "add_loss_weights",
            "diff_mask", "feature_stage_loss", "mask_loss", "stage_loss", "Progress", "evaluate", "save_overlays", "load_checkpoint", "save_checkpoint"]

@@ -14,11 +14,12 @@ from ..files import atomic_write_bytes
 from .checkpoint import load_checkpoint, resume_changes, save_checkpoint
 from .config import REFINE_FIELDS, TrainConfig
 from .loss import stage_loss
+from .prefetch import BatchPrefetcher
 from .report import Progress, evaluate, save_loss_curve, save_overlays
 
 logger = logging.getLogger("repose_warp.train")
 
-__all__ = ["build", "load_init_weights", "make_optimizer", "train"]
+__all__ = ["apply_gradients", "build", "load_init_weights", "make_optimizer", "train"]
 
 
 def build(config: TrainConfig, rank: int = 0, device: str | None = None):
@@ -89,6 +90,25 @@ def make_optimizer(model, lr: float, device) -> torch.optim.Adam:
     two)."""
     fused = torch.device(device).type == "cuda"
     return torch.optim.Adam(model.parameters(), lr=lr, fused=fused)
+
+
+def apply_gradients(model, opt: torch.optim.Adam) -> None:
+    """The optimiser step of a training step, after the backward: clip the gradient norm to 10, then
+    ``opt.step()``, skipped where the gradient is not finite (weights, moments and step count unchanged).
+
+    With the fused Adam of :func:`make_optimizer` (CUDA) the skip is decided on the device, without a host
+    synchronisation: the fused kernel reads a ``found_inf`` flag (the mechanism of ``torch.amp.GradScaler``), one
+    tensor instead of a ``torch.where`` per parameter (82 of them cost the host ~4 ms a step on an H200). Elsewhere
+    the flag is read on the host."""
+    norm = torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+    if all(group.get("fused") for group in opt.param_groups):
+        opt.found_inf = (~torch.isfinite(norm)).float()
+        try:
+            opt.step()
+        finally:
+            del opt.found_inf
+    elif bool(torch.isfinite(norm)):
+        opt.step()
 
 
 def _apply_schedule(opt, sched, config: TrainConfig, step: int):
@@ -177,35 +197,35 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
             pending.clear()
 
     stage = None
-    while step < config.steps:
-        if config.max_minutes > 0 and ctx.any(time.time() - started > 60 * config.max_minutes):
-            drain()
-            logger.info("stopping at step %d: --max-minutes %.1f reached", step, config.max_minutes)
-            save("last")
-            break
-        if config.stage_at(step) != stage:
-            drain()
-            stage = config.stage_at(step)
-            logger.info("step %d: %s stage", step, stage)
-        batch = train_gen.batch(step, config.batch_size)
-        loss, stats = stage_loss(net, batch, config, stage)
-        opt.zero_grad(set_to_none=True)
-        if loss.requires_grad:
-            loss.backward()
-            norm = torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-            finite = torch.isfinite(norm)  # a non-finite gradient is dropped, without waiting for the device
-            for p in model.parameters():
-                if p.grad is not None:
-                    p.grad = torch.where(finite, p.grad, 0.0)
-            opt.step()
-        sched.step()
-        step += 1
-        pending.append((stage, stats))
-        if len(pending) >= 20:
-            drain()
-        if step % config.checkpoint_every == 0 or step == config.steps:
-            drain()
-            save("last")
+    # the next batch is made on a side stream while this step runs (CUDA; in line on the CPU)
+    batches = BatchPrefetcher(train_gen, config.batch_size, start=step)
+    try:
+        while step < config.steps:
+            if config.max_minutes > 0 and ctx.any(time.time() - started > 60 * config.max_minutes):
+                drain()
+                logger.info("stopping at step %d: --max-minutes %.1f reached", step, config.max_minutes)
+                save("last")
+                break
+            if config.stage_at(step) != stage:
+                drain()
+                stage = config.stage_at(step)
+                logger.info("step %d: %s stage", step, stage)
+            batch = batches.get(step)
+            loss, stats = stage_loss(net, batch, config, stage)
+            opt.zero_grad(set_to_none=True)
+            if loss.requires_grad:
+                loss.backward()
+                apply_gradients(model, opt)
+            sched.step()
+            step += 1
+            pending.append((stage, stats))
+            if len(pending) >= 20:
+                drain()
+            if step % config.checkpoint_every == 0 or step == config.steps:
+                drain()
+                save("last")
+    finally:
+        batches.close()
     drain()
     if bar:
         bar.close()
