@@ -16,7 +16,8 @@
 #   STEP=1 (then benchmarks/bench_train_step.py, refine stage, batch 16: eager, --unet-graph, and --unet-graph
 #   --lm-graph with --profile; ST: each one's time limit, s, default 240; STEPV: the variants, default
 #   "eager unet both"; "both-inline" is "both" with the batches made in line (--no-prefetch), "ref-both" the
-#   last one with REFERENCE_DIR's package, in the same call);
+#   last one with REFERENCE_DIR's package (and its REFERENCE_DIR/bench_train_step.py where there is one), in the
+#   same call);
 #   on 2026-12-21 every run hung in its first backward: a tile read in a branch of the reduction, since fixed),
 #   The tests' limits send SIGINT first, so pytest still prints its failures; a step bench at its limit gets SIGABRT
 #   with Python's fault handler on, which prints every thread's stack even when one waits inside a CUDA call.
@@ -68,13 +69,14 @@ if [ "${STEP:-0}" = 1 ]; then  # a training step's parts, eager and with the opt
   declare -A flags=([eager]="" [unet]="--unet-graph" [both]="--unet-graph --lm-graph --profile"
                     [ref-both]="--unet-graph --lm-graph --profile" [both-inline]="--unet-graph --lm-graph --no-prefetch")
   for tag in ${STEPV:-eager unet both}; do
-    path="$PYTHONPATH"
+    path="$PYTHONPATH"; script="$REPO/benchmarks/bench_train_step.py"
     if [ "${tag#ref-}" != "$tag" ]; then
       [ "$REF" = - ] && { echo "== step ($tag): no REFERENCE_DIR"; continue; }
       path="$REF:$PYTHONPATH"
+      [ -f "$REF/bench_train_step.py" ] && script="$REF/bench_train_step.py"  # the reference's own script
     fi
     # shellcheck disable=SC2086
-    PYTHONPATH="$path" PYTHONFAULTHANDLER=1 timeout -s ABRT -k 20 "${ST:-240}" python "$REPO/benchmarks/bench_train_step.py" --device cuda --batch-size 16 --stage refine \
+    PYTHONPATH="$path" PYTHONFAULTHANDLER=1 timeout -s ABRT -k 20 "${ST:-240}" python "$script" --device cuda --batch-size 16 --stage refine \
       --data "$DATA/linemod/models" "${BG[@]}" ${flags[$tag]} --json "$WORK/step_$tag.json" 2>&1 | quiet \
       | grep -v "^USDT" > "$WORK/step_$tag.log"
     echo "== step ($tag)"; grep -E "^\| (data|forward|backward|optimizer|step) |^stream" "$WORK/step_$tag.log" | head -7
