@@ -157,6 +157,8 @@ def test_bounded_renders_equal_full_renders_over_a_sequence(duck, ape, different
     give every output of a full render, pixel for pixel, over a sequence of poses that moves the objects, takes
     one off screen and one behind the camera, and brings them back; the rectangles hold every covered pixel and
     are empty when nothing is drawn."""
+    from types import SimpleNamespace
+
     import warp as wp
 
     from repose_warp._warp import on_stream, warp_session, wp_view
@@ -193,7 +195,10 @@ def test_bounded_renders_equal_full_renders_over_a_sequence(duck, ape, different
         with warp_session(), on_stream(dev):
             buffers.launch(wp_view(poses_d, wp.mat44), wp_view(K_d, wp.mat33), wp_view(vf), 0.01, 0.0)
         got = buffers.result()
-        want = rw.render(meshes, feats, poses, K, size)
+        # the full render on the test device too (a GPU machine's Warp may have no CPU compiler), read back
+        full = rw.render(meshes, [f.to(dev) for f in feats], poses_d, K.to(dev), size)
+        want = SimpleNamespace(**{name: getattr(full, name).cpu()
+                                  for name in ("face_id", "mask", "features", "depth", "bary", "points")})
         for name in ("face_id", "mask", "features", "depth", "bary", "points"):
             assert torch.equal(getattr(got, name).cpu(), getattr(want, name)), (k, name)
         rects = buffers.rects.t.cpu()
