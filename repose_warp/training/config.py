@@ -44,6 +44,7 @@ class TrainConfig:
     amp: bool = True  # bf16 autocast + channels-last for the U-Net on CUDA
     unet_graph: bool = False  # the U-Net's forward and backward as CUDA graphs (RePOSE.unet_train_graph)
     lm_graph: bool = False  # the differentiable LM and its backward as CUDA graphs (Refiner graph_tape)
+    prefetch: bool = True  # on CUDA, the next batch made by a worker thread during the step (training/prefetch.py)
     region: str = "auto"  # pixel rule of the LM normal equations (see repose_warp.REGIONS)
     diff_region: str = "object"  # pixels of L_diff: "object" (visible object, published) or "crop" (+ background)
     add_loss: str = "final"  # L_ADD(-S) of the final pose (published) or "ramp": of every iterate, weighted k
@@ -121,7 +122,7 @@ ARCHITECTURE_FIELDS = ("objects", "channels", "width", "texture_init")  # shapes
 SCHEDULE_FIELDS = ("lr", "lr_halve_every")  # honoured: applied to the restored optimiser, and logged
 RUN_FIELDS = ("steps", "max_minutes", "checkpoint_every", "eval_samples", "eval_seed", "calibration_samples", "out", "device", "data",
               "background", "stage", "feature_steps", "encoder_weights", "init_weights",
-              "amp", "unet_graph", "lm_graph")  # how long, where, which stage
+              "amp", "unet_graph", "lm_graph", "prefetch")  # how long, where, which stage
 # (a run resumes across stages: a dense-stage checkpoint continues with --stage refine), free to change
 REFINE_FIELDS = ("region", "alpha", "add_loss", "iterations", "fixed_point_weight")  # read by the end-to-end
 # stage alone: free to change where the checkpoint was written in the dense stage (no LM ran before it)
@@ -170,6 +171,8 @@ FIELD_HELP = {
                   "batch's image shape (fewer launches from the host; the same gradients to float rounding)",
     "lm_graph": "on CUDA, replay the end-to-end stage's unrolled LM and its backward as two CUDA graphs (captured "
                 "at a refiner's second call; the same gradients, fewer launches from the host)",
+    "prefetch": "on CUDA, make the next training batch in a worker thread on a side stream while the step runs "
+                "(the same batches; --no-prefetch makes them in line)",
     "region": "pixels of the LM normal equations: " + region_help().replace("%", "%%"),
     "diff_region": "pixels of L_diff: 'object' (visible object, as published) or 'crop' (also the background)",
     "add_loss": "which poses L_ADD(-S) scores: 'final' (the refined pose, as published) or 'ramp' (every "

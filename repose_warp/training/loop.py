@@ -197,8 +197,8 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
             pending.clear()
 
     stage = None
-    # the next batch is made on a side stream while this step runs (CUDA; in line on the CPU)
-    batches = BatchPrefetcher(train_gen, config.batch_size, start=step)
+    # the next batch is made on a side stream while this step runs (CUDA, unless --no-prefetch; in line on the CPU)
+    batches = BatchPrefetcher(train_gen, config.batch_size, start=step, threaded=None if config.prefetch else False)
     try:
         while step < config.steps:
             if config.max_minutes > 0 and ctx.any(time.time() - started > 60 * config.max_minutes):
