@@ -324,3 +324,40 @@ def test_depth_scan_finds_the_true_depth_on_perfect_features():
         step = float(module.DEPTH_SCAN[1] - module.DEPTH_SCAN[0])
         torch.testing.assert_close(found, torch.full((2,), 1 / (1 + change) - 1, dtype=torch.float64),
                                    atol=step / 2 + 1e-9, rtol=0)
+
+
+def test_lmo_breakdown_cases_change_only_the_named_part_of_each_preset():
+    """benchmarks/lmo_breakdown.py: each case is ``lm`` or ``lmo`` with exactly the change its name says."""
+    from repose_warp.data.synthetic import PRESETS
+
+    cases = _benchmark_module("lmo_breakdown").cases()
+    lm, lmo = PRESETS["lm"], PRESETS["lmo"]
+    assert cases["lmo"] == lmo
+    core_lm_occ, core_lmo_occ = cases["lmo core, lm occlusion"], cases["lmo core, lmo occlusion"]
+    assert core_lmo_occ.outliers == 0.0 and core_lmo_occ.occlusion == lmo.occlusion
+    assert core_lm_occ.outliers == 0.0 and core_lm_occ.occlusion == lm.occlusion
+    for core in (core_lm_occ, core_lmo_occ):  # the error core is lmo's
+        assert (core.rot_median_deg, core.trans_median, core.sigma) == (lmo.rot_median_deg, lmo.trans_median,
+                                                                         lmo.sigma)
+    lm_errors = cases["lm errors, lmo occlusion"]
+    assert lm_errors.occlusion == lmo.occlusion and lm_errors.outliers == lm.outliers
+    assert (lm_errors.rot_median_deg, lm_errors.trans_median) == (lm.rot_median_deg, lm.trans_median)
+
+
+def test_lmo_breakdown_splits_the_lmo_samples_into_core_and_gross_errors():
+    """The split of the ``lmo`` case covers every sample once, and its accuracies are those of the whole set's
+    parts (weighted by their sizes)."""
+    module = _benchmark_module("lmo_breakdown")
+    model = RePOSE({"blob": ellipsoid_mesh()}, width=8, texture_init="coordinates").eval()
+    out = module.breakdown(model, ["blob"], samples=8, seed=1, crop=64, image_scale=0.5, batch_size=4)
+    assert set(out) == set(module.cases()) | {"lmo, core", "lmo, gross"}
+    whole, core, gross = out["lmo"], out["lmo, core"], out["lmo, gross"]
+    assert whole["samples"] == 8 and core["samples"] + gross["samples"] == 8
+    for key in ("initial", "refined"):
+        parts = sum(p[key] * p["samples"] for p in (core, gross) if p["samples"])
+        assert abs(parts - whole[key] * 8) < 1e-9
+    for v in out.values():
+        if v["samples"]:
+            assert 0.0 <= v["initial"] <= 1.0 and 0.0 <= v["refined"] <= 1.0
+        else:
+            assert v["initial"] is None and v["refined"] is None
