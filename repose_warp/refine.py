@@ -119,8 +119,9 @@ def refine(
             ``costs`` then cover the window. ``"auto"``: the smallest multiple of 32 pixels that holds every
             object's bounding sphere (``Mesh.radius``) at its initial pose 1.5 times over (one host
             synchronisation). None (the default), or a window not smaller than the image: the whole image.
-        validate: the value checks (finite inputs, rigid poses, the form of ``K``, damping >= 0): ``True`` on the
-            host before refining (one host synchronisation; ValueError); ``"device"`` inside the loop, without
+        validate: the value checks (finite inputs, rigid poses, the form of ``K``, damping >= 0): ``True``: a bad
+            value raises ValueError naming the argument (one host synchronisation: without autograd the loop's
+            device-side flags are read once after it; under autograd the host checks before); ``"device"`` inside the loop, without
             synchronising: a bad object keeps its initial pose and is flagged in ``RefineResult.input_errors``
             (:meth:`RefineResult.check_inputs` raises); ``False`` skipped. See :meth:`Refiner.__call__`.
 

@@ -99,7 +99,7 @@ class RefineResult:
     def check_inputs(self) -> "RefineResult":
         """Raise ValueError naming the first object whose inputs failed the device-side value checks
         (``validate="device"``; one host synchronisation); returns self when all are valid (or when the call
-        checked its inputs on the host, which raises before refining)."""
+        had ``validate=True``, which raises itself)."""
         if self.input_errors is None:
             return self
         errors = self.input_errors.cpu()
@@ -512,33 +512,48 @@ class Refiner:
         """Refine (see the class docstring). The value checks (finite inputs, rigid poses, the intrinsics'
         form, damping >= 0; shapes, dtypes and devices are checked in every mode):
 
-        * ``validate=True``: on the host, before refining (one host synchronisation); ValueError names the bad
-          argument.
+        * ``validate=True``: a bad value raises ValueError naming the argument, and no result is returned (one
+          host synchronisation). Without autograd the checks are the loop's device-side ones, read back once
+          after the loop (no host-side checking operators on the way in; on a flag the inputs are checked again
+          on the host for the message); under autograd the host checks them before refining.
         * ``validate="device"``: by kernels inside the loop (and its CUDA graph), no host synchronisation: an
           invalid object keeps its initial pose and is flagged in ``RefineResult.input_errors``;
           :meth:`RefineResult.check_inputs` raises for it. Not for calls under autograd.
         * ``validate=False``: skipped, for inputs known to be valid (invalid ones give undefined results)."""
         if validate is not True and validate is not False and validate != "device":
             raise ValueError(f"validate: expected True, False or 'device', got {validate!r}")
-        device_checks = validate == "device"
-        feats, K, damping = self.check_inputs(feature_map, vertex_features, poses_init, K, damping, target_mask,
-                                              validate is True)
+        args = (feature_map, vertex_features, poses_init, K, damping, target_mask)
+        feats, K, damping = self.check_inputs(*args, validate=False)  # shapes, dtypes and devices
         use_mask = target_mask is not None
         differentiable = self.differentiable and torch.is_grad_enabled() and any(
             t.requires_grad for t in (feature_map, feats, damping, poses_init))
         if differentiable:
-            if device_checks:
+            if validate == "device":
                 raise ValueError("validate='device' is for calls without autograd; use validate=True")
+            if validate is True:
+                self.check_inputs(*args, validate=True)
             history = _RefineFunction.apply(feats, damping, poses_init, target_mask, K, self, feature_map)
         else:
             with torch.no_grad():
                 self._copy_inputs(feature_map, target_mask, feats, damping, poses_init, K)
-            self.run(use_mask, device_checks)
+            self.run(use_mask, device_checks=validate is not False)
+            if validate is True:
+                self._raise_for_input_errors(args)
             history = self.history.clone()
         result = self._result(history)
-        if device_checks:
+        if validate == "device":
             result.input_errors = self.input_errors.clone()
         return result
+
+    def _raise_for_input_errors(self, args):
+        """``validate=True`` without autograd: read the device-side checks' flags (the call's one host
+        synchronisation) and, where one is set, raise the host checks' ValueError for ``args`` (the call's
+        inputs), or the flag's own message should the host checks pass."""
+        errors = self.input_errors.cpu()
+        if bool(errors.any()):
+            self.check_inputs(*args, validate=True)
+            b = int(torch.nonzero(errors).flatten()[0])
+            raise ValueError(input_error_message(b, int(errors[b])))
 
     def check_inputs(self, feature_map, vertex_features, poses_init, K, damping=None, target_mask=None,
                      validate: bool = True):

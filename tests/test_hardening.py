@@ -145,7 +145,7 @@ def test_device_validation_flags_the_bad_object_and_refines_the_others(case):
         else:
             f[b] = texture.to(poses.device)
         with pytest.raises(ValueError):  # the host checks refuse the same input
-            refiner(fm, f, p, k, damping=damping)
+            refiner.check_inputs(fm, f, p, k, damping)
         out = refiner(fm, f, p, k, damping=damping, validate="device")
         expected = [0, 0, 0, 0]
         expected[b] = bit
@@ -176,7 +176,7 @@ def test_device_validation_accepts_what_the_host_checks_accept(case):
             p[0, :3, 0] *= -1
         p[0, 3, 0] = bottom
         try:
-            refiner(fmap, feats, p, Ks)
+            refiner.check_inputs(fmap, feats, p, Ks)  # the host checks alone
             host_ok = True
         except ValueError:
             host_ok = False
@@ -184,6 +184,44 @@ def test_device_validation_accepts_what_the_host_checks_accept(case):
         assert host_ok == device_ok, (scale, bottom, host_ok, device_ok)
         decisions.append(host_ok)
     assert decisions == [True, False, True, False]
+
+
+
+def test_checked_call_reads_the_device_flags_after_the_loop_and_raises_the_host_message(case, monkeypatch):
+    """validate=True without autograd: no host-side value check on valid inputs (the loop's device checks, read
+    once after it), the poses of an unchecked call; a bad value raises the host checks' own message, which only
+    they word so ("not a rigid transform" without "NaN"). Under autograd the host checks run before the loop."""
+    refiner, feats, poses, fmap, Ks = _device_check_case(case)
+    host_checks = []
+    check_inputs = refiner.check_inputs
+
+    def counting(*args, validate=True, **kw):
+        host_checks.append(validate)
+        return check_inputs(*args, validate=validate, **kw)
+
+    monkeypatch.setattr(refiner, "check_inputs", counting)
+    unchecked = refiner(fmap, feats, poses, Ks, validate=False)
+    checked = refiner(fmap, feats, poses, Ks)
+    assert host_checks == [False, False]  # shapes, dtypes and devices only, in both calls
+    assert torch.equal(checked.poses, unchecked.poses) and checked.input_errors is None
+    bad = poses.clone()
+    bad[1, 0, 0] *= 1.01  # no longer a rotation
+    host_checks.clear()
+    with pytest.raises(ValueError, match=r"^poses_init\[1\]: not a rigid transform"):
+        refiner(fmap, feats, bad, Ks)
+    assert host_checks == [False, True]  # the host checks ran for the message, after the device flagged it
+    mesh = case[0]
+    grad_refiner = rw.Refiner([mesh] * 4, SIZE, 3, rw.LMOptions(iterations=2), device=poses.device,
+                              differentiable=True)
+    grad_checks = []
+    grad_check_inputs = grad_refiner.check_inputs
+    monkeypatch.setattr(grad_refiner, "check_inputs", lambda *a, validate=True, **kw: (
+        grad_checks.append(validate), grad_check_inputs(*a, validate=validate, **kw))[1])
+    textures = [f.clone().requires_grad_(True) for f in feats]
+    grad_refiner(fmap, textures, poses, Ks).poses.sum().backward()
+    assert grad_checks == [False, True] and textures[0].grad is not None
+    with pytest.raises(ValueError, match=r"^poses_init\[1\]: not a rigid transform"):
+        grad_refiner(fmap, textures, bad, Ks)
 
 
 # ------------------------------------------------------------------------------------------------ meshes
