@@ -386,7 +386,7 @@ class RePOSE(nn.Module):
         the same ``forward`` so that DistributedDataParallel sees it).
 
         ``validate``: the refiner's value checks of its inputs (:meth:`repose_warp.Refiner.__call__`): ``True``
-        on the host (one wait for the device per call), ``"device"`` inside the loop (flags in
+        ValueError on a bad value (one wait for the device per call), ``"device"`` inside the loop (flags in
         ``out.refine.input_errors``, no wait; not under autograd), ``False`` skipped (training on the generator's
         own batches)."""
         self._check_names(names)
@@ -412,7 +412,7 @@ class RePOSE(nn.Module):
             frame_index: (B,) int, the frame of each object. names: B object names.
             poses_init: (B,4,4) object to camera (metres). K: (F,3,3) intrinsics of the frames (pixels).
             target_mask: optional (F,H,W) bool masks of the frames (cropped like the features).
-            validate: ``True`` checks ``frame_index`` and the refiner's inputs on the host (host synchronisations,
+            validate: ``True`` checks ``frame_index`` and the refiner's inputs (host synchronisations,
                 ValueError on bad values); ``"device"`` checks them without synchronising: an object whose
                 frame index lies outside ``[0, F)`` (its window is then taken from the nearest frame) or whose
                 values are bad keeps its initial pose and is flagged in ``out.refine.input_errors``
