@@ -121,9 +121,10 @@ def refine(
             synchronisation). None (the default), or a window not smaller than the image: the whole image.
         validate: the value checks (finite inputs, rigid poses, the form of ``K``, damping >= 0): ``True``: a bad
             value raises ValueError naming the argument (one host synchronisation: without autograd the loop's
-            device-side flags are read once after it; under autograd the host checks before); ``"device"`` inside the loop, without
-            synchronising: a bad object keeps its initial pose and is flagged in ``RefineResult.input_errors``
-            (:meth:`RefineResult.check_inputs` raises); ``False`` skipped. See :meth:`Refiner.__call__`.
+            device-side flags are read once after it; under autograd the host checks before); ``"device"``
+            inside the loop, without synchronising: a bad object keeps its initial pose and is flagged in
+            ``RefineResult.input_errors`` (:meth:`RefineResult.check_inputs` raises); ``False`` skipped. See
+            :meth:`Refiner.__call__`.
 
     Returns:
         :class:`RefineResult`. Objects off screen, behind the camera or with an empty mask keep their pose

@@ -100,14 +100,8 @@ class RefineResult:
         """Raise ValueError naming the first object whose inputs failed the device-side value checks
         (``validate="device"``; one host synchronisation); returns self when all are valid (or when the call
         had ``validate=True``, which raises itself)."""
-        if self.input_errors is None:
-            return self
-        errors = self.input_errors.cpu()
-        bad = torch.nonzero(errors).flatten()
-        if len(bad):
-            b = int(bad[0])
-            raise ValueError(input_error_message(b, int(errors[b])) + (
-                f" ({len(bad)} objects have invalid inputs)" if len(bad) > 1 else ""))
+        if self.input_errors is not None:
+            raise_for_flags(self.input_errors.cpu())
         return self
 
     @property
@@ -132,6 +126,16 @@ def input_error_message(b: int, code: int) -> str:
     """The message of object ``b``'s input error bit mask (:attr:`RefineResult.input_errors`)."""
     parts = [text.format(b=b) for bit, text in INPUT_ERROR_MESSAGES if code & bit]
     return "; ".join(parts) or f"object {b}: input error code {code}"
+
+
+def raise_for_flags(errors: torch.Tensor) -> None:
+    """Raise ValueError naming the first object flagged in ``errors`` ((B,) int32 bit masks on the host, as
+    :attr:`RefineResult.input_errors`); nothing where none is."""
+    bad = torch.nonzero(errors).flatten()
+    if len(bad):
+        b = int(bad[0])
+        raise ValueError(input_error_message(b, int(errors[b])) + (
+            f" ({len(bad)} objects have invalid inputs)" if len(bad) > 1 else ""))
 
 
 @dataclass
@@ -552,8 +556,7 @@ class Refiner:
         errors = self.input_errors.cpu()
         if bool(errors.any()):
             self.check_inputs(*args, validate=True)
-            b = int(torch.nonzero(errors).flatten()[0])
-            raise ValueError(input_error_message(b, int(errors[b])))
+            raise_for_flags(errors)
 
     def check_inputs(self, feature_map, vertex_features, poses_init, K, damping=None, target_mask=None,
                      validate: bool = True):

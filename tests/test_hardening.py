@@ -186,7 +186,6 @@ def test_device_validation_accepts_what_the_host_checks_accept(case):
     assert decisions == [True, False, True, False]
 
 
-
 def test_checked_call_reads_the_device_flags_after_the_loop_and_raises_the_host_message(case, monkeypatch):
     """validate=True without autograd: no host-side value check on valid inputs (the loop's device checks, read
     once after it), the poses of an unchecked call; a bad value raises the host checks' own message, which only
