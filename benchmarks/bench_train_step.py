@@ -58,19 +58,19 @@ class Clock:
         return [1e3 * (b - a) for a, b in zip(self.marks, self.marks[1:])]
 
 
-def one_step(model, opt, batches, cfg, stage, index, clock=None):
+def one_step(model, stepper, batches, cfg, stage, index, clock=None):
     """One training step as ``repose-warp train`` runs it (batch from the prefetcher, loss, backward, clipped
-    and guarded Adam step)."""
+    and guarded Adam step by ``stepper``, a :class:`~repose_warp.training.OptimizerStep`)."""
     mark = clock.mark if clock else (lambda: None)
     mark()
     batch = batches.get(index)
     mark()
     loss, _ = T.stage_loss(model, batch, cfg, stage)
     mark()
-    opt.zero_grad(set_to_none=True)
+    stepper.zero_grad()
     loss.backward()
     mark()
-    T.apply_gradients(model, opt)
+    stepper.step()
     mark()
 
 
@@ -87,7 +87,7 @@ class InLine:
         pass
 
 
-def profile_step(model, opt, batches, cfg, stage, index, top=12) -> dict:
+def profile_step(model, stepper, batches, cfg, stage, index, top=12) -> dict:
     """One step, each part profiled in its own window (see the module docstring); returns
     ``{part: {"wall_ms", "gpu_total_us", "gpu_launches", "launch_calls", "torch_op_calls", "gpu", ...}}``."""
     from repose_warp.bench import profile_window
@@ -102,11 +102,11 @@ def profile_step(model, opt, batches, cfg, stage, index, top=12) -> dict:
         state["loss"] = T.stage_loss(model, state["batch"], cfg, stage)[0]
 
     def backward():
-        opt.zero_grad(set_to_none=True)
+        stepper.zero_grad()
         state["loss"].backward()
 
     def optimizer():
-        T.apply_gradients(model, opt)
+        stepper.step()
 
     out = {}
     parts = (("data", data), ("forward", forward), ("backward", backward), ("optimizer", optimizer))
@@ -147,6 +147,8 @@ def main(argv=None) -> int:
                     help="the U-Net's forward and backward as CUDA graphs (repose-warp train --unet-graph)")
     ap.add_argument("--lm-graph", action="store_true",
                     help="the differentiable LM and its backward as CUDA graphs (repose-warp train --lm-graph)")
+    ap.add_argument("--optimizer-graph", action="store_true",
+                    help="the optimiser's step as one CUDA graph (repose-warp train --optimizer-graph)")
     ap.add_argument("--prefetch", action=argparse.BooleanOptionalAction, default=True,
                     help="make the next batch on a side stream during the step, as repose-warp train does on CUDA")
     ap.add_argument("--warmup", type=int, default=5)
@@ -159,7 +161,7 @@ def main(argv=None) -> int:
     cfg = T.TrainConfig(objects=args.objects, data=args.data, background=args.background, device=args.device,
                         batch_size=args.batch_size, crop=args.crop, width=args.width, iterations=args.iterations,
                         eval_samples=0, amp=args.amp, stage=args.stage,
-                        unet_graph=args.unet_graph, lm_graph=args.lm_graph)
+                        unet_graph=args.unet_graph, lm_graph=args.lm_graph, optimizer_graph=args.optimizer_graph)
     start = time.perf_counter()
     model, gen, _ = T.build(cfg)
     # consecutive batch indices from 0: warm-up, parts, stream, profile
@@ -167,10 +169,11 @@ def main(argv=None) -> int:
     counter = iter(range(1 << 30))
     model.train()
     opt = T.make_optimizer(model, cfg.lr, args.device)
+    stepper = T.OptimizerStep(model, opt, graph=args.optimizer_graph)
     logging.info("built the model and the batch generator in %.1f s", time.perf_counter() - start)
     for i in range(args.warmup):  # the first steps compile Warp's modules and capture any graphs: say how long
         start = time.perf_counter()
-        one_step(model, opt, batches, cfg, args.stage, next(counter))
+        one_step(model, stepper, batches, cfg, args.stage, next(counter))
         if torch.device(args.device).type == "cuda":
             torch.cuda.synchronize()
         logging.info("warm-up step %d/%d: %.2f s", i + 1, args.warmup, time.perf_counter() - start)
@@ -178,7 +181,7 @@ def main(argv=None) -> int:
     host = {k: [] for k in parts}
     for i in range(args.repeats):
         clock = Clock(args.device)
-        one_step(model, opt, batches, cfg, args.stage, next(counter), clock)
+        one_step(model, stepper, batches, cfg, args.stage, next(counter), clock)
         host_times = clock.host_intervals_ms()
         times = clock.intervals_ms()
         for key, value, h in zip(parts, times + [sum(times)], host_times + [sum(host_times)]):
@@ -189,23 +192,24 @@ def main(argv=None) -> int:
     clock = Clock(args.device)
     clock.mark()
     for i in range(args.repeats):
-        one_step(model, opt, batches, cfg, args.stage, next(counter))
+        one_step(model, stepper, batches, cfg, args.stage, next(counter))
     clock.mark()
     host_stream_ms = clock.host_intervals_ms()[0] / args.repeats
     stream_ms = clock.intervals_ms()[0] / args.repeats
     card = torch.cuda.get_device_name() if clock.cuda else "cpu"
-    logging.info("%s, stage %s, batch %d, crop %d, %d iterations, amp %s, U-Net graph %s, LM graph %s, prefetch %s",
-                 card, args.stage, args.batch_size, args.crop, args.iterations, args.amp, args.unet_graph, args.lm_graph,
-                 args.prefetch)
+    logging.info("%s, stage %s, batch %d, crop %d, %d iterations, amp %s, U-Net graph %s, LM graph %s, optimiser "
+                 "graph %s (%d captured), prefetch %s", card, args.stage, args.batch_size, args.crop, args.iterations,
+                 args.amp, args.unet_graph, args.lm_graph, args.optimizer_graph, stepper.captures, args.prefetch)
     logging.info("| part | median ms | host ms (issue) |\n| --- | --- | --- |\n%s",
                  "\n".join(f"| {k} | {v:.2f} | {host_medians[k]:.2f} |" for k, v in medians.items()))
     logging.info("stream: %.2f ms a step (%d steps back to back) -> %.1f steps/s, %.0f samples/s; the host issued "
                  "them in %.2f ms a step", stream_ms, args.repeats, 1e3 / stream_ms, 1e3 * args.batch_size / stream_ms,
                  host_stream_ms)
     result = {"card": card, "args": vars(args), "median_ms": medians, "host_median_ms": host_medians,
-              "stream_ms": stream_ms, "host_stream_ms": host_stream_ms}
+              "stream_ms": stream_ms, "host_stream_ms": host_stream_ms,
+              "optimizer_graph_captures": stepper.captures}
     if args.profile:
-        result["profile"] = profile_step(model, opt, batches, cfg, args.stage, next(counter))
+        result["profile"] = profile_step(model, stepper, batches, cfg, args.stage, next(counter))
         print_step_profile(result["profile"])
     batches.close()
     if args.json:

@@ -213,3 +213,48 @@ def test_add_errors_from_names_does_not_synchronise():
         torch.cuda.set_sync_debug_mode("default")
     reference = T.add_errors(meshes, names, pred.cpu(), gt.cpu(), frozenset({"eggbox"}))
     assert torch.allclose(err.cpu(), reference, atol=1e-6) and torch.allclose(err[1:3].cpu(), torch.full((2,), 0.01))
+
+
+def test_optimizer_graph_takes_the_eager_steps():
+    """OptimizerStep(graph=True) replays the clipped, guarded fused Adam step as a CUDA graph: over ten steps the
+    weights and Adam's step counts equal the eager stepper's after every step, through a parameter that starts
+    receiving gradients at step 3, a halved learning rate at step 6 and a NaN gradient at step 8 (skipped by both);
+    each change makes one eager step and one new capture (3 in all), and the gradients stay allocated."""
+    from repose_warp import training as T
+
+    class Net(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = torch.nn.Linear(8, 4)
+            self.scale = torch.nn.Parameter(torch.ones(4))
+
+        def forward(self, x, use_scale):
+            y = torch.tanh(self.lin(x))
+            return y * self.scale if use_scale else y
+
+    def make(graph):
+        torch.manual_seed(0)
+        net = Net().cuda()
+        opt = T.make_optimizer(net, 0.05, "cuda")
+        return net, opt, T.OptimizerStep(net, opt, graph=graph)
+
+    runs = [make(False), make(True)]
+    gen = torch.Generator().manual_seed(1)
+    for step in range(10):
+        x = torch.randn(16, 8, generator=gen).cuda()
+        for net, opt, stepper in runs:
+            if step == 6:
+                for group in opt.param_groups:
+                    group["lr"] *= 0.5
+            stepper.zero_grad()
+            loss = (net(x, use_scale=step >= 3) - 0.5).pow(2).mean() * 100.0
+            (loss * float("nan") if step == 8 else loss).backward()
+            stepper.step()
+        (eager, e_opt, _), (graphed, g_opt, g_step) = runs
+        for (name, a), b in zip(eager.named_parameters(), graphed.parameters()):
+            assert torch.allclose(a, b, rtol=1e-6, atol=1e-7), f"step {step}: {name} differs by {(a - b).abs().max()}"
+        assert [float(e_opt.state[p]["step"]) for p in eager.parameters() if p in e_opt.state] == \
+               [float(g_opt.state[p]["step"]) for p in graphed.parameters() if p in g_opt.state], f"step {step}"
+    assert g_step.captures == 3
+    assert float(g_opt.state[graphed.lin.weight]["step"]) == 9.0 and float(g_opt.state[graphed.scale]["step"]) == 6.0
+    assert all(p.grad is not None and not p.grad.any() for p in graphed.parameters())

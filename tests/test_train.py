@@ -286,3 +286,30 @@ def test_a_non_finite_gradient_skips_the_optimiser_step(fused):
     model(torch.randn(4, 3)).sum().backward()
     T.apply_gradients(model, opt)
     assert not torch.equal(weights[0], model.weight) and float(opt.state[model.weight]["step"]) == 2.0
+
+
+def test_optimizer_step_eager_is_apply_gradients_and_refuses_a_graph_it_cannot_capture():
+    """OptimizerStep without a graph: zero_grad drops the gradients, step() is apply_gradients (the same weights
+    as calling it directly); a graph is refused with a clear error for a non-fused Adam and for CPU parameters."""
+    def make():
+        torch.manual_seed(0)
+        return torch.nn.Linear(3, 2)
+
+    direct, stepped = make(), make()
+    opt_d, opt_s = (torch.optim.Adam(m.parameters(), lr=0.1) for m in (direct, stepped))
+    stepper = T.OptimizerStep(stepped, opt_s)
+    x = torch.randn(4, 3)
+    for _ in range(3):
+        opt_d.zero_grad(set_to_none=True)
+        direct(x).pow(2).sum().backward()
+        T.apply_gradients(direct, opt_d)
+        stepper.zero_grad()
+        assert all(p.grad is None for p in stepped.parameters())
+        stepped(x).pow(2).sum().backward()
+        stepper.step()
+    assert all(torch.equal(a, b) for a, b in zip(direct.parameters(), stepped.parameters()))
+    assert not torch.equal(make().weight, stepped.weight) and stepper.captures == 0
+    with pytest.raises(ValueError, match="needs the fused Adam"):
+        T.OptimizerStep(stepped, opt_s, graph=True)
+    with pytest.raises(ValueError, match=r"must be on CUDA, some are on \['cpu'\]"):
+        T.OptimizerStep(stepped, torch.optim.Adam(stepped.parameters(), lr=0.1, fused=True), graph=True)

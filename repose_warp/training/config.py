@@ -44,6 +44,7 @@ class TrainConfig:
     amp: bool = True  # bf16 autocast + channels-last for the U-Net on CUDA
     unet_graph: bool = False  # the U-Net's forward and backward as CUDA graphs (RePOSE.unet_train_graph)
     lm_graph: bool = False  # the differentiable LM and its backward as CUDA graphs (Refiner graph_tape)
+    optimizer_graph: bool = False  # the clipped, guarded Adam step as one CUDA graph (training/optimizer.py)
     prefetch: bool = True  # on CUDA, the next batch made by a worker thread during the step (training/prefetch.py)
     region: str = "auto"  # pixel rule of the LM normal equations (see repose_warp.REGIONS)
     diff_region: str = "object"  # pixels of L_diff: "object" (visible object, published) or "crop" (+ background)
@@ -122,7 +123,7 @@ ARCHITECTURE_FIELDS = ("objects", "channels", "width", "texture_init")  # shapes
 SCHEDULE_FIELDS = ("lr", "lr_halve_every")  # honoured: applied to the restored optimiser, and logged
 RUN_FIELDS = ("steps", "max_minutes", "checkpoint_every", "eval_samples", "eval_seed", "calibration_samples", "out", "device", "data",
               "background", "stage", "feature_steps", "encoder_weights", "init_weights",
-              "amp", "unet_graph", "lm_graph", "prefetch")  # how long, where, which stage
+              "amp", "unet_graph", "lm_graph", "optimizer_graph", "prefetch")  # how long, where, which stage
 # (a run resumes across stages: a dense-stage checkpoint continues with --stage refine), free to change
 REFINE_FIELDS = ("region", "alpha", "add_loss", "iterations", "fixed_point_weight")  # read by the end-to-end
 # stage alone: free to change where the checkpoint was written in the dense stage (no LM ran before it)
@@ -171,6 +172,9 @@ FIELD_HELP = {
                   "batch's image shape (fewer launches from the host; the same gradients to float rounding)",
     "lm_graph": "on CUDA, replay the end-to-end stage's unrolled LM and its backward as two CUDA graphs (captured "
                 "at a refiner's second call; the same gradients, fewer launches from the host)",
+    "optimizer_graph": "on CUDA (one process), replay the optimiser's part of a step (gradient clipping, the skip of "
+                       "a non-finite step, fused Adam, zeroing the gradients) as one CUDA graph, recaptured when the "
+                       "learning rate halves (the same update, one launch from the host instead of dozens)",
     "prefetch": "on CUDA, make the next training batch in a worker thread on a side stream while the step runs "
                 "(the same batches; --no-prefetch makes them in line)",
     "region": "pixels of the LM normal equations: " + region_help().replace("%", "%%"),

@@ -14,12 +14,13 @@ from ..files import atomic_write_bytes
 from .checkpoint import load_checkpoint, resume_changes, save_checkpoint
 from .config import REFINE_FIELDS, TrainConfig
 from .loss import stage_loss
+from .optimizer import OptimizerStep, make_optimizer
 from .prefetch import BatchPrefetcher
 from .report import Progress, evaluate, save_loss_curve, save_overlays
 
 logger = logging.getLogger("repose_warp.train")
 
-__all__ = ["apply_gradients", "build", "load_init_weights", "make_optimizer", "train"]
+__all__ = ["build", "load_init_weights", "train"]
 
 
 def build(config: TrainConfig, rank: int = 0, device: str | None = None):
@@ -84,33 +85,6 @@ def load_init_weights(model, source: str, models_dir: str | None = None) -> None
     logger.info("weights initialised from %s", source)
 
 
-def make_optimizer(model, lr: float, device) -> torch.optim.Adam:
-    """Adam over the model's parameters; on CUDA the fused implementation (one kernel for all parameters
-    instead of several per tensor; the same update and the same state dict, so checkpoints move between the
-    two)."""
-    fused = torch.device(device).type == "cuda"
-    return torch.optim.Adam(model.parameters(), lr=lr, fused=fused)
-
-
-def apply_gradients(model, opt: torch.optim.Adam) -> None:
-    """The optimiser step of a training step, after the backward: clip the gradient norm to 10, then
-    ``opt.step()``, skipped where the gradient is not finite (weights, moments and step count unchanged).
-
-    With the fused Adam of :func:`make_optimizer` (CUDA) the skip is decided on the device, without a host
-    synchronisation: the fused kernel reads a ``found_inf`` flag (the mechanism of ``torch.amp.GradScaler``), one
-    tensor instead of a ``torch.where`` per parameter (82 of them cost the host ~4 ms a step on an H200). Elsewhere
-    the flag is read on the host."""
-    norm = torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-    if all(group.get("fused") for group in opt.param_groups):
-        opt.found_inf = (~torch.isfinite(norm)).float()
-        try:
-            opt.step()
-        finally:
-            del opt.found_inf
-    elif bool(torch.isfinite(norm)):
-        opt.step()
-
-
 def _apply_schedule(opt, sched, config: TrainConfig, step: int):
     """Make a restored optimiser and scheduler follow ``config``'s lr and halving period from ``step`` on."""
     sched.step_size = config.lr_halve_every
@@ -148,7 +122,7 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         for group in opt.param_groups:  # the implementation follows this run's device, not the checkpoint's
-            group["fused"] = opt.defaults["fused"]
+            group["fused"], group["capturable"] = opt.defaults["fused"], opt.defaults["capturable"]
         sched.load_state_dict(state["scheduler"])
         step, losses = int(state["step"]), list(state["losses"])
         if changes:
@@ -168,6 +142,10 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
         atomic_write_bytes(os.path.join(config.out, "config.json"),
                            json.dumps(dataclasses.asdict(config), indent=1).encode(), overwrite=True)
     net = wrap(model, ctx)  # what the losses call: DDP over the model when distributed
+    graph_step = config.optimizer_graph and torch.device(ctx.device).type == "cuda" and ctx.world_size == 1
+    if config.optimizer_graph and not graph_step:
+        logger.info("--optimizer-graph: only for one CUDA process; the optimiser steps eagerly")
+    stepper = OptimizerStep(model, opt, graph=graph_step)
     # written with each checkpoint: False while the gains are ones awaiting the end-of-call fit, None without one
     gains_fitted = False if config.calibration_samples > 0 else None
 
@@ -212,10 +190,10 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
                 logger.info("step %d: %s stage", step, stage)
             batch = batches.get(step)
             loss, stats = stage_loss(net, batch, config, stage)
-            opt.zero_grad(set_to_none=True)
+            stepper.zero_grad()
             if loss.requires_grad:
                 loss.backward()
-                apply_gradients(model, opt)
+                stepper.step()
             sched.step()
             step += 1
             pending.append((stage, stats))
