@@ -29,7 +29,7 @@ import torch
 
 from repose_warp import training as T
 from repose_warp.files import atomic_write_bytes
-from repose_warp.training.prefetch import BatchPrefetcher
+from repose_warp.training.prefetch import BatchPrefetcher, ProcessBatchPrefetcher
 
 
 class Clock:
@@ -151,6 +151,8 @@ def main(argv=None) -> int:
                     help="the optimiser's step as one CUDA graph (repose-warp train --optimizer-graph)")
     ap.add_argument("--prefetch", action=argparse.BooleanOptionalAction, default=True,
                     help="make the next batch on a side stream during the step, as repose-warp train does on CUDA")
+    ap.add_argument("--prefetch-process", action="store_true",
+                    help="make the batches in a worker process instead of a thread (repose-warp train --prefetch-process)")
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--json", help="write the results (milliseconds) to this file")
@@ -165,7 +167,10 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     model, gen, _ = T.build(cfg)
     # consecutive batch indices from 0: warm-up, parts, stream, profile
-    batches = BatchPrefetcher(gen, cfg.batch_size) if args.prefetch else InLine(gen, cfg.batch_size)
+    if args.prefetch and args.prefetch_process:
+        batches = ProcessBatchPrefetcher(gen, cfg.batch_size)
+    else:
+        batches = BatchPrefetcher(gen, cfg.batch_size) if args.prefetch else InLine(gen, cfg.batch_size)
     counter = iter(range(1 << 30))
     model.train()
     opt = T.make_optimizer(model, cfg.lr, args.device)
@@ -198,8 +203,9 @@ def main(argv=None) -> int:
     stream_ms = clock.intervals_ms()[0] / args.repeats
     card = torch.cuda.get_device_name() if clock.cuda else "cpu"
     logging.info("%s, stage %s, batch %d, crop %d, %d iterations, amp %s, U-Net graph %s, LM graph %s, optimiser "
-                 "graph %s (%d captured), prefetch %s", card, args.stage, args.batch_size, args.crop, args.iterations,
-                 args.amp, args.unet_graph, args.lm_graph, args.optimizer_graph, stepper.captures, args.prefetch)
+                 "graph %s (%d captured), prefetch %s%s", card, args.stage, args.batch_size, args.crop, args.iterations,
+                 args.amp, args.unet_graph, args.lm_graph, args.optimizer_graph, stepper.captures, args.prefetch,
+                 " (process)" if args.prefetch and args.prefetch_process else "")
     logging.info("| part | median ms | host ms (issue) |\n| --- | --- | --- |\n%s",
                  "\n".join(f"| {k} | {v:.2f} | {host_medians[k]:.2f} |" for k, v in medians.items()))
     logging.info("stream: %.2f ms a step (%d steps back to back) -> %.1f steps/s, %.0f samples/s; the host issued "

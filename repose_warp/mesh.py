@@ -18,6 +18,12 @@ logger = logging.getLogger(__name__)
 __all__ = ["Mesh", "load_mesh", "make_mesh"]
 
 
+def _rebuild_mesh(vertices, faces, colors, name, host_cache):
+    mesh = Mesh(vertices, faces, colors, name)
+    mesh._device_cache.update(host_cache)
+    return mesh
+
+
 @dataclass(eq=False, frozen=True)
 class Mesh:
     """A triangle mesh in its object frame (immutable: build one with :func:`make_mesh` or :func:`load_mesh`).
@@ -43,6 +49,12 @@ class Mesh:
                 value = np.array(value, dtype=dtype, order="C", copy=True)
                 value.flags.writeable = False
                 object.__setattr__(self, attr, value)
+
+    def __reduce__(self):
+        # pickled (e.g. for a batch worker process) with its host arrays and its host-side cached values only:
+        # device copies stay with the process that made them
+        host = {k: v for k, v in self._device_cache.items() if isinstance(v, (float, int, np.ndarray))}
+        return (_rebuild_mesh, (self.vertices, self.faces, self.colors, self.name, host))
 
     @property
     def num_vertices(self) -> int:

@@ -16,7 +16,7 @@
 #   STEP=1 (then benchmarks/bench_train_step.py, refine stage, batch 16: eager, --unet-graph, and --unet-graph
 #   --lm-graph with --profile; ST: each one's time limit, s, default 240; STEPV: the variants, default
 #   "eager unet both"; "both-inline" is "both" with the batches made in line (--no-prefetch), "all" is "both" with
-#   --optimizer-graph, "ref-both" the
+#   --optimizer-graph, "all-inline" and "all-process" that with --no-prefetch and with --prefetch-process, "ref-both" the
 #   last one with REFERENCE_DIR's package (and its REFERENCE_DIR/bench_train_step.py where there is one), in the
 #   same call);
 #   on 2026-12-21 every run hung in its first backward: a tile read in a branch of the reduction, since fixed),
@@ -69,7 +69,9 @@ if [ "${STEP:-0}" = 1 ]; then  # a training step's parts, eager and with the opt
   BG=(); [ -f "$DATA/000001-color.png" ] && BG=(--background "$DATA/000001-color.png")
   declare -A flags=([eager]="" [unet]="--unet-graph" [both]="--unet-graph --lm-graph --profile"
                     [ref-both]="--unet-graph --lm-graph --profile" [both-inline]="--unet-graph --lm-graph --no-prefetch"
-                    [all]="--unet-graph --lm-graph --optimizer-graph --profile")
+                    [all]="--unet-graph --lm-graph --optimizer-graph --profile"
+                    [all-inline]="--unet-graph --lm-graph --optimizer-graph --no-prefetch"
+                    [all-process]="--unet-graph --lm-graph --optimizer-graph --prefetch-process --profile")
   for tag in ${STEPV:-eager unet both}; do
     path="$PYTHONPATH"; script="$REPO/benchmarks/bench_train_step.py"
     if [ "${tag#ref-}" != "$tag" ]; then

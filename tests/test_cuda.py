@@ -171,9 +171,10 @@ def test_graph_tape_gives_the_eager_gradients(duck, use_mask):
 
 
 def test_device_validation_in_the_captured_graph(duck):
-    """validate="device" replays a graph of its own (the checks inside it): on valid inputs the poses of the
-    host-checked graph; a NaN in one object's feature map, written into the same buffers on the next replay, flags
-    that object alone, which keeps its initial pose."""
+    """validate="device" replays the graph with the checks inside it: on valid inputs the poses of a
+    validate=True call; a NaN in one object's feature map, written into the same buffers on the next replay, flags
+    that object alone, which keeps its initial pose. validate=True without autograd is decided by the same device
+    checks (read after the loop), so both calls replay one graph; an unchecked call captures one without them."""
     gen = torch.Generator().manual_seed(3)
     poses_gt = random_poses(3, gen).float().cuda()
     feats = torch.from_numpy(duck.normalized_coordinates()).cuda()
@@ -188,7 +189,11 @@ def test_device_validation_in_the_captured_graph(duck):
     out = refiner(bad, feats, init, K.cuda(), target_mask=target.mask, validate="device")
     assert out.input_errors.tolist() == [0, 8, 0]
     assert torch.equal(out.poses[1], init[1]) and (out.poses[[0, 2]] - checked.poses[[0, 2]]).abs().max() < 1e-6
-    assert len(refiner._graphs) == 2  # host-checked and device-checked graphs, each captured once
+    with pytest.raises(ValueError, match="NaN or infinite"):  # validate=True: the same flag, the host's message
+        refiner(bad, feats, init, K.cuda(), target_mask=target.mask)
+    assert list(refiner._graphs) == [(True, True)]  # one graph, captured once, for both kinds of checked call
+    unchecked = refiner(target.features, feats, init, K.cuda(), target_mask=target.mask, validate=False)
+    assert (unchecked.poses - checked.poses).abs().max() < 1e-6 and set(refiner._graphs) == {(True, True), (True, False)}
 
 
 def test_add_errors_from_names_does_not_synchronise():

@@ -199,3 +199,41 @@ def test_prefetched_batches_equal_the_generators_and_errors_reach_the_caller():
         assert batches.get(0).images.shape == (2, 3, 64, 64)
         with pytest.raises(RuntimeError, match="no batch 1"):
             batches.get(1)
+
+
+class _FailsAtBatchOne(SyntheticGenerator):
+    """A generator whose batch 1 raises (module level: a worker process unpickles it by name)."""
+
+    def batch(self, index, size):
+        if index == 1:
+            raise RuntimeError("no batch 1")
+        return super().batch(index, size)
+
+
+def test_batches_made_by_a_worker_process_equal_the_generators_and_errors_reach_the_caller():
+    """ProcessBatchPrefetcher (repose-warp train --prefetch-process; on the test device): the same batches as the
+    generator's in line, through its shared slots (more batches than slots, so slots are reused); asked for in
+    order only; a failing batch raises in the caller with the worker's traceback; close() ends the worker."""
+    from repose_warp.training.prefetch import ProcessBatchPrefetcher, make_prefetcher
+
+    linemod_path(1)
+    meshes, sym = linemod_meshes(LINEMOD, ["ape"])
+    gen = SyntheticGenerator(meshes, "lm", symmetric=sym, crop=64, seed=9, device=TEST_DEVICE)
+    with make_prefetcher(gen, 2, start=3, mode="process") as batches:
+        assert isinstance(batches, ProcessBatchPrefetcher)
+        for index in (3, 4, 5, 6):
+            got, want = batches.get(index), gen.batch(index, 2)
+            assert got.names == want.names and got.symmetric_names == want.symmetric_names
+            for name in ("images", "poses_gt", "poses_init", "K", "masks", "diameters", "symmetric"):
+                assert torch.equal(getattr(got, name), getattr(want, name)), name
+        with pytest.raises(ValueError, match="asked for batch 9, the next one is 7"):
+            batches.get(9)
+        process = batches._process
+    assert not process.is_alive() and process.exitcode == 0
+    failing = _FailsAtBatchOne(meshes, "lm", symmetric=sym, crop=64, seed=9, device=TEST_DEVICE)
+    with ProcessBatchPrefetcher(failing, 2) as batches:
+        assert batches.get(0).images.shape == (2, 3, 64, 64)
+        with pytest.raises(RuntimeError, match=r"failed on batch 1:(.|\n)*RuntimeError: no batch 1"):
+            batches.get(1)
+    with pytest.raises(ValueError, match="prefetch: expected one of"):
+        make_prefetcher(gen, 2, mode="fork")

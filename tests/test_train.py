@@ -81,6 +81,17 @@ def test_tiny_staged_training_losses_fall_and_resume(tmp_path):
     assert more["steps"] == 455 and len(more["losses"]) == 455 and more["losses"][:450] == summary["losses"]
 
 
+def test_a_run_with_batches_from_a_worker_process_is_the_run_in_line(tmp_path):
+    """--prefetch-process: the batches come from a spawned worker process, and the losses are those of the same run
+    with the batches made in line (the generator is a function of the step index)."""
+    runs = []
+    for name, process in (("inline", False), ("process", True)):
+        cfg = tiny(tmp_path, stage="features", steps=3, crop=64, image_scale=0.5, eval_samples=0, calibration_samples=0,
+                   checkpoint_every=3, prefetch=process, prefetch_process=process, out=str(tmp_path / name))
+        runs.append(T.train(cfg, progress=False)["losses"])
+    assert len(runs[0]) == 3 and runs[0] == runs[1]
+
+
 def test_dense_stage_then_resume_into_the_refine_stage(tmp_path):
     """--stage features trains the U-Net alone (textures and damping untouched); its checkpoint resumes with
     --stage refine, which then trains the textures too."""

@@ -194,6 +194,12 @@ class SyntheticGenerator:
                 stack[k, : b.shape[0], : b.shape[1]] = b
             self._background_stack = torch.from_numpy(stack).to(self.device)
         self._attrs = {n: shading_attributes(meshes[n]).to(self.device) for n in self.names}
+        self._args = (meshes, preset, self.backgrounds, sorted(self.symmetric), crop, seed, str(self.device),
+                      image_scale)
+
+    def __reduce__(self):
+        # pickled as its arguments (host arrays): a worker process builds its own device copies
+        return (type(self), self._args)
 
     def batch(self, index: int, size: int) -> SyntheticBatch:
         gen = torch.Generator().manual_seed(self.seed * 1_000_003 + index)

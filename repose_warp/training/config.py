@@ -46,6 +46,7 @@ class TrainConfig:
     lm_graph: bool = False  # the differentiable LM and its backward as CUDA graphs (Refiner graph_tape)
     optimizer_graph: bool = False  # the clipped, guarded Adam step as one CUDA graph (training/optimizer.py)
     prefetch: bool = True  # on CUDA, the next batch made by a worker thread during the step (training/prefetch.py)
+    prefetch_process: bool = False  # with prefetch: a spawned worker process instead of the thread (also on the CPU)
     region: str = "auto"  # pixel rule of the LM normal equations (see repose_warp.REGIONS)
     diff_region: str = "object"  # pixels of L_diff: "object" (visible object, published) or "crop" (+ background)
     add_loss: str = "final"  # L_ADD(-S) of the final pose (published) or "ramp": of every iterate, weighted k
@@ -123,7 +124,7 @@ ARCHITECTURE_FIELDS = ("objects", "channels", "width", "texture_init")  # shapes
 SCHEDULE_FIELDS = ("lr", "lr_halve_every")  # honoured: applied to the restored optimiser, and logged
 RUN_FIELDS = ("steps", "max_minutes", "checkpoint_every", "eval_samples", "eval_seed", "calibration_samples", "out", "device", "data",
               "background", "stage", "feature_steps", "encoder_weights", "init_weights",
-              "amp", "unet_graph", "lm_graph", "optimizer_graph", "prefetch")  # how long, where, which stage
+              "amp", "unet_graph", "lm_graph", "optimizer_graph", "prefetch", "prefetch_process")  # how long, where, which stage
 # (a run resumes across stages: a dense-stage checkpoint continues with --stage refine), free to change
 REFINE_FIELDS = ("region", "alpha", "add_loss", "iterations", "fixed_point_weight")  # read by the end-to-end
 # stage alone: free to change where the checkpoint was written in the dense stage (no LM ran before it)
@@ -177,6 +178,9 @@ FIELD_HELP = {
                        "learning rate halves (the same update, one launch from the host instead of dozens)",
     "prefetch": "on CUDA, make the next training batch in a worker thread on a side stream while the step runs "
                 "(the same batches; --no-prefetch makes them in line)",
+    "prefetch_process": "with --prefetch, make the batches in a spawned worker process (its own interpreter, so its "
+                        "Python does not hold up the step's; shared slots and CUDA IPC events) instead of a thread; "
+                        "on the CPU too",
     "region": "pixels of the LM normal equations: " + region_help().replace("%", "%%"),
     "diff_region": "pixels of L_diff: 'object' (visible object, as published) or 'crop' (also the background)",
     "add_loss": "which poses L_ADD(-S) scores: 'final' (the refined pose, as published) or 'ramp' (every "

@@ -15,7 +15,7 @@ from .checkpoint import load_checkpoint, resume_changes, save_checkpoint
 from .config import REFINE_FIELDS, TrainConfig
 from .loss import stage_loss
 from .optimizer import OptimizerStep, make_optimizer
-from .prefetch import BatchPrefetcher
+from .prefetch import make_prefetcher
 from .report import Progress, evaluate, save_loss_curve, save_overlays
 
 logger = logging.getLogger("repose_warp.train")
@@ -175,8 +175,10 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
             pending.clear()
 
     stage = None
-    # the next batch is made on a side stream while this step runs (CUDA, unless --no-prefetch; in line on the CPU)
-    batches = BatchPrefetcher(train_gen, config.batch_size, start=step, threaded=None if config.prefetch else False)
+    # the next batch is made while this step runs: by a thread on a side stream (CUDA; in line on the CPU), by a
+    # worker process (--prefetch-process), or in line (--no-prefetch)
+    mode = "process" if config.prefetch and config.prefetch_process else "thread" if config.prefetch else "none"
+    batches = make_prefetcher(train_gen, config.batch_size, start=step, mode=mode)
     try:
         while step < config.steps:
             if config.max_minutes > 0 and ctx.any(time.time() - started > 60 * config.max_minutes):
