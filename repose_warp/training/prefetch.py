@@ -146,17 +146,16 @@ def _tensor_fields(batch) -> list:
     return [f.name for f in dataclasses.fields(batch) if isinstance(getattr(batch, f.name), torch.Tensor)]
 
 
-def _produce(generator, size, index, slots, ready, free, stop, release_handles):
+def _produce(generator, device, size, index, slots, ready, free, stop, release_handles):
     """The worker process: batches ``index, index + 1, ...`` written into ``slots`` shared slots (see
     :class:`ProcessBatchPrefetcher`). Messages on ``ready``: ("slots", buffers, ready-event handles) once, then
     ("batch", slot, index, batch class, host fields) per batch, or ("error", index, traceback) and the worker ends."""
-    device = torch.device(generator.device)
     cuda = device.type == "cuda"
-    if cuda:
-        torch.cuda.set_device(device)
-        released = [torch.cuda.Event.from_ipc_handle(device, h) for h in release_handles]
     buffers = events = None
     try:
+        if cuda:  # the consumer's device, with its index
+            torch.cuda.set_device(device)
+            released = [torch.cuda.Event.from_ipc_handle(device, h) for h in release_handles]
         while not stop.is_set():
             batch = generator.batch(index, size)
             fields = _tensor_fields(batch)
@@ -228,7 +227,7 @@ class ProcessBatchPrefetcher:
         self._buffers = self._events = None
         self._process = ctx.Process(
             target=_produce, name="repose-warp-batches", daemon=True,
-            args=(generator, self.size, self.next_index, slots, self._ready, self._free, self._stop,
+            args=(generator, self.device, self.size, self.next_index, slots, self._ready, self._free, self._stop,
                   [e.ipc_handle() for e in self._released] if self.cuda else None))
         self._process.start()
 
