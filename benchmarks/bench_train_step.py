@@ -151,6 +151,8 @@ def main(argv=None) -> int:
                     help="the optimiser's step as one CUDA graph (repose-warp train --optimizer-graph)")
     ap.add_argument("--prefetch", action=argparse.BooleanOptionalAction, default=True,
                     help="make the next batch on a side stream during the step, as repose-warp train does on CUDA")
+    ap.add_argument("--balanced-batches", action="store_true",
+                    help="every batch holds the objects in one fixed order (repose-warp train --balanced-batches)")
     ap.add_argument("--prefetch-process", action="store_true",
                     help="make the batches in a worker process instead of a thread (repose-warp train --prefetch-process)")
     ap.add_argument("--warmup", type=int, default=5)
@@ -163,7 +165,8 @@ def main(argv=None) -> int:
     cfg = T.TrainConfig(objects=args.objects, data=args.data, background=args.background, device=args.device,
                         batch_size=args.batch_size, crop=args.crop, width=args.width, iterations=args.iterations,
                         eval_samples=0, amp=args.amp, stage=args.stage,
-                        unet_graph=args.unet_graph, lm_graph=args.lm_graph, optimizer_graph=args.optimizer_graph)
+                        unet_graph=args.unet_graph, lm_graph=args.lm_graph, optimizer_graph=args.optimizer_graph,
+                        balanced_batches=args.balanced_batches)
     start = time.perf_counter()
     model, gen, _ = T.build(cfg)
     # consecutive batch indices from 0: warm-up, parts, stream, profile

@@ -237,3 +237,21 @@ def test_batches_made_by_a_worker_process_equal_the_generators_and_errors_reach_
             batches.get(1)
     with pytest.raises(ValueError, match="prefetch: expected one of"):
         make_prefetcher(gen, 2, mode="fork")
+
+
+def test_balanced_batches_cycle_through_the_objects_in_one_order():
+    """SyntheticGenerator(balanced=True) (repose-warp train --balanced-batches): every batch holds the sorted objects
+    in turn, the same layout for every index, while the viewpoints are those of the unbalanced stream (its draws
+    are made in the same order); the batches are still a function of the index."""
+    linemod_path(1), linemod_path(5)
+    meshes, sym = linemod_meshes(LINEMOD, ["cat", "ape"])
+    plain = SyntheticGenerator(meshes, "lm", symmetric=sym, crop=64, seed=4)
+    balanced = SyntheticGenerator(meshes, "lm", symmetric=sym, crop=64, seed=4, balanced=True)
+    layouts = set()
+    for index in (0, 1, 2):
+        a, b = plain.batch(index, 5), balanced.batch(index, 5)
+        layouts.add(tuple(a.names))
+        assert b.names == ["ape", "cat", "ape", "cat", "ape"]
+        assert torch.equal(a.poses_gt, b.poses_gt)
+        assert torch.equal(b.images, balanced.batch(index, 5).images)
+    assert len(layouts) > 1  # the drawn stream mixes the objects differently from batch to batch

@@ -162,10 +162,15 @@ class SyntheticGenerator:
         crop: crop size in pixels; seed: base seed (training and held-out sets use different seeds).
         image_scale: scales the LineMOD camera's focal length and principal point (0.5: a 320x240 camera,
             objects half as large in pixels; for small CPU configurations).
+        balanced: every batch holds the objects in one fixed order, cycling through the sorted names (a batch size
+            that is a multiple of their number gives each the same share), instead of drawing each sample's
+            object; every other draw is the unbalanced stream's. A model then meets one batch layout, so its
+            cached refiners and their CUDA graphs (``repose-warp train --lm-graph``) are reused, not rebuilt for
+            each new mix of objects.
     """
 
     def __init__(self, meshes: dict, preset="lm", backgrounds=(), symmetric=(), crop: int = 256, seed: int = 0,
-                 device: str | torch.device = "cpu", image_scale: float = 1.0):
+                 device: str | torch.device = "cpu", image_scale: float = 1.0, balanced: bool = False):
         if not image_scale > 0:
             raise ValueError(f"image_scale: must be positive, got {image_scale}")
         self.camera = LINEMOD_K.double().clone()
@@ -194,8 +199,9 @@ class SyntheticGenerator:
                 stack[k, : b.shape[0], : b.shape[1]] = b
             self._background_stack = torch.from_numpy(stack).to(self.device)
         self._attrs = {n: shading_attributes(meshes[n]).to(self.device) for n in self.names}
+        self.balanced = bool(balanced)
         self._args = (meshes, preset, self.backgrounds, sorted(self.symmetric), crop, seed, str(self.device),
-                      image_scale)
+                      image_scale, self.balanced)
 
     def __reduce__(self):
         # pickled as its arguments (host arrays): a worker process builds its own device copies
@@ -204,7 +210,8 @@ class SyntheticGenerator:
     def batch(self, index: int, size: int) -> SyntheticBatch:
         gen = torch.Generator().manual_seed(self.seed * 1_000_003 + index)
         # every random draw first, on the host, in one fixed order (the batch's generator) ...
-        names = [self.names[i] for i in torch.randint(len(self.names), (size,), generator=gen).tolist()]
+        drawn = torch.randint(len(self.names), (size,), generator=gen).tolist()  # drawn also when balanced
+        names = [self.names[i % len(self.names) if self.balanced else k] for i, k in enumerate(drawn)]
         meshes = [self.meshes[n] for n in names]
         # per sample: distance, azimuth, elevation and roll (float32), then the shift across the view (float64); one
         # draw of four equals four draws of one (the CPU generator fills a tensor in order), so the samples are

@@ -45,6 +45,7 @@ class TrainConfig:
     unet_graph: bool = False  # the U-Net's forward and backward as CUDA graphs (RePOSE.unet_train_graph)
     lm_graph: bool = False  # the differentiable LM and its backward as CUDA graphs (Refiner graph_tape)
     optimizer_graph: bool = False  # the clipped, guarded Adam step as one CUDA graph (training/optimizer.py)
+    balanced_batches: bool = False  # every training batch holds the objects in one fixed order (one refiner layout)
     prefetch: bool = True  # on CUDA, the next batch made by a worker thread during the step (training/prefetch.py)
     prefetch_process: bool = False  # with prefetch: a spawned worker process instead of the thread (also on the CPU)
     region: str = "auto"  # pixel rule of the LM normal equations (see repose_warp.REGIONS)
@@ -124,7 +125,8 @@ ARCHITECTURE_FIELDS = ("objects", "channels", "width", "texture_init")  # shapes
 SCHEDULE_FIELDS = ("lr", "lr_halve_every")  # honoured: applied to the restored optimiser, and logged
 RUN_FIELDS = ("steps", "max_minutes", "checkpoint_every", "eval_samples", "eval_seed", "calibration_samples", "out", "device", "data",
               "background", "stage", "feature_steps", "encoder_weights", "init_weights",
-              "amp", "unet_graph", "lm_graph", "optimizer_graph", "prefetch", "prefetch_process")  # how long, where, which stage
+              "amp", "unet_graph", "lm_graph", "optimizer_graph", "balanced_batches", "prefetch",
+              "prefetch_process")  # how long, where, which stage
 # (a run resumes across stages: a dense-stage checkpoint continues with --stage refine), free to change
 REFINE_FIELDS = ("region", "alpha", "add_loss", "iterations", "fixed_point_weight")  # read by the end-to-end
 # stage alone: free to change where the checkpoint was written in the dense stage (no LM ran before it)
@@ -176,6 +178,10 @@ FIELD_HELP = {
     "optimizer_graph": "on CUDA (one process), replay the optimiser's part of a step (gradient clipping, the skip of "
                        "a non-finite step, fused Adam, zeroing the gradients) as one CUDA graph, recaptured when the "
                        "learning rate halves (the same update, one launch from the host instead of dozens)",
+    "balanced_batches": "every training batch holds the objects in one fixed order, cycling through them (each "
+                        "its share of a batch whose size is a multiple of their number) instead of one drawn per "
+                        "sample; with several objects and --lm-graph the refiner and its graphs are then captured "
+                        "once instead of for each new mix of objects",
     "prefetch": "on CUDA, make the next training batch in a worker thread on a side stream while the step runs "
                 "(the same batches; --no-prefetch makes them in line)",
     "prefetch_process": "with --prefetch, make the batches in a spawned worker process (its own interpreter, so its "

@@ -48,7 +48,11 @@ def build(config: TrainConfig, rank: int = 0, device: str | None = None):
         model.unet.to(memory_format=torch.channels_last)
     model.unet_train_graph, model.lm_graph = config.unet_graph, config.lm_graph
     train_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop,
-                                   config.seed + RANK_SEED_STRIDE * rank, device, config.image_scale)
+                                   config.seed + RANK_SEED_STRIDE * rank, device, config.image_scale,
+                                   balanced=config.balanced_batches)
+    if config.lm_graph and len(meshes) > 1 and not config.balanced_batches:
+        logger.warning("--lm-graph with %d objects: each new mix of objects in a batch builds and captures a new "
+                       "refiner; --balanced-batches keeps one layout", len(meshes))
     eval_gen = SyntheticGenerator(meshes, config.preset, backgrounds, symmetric, config.crop, config.eval_seed,
                                   device, config.image_scale)
     return model, train_gen, eval_gen
