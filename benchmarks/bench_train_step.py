@@ -151,10 +151,13 @@ def main(argv=None) -> int:
                     help="the optimiser's step as one CUDA graph (repose-warp train --optimizer-graph)")
     ap.add_argument("--prefetch", action=argparse.BooleanOptionalAction, default=True,
                     help="make the next batch on a side stream during the step, as repose-warp train does on CUDA")
+    ap.add_argument("--loss-points", type=int, default=T.TrainConfig.loss_points,
+                    help="model points per object in L_ADD(-S) (repose-warp train --loss-points; 0: every vertex)")
     ap.add_argument("--balanced-batches", action="store_true",
                     help="every batch holds the objects in one fixed order (repose-warp train --balanced-batches)")
     ap.add_argument("--prefetch-process", action="store_true",
-                    help="make the batches in a worker process instead of a thread (repose-warp train --prefetch-process)")
+                    help="make the batches in a worker process instead of a thread "
+                         "(repose-warp train --prefetch-process)")
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--json", help="write the results (milliseconds) to this file")
@@ -166,7 +169,7 @@ def main(argv=None) -> int:
                         batch_size=args.batch_size, crop=args.crop, width=args.width, iterations=args.iterations,
                         eval_samples=0, amp=args.amp, stage=args.stage,
                         unet_graph=args.unet_graph, lm_graph=args.lm_graph, optimizer_graph=args.optimizer_graph,
-                        balanced_batches=args.balanced_batches)
+                        balanced_batches=args.balanced_batches, loss_points=args.loss_points)
     start = time.perf_counter()
     model, gen, _ = T.build(cfg)
     # consecutive batch indices from 0: warm-up, parts, stream, profile

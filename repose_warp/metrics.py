@@ -28,8 +28,11 @@ def add(poses_pred: torch.Tensor, poses_gt: torch.Tensor, points: torch.Tensor) 
 
 
 def add_s(poses_pred: torch.Tensor, poses_gt: torch.Tensor, points: torch.Tensor, chunk: int = 2048,
-          max_elements: int = 1 << 25) -> torch.Tensor:
+          max_elements: int = 1 << 25, query_points: torch.Tensor | None = None) -> torch.Tensor:
     """(B,) mean over predicted points of the distance to the nearest ground-truth point (symmetric objects).
+
+    ``query_points`` (N', 3): score only these points at the predicted pose (e.g. a subset of ``points``, for a
+    cheaper estimate), each against its nearest of all of ``points`` at the true pose (default: ``points``).
 
     Exact. On the CPU, with one point set for all samples ((N, 3), N >= :data:`CLUSTERED_MIN_POINTS`), the
     nearest points are found by :class:`NearestPoints` in the model frame (a pruned search over clusters of the
@@ -37,14 +40,15 @@ def add_s(poses_pred: torch.Tensor, poses_gt: torch.Tensor, points: torch.Tensor
     brute-force minimum. Otherwise (and on a GPU, where the brute force is fast and the pruned search would
     synchronise with the host) the distance matrices are built in blocks of at most ``chunk`` predicted points
     and about ``max_elements`` entries (samples x points x points), so that memory stays bounded."""
+    query = points if query_points is None else query_points
     if points.ndim == 2 and points.shape[0] >= CLUSTERED_MIN_POINTS and points.device.type == "cpu":
         with torch.no_grad():  # predicted point i in the true pose's model frame: T_gt^-1 T_pred X_i
             rel = torch.linalg.solve(poses_gt.detach(), poses_pred.detach())
-            nearest = NearestPoints(points.detach(), max_elements).indices(_transform(rel, points.detach()))
-        pred, gt = _transform(poses_pred, points), _transform(poses_gt, points)
+            nearest = NearestPoints(points.detach(), max_elements).indices(_transform(rel, query.detach()))
+        pred, gt = _transform(poses_pred, query), _transform(poses_gt, points)
         matched = torch.gather(gt, 1, nearest[..., None].expand(-1, -1, 3))
         return (pred - matched).norm(dim=-1).mean(-1)
-    return _mean_nearest(_transform(poses_pred, points), _transform(poses_gt, points), chunk, max_elements)
+    return _mean_nearest(_transform(poses_pred, query), _transform(poses_gt, points), chunk, max_elements)
 
 
 CLUSTERED_MIN_POINTS = 1024  # below this many points ADD-S uses the blocked brute force
@@ -118,8 +122,8 @@ class NearestPoints:
 def _mean_nearest(pred: torch.Tensor, gt: torch.Tensor, chunk: int, max_elements: int) -> torch.Tensor:
     """(B, N, k), (B, M, k) -> (B,) mean over ``pred``'s points of the distance to the nearest ``gt`` point, in
     blocks (see :func:`add_s`)."""
-    B, N = pred.shape[:2]
-    rows = max(1, max_elements // max(N, 1))  # (sample, point) rows per block
+    B, N, M = pred.shape[0], pred.shape[1], gt.shape[1]
+    rows = max(1, max_elements // max(M, 1))  # (sample, point) rows per block, each against M points
     per_sample = max(1, min(B, rows // N)) if rows >= N else 1
     chunk = max(1, min(N, rows, chunk))
     out = []
@@ -137,18 +141,23 @@ def _mean_nearest(pred: torch.Tensor, gt: torch.Tensor, chunk: int, max_elements
     return torch.cat(out)
 
 
-def add_or_add_s(poses_pred, poses_gt, points, symmetric) -> torch.Tensor:
+def add_or_add_s(poses_pred, poses_gt, points, symmetric, query_points=None) -> torch.Tensor:
     """ADD-S where ``symmetric`` (a bool or (B,) bool tensor), ADD elsewhere. A Python bool decides on the host;
-    a tensor is read back (one host synchronisation on a GPU) to pick the ADD-S samples."""
+    a tensor is read back (one host synchronisation on a GPU) to pick the ADD-S samples. ``query_points`` (N', 3),
+    with (N, 3) ``points``: the points scored (ADD over them; ADD-S from them to the nearest of ``points``, see
+    :func:`add_s`); default ``points``."""
+    query = points if query_points is None else query_points
     if isinstance(symmetric, bool):
-        return add_s(poses_pred, poses_gt, points) if symmetric else add(poses_pred, poses_gt, points)
+        if symmetric:
+            return add_s(poses_pred, poses_gt, points, query_points=query_points)
+        return add(poses_pred, poses_gt, query)
     sym = torch.as_tensor(symmetric, device=poses_pred.device).expand(poses_pred.shape[0])
-    out = add(poses_pred, poses_gt, points)
+    out = add(poses_pred, poses_gt, query)
     if bool(sym.any()):
         idx = torch.nonzero(sym).flatten()
         pts = points if points.ndim == 2 else points[idx]
         out = out.clone()
-        out[idx] = add_s(poses_pred[idx], poses_gt[idx], pts)
+        out[idx] = add_s(poses_pred[idx], poses_gt[idx], pts, query_points=query_points)
     return out
 
 

@@ -193,7 +193,8 @@ def test_device_validation_in_the_captured_graph(duck):
         refiner(bad, feats, init, K.cuda(), target_mask=target.mask)
     assert list(refiner._graphs) == [(True, True)]  # one graph, captured once, for both kinds of checked call
     unchecked = refiner(target.features, feats, init, K.cuda(), target_mask=target.mask, validate=False)
-    assert (unchecked.poses - checked.poses).abs().max() < 1e-6 and set(refiner._graphs) == {(True, True), (True, False)}
+    assert (unchecked.poses - checked.poses).abs().max() < 1e-6
+    assert set(refiner._graphs) == {(True, True), (True, False)}
 
 
 def test_add_errors_from_names_does_not_synchronise():

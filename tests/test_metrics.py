@@ -126,3 +126,25 @@ def test_add_s_is_exact_in_float32_far_from_the_camera():
     want = M.add_s(pred.double(), gt.double(), pts.double())
     assert want.min() > 1e-4
     assert (got - want).abs().max() < 1e-7, (got, want)
+
+
+@pytest.mark.parametrize("n_points", [50, M.CLUSTERED_MIN_POINTS + 300])  # the blocked and the clustered path
+def test_add_s_of_query_points_against_every_point_brute_force(n_points):
+    """add_s(query_points=Q) (the training loss's subset of model points): the mean over Q at the predicted pose
+    of the distance to the nearest of all points at the true pose, as a numpy brute force finds it, on both search
+    paths and with blocks small enough to split the work; add_or_add_s scores Q with ADD too."""
+    gen = torch.Generator().manual_seed(7)
+    pts = torch.rand(n_points, 3, generator=gen, dtype=torch.float64) * 0.1 - 0.05
+    query = pts[::7]
+    _, gt, pred = case(8)
+    P, Q = pts.numpy(), query.numpy()
+    ref = []
+    for b in range(gt.shape[0]):
+        a, g = np_transform(pred[b].numpy(), Q), np_transform(gt[b].numpy(), P)
+        ref.append(np.sqrt(((a[:, None] - g[None]) ** 2).sum(-1)).min(1).mean())
+    got = M.add_s(pred, gt, pts, query_points=query, max_elements=4096)
+    assert np.allclose(got.numpy(), ref, rtol=1e-10)
+    assert not np.allclose(M.add_s(pred, gt, query).numpy(), ref, rtol=1e-3)  # a subset on both sides differs
+    mixed = M.add_or_add_s(pred, gt, pts, torch.tensor([True, False] * 3), query_points=query)
+    assert np.allclose(mixed[0::2].numpy(), ref[0::2], rtol=1e-10)
+    assert torch.allclose(mixed[1::2], M.add(pred[1::2], gt[1::2], query), rtol=1e-12)

@@ -38,6 +38,8 @@ def test_bad_configs_give_clear_errors(tmp_path):
         tiny(tmp_path, stage="dense").validate()
     with pytest.raises(ValueError, match="feature_steps"):
         tiny(tmp_path, feature_steps=-1).validate()
+    with pytest.raises(ValueError, match="loss_points: must be an integer >= 0"):
+        tiny(tmp_path, loss_points=-5).validate()
     with pytest.raises(ValueError, match="mask_weight"):
         tiny(tmp_path, mask_weight=float("nan")).validate()
     with pytest.raises(ValueError, match="texture_init"):
@@ -245,6 +247,36 @@ def test_a_checkpoint_awaiting_its_gain_fit_says_so(tmp_path, caplog):
     with caplog.at_level("WARNING", logger="repose_warp.pretrained"):
         pretrained.load(str(tmp_path / "pending.pt"), device="cpu", models_dir=str(LINEMOD))
     assert "before its step gains were fitted" in caplog.text
+
+
+def test_add_errors_on_a_subset_of_model_points_score_every_kth_vertex():
+    """add_errors(max_points=n) (the loss's --loss-points): ADD over every k-th vertex, about n of them, and ADD-S
+    from each of them to the nearest of every vertex; both within 1% of the errors over every vertex (2048 of
+    5841 ape and 18473 eggbox vertices, errors of a few millimetres). ADD-S between two subsets would be far off
+    (its nearest points are farther apart): checked too."""
+    from repose_warp import geometry as G
+    from repose_warp import metrics as M
+    from repose_warp.data.linemod import linemod_meshes
+
+    linemod_path(1), linemod_path(8)
+    meshes, _ = linemod_meshes(LINEMOD, ["ape", "eggbox"])
+    gen = torch.Generator().manual_seed(3)
+    names = ["eggbox", "ape", "eggbox", "ape"]
+    gt = torch.eye(4).repeat(4, 1, 1)
+    gt[:, 2, 3] = 0.8
+    pred = G.perturb_poses(gt.double(), 3.0, 0.004, generator=gen).float()
+    full = T.add_errors(meshes, names, pred, gt, frozenset({"eggbox"}))
+    sub = T.add_errors(meshes, names, pred, gt, frozenset({"eggbox"}), max_points=2048)
+    egg = meshes["eggbox"].vertices_on("cpu")
+    egg_points = egg[:: egg.shape[0] // 2048]
+    assert 2048 <= egg_points.shape[0] < 2100
+    assert torch.allclose(sub[[0, 2]], M.add_s(pred[[0, 2]], gt[[0, 2]], egg, query_points=egg_points), atol=1e-7)
+    both_subsets = M.add_s(pred[[0, 2]], gt[[0, 2]], egg_points)
+    assert ((both_subsets - full[[0, 2]]) / full[[0, 2]]).min() > 0.2
+    ape = meshes["ape"].vertices_on("cpu")
+    assert torch.allclose(sub[[1, 3]], M.add(pred[[1, 3]], gt[[1, 3]], ape[:: ape.shape[0] // 2048]), atol=1e-7)
+    assert not torch.equal(sub, full)
+    assert ((sub - full).abs() / full).max() < 0.01
 
 
 def test_add_errors_from_names_equal_the_per_sample_metrics():

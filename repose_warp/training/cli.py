@@ -38,7 +38,7 @@ def parser() -> argparse.ArgumentParser:
                                      "own except how long and where it runs, and --lr / --lr-halve-every, which "
                                      "are honoured from the checkpoint's step on; after the dense stage, the end-to-end stage's "
                                      "own options (--region, --alpha, --add-loss, --iterations, "
-                                     "--fixed-point-weight) may be chosen too")
+                                     "--fixed-point-weight, --loss-points) may be chosen too")
     return ap
 
 

@@ -33,6 +33,7 @@ class TrainConfig:
     alpha: float = 0.1
     mask_weight: float = 1.0
     fixed_point_weight: float = 0.0  # weight of the drift of a refinement started at the ground truth
+    loss_points: int = 2048  # model points per object in L_ADD(-S) (every k-th vertex); 0: every vertex
     iterations: int = 5
     crop: int = 256
     image_scale: float = 1.0  # scale of the LineMOD camera (0.5: objects half as large, for CPU runs)
@@ -94,6 +95,8 @@ class TrainConfig:
         if isinstance(self.calibration_samples, bool) or not isinstance(self.calibration_samples, int) \
                 or self.calibration_samples < 0:
             raise ValueError(f"calibration_samples: must be an integer >= 0, got {self.calibration_samples!r}")
+        if isinstance(self.loss_points, bool) or not isinstance(self.loss_points, int) or self.loss_points < 0:
+            raise ValueError(f"loss_points: must be an integer >= 0, got {self.loss_points!r}")
         for name in ("alpha", "max_minutes", "mask_weight", "fixed_point_weight"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0 <= value < math.inf):
@@ -128,7 +131,7 @@ RUN_FIELDS = ("steps", "max_minutes", "checkpoint_every", "eval_samples", "eval_
               "amp", "unet_graph", "lm_graph", "optimizer_graph", "balanced_batches", "prefetch",
               "prefetch_process")  # how long, where, which stage
 # (a run resumes across stages: a dense-stage checkpoint continues with --stage refine), free to change
-REFINE_FIELDS = ("region", "alpha", "add_loss", "iterations", "fixed_point_weight")  # read by the end-to-end
+REFINE_FIELDS = ("region", "alpha", "add_loss", "iterations", "fixed_point_weight", "loss_points")  # read by the end-to-end
 # stage alone: free to change where the checkpoint was written in the dense stage (no LM ran before it)
 
 
@@ -152,6 +155,10 @@ FIELD_HELP = {
     "fixed_point_weight": "end-to-end stage: weight of the mean ADD(-S) of a second refinement started at the "
                           "ground truth (its drift; zero where the true pose is a fixed point of the LM on the "
                           "learned features); 0: off",
+    "loss_points": "model points per object that L_ADD(-S) scores in the refine stage: every kth vertex of the mesh, "
+                   "about this many (ADD over them; ADD-S from each of them to the nearest of all vertices, since "
+                   "ADD-S over all vertex pairs of an 18k vertex mesh costs more than the refinement); 0: all "
+                   "vertices. Evaluation always uses all vertices",
     "alpha": "weight of L_diff (feature difference at the ground truth) in L = L_ADD(-S) + alpha * L_diff",
     "iterations": "unrolled Levenberg-Marquardt iterations per refinement",
     "crop": f"side of the square crops (pixels, a multiple of 8, >= {MIN_CROP}) around the initial pose's "
@@ -175,13 +182,14 @@ FIELD_HELP = {
                   "batch's image shape (fewer launches from the host; the same gradients to float rounding)",
     "lm_graph": "on CUDA, replay the end-to-end stage's unrolled LM and its backward as two CUDA graphs (captured "
                 "at a refiner's second call; the same gradients, fewer launches from the host)",
-    "optimizer_graph": "on CUDA (one process), replay the optimiser's part of a step (gradient clipping, the skip of "
-                       "a non-finite step, fused Adam, zeroing the gradients) as one CUDA graph, recaptured when the "
-                       "learning rate halves (the same update, one launch from the host instead of dozens)",
+    "optimizer_graph": "on CUDA (one process), replay the optimiser's part of a step (gradient clipping, skipping "
+                       "a step whose gradient is not finite, fused Adam, zeroing the gradients) as one CUDA graph, "
+                       "recaptured when the learning rate halves (the same update, one launch from the host instead "
+                       "of dozens)",
     "balanced_batches": "every training batch holds the objects in one fixed order, cycling through them (each "
                         "its share of a batch whose size is a multiple of their number) instead of one drawn per "
-                        "sample; with several objects and --lm-graph the refiner and its graphs are then captured "
-                        "once instead of for each new mix of objects",
+                        "sample; with several objects and LM graphs (lm_graph) the refiner and its graphs are then "
+                        "captured once instead of for each new mix of objects",
     "prefetch": "on CUDA, make the next training batch in a worker thread on a side stream while the step runs "
                 "(the same batches; --no-prefetch makes them in line)",
     "prefetch_process": "with --prefetch, make the batches in a spawned worker process (its own interpreter, so its "

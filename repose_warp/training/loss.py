@@ -10,9 +10,11 @@ __all__ = ["add_errors", "diff_mask", "add_loss_weights", "mask_loss", "feature_
            "stage_loss"]
 
 
-def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.Tensor, symmetric):
+def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.Tensor, symmetric,
+               max_points: int = 0):
     """(B,) ADD(-S) in metres of ``poses`` against ``poses_gt`` (B, 4, 4); ``names`` picks each sample's mesh
-    from ``meshes``. ``symmetric``: the ADD-S samples, as a (B,) bool tensor, or as the set of object names scored
+    from ``meshes``; ``max_points`` > 0 scores every k-th vertex, about that many (0: every vertex): ADD over
+    them, ADD-S from each to the nearest of every vertex (an unbiased estimate of the error over every vertex). ``symmetric``: the ADD-S samples, as a (B,) bool tensor, or as the set of object names scored
     with ADD-S (``SyntheticBatch.symmetric_names``), which needs no host synchronisation on a GPU (a tensor there
     is read back once). One metric call per object in the batch; each object's sample indices go to the device
     through pinned memory, without waiting for the stream."""
@@ -31,7 +33,9 @@ def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.T
         idx = host_to_device(rows, torch.int64, poses.device)
         sym = [flags[b] for b in rows]
         sym = sym[0] if len(set(sym)) == 1 else torch.tensor(sym)  # one bool per object, as a batch has
-        err = M.add_or_add_s(poses[idx], poses_gt[idx], meshes[name].vertices_on(poses.device), sym)
+        points = meshes[name].vertices_on(poses.device)
+        query = points[:: max(1, points.shape[0] // max_points)] if max_points > 0 else None
+        err = M.add_or_add_s(poses[idx], poses_gt[idx], points, sym, query_points=query)
         out = out.index_put((idx,), err)
     return out
 
@@ -116,7 +120,7 @@ def _symmetric_of(batch):
 
 
 def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str = "object", add_loss: str = "final",
-                 mask_weight: float = 0.0, fixed_point_weight: float = 0.0):
+                 mask_weight: float = 0.0, fixed_point_weight: float = 0.0, loss_points: int = 0):
     """Training loss of one synthetic batch; returns (loss, stats: 0-d detached tensors, model output). Nothing
     here waits for the device (no host synchronisation).
 
@@ -126,7 +130,8 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     channels, averaged over the pixels of :func:`diff_mask`; ``L_mask``: :func:`mask_loss` of the mask head.
     ``fixed_point_weight`` > 0 adds that weight times the mean ADD(-S) of a second refinement on the same
     features started *at the ground truth*: its drift, which is zero only where the true pose is a fixed point of
-    the LM on the learned features."""
+    the LM on the learned features. ``loss_points`` > 0: every ADD(-S) here scores about that many model points
+    per object (every k-th vertex; :func:`add_errors`), 0: every vertex."""
     from ..render import interpolate_features, render
     from .distributed import unwrap
 
@@ -134,9 +139,9 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     out = model(batch.images, batch.names, batch.poses_init, batch.K, iterations=iterations, validate=False)
     model = unwrap(model)  # a DistributedDataParallel wrapper is called, its module read
     sym = _symmetric_of(batch)
-    add = add_errors(model.meshes, batch.names, out.poses, batch.poses_gt, sym)
+    add = add_errors(model.meshes, batch.names, out.poses, batch.poses_gt, sym, loss_points)
     scored = [(w, add if k == iterations else
-               add_errors(model.meshes, batch.names, out.history[k], batch.poses_gt, sym))
+               add_errors(model.meshes, batch.names, out.history[k], batch.poses_gt, sym, loss_points))
               for k, w in enumerate(weights, start=1) if w > 0]
     meshes = [model.meshes[n] for n in batch.names]
     with torch.no_grad():
@@ -154,11 +159,11 @@ def compute_loss(model, batch, alpha: float, iterations: int, diff_region: str =
     if fixed_point_weight > 0:
         at_truth = model.refine_features(out.feature_map, out.mask_logits, batch.names, batch.poses_gt, batch.K,
                                          iterations, None, "soft", validate=False)
-        drift = add_errors(model.meshes, batch.names, at_truth.poses, batch.poses_gt, sym)
+        drift = add_errors(model.meshes, batch.names, at_truth.poses, batch.poses_gt, sym, loss_points)
         drift = torch.where(torch.isfinite(drift), drift, 0.0)
         loss = loss + fixed_point_weight * drift.mean()
     with torch.no_grad():
-        add0 = add_errors(model.meshes, batch.names, batch.poses_init, batch.poses_gt, sym)
+        add0 = add_errors(model.meshes, batch.names, batch.poses_init, batch.poses_gt, sym, loss_points)
     stats = {"loss": loss.detach(), "add_mm": add.detach().mean() * 1e3, "add0_mm": add0.mean() * 1e3,
              "diff": l_diff.detach().mean(), "mask_iou": _mask_iou(out.mask_logits, batch.masks)}
     if drift is not None:
@@ -172,5 +177,5 @@ def stage_loss(model, batch, config, stage: str):
     if stage == "features":
         return feature_stage_loss(model, batch, config.diff_region, config.mask_weight)
     loss, stats, _ = compute_loss(model, batch, config.alpha, config.iterations, config.diff_region, config.add_loss,
-                                  config.mask_weight, config.fixed_point_weight)
+                                  config.mask_weight, config.fixed_point_weight, config.loss_points)
     return loss, stats
