@@ -29,7 +29,7 @@ import torch
 
 from repose_warp import training as T
 from repose_warp.files import atomic_write_bytes
-from repose_warp.training.prefetch import BatchPrefetcher, ProcessBatchPrefetcher
+from repose_warp.training.prefetch import make_prefetcher
 
 
 class Clock:
@@ -72,19 +72,6 @@ def one_step(model, stepper, batches, cfg, stage, index, clock=None):
     mark()
     stepper.step()
     mark()
-
-
-class InLine:
-    """Batches made in line, when asked for (``--no-prefetch``)."""
-
-    def __init__(self, gen, size):
-        self.gen, self.size = gen, size
-
-    def get(self, index):
-        return self.gen.batch(index, self.size)
-
-    def close(self):
-        pass
 
 
 def profile_step(model, stepper, batches, cfg, stage, index, top=12) -> dict:
@@ -169,14 +156,12 @@ def main(argv=None) -> int:
                         batch_size=args.batch_size, crop=args.crop, width=args.width, iterations=args.iterations,
                         eval_samples=0, amp=args.amp, stage=args.stage,
                         unet_graph=args.unet_graph, lm_graph=args.lm_graph, optimizer_graph=args.optimizer_graph,
-                        balanced_batches=args.balanced_batches, loss_points=args.loss_points)
+                        balanced_batches=args.balanced_batches, loss_points=args.loss_points,
+                        prefetch=args.prefetch, prefetch_process=args.prefetch_process)
     start = time.perf_counter()
     model, gen, _ = T.build(cfg)
     # consecutive batch indices from 0: warm-up, parts, stream, profile
-    if args.prefetch and args.prefetch_process:
-        batches = ProcessBatchPrefetcher(gen, cfg.batch_size)
-    else:
-        batches = BatchPrefetcher(gen, cfg.batch_size) if args.prefetch else InLine(gen, cfg.batch_size)
+    batches = make_prefetcher(gen, cfg.batch_size, mode=cfg.prefetch_mode())
     counter = iter(range(1 << 30))
     model.train()
     opt = T.make_optimizer(model, cfg.lr, args.device)
@@ -211,7 +196,7 @@ def main(argv=None) -> int:
     logging.info("%s, stage %s, batch %d, crop %d, %d iterations, amp %s, U-Net graph %s, LM graph %s, optimiser "
                  "graph %s (%d captured), prefetch %s%s", card, args.stage, args.batch_size, args.crop, args.iterations,
                  args.amp, args.unet_graph, args.lm_graph, args.optimizer_graph, stepper.captures, args.prefetch,
-                 " (process)" if args.prefetch and args.prefetch_process else "")
+                 " (process)" if cfg.prefetch_mode() == "process" else "")
     logging.info("| part | median ms | host ms (issue) |\n| --- | --- | --- |\n%s",
                  "\n".join(f"| {k} | {v:.2f} | {host_medians[k]:.2f} |" for k, v in medians.items()))
     logging.info("stream: %.2f ms a step (%d steps back to back) -> %.1f steps/s, %.0f samples/s; the host issued "

@@ -61,6 +61,13 @@ class TrainConfig:
     device: str = "cuda" if torch.cuda.is_available() else "cpu"
     out: str = "runs/repose"
 
+    def prefetch_mode(self) -> str:
+        """How the training batches are made (:func:`~repose_warp.training.prefetch.make_prefetcher`'s ``mode``):
+        "process" (``prefetch`` and ``prefetch_process``), "thread" (``prefetch``) or "none" (in line)."""
+        if not self.prefetch:
+            return "none"
+        return "process" if self.prefetch_process else "thread"
+
     def stage_at(self, step: int) -> str:
         """The stage of step ``step`` (0-based): "features" (the dense stage: the U-Net regresses the textures
         rendered at the ground truth and the mask; textures fixed) or "refine" (end to end through the LM)."""

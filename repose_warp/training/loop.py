@@ -181,8 +181,7 @@ def train(config: TrainConfig, resume: str | None = None, progress: bool = True)
     stage = None
     # the next batch is made while this step runs: by a thread on a side stream (CUDA; in line on the CPU), by a
     # worker process (--prefetch-process), or in line (--no-prefetch)
-    mode = "process" if config.prefetch and config.prefetch_process else "thread" if config.prefetch else "none"
-    batches = make_prefetcher(train_gen, config.batch_size, start=step, mode=mode)
+    batches = make_prefetcher(train_gen, config.batch_size, start=step, mode=config.prefetch_mode())
     try:
         while step < config.steps:
             if config.max_minutes > 0 and ctx.any(time.time() - started > 60 * config.max_minutes):

@@ -20,6 +20,7 @@ def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.T
     through pinned memory, without waiting for the stream."""
     from .. import metrics as M
     from ..batch import host_to_device
+    from .calibrate import fit_points
 
     if isinstance(symmetric, torch.Tensor):
         flags = [bool(f) for f in symmetric.reshape(-1).tolist()]
@@ -34,7 +35,7 @@ def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.T
         sym = [flags[b] for b in rows]
         sym = sym[0] if len(set(sym)) == 1 else torch.tensor(sym)  # one bool per object, as a batch has
         points = meshes[name].vertices_on(poses.device)
-        query = points[:: max(1, points.shape[0] // max_points)] if max_points > 0 else None
+        query = fit_points(points, max_points) if max_points > 0 else None
         err = M.add_or_add_s(poses[idx], poses_gt[idx], points, sym, query_points=query)
         out = out.index_put((idx,), err)
     return out
