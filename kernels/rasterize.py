@@ -10,6 +10,11 @@ Two passes:
    float32 from the projected vertices, and interpolates the per-vertex features and object-frame points there
    (:mod:`.interpolate`), in the same launch.
 
+Both passes read the projected vertices either from ``vertices_px`` (written by
+:func:`.project.transform_and_project`, the path under Warp's tape, whose adjoint flows through them) or, with
+``project_here``, project each triangle's object-frame vertices themselves at the object's pose
+(:func:`projected_vertex`): a render without a tape then needs no projection launch of its own.
+
 Near plane: a triangle with any vertex at ``z < near`` is discarded whole (not clipped). Objects behind the
 camera therefore render empty instead of wrapping around. A triangle's pixel bounding box is clamped to the image
 in floating point before it becomes an integer, so triangles far larger than the image (or than 2^31 pixels)
@@ -19,6 +24,7 @@ cannot overflow it.
 import warp as wp
 
 from .bounds import rect_area, rect_pixel, rect_union
+from .camera import object_to_camera, project
 from .interpolate import background_pixel, interpolate_pixel
 
 EMPTY_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
@@ -49,6 +55,21 @@ def screen_weights(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, px: float, py: float, 
     return wp.vec3(l0, l1, 1.0 - l0 - l1)
 
 
+@wp.func
+def projected_vertex(i: int, b: int, project_here: int, vertices_px: wp.array(dtype=wp.vec3),
+                     vertices: wp.array(dtype=wp.vec3), poses: wp.array(dtype=wp.mat44),
+                     intrinsics: wp.array(dtype=wp.mat33)):
+    """``(u, v, z)`` of vertex ``i`` of object ``b``: ``vertices_px[i]``, or with ``project_here`` its object-frame
+    position ``vertices[i]`` transformed by ``poses[b]`` and projected by ``intrinsics[b]`` (the same functions as
+    :func:`.project.transform_and_project`, so the same values)."""
+    p = wp.vec3()
+    if project_here != 0:
+        p = project(intrinsics[b], object_to_camera(poses[b], vertices[i]))
+    else:
+        p = vertices_px[i]
+    return p
+
+
 @wp.kernel
 def clear_depth_keys(depth_keys: wp.array(dtype=wp.int64), rects: wp.array(dtype=wp.vec4i),
                      threads_per_object: int, height: int, width: int):
@@ -70,17 +91,23 @@ def rasterize_faces(
     faces: wp.array(dtype=wp.vec3i),
     face_object: wp.array(dtype=wp.int32),
     vertices_px: wp.array(dtype=wp.vec3),
+    project_here: int,
+    vertices: wp.array(dtype=wp.vec3),
+    poses: wp.array(dtype=wp.mat44),
+    intrinsics: wp.array(dtype=wp.mat33),
     near: float,
     height: int,
     width: int,
     depth_keys: wp.array(dtype=wp.int64),
 ):
-    """Scatter each face into the z-buffer of its object (pixel centres at integer coordinates)."""
+    """Scatter each face into the z-buffer of its object (pixel centres at integer coordinates); the projected
+    vertices from ``vertices_px`` or, with ``project_here``, projected here (:func:`projected_vertex`)."""
     f = wp.tid()
     tri = faces[f]
-    p0 = vertices_px[tri[0]]
-    p1 = vertices_px[tri[1]]
-    p2 = vertices_px[tri[2]]
+    b = face_object[f]
+    p0 = projected_vertex(tri[0], b, project_here, vertices_px, vertices, poses, intrinsics)
+    p1 = projected_vertex(tri[1], b, project_here, vertices_px, vertices, poses, intrinsics)
+    p2 = projected_vertex(tri[2], b, project_here, vertices_px, vertices, poses, intrinsics)
     if wp.min(wp.min(p0[2], p1[2]), p2[2]) < near:
         return
     area = edge_function(p0, p1, p2[0], p2[1])
@@ -98,7 +125,7 @@ def rasterize_faces(
     y_min = int(wp.ceil(y_lo))
     y_max = int(wp.floor(y_hi))
     inv_area = 1.0 / area
-    base = face_object[f] * height * width
+    base = b * height * width
     for y in range(y_min, y_max + 1):
         py = float(y)
         for x in range(x_min, x_max + 1):
@@ -117,6 +144,9 @@ def resolve_pixels(
     vertices_px: wp.array(dtype=wp.vec3),
     vertex_features: wp.array2d(dtype=float),
     vertices: wp.array(dtype=wp.vec3),
+    project_here: int,
+    poses: wp.array(dtype=wp.mat44),
+    intrinsics: wp.array(dtype=wp.mat33),
     rects: wp.array(dtype=wp.vec4i),
     previous_rects: wp.array(dtype=wp.vec4i),
     threads_per_object: int,
@@ -138,8 +168,9 @@ def resolve_pixels(
 
     Barycentrics ``b_k = (l_k / z_k) / sum_j (l_j / z_j)`` from the screen-space weights ``l_k``; depth
     ``z = sum_k b_k z_k``. Background pixels get ``bary = 0``, ``depth = 0``, ``background`` features and a
-    zero point. Differentiable in the projected vertices (through the barycentrics) and in
-    ``vertex_features``. With ``reset_keys`` the
+    zero point. Differentiable in the projected vertices (through the barycentrics; ``project_here`` 0) and in
+    ``vertex_features``. With ``project_here`` the winning face's vertices are projected here at the object's
+    pose, as :func:`rasterize_faces` did (:func:`projected_vertex`). With ``reset_keys`` the
     z-buffer is cleared behind the read, ready for the next render (saves :func:`clear_depth_keys`; not under
     Warp's tape, whose adjoint replay reads the keys again).
 
@@ -170,9 +201,9 @@ def resolve_pixels(
             else:
                 f = int(key & wp.int64(0xFFFFFFFF))
                 tri = faces[f]
-                p0 = vertices_px[tri[0]]
-                p1 = vertices_px[tri[1]]
-                p2 = vertices_px[tri[2]]
+                p0 = projected_vertex(tri[0], b, project_here, vertices_px, vertices, poses, intrinsics)
+                p1 = projected_vertex(tri[1], b, project_here, vertices_px, vertices, poses, intrinsics)
+                p2 = projected_vertex(tri[2], b, project_here, vertices_px, vertices, poses, intrinsics)
                 l = screen_weights(p0, p1, p2, float(p % width), float(p // width),
                                    1.0 / edge_function(p0, p1, p2[0], p2[1]))
                 q0 = l[0] / p0[2]

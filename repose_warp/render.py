@@ -7,6 +7,7 @@ project, z-buffer, resolve with interpolation); :func:`render` is the checked pu
 from __future__ import annotations
 
 import threading
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import torch
@@ -101,24 +102,33 @@ class RenderBuffers:
                 self.features, self.points]
 
     def launch(self, poses: wp.array, intrinsics: wp.array, vertex_features: wp.array, near: float,
-               background: float):
-        """Transform, (bounded: find the objects' rectangles,) rasterise, then resolve and interpolate (features
+               background: float, rect_stream=None):
+        """Transform (differentiable buffers only; otherwise the rasteriser's passes project the vertices they
+        read), (bounded: find the objects' rectangles,) rasterise, then resolve and interpolate (features
         and object-frame points) in one pass, on the current stream of the device (call under
         :func:`~repose_warp._warp.warp_session`).
 
         The z-buffer starts empty and the resolve pass empties it again behind its read; under Warp's tape
         (``differentiable``), whose adjoint replay of the resolve pass reads the keys again, it is cleared by its
-        own launch before the scatter instead (over the last render's rectangles)."""
+        own launch before the scatter instead (over the last render's rectangles).
+
+        ``rect_stream`` (a ``wp.Stream`` of the device; bounded renders without a tape): the rectangles are found
+        on it, beside the rasterisation, and the resolve pass waits for them (the captured loop's side stream)."""
         if self.bounded and background != 0.0:
             raise ValueError("a bounded render keeps background 0 outside its rectangles; got background "
                              f"{background}")
         p, dev = self.batch, wp_device(self.batch.device)
         tape = active_tape() if self.differentiable else None
-        # under a tape the pose adjoint is the block-reduced kernel below, not Warp's generated one (whose
-        # per-vertex atomics on the same 16 pose entries serialise)
-        wp.launch(project.transform_and_project, dim=p.num_vertices, device=dev, record_tape=tape is None,
-                  inputs=[p.wp_vertices, p.wp_vertex_object, poses, intrinsics, self.vertices_cam.w,
-                          self.vertices_px.w])
+        # without gradients the rasteriser's two passes project the vertices they read themselves (one launch
+        # fewer per render); differentiable buffers keep the projection's own launch, through whose outputs the
+        # tape's adjoint flows
+        project_here = int(not self.differentiable)
+        if not project_here:
+            # under a tape the pose adjoint is the block-reduced kernel below, not Warp's generated one (whose
+            # per-vertex atomics on the same 16 pose entries serialise)
+            wp.launch(project.transform_and_project, dim=p.num_vertices, device=dev, record_tape=tape is None,
+                      inputs=[p.wp_vertices, p.wp_vertex_object, poses, intrinsics, self.vertices_cam.w,
+                              self.vertices_px.w])
         if tape is not None and poses.grad is not None:
             cam, px = self.vertices_cam.w, self.vertices_px.w
 
@@ -130,22 +140,28 @@ class RenderBuffers:
 
             tape.record_func(pose_adjoint, [poses, cam, px])
         # rectangles and z-buffer keys are integers (no gradient): keep these launches off the tape
+        if rect_stream is not None and (tape is not None or not self.bounded):
+            raise ValueError("internal: a side stream for the rectangles needs bounded buffers and no tape")
+        main = wp.get_stream(dev) if rect_stream is not None else None
         if self.bounded:
-            wp.launch_tiled(bounds.object_rects, dim=[p.batch], block_dim=bounds.RECT_BLOCK, device=dev,
-                            record_tape=False,
-                            inputs=[poses, intrinsics, p.wp_boxes, p.wp_box_offsets, near, self.height, self.width,
-                                    self.rects.w, self.previous_rects.w])
+            with wp.ScopedStream(rect_stream, sync_enter=True) if rect_stream is not None else nullcontext():
+                wp.launch_tiled(bounds.object_rects, dim=[p.batch], block_dim=bounds.RECT_BLOCK, device=dev,
+                                record_tape=False,
+                                inputs=[poses, intrinsics, p.wp_boxes, p.wp_box_offsets, near, self.height,
+                                        self.width, self.rects.w, self.previous_rects.w])
         tpo = self.threads_per_object
         if self.differentiable:
             # the keys the last render left are inside its rectangles (previous_rects after object_rects)
             wp.launch(rasterize.clear_depth_keys, dim=p.batch * tpo, device=dev, record_tape=False,
                       inputs=[self.depth_keys.w, self.previous_rects.w, tpo, self.height, self.width])
         wp.launch(rasterize.rasterize_faces, dim=p.num_faces, device=dev, record_tape=False,
-                  inputs=[p.wp_faces, p.wp_face_object, self.vertices_px.w, near, self.height, self.width,
-                          self.depth_keys.w])
+                  inputs=[p.wp_faces, p.wp_face_object, self.vertices_px.w, project_here, p.wp_vertices, poses,
+                          intrinsics, near, self.height, self.width, self.depth_keys.w])
+        if main is not None:
+            main.wait_stream(rect_stream)  # the join: resolve reads the rectangles
         wp.launch(rasterize.resolve_pixels, dim=p.batch * tpo, device=dev,
                   inputs=[self.depth_keys.w, p.wp_faces, self.vertices_px.w, vertex_features, p.wp_vertices,
-                          self.rects.w, self.previous_rects.w, tpo, self.height, self.width,
+                          project_here, poses, intrinsics, self.rects.w, self.previous_rects.w, tpo, self.height, self.width,
                           int(not self.differentiable), self.channels, background, self.face_id.w, self.bary.w,
                           self.depth.w, self.features.w, self.points.w])
 

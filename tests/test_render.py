@@ -156,7 +156,8 @@ def test_bounded_renders_equal_full_renders_over_a_sequence(duck, ape, different
     """The loop's bounded buffers (each render resolves only its objects' rectangles and the previous render's)
     give every output of a full render, pixel for pixel, over a sequence of poses that moves the objects, takes
     one off screen and one behind the camera, and brings them back; the rectangles hold every covered pixel and
-    are empty when nothing is drawn."""
+    are empty when nothing is drawn. With ``differentiable`` the bounded buffers project the vertices in their own
+    launch (the tape's path) and the full render in the rasteriser's passes, so the two paths must agree too."""
     from types import SimpleNamespace
 
     import warp as wp
