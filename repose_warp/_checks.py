@@ -254,6 +254,14 @@ def _damping_problem(v: np.ndarray):
     return None
 
 
+def damping_value(damping) -> float:
+    """A number ``>= 0`` (a Marquardt factor) as a float; ValueError / TypeError otherwise."""
+    value = _real(damping, "damping")
+    if not (0 <= value < math.inf):
+        raise ValueError(f"damping: must be finite and >= 0, got {damping!r}")
+    return value
+
+
 def check_damping(damping, batch: int, device, pending: Pending | None = None) -> torch.Tensor:
     """A float or a scalar / (B,) tensor of Marquardt factors ``>= 0`` -> (B,) float32 on ``device``."""
     if isinstance(damping, torch.Tensor):
@@ -267,7 +275,4 @@ def check_damping(damping, batch: int, device, pending: Pending | None = None) -
         if own:
             pending.flush()
         return damping_t
-    value = _real(damping, "damping")
-    if not (0 <= value < math.inf):
-        raise ValueError(f"damping: must be finite and >= 0, got {damping!r}")
-    return torch.full((batch,), value, dtype=torch.float32, device=device)
+    return torch.full((batch,), damping_value(damping), dtype=torch.float32, device=device)

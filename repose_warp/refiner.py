@@ -324,12 +324,17 @@ class _Level:
                           self.reduce_threads, BLOCK_DIM, rule.robust_code, rule.robust_scale, rows])
 
     def _render_and_reduce(self, work: RenderBuffers, pose: wp.array, out: wp.array, cost: wp.array,
-                           use_mask: bool):
+                           use_mask: bool, side: "_SideStreams | None" = None, ready=None):
         """Render at ``pose`` and add its normal equations into ``out`` (zeroed beforehand) and its image cost's
-        change into ``cost`` (zeroed, then given the image baseline by :meth:`add_image_baseline`)."""
+        change into ``cost`` (zeroed, then given the image baseline by :meth:`add_image_baseline`). ``side``: the
+        render's rectangles on its side stream; ``ready``: an event the reduction waits for (this level's target
+        and image baseline, made on the side stream)."""
         r, opt = self.refiner, self.refiner.options
         rule = self.rule(use_mask)
-        work.launch(pose, self.intrinsics, r.vertex_features.w, float(opt.near), 0.0)
+        work.launch(pose, self.intrinsics, r.vertex_features.w, float(opt.near), 0.0,
+                    rect_stream=None if side is None else side.rects)
+        if ready is not None:
+            wp.get_stream(wp_device(r.batch.device)).wait_event(ready)
         wp.launch(r.accumulate, dim=r.batch.batch * self.reduce_threads, block_dim=BLOCK_DIM,
                   device=wp_device(r.batch.device),
                   inputs=[work.face_id.w, self.target_mask.w, int(use_mask), rule.region_code,
@@ -338,14 +343,17 @@ class _Level:
                           self.width, int(opt.border == "replicate"), self.reduce_threads, BLOCK_DIM,
                           rule.robust_code, rule.robust_scale, float(opt.min_gradient), out, cost])
 
-    def launch(self, use_mask: bool):
+    def launch(self, use_mask: bool, side: "_SideStreams | None" = None):
         """Image baseline, initial reduction, then per iteration: solve, render and reduce the candidate, accept
-        or reject."""
+        or reject. With ``side`` the image baseline (and the pooling) were launched on its setup stream
+        (:meth:`Refiner._launch_all`), which the initial reduction waits for, and each render's rectangles run
+        on its rectangle stream."""
         r, opt = self.refiner, self.refiner.options
         dev, B = wp_device(r.batch.device), r.batch.batch
-        self.add_image_baseline(self.accumulated_costs, use_mask)
+        if side is None:
+            self.add_image_baseline(self.accumulated_costs, use_mask)
         self._render_and_reduce(self.initial_work, self.initial_pose, self.initial_reduced, self.initial_cost,
-                                use_mask)
+                                use_mask, side, None if side is None else side.level_ready[self.index])
         silhouette = self.rule(use_mask).silhouette
         for it in self.iterations_buffers:
             # the finest level, and pixel rules without the silhouette, take the plain step (LMOptions.coarse_gain)
@@ -355,12 +363,27 @@ class _Level:
                       inputs=[it.current_in, it.damping_in, float(opt.min_pixels), float(opt.min_rcond),
                               float(opt.max_rotation), float(opt.max_translation), gain, gain_depth, it.gained_before,
                               it.accepted_before, it.pose_in, it.candidate, it.steps, it.status, it.gained])
-            self._render_and_reduce(it.work, it.candidate, it.reduced, it.cost_reduced, use_mask)
+            self._render_and_reduce(it.work, it.candidate, it.reduced, it.cost_reduced, use_mask, side)
             wp.launch(solve.accept_step, dim=B, device=dev,
                       inputs=[it.current_in, it.reduced, it.cost_in, it.cost_reduced, it.pose_in, it.candidate,
                               it.damping_in, it.status, int(opt.step_control), float(opt.min_pixels),
                               float(opt.damping_factor), DAMPING_MIN, DAMPING_MAX, it.pose_out, it.current_out,
                               it.cost_out, it.damping_out, it.accepted])
+
+
+class _SideStreams:
+    """Streams beside the one a captured loop runs on, for launches that the next ones do not need (CUDA graphs
+    of refiners without the tape; :meth:`Refiner._launch_all`). Captured, the forks and joins between them become
+    edges of the graph, so independent kernels run side by side instead of one after the other.
+
+    * ``setup``: the coarse levels' pooling, every level's image baseline, the ``validate="device"`` checks;
+      ``level_ready[k]`` is recorded after level ``k``'s baseline, and the level's first reduction waits for it;
+    * ``rects``: each render's rectangles (:func:`repose_warp.kernels.bounds.object_rects`), beside its
+      rasterisation; the resolve pass waits for them (:meth:`repose_warp.render.RenderBuffers.launch`)."""
+
+    def __init__(self, device: str, levels: int):
+        self.setup, self.rects = wp.Stream(device), wp.Stream(device)
+        self.level_ready = [wp.Event(device) for _ in range(levels)]
 
 
 DAMPING_MIN, DAMPING_MAX = 1e-6, 1e6  # range of the adapted Marquardt factor
@@ -429,6 +452,9 @@ class Refiner:
         self._allocate_records()
         self.levels = [_Level(self, k, f, t, start)
                        for k, ((f, t), start) in enumerate(zip(self.level_plan, self._level_starts))]
+        finest = self.levels[-1]
+        self._input_views = (self.history[0], finest.target.t.view(batch.batch, H, W, channels),
+                             finest.target_mask.t.view(batch.batch, H, W))
         if len(self.levels) > 1:  # LMOptions.level_rule: which pixels each level uses
             for lv in self.levels[:-1]:
                 lv.position = "coarse"
@@ -438,6 +464,8 @@ class Refiner:
         self._tape_graphs = {}  # use_target_mask -> [tape, forward graph, backward graph or None]
         self._eager_tapes = set()  # use_target_mask values whose kernels an eager taped call has loaded
         self._stream = None
+        self._held_textures, self._held_texture_refs = None, []  # the textures in vertex_features (_copy_inputs)
+        self._side = None  # _SideStreams of the captured loop (CUDA graphs without the tape; made on first use)
         self._generation = 0  # counts differentiable forwards, so a stale backward is detected
         self._awaiting_backward = False
         self._gradients = None  # the tape's gradient buffers, listed on first use (_zero_grads)
@@ -527,10 +555,12 @@ class Refiner:
         if validate is not True and validate is not False and validate != "device":
             raise ValueError(f"validate: expected True, False or 'device', got {validate!r}")
         args = (feature_map, vertex_features, poses_init, K, damping, target_mask)
-        feats, K, damping = self.check_inputs(*args, validate=False)  # shapes, dtypes and devices
+        # shapes, dtypes and devices; the textures are None where the buffer holds them already (the same tensors,
+        # unchanged since), a float damping stays a float
+        feats, K, damping, listed = self._checked_inputs(*args, validate=False, reuse=True)
         use_mask = target_mask is not None
         differentiable = self.differentiable and torch.is_grad_enabled() and any(
-            t.requires_grad for t in (feature_map, feats, damping, poses_init))
+            isinstance(t, torch.Tensor) and t.requires_grad for t in (feature_map, feats, damping, poses_init))
         if differentiable:
             if validate == "device":
                 raise ValueError("validate='device' is for calls without autograd; use validate=True")
@@ -539,12 +569,14 @@ class Refiner:
             history = _RefineFunction.apply(feats, damping, poses_init, target_mask, K, self, feature_map)
         else:
             with torch.no_grad():
-                self._copy_inputs(feature_map, target_mask, feats, damping, poses_init, K)
+                self._copy_inputs(feature_map, target_mask, feats, damping, poses_init, K, listed)
             self.run(use_mask, device_checks=validate is not False)
-            if validate is True:
-                self._raise_for_input_errors(args)
+            # the result's copies are queued behind the loop before the host waits for its flags, so that their
+            # host time overlaps the loop's GPU time
             history = self.history.clone()
         result = self._result(history)
+        if validate is True and not differentiable:
+            self._raise_for_input_errors(args)
         if validate == "device":
             result.input_errors = self.input_errors.clone()
         return result
@@ -564,6 +596,15 @@ class Refiner:
 
         Raises ValueError / TypeError naming the argument. Value checks (finite, rigid poses, intrinsics form)
         are decided with one host synchronisation."""
+        return self._checked_inputs(feature_map, vertex_features, poses_init, K, damping, target_mask,
+                                    validate=validate)[:3]
+
+    def _checked_inputs(self, feature_map, vertex_features, poses_init, K, damping=None, target_mask=None,
+                        validate: bool = True, reuse: bool = False):
+        """:meth:`check_inputs`, plus the list of the textures' tensors. ``reuse`` (a call without value checks
+        on the host, of a refiner without the tape): the textures come back as None where the refiner's buffer
+        holds them already (the same tensors, not modified in place since: their version counters), and a float
+        damping as a float, which saves the call its concatenation, its copy and the damping's tensor."""
         B, H, W, d = self.batch.batch, self.height, self.width, self.channels
         device = self.batch.device
         pending = _checks.Pending(enabled=validate)
@@ -576,17 +617,28 @@ class Refiner:
         listed = _checks.as_feature_list(vertex_features, list(self.batch.meshes), device, finite=False)
         if listed[0].shape[1] != d:
             raise ValueError(f"vertex_features: width {listed[0].shape[1]} does not match feature_map's d = {d}")
-        feats = torch.cat(list(listed)) if len(listed) > 1 else listed[0]
+        reuse = reuse and not pending.enabled and not self.differentiable
+        if reuse and self._held_textures == [t._version for t in listed] \
+                and all(a is b for a, b in zip(self._held_texture_refs, listed)):
+            feats = None
+        else:
+            feats = torch.cat(list(listed)) if len(listed) > 1 else listed[0]
         if pending.enabled:  # one finiteness check of the concatenated textures; the message names the culprit
             pending.add(torch.isfinite(feats).all(), lambda: _checks.first_nonfinite(listed, "vertex_features"))
-        K = _checks.check_intrinsics(K, B, device=device, pending=pending).detach()
-        damping = _checks.check_damping(self.options.damping if damping is None else damping, B, device, pending)
+        K = _checks.check_intrinsics(K, B, device=device, pending=pending)
+        if K.requires_grad:
+            K = K.detach()
+        damping = self.options.damping if damping is None else damping
+        if reuse and not isinstance(damping, torch.Tensor):
+            damping = _checks.damping_value(damping)
+        else:
+            damping = _checks.check_damping(damping, B, device, pending)
         if target_mask is not None:
             _checks.check_tensor(target_mask, "target_mask", 3, dtype=torch.bool, device=device)
             if tuple(target_mask.shape) != (B, H, W):
                 raise ValueError(f"target_mask: expected shape {(B, H, W)}, got {tuple(target_mask.shape)}")
         pending.flush()
-        return feats, K, damping
+        return feats, K, damping, listed
 
     def linearize(self, feature_map, vertex_features, poses, K, target_mask=None) -> Linearization:
         """Render at ``poses`` and return the Gauss-Newton system there, pixel by pixel too (the production
@@ -636,17 +688,29 @@ class Refiner:
                 steps=self.steps.clone(), accepted=flags[:T], damping=floats[2 * T + 1:], costs=floats[T: 2 * T + 1],
                 converged=flags[2 * T], level=self._level_factors.clone(), gained=flags[T: 2 * T])
 
-    def _copy_inputs(self, feature_map, target_mask, vertex_features, damping, poses_init, K):
+    def _copy_inputs(self, feature_map, target_mask, vertex_features, damping, poses_init, K, listed=None):
         """Write a call's inputs into the loop's buffers (the finest level's; the coarser levels pool them inside
-        the loop): a handful of copies, whatever the number of levels."""
+        the loop): a handful of copies, whatever the number of levels. ``vertex_features`` None: the buffer holds
+        them already (:meth:`_checked_inputs`); ``listed``: the tensors they were concatenated from, remembered
+        for that test (a refiner without the tape); ``damping``: a (B,) tensor or a float."""
         finest = self.levels[-1]
-        self.vertex_features.t.copy_(vertex_features)
-        self.damping_rows.index_copy_(0, self._damping_starts, damping.expand(len(self.levels), -1))
-        self.history[0].copy_(poses_init)
-        finest.target.t.view(feature_map.shape).copy_(feature_map)
+        if vertex_features is not None:
+            self.vertex_features.t.copy_(vertex_features)
+            keep = listed is not None and not self.differentiable
+            # the tensors themselves (compared by identity) and their version counters (bumped by every in-place
+            # change)
+            self._held_texture_refs = list(listed) if keep else []
+            self._held_textures = [t._version for t in listed] if keep else None
+        if isinstance(damping, float):
+            self.damping_rows.index_fill_(0, self._damping_starts, damping)
+        else:
+            self.damping_rows.index_copy_(0, self._damping_starts, damping.expand(len(self.levels), -1))
+        initial, target, mask = self._input_views  # views made once: each view is a host operation per call
+        initial.copy_(poses_init)
+        target.copy_(feature_map)
         if target_mask is not None:
-            finest.target_mask.t.view(target_mask.shape).copy_(target_mask)
-        torch.addcmul(self._k_shift, K.unsqueeze(0), self._k_scale, out=self.intrinsics)
+            mask.copy_(target_mask)
+        torch.addcmul(self._k_shift, K, self._k_scale, out=self.intrinsics)  # (L, 1, 3, 3) x (B, 3, 3)
 
     def _zero_grads(self):
         """Zero every gradient buffer of the tape: one multi-tensor operation (a few fused kernels on CUDA)
@@ -673,21 +737,39 @@ class Refiner:
                   inputs=[self.vertex_features.w, 0, self.batch.wp_vertex_object, int(validate.BAD_TEXTURE),
                           errors])
 
-    def _launch_all(self, use_mask: bool, device_checks: bool = False):
+    def _launch_all(self, use_mask: bool, device_checks: bool = False, side: _SideStreams | None = None):
         """The whole loop: one memset of the accumulated normal equations, the coarse levels' images pooled from
         the finest level's, each level's iterations (level k starts where level k - 1 ended: the same row of
         ``history``), then the convergence flags; with ``device_checks`` the inputs' value checks first and
-        the initial pose given back to the objects they flag last."""
+        the initial pose given back to the objects they flag last.
+
+        ``side`` (:class:`_SideStreams`, CUDA): the pooling, the image baselines and the checks run on its setup
+        stream and each render's rectangles on its rectangle stream, beside the loop; the loop waits for each
+        level's baseline before that level's first reduction and for the setup stream before its last kernels.
+        The launches and their arguments are the same, so are the results."""
         dev = wp_device(self.batch.device)
         B, finest = self.batch.batch, self.levels[-1]
-        if device_checks:
+        if device_checks and side is None:
             self._check_inputs_on_device()
         self._accumulated.zero_()
         self._accumulated_costs.zero_()
-        for lv in self.levels[:-1]:
-            lv.pool_from(finest, use_mask)
+        if side is None:
+            for lv in self.levels[:-1]:
+                lv.pool_from(finest, use_mask)
+        else:
+            main = wp.get_stream(dev)
+            with wp.ScopedStream(side.setup, sync_enter=True):  # after the memsets
+                for lv in self.levels:
+                    if lv is not finest:
+                        lv.pool_from(finest, use_mask)
+                    lv.add_image_baseline(lv.accumulated_costs, use_mask)
+                    side.setup.record_event(side.level_ready[lv.index])
+                if device_checks:
+                    self._check_inputs_on_device()
         for lv in self.levels:
-            lv.launch(use_mask)
+            lv.launch(use_mask, side)
+        if side is not None:
+            main.wait_stream(side.setup)  # the join: the checks' flags (and every fork) before the last kernels
         last, before = finest.iterations_buffers[-1], finest.iterations_buffers[-2:][0]
         opt = self.options
         wp.launch(solve.convergence_flags, dim=B, device=dev, record_tape=False,
@@ -716,10 +798,11 @@ class Refiner:
             if graph is None:
                 stream = self._own_stream()
                 stream.wait_stream(torch_stream(device))
+                side = self._side_streams()
                 with on_stream(device, stream):
-                    self._launch_all(use_mask, device_checks)  # warm-up: loads modules outside the capture
+                    self._launch_all(use_mask, device_checks, side)  # warm-up: loads modules outside the capture
                     with wp.ScopedCapture(device=wp_device(device), stream=stream) as capture:
-                        self._launch_all(use_mask, device_checks)
+                        self._launch_all(use_mask, device_checks, side)
                 graph = self._graphs[key] = capture.graph
             self._replay(graph)
 
@@ -746,6 +829,15 @@ class Refiner:
                 entry = self._tape_graphs[key] = [tape, capture.graph, None]
             self._replay(entry[1])
         return entry
+
+    def _side_streams(self) -> _SideStreams | None:
+        """The captured loop's :class:`_SideStreams` (made on first use); None for a differentiable refiner,
+        whose taped launches stay on one stream."""
+        if self.differentiable:
+            return None
+        if self._side is None:
+            self._side = _SideStreams(wp_device(self.batch.device), len(self.levels))
+        return self._side
 
     def _own_stream(self):
         """The refiner's own Warp stream, on which its graphs are captured and replayed (made on first use)."""

@@ -192,13 +192,13 @@ def test_checked_call_reads_the_device_flags_after_the_loop_and_raises_the_host_
     they word so ("not a rigid transform" without "NaN"). Under autograd the host checks run before the loop."""
     refiner, feats, poses, fmap, Ks = _device_check_case(case)
     host_checks = []
-    check_inputs = refiner.check_inputs
+    checked_inputs = refiner._checked_inputs  # what a call and check_inputs() both check through
 
     def counting(*args, validate=True, **kw):
         host_checks.append(validate)
-        return check_inputs(*args, validate=validate, **kw)
+        return checked_inputs(*args, validate=validate, **kw)
 
-    monkeypatch.setattr(refiner, "check_inputs", counting)
+    monkeypatch.setattr(refiner, "_checked_inputs", counting)
     unchecked = refiner(fmap, feats, poses, Ks, validate=False)
     checked = refiner(fmap, feats, poses, Ks)
     assert host_checks == [False, False]  # shapes, dtypes and devices only, in both calls
@@ -213,8 +213,8 @@ def test_checked_call_reads_the_device_flags_after_the_loop_and_raises_the_host_
     grad_refiner = rw.Refiner([mesh] * 4, SIZE, 3, rw.LMOptions(iterations=2), device=poses.device,
                               differentiable=True)
     grad_checks = []
-    grad_check_inputs = grad_refiner.check_inputs
-    monkeypatch.setattr(grad_refiner, "check_inputs", lambda *a, validate=True, **kw: (
+    grad_check_inputs = grad_refiner._checked_inputs
+    monkeypatch.setattr(grad_refiner, "_checked_inputs", lambda *a, validate=True, **kw: (
         grad_checks.append(validate), grad_check_inputs(*a, validate=validate, **kw))[1])
     textures = [f.clone().requires_grad_(True) for f in feats]
     grad_refiner(fmap, textures, poses, Ks).poses.sum().backward()

@@ -207,3 +207,50 @@ def test_pixel_rectangles_do_not_change_the_loop(duck, ape, monkeypatch, with_ma
     error = G.rotation_error_deg(bounded.poses.cpu()[:, :3, :3], gt[:, :3, :3])
     assert (error[[0, 1, 2, 4]] < 1.0).all(), error
     assert with_mask or error[3] < 1.0, error
+
+
+def test_a_refiner_reuses_textures_only_while_they_are_unchanged(duck, ape):
+    """A Refiner call skips copying the textures when it is given the same tensors as last time, unmodified. An
+    in-place change, other tensors with the same values changed, or a float damping against a tensor one must
+    each give the result of a fresh refiner called with those inputs: the copy is only saved, never stale."""
+    from conftest import TEST_DEVICE
+
+    dev = torch.device(TEST_DEVICE)
+    meshes = [duck, ape]
+    gen = torch.Generator().manual_seed(3)
+    poses_gt = random_poses(2, gen).float()
+    feats = [torch.from_numpy(m.normalized_coordinates()).float() for m in meshes]
+    target = rw.render(meshes, feats, poses_gt, K, SIZE)
+    init = G.perturb_poses(poses_gt, 6.0, 0.01, generator=gen).to(dev)
+    fmap, mask = target.features.to(dev), target.mask.to(dev)
+    Kd = K.to(dev)
+    opts = rw.LMOptions(iterations=3)
+
+    def fresh(textures, damping=1e-3):
+        return rw.Refiner(meshes, SIZE, 3, opts, device=dev)(fmap, textures, init, Kd, damping=damping,
+                                                             target_mask=mask).poses
+
+    textures = [f.to(dev).clone() for f in feats]  # clones: on the CPU .to() would share feats' storage
+    refiner = rw.Refiner(meshes, SIZE, 3, opts, device=dev)
+    first = refiner(fmap, textures, init, Kd, target_mask=mask).poses
+    assert torch.allclose(first, fresh(textures), atol=1e-5)
+    assert refiner._held_textures is not None  # the next call with these tensors skips their copy
+    again = refiner(fmap, textures, init, Kd, target_mask=mask).poses
+    assert torch.allclose(again, first, atol=1e-5)
+    # an in-place change of one texture (its version counter moves): the call must see the new values
+    textures[1].mul_(-1.0).add_(1.0)
+    changed = refiner(fmap, textures, init, Kd, target_mask=mask).poses
+    want = fresh(textures)
+    assert torch.allclose(changed, want, atol=1e-5)
+    assert (changed - first).abs().max() > 1e-4, "the changed texture should move the refined pose"
+    # new tensors holding the original values: the original result again
+    restored = refiner(fmap, [f.to(dev).clone() for f in feats], init, Kd, target_mask=mask).poses
+    assert torch.allclose(restored, first, atol=1e-5)
+    # a tensor damping, then a float one again: each call's damping is the one used
+    heavy = torch.full((2,), 1e3, device=dev)
+    damped = refiner(fmap, textures, init, Kd, damping=heavy, target_mask=mask)
+    assert torch.allclose(damped.poses, fresh(textures, heavy), atol=1e-5)
+    assert torch.allclose(damped.damping[0], heavy)
+    light = refiner(fmap, textures, init, Kd, damping=1e-3, target_mask=mask)
+    assert torch.allclose(light.damping[0], torch.full((2,), 1e-3, device=dev))
+    assert torch.allclose(light.poses, want, atol=1e-5)
