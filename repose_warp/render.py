@@ -161,9 +161,9 @@ class RenderBuffers:
             main.wait_stream(rect_stream)  # the join: resolve reads the rectangles
         wp.launch(rasterize.resolve_pixels, dim=p.batch * tpo, device=dev,
                   inputs=[self.depth_keys.w, p.wp_faces, self.vertices_px.w, vertex_features, p.wp_vertices,
-                          project_here, poses, intrinsics, self.rects.w, self.previous_rects.w, tpo, self.height, self.width,
-                          int(not self.differentiable), self.channels, background, self.face_id.w, self.bary.w,
-                          self.depth.w, self.features.w, self.points.w])
+                          project_here, poses, intrinsics, self.rects.w, self.previous_rects.w, tpo, self.height,
+                          self.width, int(not self.differentiable), self.channels, background, self.face_id.w,
+                          self.bary.w, self.depth.w, self.features.w, self.points.w])
 
     def result(self) -> RenderResult:
         """The outputs as a :class:`RenderResult` (views of these buffers; face ids made per object)."""

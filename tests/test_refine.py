@@ -56,10 +56,14 @@ def test_batched_call_equals_single_calls(rwd, duck, ape):
     target = rwd.render(meshes, feats, poses_gt, K, SIZE)
     poses_init = G.perturb_poses(poses_gt, 5.0, 0.01, generator=gen)
     batched = rwd.refine(target.features, meshes, feats, poses_init, K, iterations=5, target_mask=target.mask)
+    # on CUDA the normal equations are summed by float32 atomics in no fixed order, so the two calls' poses agree
+    # to rounding only
+    atol = 1e-6 if rwd.device.type == "cpu" else 1e-4
     for b in range(5):
         single = rwd.refine(target.features[b : b + 1], meshes[b], feats[b], poses_init[b : b + 1], K, iterations=5,
                            target_mask=target.mask[b : b + 1])
-        assert torch.allclose(single.history[:, 0], batched.history[:, b], atol=1e-6), b
+        assert torch.allclose(single.history[:, 0], batched.history[:, b], atol=atol), \
+            (b, float((single.history[:, 0] - batched.history[:, b]).abs().max()))
         assert torch.equal(single.status[:, 0], batched.status[:, b])
 
 
@@ -209,7 +213,7 @@ def test_pixel_rectangles_do_not_change_the_loop(duck, ape, monkeypatch, with_ma
     assert with_mask or error[3] < 1.0, error
 
 
-def test_a_refiner_reuses_textures_only_while_they_are_unchanged(duck, ape):
+def test_a_refiner_reuses_textures_only_while_they_are_unchanged(rwd, duck, ape):
     """A Refiner call skips copying the textures when it is given the same tensors as last time, unmodified. An
     in-place change, other tensors with the same values changed, or a float damping against a tensor one must
     each give the result of a fresh refiner called with those inputs: the copy is only saved, never stale."""
@@ -220,7 +224,7 @@ def test_a_refiner_reuses_textures_only_while_they_are_unchanged(duck, ape):
     gen = torch.Generator().manual_seed(3)
     poses_gt = random_poses(2, gen).float()
     feats = [torch.from_numpy(m.normalized_coordinates()).float() for m in meshes]
-    target = rw.render(meshes, feats, poses_gt, K, SIZE)
+    target = rwd.render(meshes, feats, poses_gt, K, SIZE)  # the test device: a GPU machine may lack a CPU compiler
     init = G.perturb_poses(poses_gt, 6.0, 0.01, generator=gen).to(dev)
     fmap, mask = target.features.to(dev), target.mask.to(dev)
     Kd = K.to(dev)
@@ -233,24 +237,25 @@ def test_a_refiner_reuses_textures_only_while_they_are_unchanged(duck, ape):
     textures = [f.to(dev).clone() for f in feats]  # clones: on the CPU .to() would share feats' storage
     refiner = rw.Refiner(meshes, SIZE, 3, opts, device=dev)
     first = refiner(fmap, textures, init, Kd, target_mask=mask).poses
-    assert torch.allclose(first, fresh(textures), atol=1e-5)
+    atol = 1e-5 if dev.type == "cpu" else 1e-4  # CUDA: float32 atomics in no fixed order
+    assert torch.allclose(first, fresh(textures), atol=atol)
     assert refiner._held_textures is not None  # the next call with these tensors skips their copy
     again = refiner(fmap, textures, init, Kd, target_mask=mask).poses
-    assert torch.allclose(again, first, atol=1e-5)
+    assert torch.allclose(again, first, atol=atol)
     # an in-place change of one texture (its version counter moves): the call must see the new values
     textures[1].mul_(-1.0).add_(1.0)
     changed = refiner(fmap, textures, init, Kd, target_mask=mask).poses
     want = fresh(textures)
-    assert torch.allclose(changed, want, atol=1e-5)
+    assert torch.allclose(changed, want, atol=atol)
     assert (changed - first).abs().max() > 1e-4, "the changed texture should move the refined pose"
     # new tensors holding the original values: the original result again
     restored = refiner(fmap, [f.to(dev).clone() for f in feats], init, Kd, target_mask=mask).poses
-    assert torch.allclose(restored, first, atol=1e-5)
+    assert torch.allclose(restored, first, atol=atol)
     # a tensor damping, then a float one again: each call's damping is the one used
     heavy = torch.full((2,), 1e3, device=dev)
     damped = refiner(fmap, textures, init, Kd, damping=heavy, target_mask=mask)
-    assert torch.allclose(damped.poses, fresh(textures, heavy), atol=1e-5)
+    assert torch.allclose(damped.poses, fresh(textures, heavy), atol=atol)
     assert torch.allclose(damped.damping[0], heavy)
     light = refiner(fmap, textures, init, Kd, damping=1e-3, target_mask=mask)
     assert torch.allclose(light.damping[0], torch.full((2,), 1e-3, device=dev))
-    assert torch.allclose(light.poses, want, atol=1e-5)
+    assert torch.allclose(light.poses, want, atol=atol)
