@@ -411,7 +411,9 @@ class Refiner:
             differs (``repose-warp bench --pixels-per-thread`` times it).
 
     Call: ``refiner(feature_map, vertex_features, poses_init, K, damping=None, target_mask=None)`` with the
-    shapes of :func:`repose_warp.refine`; returns a :class:`RefineResult` whose tensors are fresh copies.
+    shapes of :func:`repose_warp.refine`; returns a :class:`RefineResult` whose tensors are fresh copies. The inputs
+    are copied into the refiner's buffers, except textures it was given by the last call (the same tensors, not
+    changed in place since: their version counters), which a refiner without the tape keeps.
 
     Per pyramid level the loop reduces the normal equations at the initial pose, then each iteration solves the
     damped system for a candidate, renders and reduces at the candidate, and keeps or takes it
