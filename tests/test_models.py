@@ -6,6 +6,7 @@ import torch
 import repose_warp as rw
 from repose_warp import geometry as G
 from repose_warp.models import RePOSE, TextureNet, UNet
+from repose_warp.models.repose import OBJECT_LEVEL
 
 from conftest import TEST_DEVICE, ellipsoid_mesh
 
@@ -222,13 +223,22 @@ def test_inference_textures_are_reused_until_the_weights_change():
     with torch.no_grad():
         first = model.vertex_features(["blob", "blob"])
         again = model.vertex_features(["blob"])
+        lm_first = model.lm_textures(["blob", "blob"], first)
+        lm_again = model.lm_textures(["blob"], again)
     assert first[0] is first[1] is again[0]  # computed once
+    # the LM's shifted textures too: the same tensors, so that the refiner keeps them in its buffer
+    assert lm_first[0] is lm_first[1] is lm_again[0]
+    assert torch.equal(lm_first[0], first[0] + OBJECT_LEVEL)
+    with_grad = model.lm_textures(["blob"], [first[0].clone().requires_grad_(True)])[0]
+    assert with_grad.requires_grad and with_grad is not lm_first[0]  # with autograd: computed from the input
     opt = torch.optim.SGD(model.textures.parameters(), lr=0.1)
     model.vertex_features(["blob"])[0].sum().backward()  # with autograd: computed afresh, differentiable
     opt.step()
     with torch.no_grad():
         moved = model.vertex_features(["blob"])[0]
+        lm_moved = model.lm_textures(["blob"], [moved])[0]
     assert moved is not first[0] and (moved - first[0]).abs().max() > 1e-4  # the step is seen
+    assert lm_moved is not lm_first[0] and torch.equal(lm_moved, moved + OBJECT_LEVEL)
     model.load_state_dict(RePOSE({"blob": ellipsoid_mesh(rings=6, segments=8)}, width=8).state_dict())
     with torch.no_grad():
         loaded = model.vertex_features(["blob"])[0]
@@ -361,3 +371,29 @@ def test_lmo_breakdown_splits_the_lmo_samples_into_core_and_gross_errors():
             assert 0.0 <= v["initial"] <= 1.0 and 0.0 <= v["refined"] <= 1.0
         else:
             assert v["initial"] is None and v["refined"] is None
+
+
+def test_inference_uses_a_refiner_without_the_tape_and_refines_as_the_taped_one():
+    """Without autograd the model refines with a Refiner without the tape's buffers (side streams on CUDA,
+    textures kept between calls); with autograd with a differentiable one. Both move perturbed poses towards the
+    truth on perfect features, to the same poses."""
+    blob, model, size, K, truth, feats = _two_blobs()
+    model.iterations = 3
+    fmap = rw.render([blob, blob], feats, truth, K, size).features
+    logits = torch.zeros(fmap.shape[:3])
+    init = G.perturb_poses(truth, 3.0, 0.005, generator=torch.Generator().manual_seed(6))
+    names = ["blob", "blob"]
+    with torch.no_grad():
+        inference = model.refine_features(fmap, logits, names, init, K, mask="none")
+        again = model.refine_features(fmap, logits, names, init, K, mask="none")
+    taped = model.refine_features(fmap, logits, names, init, K, mask="none")
+    refiners = list(model._refiners.values())
+    assert sorted(r.differentiable for r in refiners) == [False, True]
+    plain = next(r for r in refiners if not r.differentiable)
+    assert plain._held_textures is not None  # the second call kept the textures of the first
+    assert taped.lm_poses.requires_grad
+    err0 = (init[:, :3, 3] - truth[:, :3, 3]).norm(dim=1)
+    err = (inference.lm_poses[:, :3, 3] - truth[:, :3, 3]).norm(dim=1)
+    assert (err < 0.5 * err0).all(), (err0, err)
+    assert torch.allclose(inference.lm_poses, taped.lm_poses.detach(), atol=1e-5)
+    assert torch.allclose(again.lm_poses, inference.lm_poses, atol=1e-5)

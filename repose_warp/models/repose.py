@@ -240,13 +240,17 @@ class RePOSE(nn.Module):
 
     def refiner(self, names: list[str], image_size, iterations: int, device) -> Refiner:
         """The model's :class:`~repose_warp.Refiner` for this batch layout (built on first use, reused while it
-        is not awaiting a backward)."""
-        key = (tuple(names), tuple(image_size), self.channels, iterations, str(device), bool(self.lm_graph))
+        is not awaiting a backward). With autograd enabled a differentiable one (training); without (inference,
+        evaluation) one without the tape's buffers, whose captured loop runs its independent launches side by side
+        and keeps the textures it already holds."""
+        differentiable = torch.is_grad_enabled()
+        key = (tuple(names), tuple(image_size), self.channels, iterations, str(device), bool(self.lm_graph),
+               differentiable)
         hit = self._refiners.pop(key, None)
         if hit is None or hit.busy:
             batch = hit.batch if hit is not None else MeshBatch([self.meshes[n] for n in names], device)
             hit = Refiner(batch, image_size, self.channels, self.lm_options.replace(iterations=iterations),
-                          differentiable=True, graph_tape=bool(self.lm_graph))
+                          differentiable=differentiable, graph_tape=bool(self.lm_graph) and differentiable)
         self._refiners[key] = hit
         while len(self._refiners) > 8:
             self._refiners.pop(next(iter(self._refiners)))
@@ -353,15 +357,27 @@ class RePOSE(nn.Module):
         if torch.is_grad_enabled():
             cache = {n: self.textures[n]() for n in set(names)}
             return [cache[n] for n in names]
-        out = {}
-        for n in set(names):
-            params = list(self.textures[n].parameters())
-            key = tuple((p.data_ptr(), p._version) for p in params)
-            hit = self._texture_cache.get(n)
-            if hit is None or hit[0] != key:
-                hit = self._texture_cache[n] = (key, self.textures[n]())
-            out[n] = hit[1]
-        return [out[k] for k in names]
+        return [self._cached_texture(n)[0] for n in names]
+
+    def _cached_texture(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """Inference: ``(texture, texture + OBJECT_LEVEL)`` of ``name``, computed again only when its weights
+        change (their storage or version counters). The LM's shifted copy is the same tensor from call to call,
+        so that a :class:`~repose_warp.Refiner` keeps it in its buffer instead of copying it again."""
+        params = list(self.textures[name].parameters())
+        key = tuple((p.data_ptr(), p._version) for p in params)
+        hit = self._texture_cache.get(name)
+        if hit is None or hit[0] != key:
+            texture = self.textures[name]()
+            hit = self._texture_cache[name] = (key, texture, texture + OBJECT_LEVEL)
+        return hit[1], hit[2]
+
+    def lm_textures(self, names: list[str], feats: list[torch.Tensor]) -> list[torch.Tensor]:
+        """The textures of the LM (``feats + OBJECT_LEVEL``, see the class docstring) for ``names`` and their
+        textures ``feats`` (:meth:`vertex_features`); without autograd the cached tensors of
+        :meth:`_cached_texture`, the same objects from call to call while the weights stay."""
+        if torch.is_grad_enabled():
+            return [f + OBJECT_LEVEL for f in feats]
+        return [self._cached_texture(n)[1] for n in names]
 
     def forward(self, images: torch.Tensor, names: list[str], poses_init: torch.Tensor, K: torch.Tensor,
                 iterations: int | None = None, target_mask: torch.Tensor | None = None,
@@ -498,7 +514,7 @@ class RePOSE(nn.Module):
         self._check_names(names)
         target, lm_mask = self.lm_target(fmap, mask_logits, target_mask, mask)
         feats = self.vertex_features(names)
-        lm_feats = [f + OBJECT_LEVEL for f in feats]
+        lm_feats = self.lm_textures(names, feats)
         damping = self.damping(fmap.shape[0])
         iterations = self.iterations if iterations is None else int(iterations)
         if iterations == 0:  # the initial poses, for accuracy-against-iterations tables
