@@ -389,6 +389,7 @@ def test_inference_uses_a_refiner_without_the_tape_and_refines_as_the_taped_one(
     taped = model.refine_features(fmap, logits, names, init, K, mask="none")
     refiners = list(model._refiners.values())
     assert sorted(r.differentiable for r in refiners) == [False, True]
+    assert refiners[0].batch is refiners[1].batch  # one packed copy of the meshes for both
     plain = next(r for r in refiners if not r.differentiable)
     assert plain._held_textures is not None  # the second call kept the textures of the first
     assert taped.lm_poses.requires_grad

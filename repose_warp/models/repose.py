@@ -248,7 +248,10 @@ class RePOSE(nn.Module):
                differentiable)
         hit = self._refiners.pop(key, None)
         if hit is None or hit.busy:
-            batch = hit.batch if hit is not None else MeshBatch([self.meshes[n] for n in names], device)
+            # the packed meshes are an immutable snapshot: the training and the inference refiner of a layout share
+            twin = self._refiners.get(key[:-1] + (not differentiable,))
+            batch = (hit.batch if hit is not None else twin.batch if twin is not None
+                     else MeshBatch([self.meshes[n] for n in names], device))
             hit = Refiner(batch, image_size, self.channels, self.lm_options.replace(iterations=iterations),
                           differentiable=differentiable, graph_tape=bool(self.lm_graph) and differentiable)
         self._refiners[key] = hit
