@@ -466,7 +466,7 @@ class Refiner:
         self._tape_graphs = {}  # use_target_mask -> [tape, forward graph, backward graph or None]
         self._eager_tapes = set()  # use_target_mask values whose kernels an eager taped call has loaded
         self._stream = None
-        self._held_textures, self._held_texture_refs = None, []  # the textures in vertex_features (_copy_inputs)
+        self._held_textures = None  # (tensor, version) of the textures in vertex_features (_copy_inputs)
         self._side = None  # _SideStreams of the captured loop (CUDA graphs without the tape; made on first use)
         self._generation = 0  # counts differentiable forwards, so a stale backward is detected
         self._awaiting_backward = False
@@ -620,8 +620,9 @@ class Refiner:
         if listed[0].shape[1] != d:
             raise ValueError(f"vertex_features: width {listed[0].shape[1]} does not match feature_map's d = {d}")
         reuse = reuse and not pending.enabled and not self.differentiable
-        if reuse and self._held_textures == [t._version for t in listed] \
-                and all(a is b for a, b in zip(self._held_texture_refs, listed)):
+        held = self._held_textures
+        if reuse and held is not None and len(held) == len(listed) and all(
+                t is h and t._version == v for t, (h, v) in zip(listed, held)):
             feats = None
         else:
             feats = torch.cat(list(listed)) if len(listed) > 1 else listed[0]
@@ -701,8 +702,7 @@ class Refiner:
             keep = listed is not None and not self.differentiable
             # the tensors themselves (compared by identity) and their version counters (bumped by every in-place
             # change)
-            self._held_texture_refs = list(listed) if keep else []
-            self._held_textures = [t._version for t in listed] if keep else None
+            self._held_textures = [(t, t._version) for t in listed] if keep else None
         if isinstance(damping, float):
             self.damping_rows.index_fill_(0, self._damping_starts, damping)
         else:

@@ -14,9 +14,10 @@ def add_errors(meshes: dict, names: list, poses: torch.Tensor, poses_gt: torch.T
                max_points: int = 0):
     """(B,) ADD(-S) in metres of ``poses`` against ``poses_gt`` (B, 4, 4); ``names`` picks each sample's mesh
     from ``meshes``; ``max_points`` > 0 scores every k-th vertex, about that many (0: every vertex): ADD over
-    them, ADD-S from each to the nearest of every vertex (an unbiased estimate of the error over every vertex). ``symmetric``: the ADD-S samples, as a (B,) bool tensor, or as the set of object names scored
-    with ADD-S (``SyntheticBatch.symmetric_names``), which needs no host synchronisation on a GPU (a tensor there
-    is read back once). One metric call per object in the batch; each object's sample indices go to the device
+    them, ADD-S from each to the nearest of every vertex (an estimate of the error over every vertex).
+    ``symmetric``: the ADD-S samples, as a (B,) bool tensor, or as the set of object names scored with ADD-S
+    (``SyntheticBatch.symmetric_names``), which needs no host synchronisation on a GPU (a tensor there is read
+    back once). One metric call per object in the batch; each object's sample indices go to the device
     through pinned memory, without waiting for the stream."""
     from .. import metrics as M
     from ..batch import host_to_device
