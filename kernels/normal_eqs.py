@@ -265,10 +265,13 @@ def pixel_jacobians(
     weight[i] = w
 
 
-def reduction_threads(pixels: int, block: int, pixels_per_thread: int) -> int:
-    """Threads per object of the reduction: ``pixels`` split into blocks of ``block * pixels_per_thread``
-    pixels, rounded up to whole blocks (so that no thread block straddles two objects)."""
+def reduction_threads(pixels: int, block: int, pixels_per_thread: int, max_pixels: int | None = None) -> int:
+    """Threads per object of the reduction: ``pixels`` (at most ``max_pixels``, where given: the strided kernel
+    of :func:`make_normal_equations_kernel` goes over larger rectangles in passes) split into blocks of ``block *
+    pixels_per_thread`` pixels, rounded up to whole blocks (so that no thread block straddles two objects)."""
     span = block * pixels_per_thread
+    if max_pixels is not None:
+        pixels = min(pixels, max_pixels)
     return -(-pixels // span) * block
 
 
@@ -329,7 +332,7 @@ def make_image_baseline_kernel(channels: int, pixels_per_thread: int = 1):
 
 
 @functools.lru_cache(maxsize=None)
-def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1):
+def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1, strided: bool = False):
     """Kernel reducing per-object normal equations for feature width ``channels`` (unrolled at compile time).
 
     Launch with ``dim = B * threads`` and ``block_dim = block``, where ``threads`` is
@@ -342,9 +345,92 @@ def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1):
     the costly part, runs once per ``pixels_per_thread`` pixels. ``normal_eqs`` must be zeroed first, and
     ``image_cost`` ((B, IMAGE_COST_SIZE) float64) hold the image baseline (:func:`make_image_baseline_kernel`):
     the reduction adds the covered pixels' change of the image cost.
+
+    ``strided`` (no adjoint: refiners without Warp's tape): the object's threads may cover fewer pixels than its
+    rectangle (:func:`reduction_threads` with ``max_pixels``); they then go over it in passes of ``threads *
+    pixels_per_thread`` pixels, block ``k`` adding its span of each pass in registers before its one tile sum. A
+    rectangle that one pass covers is summed exactly as without ``strided``; launches over large images (full
+    frames with small objects) then start far fewer blocks that would find nothing to do.
     """
 
-    @wp.kernel(module="unique")
+    @wp.func
+    def pixel_terms(
+        face_id: wp.array(dtype=wp.int32),
+        target_mask: wp.array(dtype=wp.uint8),
+        use_target_mask: int,
+        region: int,
+        max_gap: float,
+        points_obj: wp.array2d(dtype=float),
+        rendered: wp.array2d(dtype=float),
+        target: wp.array2d(dtype=float),
+        poses: wp.array(dtype=wp.mat44),
+        intrinsics: wp.array(dtype=wp.mat33),
+        rect: wp.vec4i,
+        n: int,
+        b: int,
+        height: int,
+        width: int,
+        replicate_border: int,
+        robust: int,
+        robust_scale: float,
+        min_gradient: float,
+    ):
+        """The normal-equation terms and the image cost's change of pixel ``n`` of ``rect`` (object ``b``)."""
+        out = neq_vector()
+        cost_change = wp.float64(0.0)
+        p = rect_pixel(rect, n, width)
+        i = b * height * width + p
+        if face_id[i] >= 0 and (use_target_mask == 0 or target_mask[i] != wp.uint8(0)):
+            # the image cost's change where the render covers the pixel (elsewhere e = F_inp: baseline)
+            r2_image = float(0.0)
+            r2_empty = float(0.0)  # what the pixel's residual is where nothing is rendered: F_inp
+            for c in range(wp.static(channels)):
+                f_inp = target[i, c]
+                e_image = f_inp - rendered[i, c]
+                r2_image += e_image * e_image
+                r2_empty += f_inp * f_inp
+            w_image, cost_image = robust_weight_cost(r2_image, robust, robust_scale)
+            w_empty, cost_empty = robust_weight_cost(r2_empty, robust, robust_scale)
+            cost_change += wp.float64(cost_image) - wp.float64(cost_empty)
+        ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, max_gap,
+                                         points_obj, poses, intrinsics, b, p, height, width)
+        if ok:
+            # sum over channels of the 2x2 gradient products, then one outer product per pixel:
+            # sum_c J_c^T J_c = s_uu ju ju^T + s_uv (ju jv^T + jv ju^T) + s_vv jv jv^T
+            s_uu = float(0.0)
+            s_uv = float(0.0)
+            s_vv = float(0.0)
+            r_u = float(0.0)
+            r_v = float(0.0)
+            r2 = float(0.0)
+            x = p % width
+            y = p // width
+            for c in range(wp.static(channels)):
+                e, gu, gv = channel_terms(rendered, target, i, c, x, y, height, width, replicate_border)
+                s_uu += gu * gu
+                s_uv += gu * gv
+                s_vv += gv * gv
+                r_u += gu * e
+                r_v += gv * e
+                r2 += e * e
+            w, cost = robust_weight_cost(r2, robust, robust_scale)
+            for r in range(6):
+                for q in range(6):
+                    if q >= r:
+                        h = s_uu * ju[r] * ju[q] + s_uv * (ju[r] * jv[q] + jv[r] * ju[q]) + s_vv * jv[r] * jv[q]
+                        out[hessian_slot(r, q)] += w * h
+            for r in range(6):
+                out[GRADIENT_OFFSET + r] += -w * (r_u * ju[r] + r_v * jv[r])
+            out[COST_INDEX] += cost
+            out[COUNT_INDEX] += 1.0
+            # texture information: a non-vanishing gradient away from the silhouette (a featureless
+            # texture has none, whatever its silhouette shows)
+            if s_uu + s_vv > min_gradient * min_gradient:
+                if interior_pixel(face_id, b * height * width, x, y, height, width):
+                    out[INFORMATIVE_INDEX] += 1.0
+        return out, cost_change
+
+    @wp.kernel(module="unique", enable_backward=not strided)
     def accumulate_normal_equations(
         face_id: wp.array(dtype=wp.int32),
         target_mask: wp.array(dtype=wp.uint8),
@@ -381,59 +467,28 @@ def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1):
         first = start + lane
         out = neq_vector()
         cost_change = wp.float64(0.0)
-        for k in range(wp.static(pixels_per_thread)):
-            n = first + k * block
-            if n < area:
-                p = rect_pixel(rect, n, width)
-                i = b * height * width + p
-                if face_id[i] >= 0 and (use_target_mask == 0 or target_mask[i] != wp.uint8(0)):
-                    # the image cost's change where the render covers the pixel (elsewhere e = F_inp: baseline)
-                    r2_image = float(0.0)
-                    r2_empty = float(0.0)  # what the pixel's residual is where nothing is rendered: F_inp
-                    for c in range(wp.static(channels)):
-                        f_inp = target[i, c]
-                        e_image = f_inp - rendered[i, c]
-                        r2_image += e_image * e_image
-                        r2_empty += f_inp * f_inp
-                    w_image, cost_image = robust_weight_cost(r2_image, robust, robust_scale)
-                    w_empty, cost_empty = robust_weight_cost(r2_empty, robust, robust_scale)
-                    cost_change += wp.float64(cost_image) - wp.float64(cost_empty)
-                ok, ju, jv = pixel_pose_jacobian(face_id, target_mask, use_target_mask, region, max_gap,
-                                                 points_obj, poses, intrinsics, b, p, height, width)
-                if ok:
-                    # sum over channels of the 2x2 gradient products, then one outer product per pixel:
-                    # sum_c J_c^T J_c = s_uu ju ju^T + s_uv (ju jv^T + jv ju^T) + s_vv jv jv^T
-                    s_uu = float(0.0)
-                    s_uv = float(0.0)
-                    s_vv = float(0.0)
-                    r_u = float(0.0)
-                    r_v = float(0.0)
-                    r2 = float(0.0)
-                    x = p % width
-                    y = p // width
-                    for c in range(wp.static(channels)):
-                        e, gu, gv = channel_terms(rendered, target, i, c, x, y, height, width, replicate_border)
-                        s_uu += gu * gu
-                        s_uv += gu * gv
-                        s_vv += gv * gv
-                        r_u += gu * e
-                        r_v += gv * e
-                        r2 += e * e
-                    w, cost = robust_weight_cost(r2, robust, robust_scale)
-                    for r in range(6):
-                        for q in range(6):
-                            if q >= r:
-                                h = s_uu * ju[r] * ju[q] + s_uv * (ju[r] * jv[q] + jv[r] * ju[q]) + s_vv * jv[r] * jv[q]
-                                out[hessian_slot(r, q)] += w * h
-                    for r in range(6):
-                        out[GRADIENT_OFFSET + r] += -w * (r_u * ju[r] + r_v * jv[r])
-                    out[COST_INDEX] += cost
-                    out[COUNT_INDEX] += 1.0
-                    # texture information: a non-vanishing gradient away from the silhouette (a featureless
-                    # texture has none, whatever its silhouette shows)
-                    if s_uu + s_vv > min_gradient * min_gradient:
-                        if interior_pixel(face_id, b * height * width, x, y, height, width):
-                            out[INFORMATIVE_INDEX] += 1.0
+        if wp.static(strided):
+            # passes of the object's threads over its rectangle (one where they cover it at once); a dynamic loop
+            # that accumulates, hence no adjoint
+            for base in range(first, area, threads_per_object * wp.static(pixels_per_thread)):
+                for k in range(wp.static(pixels_per_thread)):
+                    n = base + k * block
+                    if n < area:
+                        terms, change = pixel_terms(face_id, target_mask, use_target_mask, region, max_gap,
+                                                    points_obj, rendered, target, poses, intrinsics, rect, n, b,
+                                                    height, width, replicate_border, robust, robust_scale,
+                                                    min_gradient)
+                        out += terms
+                        cost_change += change
+        else:
+            for k in range(wp.static(pixels_per_thread)):
+                n = first + k * block
+                if n < area:
+                    terms, change = pixel_terms(face_id, target_mask, use_target_mask, region, max_gap, points_obj,
+                                                rendered, target, poses, intrinsics, rect, n, b, height, width,
+                                                replicate_border, robust, robust_scale, min_gradient)
+                    out += terms
+                    cost_change += change
         block_sum = wp.tile_sum(wp.tile(out, preserve_type=True))
         wp.tile_atomic_add(normal_eqs, block_sum, offset=b)
         # every thread reads the block's sum: on CUDA the adjoint of a tile read synchronises the block, so a

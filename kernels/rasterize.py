@@ -32,12 +32,15 @@ DEPTH_QUANTUM = wp.constant(1048576.0)  # key units per metre (~1 um); depths ar
 MAX_KEY_DEPTH = wp.constant(2000.0)
 INSIDE_EPS = wp.constant(1.0e-6)  # tolerance on normalised edge functions, keeps shared edges watertight
 RESOLVE_PIXELS_PER_THREAD = 4  # pixels of its rectangle each thread of resolve_pixels / clear_depth_keys visits
+PASS_PIXELS = 256 * 256  # pixels of a rectangle that one object's threads cover at once; larger ones take passes
 
 
 def pixel_threads(pixels: int) -> int:
     """Threads per object of :func:`resolve_pixels` and :func:`clear_depth_keys` for ``H * W`` pixels: with
-    :data:`RESOLVE_PIXELS_PER_THREAD` pixels each they cover the whole image, the largest rectangle."""
-    return -(-pixels // RESOLVE_PIXELS_PER_THREAD)
+    :data:`RESOLVE_PIXELS_PER_THREAD` pixels each they cover the whole image or :data:`PASS_PIXELS` of it,
+    whichever is smaller; a larger rectangle takes several passes (so that a full frame whose objects cover a
+    small part of it does not start threads for all of its pixels)."""
+    return -(-min(pixels, PASS_PIXELS) // RESOLVE_PIXELS_PER_THREAD)
 
 
 @wp.func
@@ -80,10 +83,11 @@ def clear_depth_keys(depth_keys: wp.array(dtype=wp.int64), rects: wp.array(dtype
     t = tid - b * threads_per_object
     r = rects[b]
     area = rect_area(r)
-    for k in range(wp.static(RESOLVE_PIXELS_PER_THREAD)):
-        q = t + k * threads_per_object
-        if q < area:
-            depth_keys[b * height * width + rect_pixel(r, q, width)] = EMPTY_KEY
+    for base in range(t, area, threads_per_object * wp.static(RESOLVE_PIXELS_PER_THREAD)):  # passes
+        for k in range(wp.static(RESOLVE_PIXELS_PER_THREAD)):
+            q = base + k * threads_per_object
+            if q < area:
+                depth_keys[b * height * width + rect_pixel(r, q, width)] = EMPTY_KEY
 
 
 @wp.kernel
@@ -183,35 +187,37 @@ def resolve_pixels(
     r = rect_union(rects[b], previous_rects[b])
     area = rect_area(r)
     whole = area == height * width  # then the q-th pixel of the rectangle is pixel q (saves the index arithmetic)
-    for k in range(wp.static(RESOLVE_PIXELS_PER_THREAD)):
-        q = t + k * threads_per_object
-        if q < area:
-            p = q
-            if not whole:
-                p = rect_pixel(r, q, width)
-            i = b * height * width + p
-            key = depth_keys[i]
-            if reset_keys != 0:
-                depth_keys[i] = EMPTY_KEY
-            if key == EMPTY_KEY:
-                face_id[i] = -1
-                bary[i] = wp.vec3(0.0)
-                depth[i] = 0.0
-                background_pixel(i, channels, background, pixel_features, pixel_points)
-            else:
-                f = int(key & wp.int64(0xFFFFFFFF))
-                tri = faces[f]
-                p0 = projected_vertex(tri[0], b, project_here, vertices_px, vertices, poses, intrinsics)
-                p1 = projected_vertex(tri[1], b, project_here, vertices_px, vertices, poses, intrinsics)
-                p2 = projected_vertex(tri[2], b, project_here, vertices_px, vertices, poses, intrinsics)
-                l = screen_weights(p0, p1, p2, float(p % width), float(p // width),
-                                   1.0 / edge_function(p0, p1, p2[0], p2[1]))
-                q0 = l[0] / p0[2]
-                q1 = l[1] / p1[2]
-                q2 = l[2] / p2[2]
-                inv_sum = 1.0 / (q0 + q1 + q2)
-                w = wp.vec3(q0 * inv_sum, q1 * inv_sum, q2 * inv_sum)
-                face_id[i] = f
-                bary[i] = w
-                depth[i] = w[0] * p0[2] + w[1] * p1[2] + w[2] * p2[2]
-                interpolate_pixel(i, tri, w, vertex_features, vertices, channels, pixel_features, pixel_points)
+    # passes of the object's threads over the rectangle (one where they cover it at once)
+    for base in range(t, area, threads_per_object * wp.static(RESOLVE_PIXELS_PER_THREAD)):
+        for k in range(wp.static(RESOLVE_PIXELS_PER_THREAD)):
+            q = base + k * threads_per_object
+            if q < area:
+                p = q
+                if not whole:
+                    p = rect_pixel(r, q, width)
+                i = b * height * width + p
+                key = depth_keys[i]
+                if reset_keys != 0:
+                    depth_keys[i] = EMPTY_KEY
+                if key == EMPTY_KEY:
+                    face_id[i] = -1
+                    bary[i] = wp.vec3(0.0)
+                    depth[i] = 0.0
+                    background_pixel(i, channels, background, pixel_features, pixel_points)
+                else:
+                    f = int(key & wp.int64(0xFFFFFFFF))
+                    tri = faces[f]
+                    p0 = projected_vertex(tri[0], b, project_here, vertices_px, vertices, poses, intrinsics)
+                    p1 = projected_vertex(tri[1], b, project_here, vertices_px, vertices, poses, intrinsics)
+                    p2 = projected_vertex(tri[2], b, project_here, vertices_px, vertices, poses, intrinsics)
+                    l = screen_weights(p0, p1, p2, float(p % width), float(p // width),
+                                       1.0 / edge_function(p0, p1, p2[0], p2[1]))
+                    q0 = l[0] / p0[2]
+                    q1 = l[1] / p1[2]
+                    q2 = l[2] / p2[2]
+                    inv_sum = 1.0 / (q0 + q1 + q2)
+                    w = wp.vec3(q0 * inv_sum, q1 * inv_sum, q2 * inv_sum)
+                    face_id[i] = f
+                    bary[i] = w
+                    depth[i] = w[0] * p0[2] + w[1] * p1[2] + w[2] * p2[2]
+                    interpolate_pixel(i, tri, w, vertex_features, vertices, channels, pixel_features, pixel_points)

@@ -30,7 +30,7 @@ import warp as wp
 from . import _checks
 from ._warp import DeviceArray, on_stream, torch_stream, warp_session, wp_device, wp_view
 from .batch import MeshBatch
-from .kernels import normal_eqs, pyramid, records, solve, validate
+from .kernels import normal_eqs, pyramid, rasterize, records, solve, validate
 from .kernels.solve import STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR
 from .lm import (LMOptions, NormalEquations, mean_image_cost, pyramid_levels,
                  unpack_normal_equations)
@@ -246,8 +246,12 @@ class _Level:
         self.candidates = torch.zeros(T, B, 4, 4, dtype=torch.float32, device=dev)
         self.candidates_grad = torch.zeros_like(self.candidates) if diff else None
         self._ones = torch.ones(B, dtype=torch.int32, device=dev)  # "before" the level's first iteration
-        self.reduce_threads = normal_eqs.reduction_threads(self.height * self.width, BLOCK_DIM,
-                                                           r.pixels_per_thread)
+        # threads per object of the image baseline (the whole image) and of the reduction (its rectangle; a
+        # refiner without the tape goes over rectangles larger than PASS_PIXELS in passes: Refiner.accumulate)
+        pixels = self.height * self.width
+        self.baseline_threads = normal_eqs.reduction_threads(pixels, BLOCK_DIM, r.pixels_per_thread)
+        self.reduce_threads = normal_eqs.reduction_threads(pixels, BLOCK_DIM, r.pixels_per_thread,
+                                                           None if diff else rasterize.PASS_PIXELS)
 
         def row(name, k, dtype=None):
             t, g = getattr(r, name), getattr(r, name + "_grad", None)
@@ -318,10 +322,10 @@ class _Level:
         """Add the image cost of an empty render (and the pixel count) into ``rows`` ((R, B, 2) float64 image
         costs, zeroed beforehand): the part of every reduction's image cost that the pose does not change."""
         r, rule = self.refiner, self.rule(use_mask)
-        wp.launch(r.image_baseline, dim=r.batch.batch * self.reduce_threads, block_dim=BLOCK_DIM,
+        wp.launch(r.image_baseline, dim=r.batch.batch * self.baseline_threads, block_dim=BLOCK_DIM,
                   device=wp_device(r.batch.device), record_tape=False,
                   inputs=[self.target.w, self.target_mask.w, int(use_mask), self.height * self.width,
-                          self.reduce_threads, BLOCK_DIM, rule.robust_code, rule.robust_scale, rows])
+                          self.baseline_threads, BLOCK_DIM, rule.robust_code, rule.robust_scale, rows])
 
     def _render_and_reduce(self, work: RenderBuffers, pose: wp.array, out: wp.array, cost: wp.array,
                            use_mask: bool, side: "_SideStreams | None" = None, ready=None):
@@ -446,7 +450,10 @@ class Refiner:
         if isinstance(self.pixels_per_thread, bool) or not isinstance(self.pixels_per_thread, int) \
                 or self.pixels_per_thread < 1:
             raise ValueError(f"pixels_per_thread: expected an int >= 1, got {self.pixels_per_thread!r}")
-        self.accumulate = normal_eqs.make_normal_equations_kernel(channels, self.pixels_per_thread)
+        # without the tape the reduction's threads per object cover at most rasterize.PASS_PIXELS of the
+        # rectangle at once (_Level.reduce_threads), so large images with small objects start fewer idle blocks
+        self.accumulate = normal_eqs.make_normal_equations_kernel(channels, self.pixels_per_thread,
+                                                                  strided=not self.differentiable)
         self.image_baseline = normal_eqs.make_image_baseline_kernel(channels, self.pixels_per_thread)
         # levels whose image would be smaller than MIN_LEVEL_SIZE pixels are skipped (their iterations go to the others)
         factors = tuple(f for f in self.options.pyramid if min(H, W) // f >= MIN_LEVEL_SIZE) or (1,)

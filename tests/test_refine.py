@@ -159,6 +159,22 @@ def test_a_window_that_holds_the_objects_refines_as_the_whole_frame(rwd, duck, w
             rw.refine(target.features, duck, feats, init, Kf, window=bad)
 
 
+def five_objects_on_a_frame(duck, ape, dev):
+    """Two meshes, 5 objects on a full 120x160 frame (a few percent of it each), the fourth cut by the frame's
+    edge: (size, batch, inputs, ground-truth poses, the target render)."""
+    size = (120, 160)
+    K = G.pinhole_intrinsics(*size, 240.0)
+    meshes = [duck, ape, duck, ape, duck]
+    feats = [torch.from_numpy(m.normalized_coordinates()) for m in meshes]
+    gen = torch.Generator().manual_seed(11)
+    gt = random_poses(5, gen, dist=(0.5, 0.7)).float()
+    gt[:, 0, 3] += torch.tensor([0.0, 0.05, -0.05, 0.2, 0.0])  # the fourth object is cut by the frame's edge
+    target = rw.render(meshes, feats, gt, K, size)
+    init = G.perturb_poses(gt, 3.0, 0.01, generator=gen, exact=True)
+    inputs = (target.features.to(dev), [f.float().to(dev) for f in feats], init.to(dev), K.expand(5, 3, 3).to(dev))
+    return size, rw.MeshBatch(meshes, dev), inputs, gt, target
+
+
 @pytest.mark.parametrize("with_mask", [False, True])
 def test_pixel_rectangles_do_not_change_the_loop(duck, ape, monkeypatch, with_mask):
     """The loop's per-pixel stages visit each object's pixel rectangle; with every rectangle forced to the whole
@@ -178,18 +194,8 @@ def test_pixel_rectangles_do_not_change_the_loop(duck, ape, monkeypatch, with_ma
             self.rects.t[:, 3] = self.height - 1
 
     dev = torch.device(TEST_DEVICE)
-    size = (120, 160)
-    K = G.pinhole_intrinsics(*size, 240.0)
-    meshes = [duck, ape, duck, ape, duck]
-    feats = [torch.from_numpy(m.normalized_coordinates()) for m in meshes]
-    gen = torch.Generator().manual_seed(11)
-    gt = random_poses(5, gen, dist=(0.5, 0.7)).float()
-    gt[:, 0, 3] += torch.tensor([0.0, 0.05, -0.05, 0.2, 0.0])  # the fourth object is cut by the frame's edge
-    target = rw.render(meshes, feats, gt, K, size)
-    init = G.perturb_poses(gt, 3.0, 0.01, generator=gen, exact=True)
-    batch = rw.MeshBatch(meshes, dev)
+    size, batch, inputs, gt, target = five_objects_on_a_frame(duck, ape, dev)
     options = rw.LMOptions(iterations=6)
-    inputs = (target.features.to(dev), [f.float().to(dev) for f in feats], init.to(dev), K.expand(5, 3, 3).to(dev))
     mask = target.mask.to(dev) if with_mask else None
     refiner = rw.Refiner(batch, size, 3, options, use_graph=False)
     bounded = refiner(*inputs, target_mask=mask)
@@ -211,6 +217,38 @@ def test_pixel_rectangles_do_not_change_the_loop(duck, ape, monkeypatch, with_ma
     error = G.rotation_error_deg(bounded.poses.cpu()[:, :3, :3], gt[:, :3, :3])
     assert (error[[0, 1, 2, 4]] < 1.0).all(), error
     assert with_mask or error[3] < 1.0, error
+
+
+def test_passes_over_large_rectangles_do_not_change_the_loop(duck, ape, monkeypatch):
+    """A refiner without the tape has its per-pixel stages go over rectangles larger than
+    ``rasterize.PASS_PIXELS`` in passes (fewer threads for full frames with small objects). With a pass of 64
+    pixels, so that every object's rectangle takes several (several passes of the reduction's block too), the
+    loop takes the same steps to the same poses as with one pass, up to the rounding of sums in another order."""
+    from repose_warp.kernels import rasterize
+
+    from conftest import TEST_DEVICE
+
+    dev = torch.device(TEST_DEVICE)
+    size, batch, inputs, gt, target = five_objects_on_a_frame(duck, ape, dev)
+    options = rw.LMOptions(iterations=6)
+    mask = target.mask.to(dev)
+    one_pass = rw.Refiner(batch, size, 3, options, use_graph=False)
+    single = one_pass(*inputs, target_mask=mask)
+    monkeypatch.setattr(rasterize, "PASS_PIXELS", 64)
+    passes = rw.Refiner(batch, size, 3, options, use_graph=False)
+    finest = passes.levels[-1]
+    assert finest.initial_work.threads_per_object == 16 and finest.reduce_threads == 256
+    assert one_pass.levels[-1].reduce_threads > finest.reduce_threads
+    split = passes(*inputs, target_mask=mask)
+    rects = finest.initial_work.rects.t.cpu()
+    areas = (rects[:, 2] - rects[:, 0] + 1) * (rects[:, 3] - rects[:, 1] + 1)
+    assert (areas > 2 * 256 * 2).sum() >= 3, areas  # several passes of the reduction's one block
+    assert torch.equal(single.accepted, split.accepted) and torch.equal(single.status, split.status)
+    assert torch.equal(single.pixels, split.pixels)
+    assert torch.allclose(single.poses, split.poses, atol=3e-5)
+    assert torch.allclose(single.costs, split.costs, rtol=1e-2, atol=1e-9)
+    error = G.rotation_error_deg(split.poses.cpu()[:, :3, :3], gt[:, :3, :3])
+    assert (error[[0, 1, 2, 4]] < 1.0).all(), error
 
 
 def test_a_refiner_reuses_textures_only_while_they_are_unchanged(rwd, duck, ape):

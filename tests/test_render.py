@@ -151,18 +151,21 @@ def test_render_without_value_checks(rwd, duck):
         rwd.render(duck, noc, poses[:, :3], K, (40, 56), validate=False)
 
 
-@pytest.mark.parametrize("differentiable", [False, True])
-def test_bounded_renders_equal_full_renders_over_a_sequence(duck, ape, differentiable):
+@pytest.mark.parametrize("differentiable,pass_pixels", [(False, None), (True, None), (False, 64), (True, 64)])
+def test_bounded_renders_equal_full_renders_over_a_sequence(duck, ape, differentiable, pass_pixels, monkeypatch):
     """The loop's bounded buffers (each render resolves only its objects' rectangles and the previous render's)
     give every output of a full render, pixel for pixel, over a sequence of poses that moves the objects, takes
     one off screen and one behind the camera, and brings them back; the rectangles hold every covered pixel and
     are empty when nothing is drawn. With ``differentiable`` the bounded buffers project the vertices in their own
-    launch (the tape's path) and the full render in the rasteriser's passes, so the two paths must agree too."""
+    launch (the tape's path) and the full render in the rasteriser's passes, so the two paths must agree too.
+    With ``pass_pixels`` 64 (``rasterize.PASS_PIXELS``) the bounded buffers' threads go over every rectangle
+    in several passes (and clear the z-buffer so under the tape), the full render's over the image in one."""
     from types import SimpleNamespace
 
     import warp as wp
 
     from repose_warp._warp import on_stream, warp_session, wp_view
+    from repose_warp.kernels import rasterize
     from repose_warp.render import RenderBuffers
 
     from conftest import TEST_DEVICE
@@ -174,7 +177,11 @@ def test_bounded_renders_equal_full_renders_over_a_sequence(duck, ape, different
     batch = rw.MeshBatch(meshes, dev)
     feats = [torch.from_numpy(m.normalized_coordinates()).float() for m in meshes]
     vf = torch.cat(feats).to(dev).contiguous()
+    if pass_pixels is not None:
+        monkeypatch.setattr(rasterize, "PASS_PIXELS", pass_pixels)
     buffers = RenderBuffers(batch, *size, 3, differentiable=differentiable, bounded=True)
+    monkeypatch.undo()
+    assert pass_pixels is None or buffers.threads_per_object == pass_pixels // rasterize.RESOLVE_PIXELS_PER_THREAD
     base = random_poses(2, torch.Generator().manual_seed(8), dist=(0.5, 0.6)).float()
 
     def moved(dx, dy, dz):
