@@ -302,8 +302,9 @@ def accept_step(
     accepted[b] = take
 
 
-@wp.kernel
-def convergence_flags(
+@wp.func
+def convergence_flag(
+    b: int,
     steps: wp.array(dtype=wp.spatial_vector),
     status: wp.array(dtype=wp.int32),
     accepted: wp.array(dtype=wp.int32),
@@ -315,14 +316,13 @@ def convergence_flags(
     converge_rotation: float,
     converge_translation: float,
     converge_cost: float,
-    converged: wp.array(dtype=wp.int32),
 ):
-    """Per object, from the last iteration (its step, status and acceptance, the normal equations at the pose it
-    started from and at the final pose): 1 where the step was taken (``STEP_OK`` / ``STEP_CLIPPED``) and either
+    """Object ``b``'s convergence flag from the last iteration (its step, status and acceptance, the normal
+    equations at the pose it started from and at the final pose): 1 where the step was taken (``STEP_OK`` /
+    ``STEP_CLIPPED``) and either
     it was small (rotation below ``converge_rotation`` radians, translation below ``converge_translation`` times
     the depth), or it was accepted and changed the image cost by less than ``converge_cost`` (relative), or it
     and the one before it (``has_before``: the level has one) were both rejected (no nearby pose is better)."""
-    b = wp.tid()
     code = status[b]
     step = steps[b]
     depth = wp.abs(poses_in[b][2, 3])
@@ -335,4 +335,4 @@ def convergence_flags(
     flag = int(0)
     if (code == STEP_OK or code == STEP_CLIPPED) and (small_step or small_change or stuck):
         flag = 1
-    converged[b] = flag
+    return flag

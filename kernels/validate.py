@@ -116,16 +116,13 @@ def check_finite_rows(
         wp.atomic_or(errors, b, flag)
 
 
-@wp.kernel
-def keep_initial_pose(
-    errors: wp.array(dtype=wp.int32),
-    history: wp.array2d(dtype=wp.mat44),
-    converged: wp.array(dtype=wp.int32),
-):
-    """An object with input errors (launch dim = B) keeps its initial pose: every row of ``history`` (poses
-    before each iteration, then the final one; (T + 1, B)) becomes row 0, and it is not converged."""
-    b = wp.tid()
-    if errors[b] != 0:
+@wp.func
+def keep_initial_pose(errors: wp.array(dtype=wp.int32), history: wp.array2d(dtype=wp.mat44), b: int):
+    """Object ``b`` with input errors keeps its initial pose: every row of ``history`` (poses before each
+    iteration, then the final one; (T + 1, B)) becomes row 0. Returns whether it had errors (then it is not
+    converged)."""
+    kept = errors[b] != 0
+    if kept:
         for t in range(1, history.shape[0]):
             history[t, b] = history[0, b]
-        converged[b] = 0
+    return kept

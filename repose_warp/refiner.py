@@ -380,7 +380,8 @@ class _SideStreams:
     of refiners without the tape; :meth:`Refiner._launch_all`). Captured, the forks and joins between them become
     edges of the graph, so independent kernels run side by side instead of one after the other.
 
-    * ``setup``: the coarse levels' pooling, every level's image baseline, the ``validate="device"`` checks;
+    * ``setup``: the memsets of the accumulated rows, the coarse levels' pooling, every level's image baseline,
+      the ``validate="device"`` checks;
       ``level_ready[k]`` is recorded after level ``k``'s baseline, and the level's first reduction waits for it;
     * ``rects``: each render's rectangles (:func:`repose_warp.kernels.bounds.object_rects`), beside its
       rasterisation; the resolve pass waits for them (:meth:`repose_warp.render.RenderBuffers.launch`)."""
@@ -530,8 +531,8 @@ class Refiner:
         self._result_flags = zeros(2 * T + 1, B, dtype=torch.uint8)[0]
         self._records_inputs = [wp_view(self.neq), wp_view(self.image_costs), wp_view(self.damping_rows),
                                 wp_view(self._result_rows), wp_view(self._damping_used), wp_view(self.status),
-                                wp_view(self.accepted), wp_view(self.gained), wp_view(self.converged)]
-        self._records_outputs = [wp_view(self._result_floats), wp_view(self._result_counts),
+                                wp_view(self.accepted), wp_view(self.gained)]
+        self._records_outputs = [wp_view(self.converged), wp_view(self._result_floats), wp_view(self._result_counts),
                                  wp_view(self._result_flags)]
         # K of level k = K * scale_k + shift_k: scale_intrinsics (affine in K) as one operation for all levels
         shift = torch.stack([scale_intrinsics(torch.zeros(3, 3), f) for f, _ in plan])[:, None]
@@ -747,27 +748,31 @@ class Refiner:
                           errors])
 
     def _launch_all(self, use_mask: bool, device_checks: bool = False, side: _SideStreams | None = None):
-        """The whole loop: one memset of the accumulated normal equations, the coarse levels' images pooled from
-        the finest level's, each level's iterations (level k starts where level k - 1 ended: the same row of
-        ``history``), then the convergence flags; with ``device_checks`` the inputs' value checks first and
-        the initial pose given back to the objects they flag last.
+        """The whole loop: memsets of the accumulated normal equations and image costs, the coarse levels' images
+        pooled from the finest level's, each level's iterations (level k starts where level k - 1 ended: the same
+        row of ``history``), then :func:`repose_warp.kernels.records.finish_loop` (convergence flags, records);
+        with ``device_checks`` the inputs' value checks first and the initial pose given back to the objects they
+        flag last.
 
-        ``side`` (:class:`_SideStreams`, CUDA): the pooling, the image baselines and the checks run on its setup
-        stream and each render's rectangles on its rectangle stream, beside the loop; the loop waits for each
-        level's baseline before that level's first reduction and for the setup stream before its last kernels.
-        The launches and their arguments are the same, so are the results."""
+        ``side`` (:class:`_SideStreams`, CUDA): the memsets, the pooling, the image baselines and the checks run on
+        its setup stream and each render's rectangles on its rectangle stream, beside the loop; the loop waits for
+        each level's baseline before that level's first reduction and for the setup stream before its last
+        kernel. The launches and their arguments are the same, so are the results."""
         dev = wp_device(self.batch.device)
         B, finest = self.batch.batch, self.levels[-1]
         if device_checks and side is None:
             self._check_inputs_on_device()
-        self._accumulated.zero_()
-        self._accumulated_costs.zero_()
         if side is None:
+            self._accumulated.zero_()
+            self._accumulated_costs.zero_()
             for lv in self.levels[:-1]:
                 lv.pool_from(finest, use_mask)
         else:
             main = wp.get_stream(dev)
-            with wp.ScopedStream(side.setup, sync_enter=True):  # after the memsets
+            with wp.ScopedStream(side.setup, sync_enter=True):  # after the inputs' copies
+                # the memsets too: the first reduction, which waits for level_ready[0], is the first write
+                self._accumulated.zero_()
+                self._accumulated_costs.zero_()
                 for lv in self.levels:
                     if lv is not finest:
                         lv.pool_from(finest, use_mask)
@@ -781,14 +786,13 @@ class Refiner:
             main.wait_stream(side.setup)  # the join: the checks' flags (and every fork) before the last kernels
         last, before = finest.iterations_buffers[-1], finest.iterations_buffers[-2:][0]
         opt = self.options
-        wp.launch(solve.convergence_flags, dim=B, device=dev, record_tape=False,
+        # one launch: the convergence flags, the initial pose given back to the objects the checks flagged, the
+        # result's records
+        wp.launch(records.finish_loop, dim=B, device=dev, record_tape=False,
                   inputs=[last.steps, last.status, last.accepted, before.accepted, int(finest.iterations > 1),
                           last.cost_in, last.cost_out, last.pose_in, float(opt.converge_rotation),
-                          float(opt.converge_translation), float(opt.converge_cost), wp_view(self.converged)])
-        if device_checks:
-            wp.launch(validate.keep_initial_pose, dim=B, device=dev, record_tape=False,
-                      inputs=[wp_view(self.input_errors), wp_view(self.history, wp.mat44), wp_view(self.converged)])
-        wp.launch(records.gather_result_records, dim=B, device=dev, record_tape=False, inputs=self._records_inputs,
+                          float(opt.converge_translation), float(opt.converge_cost), int(device_checks),
+                          wp_view(self.input_errors), wp_view(self.history, wp.mat44)] + self._records_inputs,
                   outputs=self._records_outputs)
 
     def run(self, use_mask: bool = False, device_checks: bool = False):
