@@ -55,7 +55,8 @@ def test_a_refiner_built_for_cuda_takes_tensors_on_cuda_0(duck):
 
 def test_unet_graph_replays_the_eager_unet():
     """RePOSE.unet_graph: an eval-mode call replays a captured U-Net whose outputs equal the eager ones (bf16
-    autocast both ways), follow new inputs, and are fresh tensors (a later call does not overwrite them)."""
+    autocast both ways), follow new inputs, and are fresh tensors (a later call does not overwrite them); both
+    run the inference copy, whose outputs equal the U-Net's."""
     from repose_warp.models import RePOSE
 
     from conftest import ellipsoid_mesh
@@ -66,10 +67,14 @@ def test_unet_graph_replays_the_eager_unet():
     a, b = (torch.rand(2, 3, 64, 80, generator=gen).cuda() for _ in range(2))
     with torch.no_grad():
         eager_a, eager_b = model.features(a), model.features(b)
+        with torch.autocast("cuda", dtype=torch.bfloat16):  # the U-Net itself, not its inference copy
+            unfused = model.unet(a.contiguous(memory_format=torch.channels_last))
         model.unet_graph = True
         graph_a = model.features(a)
         graph_b = model.features(b)
     assert len(model._unet_graphs) == 1
+    for u, e in zip(unfused, eager_a):  # the inference copy (folded batch norms, merged heads) computes the U-Net
+        assert (u.float() - e).abs().max() < 2e-2 * (1 + u.abs().max())
     for eager, graphed in ((eager_a, graph_a), (eager_b, graph_b)):
         for e, g in zip(eager, graphed):
             assert e.shape == g.shape and e.dtype == g.dtype == torch.float32

@@ -245,6 +245,66 @@ def test_inference_textures_are_reused_until_the_weights_change():
     assert torch.allclose(loaded, first[0]) and loaded is not moved
 
 
+def _randomised_batch_norms(unet, gen):
+    for m in unet.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(torch.randn(m.num_features, generator=gen) * 0.3)
+            m.running_var.copy_(torch.rand(m.num_features, generator=gen) * 1.5 + 0.5)
+            with torch.no_grad():
+                m.weight.copy_(1 + 0.2 * torch.randn(m.num_features, generator=gen))
+                m.bias.copy_(0.2 * torch.randn(m.num_features, generator=gen))
+
+
+@pytest.mark.parametrize("width,decoder_width,channels", [(8, 8, 3), (16, 32, 5)])
+def test_inference_unet_gives_the_eval_unet_outputs(width, decoder_width, channels):
+    """InferenceUNet (batch norms folded with their running statistics, the heads merged, the last level's input
+    padded with zero channels) computes the eval-mode U-Net's outputs, in float32 to float rounding."""
+    from repose_warp.models.unet import InferenceUNet
+
+    gen = torch.Generator().manual_seed(3)
+    unet = UNet(channels, width=width, decoder_width=decoder_width)
+    with torch.no_grad():
+        _randomised_batch_norms(unet, gen)
+    unet.eval()
+    fused = InferenceUNet(unet)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    assert fused.up1[0].in_channels % 8 == 0 and fused.heads.out_channels == channels + 1
+    images = torch.rand(2, 3, 40, 56, generator=gen)
+    with torch.no_grad():
+        want, got = unet(images), fused(images)
+    for w, g in zip(want, got):
+        assert w.shape == g.shape and g.dtype == torch.float32 and g.is_contiguous()
+        assert (w - g).abs().max() < 1e-5 * (1 + w.abs().max()), (w - g).abs().max()
+    assert want[0].abs().max() > 1e-2 and want[1].abs().max() > 1e-2  # not a trivially zero case
+    with pytest.raises(ValueError, match="multiples of 8"):
+        fused(torch.rand(1, 3, 41, 56))
+
+
+def test_inference_unet_copy_follows_the_weights():
+    """RePOSE's inference copy of the U-Net is kept while the weights stay, and made again after an optimiser
+    step, a load or a training-mode forward (batch-norm statistics), so that it always computes the U-Net."""
+    model = RePOSE({"blob": ellipsoid_mesh(rings=6, segments=8)}, width=8)
+    images = torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(4))
+
+    def agrees(copy):
+        model.eval()
+        with torch.no_grad():
+            want, got = model.unet(images), copy(images)
+        return all((w - g).abs().max() < 1e-5 * (1 + w.abs().max()) for w, g in zip(want, got))
+
+    first = model._inference_copy()
+    assert model._inference_copy() is first and agrees(first)
+    opt = torch.optim.SGD(model.unet.parameters(), lr=0.05)
+    model.train()
+    model.unet(images)[0].mean().backward()  # a training forward also moves the batch-norm statistics
+    opt.step()
+    stepped = model._inference_copy()
+    assert stepped is not first and agrees(stepped) and not agrees(first)
+    model.load_state_dict(RePOSE({"blob": ellipsoid_mesh(rings=6, segments=8)}, width=8).state_dict())
+    loaded = model._inference_copy()
+    assert loaded is not stepped and agrees(loaded)
+
+
 def test_lm_target_follows_the_mask_mode():
     g = torch.Generator().manual_seed(0)
     fmap, logits = torch.randn(2, 5, 6, 3, generator=g), torch.randn(2, 5, 6, generator=g)

@@ -16,7 +16,7 @@ from .damping import LearnedDamping
 from .depth_head import VIEWS, DepthHead, depth_head_inputs, input_channels, move_along_ray
 from .step_gain import apply_step_gain
 from .texture import TextureNet
-from .unet import UNet
+from .unet import InferenceUNet, UNet
 
 MASK_MODES = ("soft", "hard", "none")
 # what the textures start as (minus 0.5): the normalised object coordinates, or the meshes' vertex colours (the
@@ -180,6 +180,7 @@ class RePOSE(nn.Module):
         self._unet_train_graphs = {}  # (shape, dtype, device, weights) -> graphed U-Net (make_graphed_callables)
         self._texture_cache = {}  # name -> (weights' versions, texture), for inference (see vertex_features)
         self._unet_graphs = {}  # (shape, dtype, device, weights) -> (graph, input buffer, outputs)
+        self._inference_unet = None  # (U-Net, its tensors, their versions' key, InferenceUNet): see _unet
         # the crops the model was trained on (side in pixels, scale of the LineMOD camera): set from the training
         # config by repose_warp.pretrained and read by the demo, eval and calibrate; refine any size you like
         self.input_crop, self.input_image_scale = 256, 1.0
@@ -300,7 +301,10 @@ class RePOSE(nn.Module):
     def features(self, images: torch.Tensor):
         """(F_inp (B,H,W,d) float32, mask logits (B,H,W) float32) of images (B,3,H,W) in [0, 1].
 
-        With ``unet_graph`` set (an attribute, False by default), an eval-mode call on CUDA without autograd replays
+        An eval-mode call on CUDA without autograd runs an :class:`~repose_warp.models.unet.InferenceUNet`, a
+        copy of the U-Net with its batch norms folded and its heads merged (the same outputs to float rounding),
+        made again whenever the U-Net's weights or statistics change (their version counters). With
+        ``unet_graph`` set (an attribute, False by default), an eval-mode call on CUDA without autograd replays
         a CUDA graph of the U-Net captured for that image shape (fewer launches from the host); the outputs are
         fresh tensors either way. With ``unet_train_graph`` set (False by default; ``repose-warp train
         --unet-graph``), a training-mode call on CUDA under autograd runs the U-Net's forward and its backward as
@@ -325,14 +329,33 @@ class RePOSE(nn.Module):
             return graphed(x)
 
     def _unet(self, images: torch.Tensor, cache: bool = True):
+        unet = self.unet
+        if images.is_cuda and not self.training and not torch.is_grad_enabled():
+            unet = self._inference_copy()
         if self.amp and images.is_cuda:
             with torch.autocast("cuda", dtype=torch.bfloat16, cache_enabled=cache):
-                return self.unet(images.contiguous(memory_format=torch.channels_last))
-        return self.unet(images)
+                return unet(images.contiguous(memory_format=torch.channels_last))
+        return unet(images)
+
+    def _inference_copy(self) -> InferenceUNet:
+        """The :class:`InferenceUNet` of the U-Net as it is now: made again (and the U-Net graphs, which read its
+        weights, dropped) when the U-Net module, where its weights live, or any of their version counters (bumped
+        by every in-place change: optimiser steps, loads, batch-norm statistics) differ from the copy's."""
+        unet, held = self.unet, self._inference_unet
+        tensors = held[1] if held is not None and held[0] is unet else (list(unet.parameters())
+                                                                        + list(unet.buffers()))
+        key = (tensors[0].data_ptr(), sum(t._version for t in tensors))
+        if held is None or held[0] is not unet or held[2] != key:
+            copy = InferenceUNet(unet)
+            if self.amp:
+                copy = copy.to(memory_format=torch.channels_last)
+            self._unet_graphs.clear()
+            held = self._inference_unet = (unet, tensors, key, copy)
+        return held[3]
 
     def _graphed_features(self, images: torch.Tensor):
-        # keyed by the shape and by where the weights live: moving the model re-allocates them
-        key = (tuple(images.shape), images.dtype, images.device, next(self.unet.parameters()).data_ptr())
+        # keyed by the shape and by the inference copy whose weights the graph reads (a new copy clears them)
+        key = (tuple(images.shape), images.dtype, images.device, id(self._inference_copy()))
         entry = self._unet_graphs.get(key)
         if entry is None:
             static = images.clone()

@@ -7,7 +7,7 @@ import os
 import torch
 from torch import nn
 
-__all__ = ["BasicBlock", "ResNet18Encoder", "UNet", "load_encoder_weights"]
+__all__ = ["BasicBlock", "InferenceUNet", "ResNet18Encoder", "UNet", "load_encoder_weights"]
 
 
 class BasicBlock(nn.Module):
@@ -104,6 +104,15 @@ def load_encoder_weights(encoder: ResNet18Encoder, source) -> list:
     return sorted(k for k in renamed if k not in own)
 
 
+def upsample(y: torch.Tensor, size) -> torch.Tensor:
+    """Bilinear upsampling of ``y`` (B, C, h, w) to ``size`` (H, W), in ``y``'s own dtype: autocast would run it
+    in float32 (and so the concatenation after it and a cast back before the next convolution), although the
+    convolution reads its input in the autocast dtype either way; the interpolation itself accumulates in
+    float32 for bf16 / fp16 inputs."""
+    with torch.autocast(y.device.type, enabled=False):
+        return nn.functional.interpolate(y, size=size, mode="bilinear", align_corners=False)
+
+
 def conv_bn_lrelu(cin, cout):
     return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.LeakyReLU(0.1, True))
 
@@ -138,12 +147,99 @@ class UNet(nn.Module):
             raise ValueError(f"images: expected (B, 3, H, W) with H, W multiples of 8, got {tuple(images.shape)}")
         x = (images - self.mean) / self.std
         s2, s4, s8 = self.encoder(x)
-        up = nn.functional.interpolate
         y = self.up8(s8)
-        y = self.up4(torch.cat([up(y, size=s4.shape[-2:], mode="bilinear", align_corners=False), s4], 1))
-        y = self.up2(torch.cat([up(y, size=s2.shape[-2:], mode="bilinear", align_corners=False), s2], 1))
-        y = self.up1(torch.cat([up(y, size=images.shape[-2:], mode="bilinear", align_corners=False),
-                                images.to(y.dtype)], 1))
+        y = self.up4(torch.cat([upsample(y, s4.shape[-2:]), s4], 1))
+        y = self.up2(torch.cat([upsample(y, s2.shape[-2:]), s2], 1))
+        y = self.up1(torch.cat([upsample(y, images.shape[-2:]), images.to(y.dtype)], 1))
         features = self.head(y).float().permute(0, 2, 3, 1).contiguous()
         mask_logits = self.mask_head(y).float()[:, 0].contiguous()
+        return features, mask_logits
+
+
+def _fold_batch_norm(conv: nn.Conv2d, bn: nn.BatchNorm2d, in_channels: int | None = None) -> nn.Conv2d:
+    """A convolution computing ``bn(conv(x))`` with the batch norm's running statistics (eval mode), optionally
+    with zero input channels appended up to ``in_channels`` (the same output for inputs padded with zeros)."""
+    scale = bn.weight.detach() * torch.rsqrt(bn.running_var.detach() + bn.eps)
+    weight = conv.weight.detach() * scale[:, None, None, None]
+    bias = bn.bias.detach() - bn.running_mean.detach() * scale
+    if conv.bias is not None:
+        bias = bias + conv.bias.detach() * scale
+    cin = conv.in_channels if in_channels is None else in_channels
+    folded = nn.Conv2d(cin, conv.out_channels, conv.kernel_size, conv.stride, conv.padding, conv.dilation,
+                       bias=True).to(device=weight.device, dtype=weight.dtype)
+    with torch.no_grad():
+        folded.weight.zero_()
+        folded.weight[:, : conv.in_channels] = weight
+        folded.bias.copy_(bias)
+    return folded.requires_grad_(False)
+
+
+class _FoldedBlock(nn.Module):
+    """A :class:`BasicBlock` with its batch norms folded into its convolutions."""
+
+    def __init__(self, block: BasicBlock):
+        super().__init__()
+        self.conv1 = _fold_batch_norm(block.conv1, block.bn1)
+        self.conv2 = _fold_batch_norm(block.conv2, block.bn2)
+        self.downsample = (None if block.downsample is None
+                           else _fold_batch_norm(block.downsample[0], block.downsample[1]))
+
+    def forward(self, x):
+        y = self.conv2(torch.relu(self.conv1(x)))
+        return torch.relu(y + (x if self.downsample is None else self.downsample(x)))
+
+
+class InferenceUNet(nn.Module):
+    """A frozen copy of a :class:`UNet` for eval-mode inference, with the same outputs to float rounding and
+    fewer, cheaper kernels: every batch norm folded into the convolution before it (with its running
+    statistics), the two heads as one 1x1 convolution (4 output channels instead of 3 and 1), and the last
+    level's input padded with zero channels to a multiple of 8 (with zero weights), which spares cuDNN its own
+    padding pass on the full-resolution tensor.
+
+    It copies the weights when made: a later change of the U-Net's weights or statistics needs a new copy
+    (:class:`~repose_warp.models.RePOSE` makes one when the weights' version counters change).
+    ``forward(images)``: as :meth:`UNet.forward`."""
+
+    def __init__(self, unet: UNet):
+        super().__init__()
+        enc = unet.encoder
+        self.conv1 = _fold_batch_norm(enc.conv1, enc.bn1)
+        self.maxpool = enc.maxpool
+        self.layers = nn.ModuleList(nn.Sequential(*(_FoldedBlock(b) for b in layer))
+                                    for layer in (enc.layer1, enc.layer2, enc.layer3, enc.layer4))
+
+        def folded(seq, in_channels=None):
+            return nn.Sequential(_fold_batch_norm(seq[0], seq[1], in_channels), seq[2])
+
+        self.up8, self.up4, self.up2 = folded(unet.up8), folded(unet.up4), folded(unet.up2)
+        cin = unet.up1[0].in_channels
+        self.pad_channels = -cin % 8
+        self.up1 = folded(unet.up1, cin + self.pad_channels)
+        self.out_channels = unet.head.out_channels
+        heads = nn.Conv2d(unet.head.in_channels, self.out_channels + 1, 1).to(unet.head.weight.device)
+        with torch.no_grad():
+            heads.weight.copy_(torch.cat([unet.head.weight, unet.mask_head.weight]))
+            heads.bias.copy_(torch.cat([unet.head.bias, unet.mask_head.bias]))
+        self.heads = heads.requires_grad_(False)
+        self.register_buffer("mean", unet.mean.clone())
+        self.register_buffer("std", unet.std.clone())
+        self.eval()
+
+    def forward(self, images: torch.Tensor):
+        if images.ndim != 4 or images.shape[1] != 3 or images.shape[2] % 8 or images.shape[3] % 8:
+            raise ValueError(f"images: expected (B, 3, H, W) with H, W multiples of 8, got {tuple(images.shape)}")
+        x = (images - self.mean) / self.std
+        s2 = torch.relu(self.conv1(x))
+        s4 = self.layers[0](self.maxpool(s2))
+        s8 = self.layers[3](self.layers[2](self.layers[1](s4)))
+        y = self.up8(s8)
+        y = self.up4(torch.cat([upsample(y, s4.shape[-2:]), s4], 1))
+        y = self.up2(torch.cat([upsample(y, s2.shape[-2:]), s2], 1))
+        last = [upsample(y, images.shape[-2:]), images.to(y.dtype)]
+        if self.pad_channels:
+            last.append(y.new_zeros(y.shape[0], self.pad_channels, *images.shape[-2:]))
+        y = self.up1(torch.cat(last, 1))
+        both = self.heads(y).float()
+        features = both[:, : self.out_channels].permute(0, 2, 3, 1).contiguous()
+        mask_logits = both[:, self.out_channels].contiguous()
         return features, mask_logits
