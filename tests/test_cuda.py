@@ -84,6 +84,34 @@ def test_unet_graph_replays_the_eager_unet():
     assert model.features(a)[0].requires_grad  # training calls stay eager (autograd)
 
 
+def test_refine_frames_with_the_unet_graph_reads_windows_of_its_outputs():
+    """refine_frames with the U-Net graph crops the graph's outputs without copying whole frames: its crops equal
+    those of the eager U-Net, and a later call (the graph replayed on other frames) leaves them as they were."""
+    from repose_warp.models import RePOSE
+
+    from conftest import ellipsoid_mesh
+
+    model = RePOSE({"blob": ellipsoid_mesh(rings=6, segments=8)}, width=16, amp=True, iterations=2).cuda().eval()
+    model.unet.to(memory_format=torch.channels_last)
+    gen = torch.Generator().manual_seed(1)
+    frames, other = (torch.rand(2, 3, 64, 80, generator=gen).cuda() for _ in range(2))
+    K = G.pinhole_intrinsics(64, 80, 90.0).expand(2, 3, 3).cuda()
+    poses = torch.eye(4).repeat(3, 1, 1)
+    poses[:, 2, 3] = 0.5
+    poses[:, 0, 3] = torch.tensor([-0.05, 0.0, 0.05])
+    poses = poses.cuda()
+    with torch.no_grad():
+        eager = model.refine_frames(frames, [0, 1, 1], ["blob"] * 3, poses, K, crop=32)
+        model.unet_graph = True
+        graphed = model.refine_frames(frames, [0, 1, 1], ["blob"] * 3, poses, K, crop=32)
+        kept = graphed.feature_map.clone()
+        model.refine_frames(other, [0, 1, 1], ["blob"] * 3, poses, K, crop=32)
+    assert len(model._unet_graphs) == 1
+    for e, g in ((eager.feature_map, graphed.feature_map), (eager.mask_logits, graphed.mask_logits)):
+        assert e.shape == g.shape and (e - g).abs().max() < 2e-2 * (1 + e.abs().max())
+    assert torch.equal(graphed.feature_map, kept)
+
+
 @pytest.fixture
 def no_tf32():
     """True float32 convolutions and matrix products for the test (torch lets cuDNN use TF32 by default, whose

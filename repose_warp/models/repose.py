@@ -316,6 +316,13 @@ class RePOSE(nn.Module):
             return self._graphed_features(images)
         return self._unet(images)
 
+    def _frame_features(self, frames: torch.Tensor):
+        """:meth:`features` for :meth:`refine_frames`, which only reads windows of them into new tensors: a
+        graph's outputs are given as they are (no copies of whole frames), valid until the next replay."""
+        if (self.unet_graph and frames.is_cuda and not self.training and not torch.is_grad_enabled()):
+            return self._graphed_features(frames, fresh=False)
+        return self.features(frames)
+
     def _train_graphed_features(self, images: torch.Tensor):
         # make_graphed_callables patches the forward of the module it is given: give it a wrapper of the U-Net
         # (kept in a dict, not as a submodule, so that the state dict is unchanged), for the last image shape
@@ -353,7 +360,7 @@ class RePOSE(nn.Module):
             held = self._inference_unet = (unet, tensors, key, copy)
         return held[3]
 
-    def _graphed_features(self, images: torch.Tensor):
+    def _graphed_features(self, images: torch.Tensor, fresh: bool = True):
         # keyed by the shape and by the inference copy whose weights the graph reads (a new copy clears them)
         key = (tuple(images.shape), images.dtype, images.device, id(self._inference_copy()))
         entry = self._unet_graphs.get(key)
@@ -374,7 +381,7 @@ class RePOSE(nn.Module):
         graph, static, outputs = entry
         static.copy_(images)
         graph.replay()
-        return outputs[0].clone(), outputs[1].clone()
+        return (outputs[0].clone(), outputs[1].clone()) if fresh else outputs
 
     def vertex_features(self, names: list[str]) -> list[torch.Tensor]:
         """The textures (N_b, d) of ``names``. Without autograd (inference) each object's texture is kept until
@@ -481,7 +488,7 @@ class RePOSE(nn.Module):
             raise ValueError(f"K: expected ({F}, 3, 3) intrinsics of the frames, got {tuple(K.shape)}")
         from .. import geometry as G
 
-        fmap, mask_logits = self.features(frames)
+        fmap, mask_logits = self._frame_features(frames)  # only windows of them are read (new tensors)
         Kb = K[index].to(poses_init.dtype)
         offset = G.window_offsets(poses_init, Kb, crop, H, W)
         fmap_c, logits_c = (G.gather_windows(t, index, offset, crop) for t in (fmap, mask_logits))
