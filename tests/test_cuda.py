@@ -84,6 +84,19 @@ def test_unet_graph_replays_the_eager_unet():
     assert model.features(a)[0].requires_grad  # training calls stay eager (autograd)
 
 
+def test_unet_upsampling_keeps_the_autocast_dtype():
+    """Under CUDA autocast F.interpolate runs in float32; the U-Net's upsample keeps the bf16 activations' dtype
+    and gives the float32 interpolation to bf16 rounding."""
+    from repose_warp.models.unet import upsample
+
+    y = torch.rand(1, 8, 12, 16, generator=torch.Generator().manual_seed(2)).cuda().bfloat16()
+    with torch.autocast("cuda", dtype=torch.bfloat16):
+        plain = torch.nn.functional.interpolate(y, size=(24, 32), mode="bilinear", align_corners=False)
+        kept = upsample(y, (24, 32))
+    assert plain.dtype == torch.float32 and kept.dtype == torch.bfloat16
+    assert (kept.float() - plain).abs().max() <= 2 ** -7 * plain.abs().max()
+
+
 def test_refine_frames_with_the_unet_graph_reads_windows_of_its_outputs():
     """refine_frames with the U-Net graph crops the graph's outputs without copying whole frames: its crops equal
     those of the eager U-Net, and a later call (the graph replayed on other frames) leaves them as they were."""

@@ -278,6 +278,13 @@ def test_inference_unet_gives_the_eval_unet_outputs(width, decoder_width, channe
     assert want[0].abs().max() > 1e-2 and want[1].abs().max() > 1e-2  # not a trivially zero case
     with pytest.raises(ValueError, match="multiples of 8"):
         fused(torch.rand(1, 3, 41, 56))
+    # weights stored in bf16 for calls under bf16 autocast: the values autocast would have cast them to
+    stored = InferenceUNet(unet, torch.bfloat16)
+    assert stored.heads.weight.dtype == torch.bfloat16 and stored.mean.dtype == torch.float32
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        cast, kept = fused(images), stored(images)
+    for c, k in zip(cast, kept):
+        assert k.dtype == torch.float32 and torch.equal(c, k)
 
 
 def test_inference_unet_copy_follows_the_weights():

@@ -353,7 +353,8 @@ class RePOSE(nn.Module):
                                                                         + list(unet.buffers()))
         key = (tensors[0].data_ptr(), sum(t._version for t in tensors))
         if held is None or held[0] is not unet or held[2] != key:
-            copy = InferenceUNet(unet)
+            # with amp the calls run under bf16 autocast: weights stored in bf16 are not cast on every call
+            copy = InferenceUNet(unet, torch.bfloat16 if self.amp else None)
             if self.amp:
                 copy = copy.to(memory_format=torch.channels_last)
             self._unet_graphs.clear()

@@ -198,9 +198,12 @@ class InferenceUNet(nn.Module):
 
     It copies the weights when made: a later change of the U-Net's weights or statistics needs a new copy
     (:class:`~repose_warp.models.RePOSE` makes one when the weights' version counters change).
+    ``weights_dtype`` (e.g. ``torch.bfloat16``, for calls under autocast to that dtype): the convolutions'
+    weights and biases are stored in it, so that autocast does not cast them again on every call (the same
+    values: autocast would round them the same way); the input's normalisation stays float32.
     ``forward(images)``: as :meth:`UNet.forward`."""
 
-    def __init__(self, unet: UNet):
+    def __init__(self, unet: UNet, weights_dtype: torch.dtype | None = None):
         super().__init__()
         enc = unet.encoder
         self.conv1 = _fold_batch_norm(enc.conv1, enc.bn1)
@@ -223,6 +226,10 @@ class InferenceUNet(nn.Module):
         self.heads = heads.requires_grad_(False)
         self.register_buffer("mean", unet.mean.clone())
         self.register_buffer("std", unet.std.clone())
+        if weights_dtype is not None:
+            for m in self.modules():
+                if isinstance(m, nn.Conv2d):
+                    m.to(weights_dtype)
         self.eval()
 
     def forward(self, images: torch.Tensor):
