@@ -208,6 +208,39 @@ def test_a_reused_refiner_gives_the_same_gradients_every_call(problem):
             assert torch.allclose(got, want, rtol=1e-4, atol=scale * float(want.abs().max()))
 
 
+def test_renders_in_passes_give_the_same_gradients(problem, monkeypatch):
+    """The taped loop's renders go over rectangles larger than ``rasterize.PASS_PIXELS`` in passes (a dynamic loop
+    in the resolve pass, replayed by its adjoint): with a pass of 64 pixels, so that each object's rectangle takes
+    several, the gradients equal those of one pass."""
+    from repose_warp.kernels import rasterize
+
+    from conftest import TEST_DEVICE
+
+    dev = torch.device(TEST_DEVICE)
+    p = problem
+    options = rw.LMOptions(iterations=2, pyramid=(2, 1), pyramid_split="even", step_control=False)
+
+    def gradients():
+        refiner = rw.Refiner([p["mesh"]] * 2, SIZE, 3, options, device=dev, differentiable=True)
+        fmap, feats, poses = (t.detach().to(dev).clone().requires_grad_(True)
+                              for t in (p["target"].features, p["feats"], p["init"]))
+        r = refiner(fmap, feats, poses, K.to(dev))
+        (r.poses * p["weights"].to(dev)).sum().backward()
+        return refiner, [t.grad.detach().clone() for t in (fmap, feats, poses)]
+
+    _, one_pass = gradients()
+    monkeypatch.setattr(rasterize, "PASS_PIXELS", 64)
+    refiner, passes = gradients()
+    finest = refiner.levels[-1].initial_work
+    rects = finest.rects.t.cpu()
+    areas = (rects[:, 2] - rects[:, 0] + 1) * (rects[:, 3] - rects[:, 1] + 1)
+    assert finest.threads_per_object == 16 and (areas > 2 * 64).all(), areas
+    assert all(float(g.abs().max()) > 0 for g in one_pass)
+    scale = 1e-7 if dev.type == "cpu" else 1e-4
+    for got, want in zip(passes, one_pass):
+        assert torch.allclose(got, want, rtol=1e-4, atol=scale * float(want.abs().max()))
+
+
 def _tile_reads_in_branches(source: str) -> list[str]:
     """``kernel:line`` of each element read of a tile (a name bound to a ``wp.tile*`` call, or such a call
     itself) under an ``if`` or ``while`` in the Warp kernels of ``source``."""
