@@ -4,6 +4,6 @@ to the Warp refinement (:class:`repose_warp.Refiner`), whose autograd op carries
 from .damping import LearnedDamping
 from .repose import RePOSE, RePOSEOutput
 from .texture import TextureNet
-from .unet import ResNet18Encoder, UNet
+from .unet import InferenceUNet, ResNet18Encoder, UNet
 
-__all__ = ["ResNet18Encoder", "UNet", "TextureNet", "LearnedDamping", "RePOSE", "RePOSEOutput"]
+__all__ = ["ResNet18Encoder", "UNet", "InferenceUNet", "TextureNet", "LearnedDamping", "RePOSE", "RePOSEOutput"]
