@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import weakref
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import torch
@@ -529,7 +530,8 @@ class Refiner:
         self._result_floats = zeros(3 * T + 1, B)[0]
         self._result_counts = zeros(2 * T, B, dtype=torch.int64)[0]
         self._result_flags = zeros(2 * T + 1, B, dtype=torch.uint8)[0]
-        self._records_inputs = [wp_view(self.neq), wp_view(self.image_costs), wp_view(self.damping_rows),
+        self._records_inputs = [wp_view(self.input_errors), wp_view(self.history, wp.mat44),
+                                wp_view(self.neq), wp_view(self.image_costs), wp_view(self.damping_rows),
                                 wp_view(self._result_rows), wp_view(self._damping_used), wp_view(self.status),
                                 wp_view(self.accepted), wp_view(self.gained)]
         self._records_outputs = [wp_view(self.converged), wp_view(self._result_floats), wp_view(self._result_counts),
@@ -760,30 +762,24 @@ class Refiner:
         kernel. The launches and their arguments are the same, so are the results."""
         dev = wp_device(self.batch.device)
         B, finest = self.batch.batch, self.levels[-1]
-        if device_checks and side is None:
-            self._check_inputs_on_device()
-        if side is None:
+        # on the setup stream after the inputs' copies: the memsets too, since the first reduction, which waits for
+        # level_ready[0], is the first write into the accumulated rows
+        with nullcontext() if side is None else wp.ScopedStream(side.setup, sync_enter=True):
             self._accumulated.zero_()
             self._accumulated_costs.zero_()
-            for lv in self.levels[:-1]:
-                lv.pool_from(finest, use_mask)
-        else:
-            main = wp.get_stream(dev)
-            with wp.ScopedStream(side.setup, sync_enter=True):  # after the inputs' copies
-                # the memsets too: the first reduction, which waits for level_ready[0], is the first write
-                self._accumulated.zero_()
-                self._accumulated_costs.zero_()
-                for lv in self.levels:
-                    if lv is not finest:
-                        lv.pool_from(finest, use_mask)
+            for lv in self.levels:
+                if lv is not finest:
+                    lv.pool_from(finest, use_mask)
+                if side is not None:  # without side streams each level adds its baseline itself (_Level.launch)
                     lv.add_image_baseline(lv.accumulated_costs, use_mask)
                     side.setup.record_event(side.level_ready[lv.index])
-                if device_checks:
-                    self._check_inputs_on_device()
+            if device_checks:
+                self._check_inputs_on_device()
         for lv in self.levels:
             lv.launch(use_mask, side)
         if side is not None:
-            main.wait_stream(side.setup)  # the join: the checks' flags (and every fork) before the last kernels
+            # the join: the checks' flags (and every fork) before the last kernel
+            wp.get_stream(dev).wait_stream(side.setup)
         last, before = finest.iterations_buffers[-1], finest.iterations_buffers[-2:][0]
         opt = self.options
         # one launch: the convergence flags, the initial pose given back to the objects the checks flagged, the
@@ -791,8 +787,8 @@ class Refiner:
         wp.launch(records.finish_loop, dim=B, device=dev, record_tape=False,
                   inputs=[last.steps, last.status, last.accepted, before.accepted, int(finest.iterations > 1),
                           last.cost_in, last.cost_out, last.pose_in, float(opt.converge_rotation),
-                          float(opt.converge_translation), float(opt.converge_cost), int(device_checks),
-                          wp_view(self.input_errors), wp_view(self.history, wp.mat44)] + self._records_inputs,
+                          float(opt.converge_translation), float(opt.converge_cost), int(device_checks)]
+                  + self._records_inputs,
                   outputs=self._records_outputs)
 
     def run(self, use_mask: bool = False, device_checks: bool = False):
