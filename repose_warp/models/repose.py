@@ -310,18 +310,17 @@ class RePOSE(nn.Module):
         --unet-graph``), a training-mode call on CUDA under autograd runs the U-Net's forward and its backward as
         two CUDA graphs captured for that image shape (:func:`torch.cuda.make_graphed_callables`); the
         parameters' gradients are the eager ones to float rounding."""
+        return self._features(images, fresh=True)
+
+    def _features(self, images: torch.Tensor, fresh: bool):
+        """:meth:`features`; ``fresh=False`` (:meth:`refine_frames`, which only reads windows of them into new
+        tensors): a U-Net graph's outputs are given as they are (no copies of whole frames), valid until the next
+        replay."""
         if images.is_cuda and torch.is_grad_enabled() and self.training and self.unet_train_graph:
             return self._train_graphed_features(images)
         if (self.unet_graph and images.is_cuda and not self.training and not torch.is_grad_enabled()):
-            return self._graphed_features(images)
+            return self._graphed_features(images, fresh)
         return self._unet(images)
-
-    def _frame_features(self, frames: torch.Tensor):
-        """:meth:`features` for :meth:`refine_frames`, which only reads windows of them into new tensors: a
-        graph's outputs are given as they are (no copies of whole frames), valid until the next replay."""
-        if (self.unet_graph and frames.is_cuda and not self.training and not torch.is_grad_enabled()):
-            return self._graphed_features(frames, fresh=False)
-        return self.features(frames)
 
     def _train_graphed_features(self, images: torch.Tensor):
         # make_graphed_callables patches the forward of the module it is given: give it a wrapper of the U-Net
@@ -361,7 +360,7 @@ class RePOSE(nn.Module):
             held = self._inference_unet = (unet, tensors, key, copy)
         return held[3]
 
-    def _graphed_features(self, images: torch.Tensor, fresh: bool = True):
+    def _graphed_features(self, images: torch.Tensor, fresh: bool):
         # keyed by the shape and by the inference copy whose weights the graph reads (a new copy clears them)
         key = (tuple(images.shape), images.dtype, images.device, id(self._inference_copy()))
         entry = self._unet_graphs.get(key)
@@ -489,7 +488,7 @@ class RePOSE(nn.Module):
             raise ValueError(f"K: expected ({F}, 3, 3) intrinsics of the frames, got {tuple(K.shape)}")
         from .. import geometry as G
 
-        fmap, mask_logits = self._frame_features(frames)  # only windows of them are read (new tensors)
+        fmap, mask_logits = self._features(frames, fresh=False)  # only windows of them are read (new tensors)
         Kb = K[index].to(poses_init.dtype)
         offset = G.window_offsets(poses_init, Kb, crop, H, W)
         fmap_c, logits_c = (G.gather_windows(t, index, offset, crop) for t in (fmap, mask_logits))
