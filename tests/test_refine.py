@@ -169,7 +169,8 @@ def five_objects_on_a_frame(duck, ape, dev):
     gen = torch.Generator().manual_seed(11)
     gt = random_poses(5, gen, dist=(0.5, 0.7)).float()
     gt[:, 0, 3] += torch.tensor([0.0, 0.05, -0.05, 0.2, 0.0])  # the fourth object is cut by the frame's edge
-    target = rw.render(meshes, feats, gt, K, size)
+    # rendered on the test device: a CUDA machine may have no CPU compiler for Warp
+    target = rw.render(meshes, [f.float().to(dev) for f in feats], gt.to(dev), K.to(dev), size)
     init = G.perturb_poses(gt, 3.0, 0.01, generator=gen, exact=True)
     inputs = (target.features.to(dev), [f.float().to(dev) for f in feats], init.to(dev), K.expand(5, 3, 3).to(dev))
     return size, rw.MeshBatch(meshes, dev), inputs, gt, target
@@ -206,8 +207,9 @@ def test_pixel_rectangles_do_not_change_the_loop(duck, ape, monkeypatch, with_ma
     assert isinstance(whole_refiner.levels[-1].initial_work, WholeImage)
     whole = whole_refiner(*inputs, target_mask=mask)
     assert torch.equal(bounded.accepted, whole.accepted) and torch.equal(bounded.status, whole.status)
-    # sums in another order round differently, and six iterations amplify it (measured: up to 9e-6 in the poses)
-    assert torch.allclose(bounded.poses, whole.poses, atol=3e-5)
+    # sums in another order round differently, and six iterations amplify it (measured on the CPU: up to 9e-6 in the
+    # poses; CUDA's float32 atomics add in no fixed order even between two runs of one loop)
+    assert torch.allclose(bounded.poses, whole.poses, atol=3e-5 if dev.type == "cpu" else 1e-4)
     # near convergence the cost is about quadratic in the pose error, so poses that differ by that rounding
     # (~1e-5 of an error of ~1e-3) change it by up to ~1e-2 relative (measured: 3e-3)
     assert torch.allclose(bounded.costs, whole.costs, rtol=1e-2, atol=1e-9)
@@ -245,7 +247,7 @@ def test_passes_over_large_rectangles_do_not_change_the_loop(duck, ape, monkeypa
     assert (areas > 2 * 256 * 2).sum() >= 3, areas  # several passes of the reduction's one block
     assert torch.equal(single.accepted, split.accepted) and torch.equal(single.status, split.status)
     assert torch.equal(single.pixels, split.pixels)
-    assert torch.allclose(single.poses, split.poses, atol=3e-5)
+    assert torch.allclose(single.poses, split.poses, atol=3e-5 if dev.type == "cpu" else 1e-4)
     assert torch.allclose(single.costs, split.costs, rtol=1e-2, atol=1e-9)
     error = G.rotation_error_deg(split.poses.cpu()[:, :3, :3], gt[:, :3, :3])
     assert (error[[0, 1, 2, 4]] < 1.0).all(), error

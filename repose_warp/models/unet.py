@@ -105,10 +105,16 @@ def load_encoder_weights(encoder: ResNet18Encoder, source) -> list:
 
 
 def upsample(y: torch.Tensor, size) -> torch.Tensor:
-    """Bilinear upsampling of ``y`` (B, C, h, w) to ``size`` (H, W), in ``y``'s own dtype: autocast would run it
-    in float32 (and so the concatenation after it and a cast back before the next convolution), although the
-    convolution reads its input in the autocast dtype either way; the interpolation itself accumulates in
-    float32 for bf16 / fp16 inputs."""
+    """Bilinear upsampling of ``y`` (B, C, h, w) to ``size`` (H, W).
+
+    Without gradients it runs in ``y``'s own dtype: autocast would run it in float32 (and so the concatenation
+    after it and a cast back before the next convolution), although the convolution reads its input in the
+    autocast dtype either way; the interpolation itself accumulates in float32 for bf16 / fp16 inputs, so the
+    values are the float32 ones rounded once. Where ``y`` needs a gradient it stays in autocast's float32: the
+    backward of a bf16 interpolation adds its contributions with bf16 atomics, which loses precision (measured on
+    an H100: the train-mode graph's and the eager U-Net's encoder gradients then differ by ~3% of their size)."""
+    if y.requires_grad and torch.is_grad_enabled():
+        return nn.functional.interpolate(y, size=size, mode="bilinear", align_corners=False)
     with torch.autocast(y.device.type, enabled=False):
         return nn.functional.interpolate(y, size=size, mode="bilinear", align_corners=False)
 
