@@ -480,21 +480,31 @@ class RePOSE(nn.Module):
             raise ValueError(f"frame_index: expected ({len(names)},) indices, one per name")
         if validate is True and index.numel() and (int(index.min()) < 0 or int(index.max()) >= F):
             raise ValueError(f"frame_index: indices must lie in [0, {F}), got {index.tolist()}")
-        bad_index = None
-        if validate is not True:  # no synchronisation: clamped for the gathers, flagged with "device"
-            bad_index = (index < 0) | (index >= F)
-            index = index.clamp(0, F - 1)
         if K.shape != (F, 3, 3):
             raise ValueError(f"K: expected ({F}, 3, 3) intrinsics of the frames, got {tuple(K.shape)}")
+        if mask not in MASK_MODES:
+            raise ValueError(f"mask: expected one of {MASK_MODES}, got {mask!r}")
         from .. import geometry as G
 
         fmap, mask_logits = self._features(frames, fresh=False)  # only windows of them are read (new tensors)
-        Kb = K[index].to(poses_init.dtype)
-        offset = G.window_offsets(poses_init, Kb, crop, H, W)
-        fmap_c, logits_c = (G.gather_windows(t, index, offset, crop) for t in (fmap, mask_logits))
-        mask_c = G.gather_windows(target_mask, index, offset, crop) if target_mask is not None else None
-        K_c = G.crop_intrinsics(Kb, offset.to(Kb.dtype))
-        out = self.refine_features(fmap_c, logits_c, names, poses_init, K_c, iterations, mask_c, mask, validate)
+        if (not torch.is_grad_enabled() and fmap.dtype == poses_init.dtype == K.dtype == torch.float32
+                and mask_logits.dtype == torch.float32 and (target_mask is None or target_mask.dtype == torch.bool)):
+            # inference: the windows, their intrinsics and the LM's target in two launches (no autograd needed)
+            from ..windows import frame_windows
+
+            win = frame_windows(fmap, mask_logits, index, poses_init, K, crop, target_mask, mask, OBJECT_LEVEL)
+            index, bad_index, offset, K_c = win.index, win.bad_index, win.offset, win.K
+            out = self._refine_target(win.features, win.mask_logits, win.target, win.lm_mask, names, poses_init,
+                                      K_c, iterations, validate)
+        else:
+            bad_index = (index < 0) | (index >= F)  # clamped for the gathers, flagged with "device"
+            index = index.clamp(0, F - 1)
+            Kb = K[index].to(poses_init.dtype)
+            offset = G.window_offsets(poses_init, Kb, crop, H, W)
+            fmap_c, logits_c = (G.gather_windows(t, index, offset, crop) for t in (fmap, mask_logits))
+            mask_c = G.gather_windows(target_mask, index, offset, crop) if target_mask is not None else None
+            K_c = G.crop_intrinsics(Kb, offset.to(Kb.dtype))
+            out = self.refine_features(fmap_c, logits_c, names, poses_init, K_c, iterations, mask_c, mask, validate)
         if self._depth_head_runs(out):
             crops = G.gather_windows(frames.permute(0, 2, 3, 1), index, offset, crop).permute(0, 3, 1, 2)
             out = self._apply_depth_head(out, crops, names, K_c)
@@ -546,6 +556,10 @@ class RePOSE(nn.Module):
             raise ValueError(f"mask_logits: expected {tuple(fmap.shape[:3])}, got {tuple(mask_logits.shape)}")
         self._check_names(names)
         target, lm_mask = self.lm_target(fmap, mask_logits, target_mask, mask)
+        return self._refine_target(fmap, mask_logits, target, lm_mask, names, poses_init, K, iterations, validate)
+
+    def _refine_target(self, fmap, mask_logits, target, lm_mask, names, poses_init, K, iterations, validate):
+        """:meth:`refine_features` from the LM's ``target`` and ``lm_mask`` (:meth:`lm_target`)."""
         feats = self.vertex_features(names)
         lm_feats = self.lm_textures(names, feats)
         damping = self.damping(fmap.shape[0])
