@@ -5,7 +5,7 @@
 operators did (each one a host-side dispatch while the GPU waits):
 
 * ``place_windows`` (one thread per object): the object's frame (clamped into ``[0, F)``, flagged when it was
-  not), the window's top-left pixel ``(x0, y0)`` centred on the projection of the object's origin and kept
+  not, as a bool and as the given error bit for the refiner's ``input_flags``), the window's top-left pixel ``(x0, y0)`` centred on the projection of the object's origin and kept
   inside the frame, and the window's intrinsics (the frame's with the principal point shifted by ``(x0, y0)``).
   The corner is ``rint(centre - window / 2)`` (round half to even, as ``torch.round``), a NaN centre counts as 0
   and an infinite one as the nearest limit (``torch.nan_to_num``), then clamped to ``[0, size - window]``.
@@ -43,15 +43,19 @@ def place_windows(
     window: int,
     height: int,
     width: int,
+    bad_index_flag: int,
     index_out: wp.array(dtype=wp.int64),
     bad_index_out: wp.array(dtype=wp.bool),
+    flags_out: wp.array(dtype=wp.int32),
     offset_out: wp.array2d(dtype=wp.int64),
     window_K_out: wp.array(dtype=wp.mat33),
 ):
     b = wp.tid()
     frames = wp.int64(frame_K.shape[0])
     f = frame_index[b]
-    bad_index_out[b] = f < wp.int64(0) or f >= frames
+    bad = f < wp.int64(0) or f >= frames
+    bad_index_out[b] = bad
+    flags_out[b] = wp.where(bad, bad_index_flag, 0)
     f = wp.clamp(f, wp.int64(0), frames - wp.int64(1))
     index_out[b] = f
     K = frame_K[wp.int32(f)]

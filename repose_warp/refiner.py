@@ -78,7 +78,8 @@ class RefineResult:
         input_errors: (B,) int32 bit mask of the value checks made on the device (``validate="device"``; None
             otherwise): 0 for a valid object, else ``BAD_POSE`` 1, ``BAD_INTRINSICS`` 2, ``BAD_DAMPING`` 4,
             ``BAD_FEATURE_MAP`` 8, ``BAD_TEXTURE`` 16 (:mod:`repose_warp.kernels.validate`; and
-            ``BAD_FRAME_INDEX`` 32 from :meth:`~repose_warp.models.RePOSE.refine_frames`) or'd together. A
+            ``BAD_FRAME_INDEX`` 32 from :meth:`~repose_warp.models.RePOSE.refine_frames`; any bits of the call's
+            ``input_flags``) or'd together. A
             flagged object keeps its initial pose (every row of ``history``) and is not converged; its other
             records are undefined. :meth:`check_inputs` raises for them.
     """
@@ -512,6 +513,9 @@ class Refiner:
         self.status, self.accepted, self.gained = (zeros(T, B, dtype=torch.int32)[0] for _ in range(3))
         self.converged = zeros(B, dtype=torch.int32)[0]
         self.input_errors = zeros(B, dtype=torch.int32)[0]  # validate="device": kernels.validate's flags
+        # validate="device": the caller's own flags (input_flags), the checks' starting value; zero unless given
+        self._caller_flags = zeros(B, dtype=torch.int32)[0]
+        self._caller_flags_set = False
         self._accumulated = wp_view(self.neq[: T + L])  # zeroed at the start of every loop
         self._accumulated_costs = wp_view(self.image_costs[: T + L])  # zeroed, then given the image baselines
         starts = self._level_starts = [sum(t for _, t in plan[:k]) for k in range(L)]
@@ -552,7 +556,7 @@ class Refiner:
 
     # ----------------------------------------------------------------------------------------------- calls
     def __call__(self, feature_map, vertex_features, poses_init, K, damping=None, target_mask=None,
-                 validate: bool | str = True) -> RefineResult:
+                 validate: bool | str = True, input_flags: torch.Tensor | None = None) -> RefineResult:
         """Refine (see the class docstring). The value checks (finite inputs, rigid poses, the intrinsics'
         form, damping >= 0; shapes, dtypes and devices are checked in every mode):
 
@@ -563,9 +567,23 @@ class Refiner:
         * ``validate="device"``: by kernels inside the loop (and its CUDA graph), no host synchronisation: an
           invalid object keeps its initial pose and is flagged in ``RefineResult.input_errors``;
           :meth:`RefineResult.check_inputs` raises for it. Not for calls under autograd.
-        * ``validate=False``: skipped, for inputs known to be valid (invalid ones give undefined results)."""
+        * ``validate=False``: skipped, for inputs known to be valid (invalid ones give undefined results).
+
+        ``input_flags`` (``validate="device"`` only): optional (B,) int32 flags of the caller's own checks, on the
+        refiner's device, ORed into ``RefineResult.input_errors`` (use bits above ``BAD_TEXTURE``, e.g.
+        ``BAD_FRAME_INDEX``); an object with a nonzero flag keeps its initial pose, as one the device checks
+        flag. One copy into the loop's buffer, no synchronisation."""
         if validate is not True and validate is not False and validate != "device":
             raise ValueError(f"validate: expected True, False or 'device', got {validate!r}")
+        if input_flags is not None:
+            if validate != "device":
+                raise ValueError("input_flags: only with validate='device'")
+            B = self.batch.batch
+            if (not isinstance(input_flags, torch.Tensor) or tuple(input_flags.shape) != (B,)
+                    or input_flags.dtype != torch.int32 or input_flags.device != self.batch.device):
+                got = (f"{tuple(input_flags.shape)} {input_flags.dtype} on {input_flags.device}"
+                       if isinstance(input_flags, torch.Tensor) else type(input_flags).__name__)
+                raise ValueError(f"input_flags: expected a ({B},) int32 tensor on {self.batch.device}, got {got}")
         args = (feature_map, vertex_features, poses_init, K, damping, target_mask)
         # shapes, dtypes and devices; the textures are None where the buffer holds them already (the same tensors,
         # unchanged since), a float damping stays a float
@@ -582,6 +600,12 @@ class Refiner:
         else:
             with torch.no_grad():
                 self._copy_inputs(feature_map, target_mask, feats, damping, poses_init, K, listed)
+                if input_flags is not None:
+                    self._caller_flags.copy_(input_flags)
+                    self._caller_flags_set = True
+                elif self._caller_flags_set:
+                    self._caller_flags.zero_()
+                    self._caller_flags_set = False
             self.run(use_mask, device_checks=validate is not False)
             # the result's copies are queued behind the loop before the host waits for its flags, so that their
             # host time overlaps the loop's GPU time
@@ -739,7 +763,7 @@ class Refiner:
         dev = wp_device(self.batch.device)
         B, finest = self.batch.batch, self.levels[-1]
         errors = wp_view(self.input_errors)
-        errors.zero_()
+        wp.copy(errors, wp_view(self._caller_flags))  # the caller's flags (zero unless given), then the checks'
         wp.launch(validate.check_object_inputs, dim=B, device=dev, record_tape=False,
                   inputs=[self.levels[0].initial_pose, finest.intrinsics, wp_view(self.damping_rows[0]), errors])
         wp.launch(validate.check_finite_rows, dim=finest.target.t.shape[0], device=dev, record_tape=False,

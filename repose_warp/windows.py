@@ -17,6 +17,7 @@ import torch
 
 from ._warp import on_stream, warp_session, wp_device
 from .kernels import windows as K_windows
+from .kernels.validate import BAD_FRAME_INDEX
 
 _MODES = {"none": 0, "soft": 1, "hard": 2}
 
@@ -25,6 +26,7 @@ class FrameWindows(NamedTuple):
     """The windows of :func:`frame_windows`, B objects, ``S`` x ``S`` pixels each, on the frames' device.
 
     ``index`` (B,) int64: each object's frame, clamped into ``[0, F)``; ``bad_index`` (B,) bool: where it was not;
+    ``flags`` (B,) int32: ``BAD_FRAME_INDEX`` there, else 0 (a :class:`~repose_warp.Refiner`'s ``input_flags``);
     ``offset`` (B, 2) int64: the windows' top-left pixels ``(x0, y0)`` in their frames; ``K`` (B, 3, 3) float32:
     the windows' intrinsics; ``features`` (B, S, S, d) and ``mask_logits`` (B, S, S) float32: the windows of the
     frames' features and logits; ``target`` (B, S, S, d) float32: the LM's target; ``lm_mask`` (B, S, S) bool in
@@ -32,6 +34,7 @@ class FrameWindows(NamedTuple):
 
     index: torch.Tensor
     bad_index: torch.Tensor
+    flags: torch.Tensor
     offset: torch.Tensor
     K: torch.Tensor
     features: torch.Tensor
@@ -82,6 +85,7 @@ def frame_windows(features: torch.Tensor, mask_logits: torch.Tensor, frame_index
     B = frame_index.shape[0]
     index = torch.empty(B, dtype=torch.int64, device=device)
     bad_index = torch.empty(B, dtype=torch.bool, device=device)
+    flags = torch.empty(B, dtype=torch.int32, device=device)
     offset = torch.empty(B, 2, dtype=torch.int64, device=device)
     window_K = torch.empty(B, 3, 3, dtype=torch.float32, device=device)
     out_features = torch.empty(B, window, window, d, dtype=torch.float32, device=device)
@@ -89,7 +93,7 @@ def frame_windows(features: torch.Tensor, mask_logits: torch.Tensor, frame_index
     target = torch.empty_like(out_features)
     lm_mask = torch.empty(B, window, window, dtype=torch.bool, device=device) if mask == "hard" else None
     if B == 0:
-        return FrameWindows(index, bad_index, offset, window_K, out_features, out_logits, target, lm_mask)
+        return FrameWindows(index, bad_index, flags, offset, window_K, out_features, out_logits, target, lm_mask)
     import warp as wp
 
     def view(t, dtype=None):
@@ -98,11 +102,11 @@ def frame_windows(features: torch.Tensor, mask_logits: torch.Tensor, frame_index
     with warp_session(), on_stream(device):
         wp.launch(K_windows.place_windows, dim=B, device=wp_device(device),
                   inputs=[view(frame_index.contiguous()), view(poses.contiguous(), wp.mat44),
-                          view(K.contiguous(), wp.mat33), int(window), H, W],
-                  outputs=[view(index), view(bad_index), view(offset), view(window_K, wp.mat33)])
+                          view(K.contiguous(), wp.mat33), int(window), H, W, int(BAD_FRAME_INDEX)],
+                  outputs=[view(index), view(bad_index), view(flags), view(offset), view(window_K, wp.mat33)])
         wp.launch(K_windows.gather_windows, dim=(B, window, window), device=wp_device(device),
                   inputs=[view(features), view(mask_logits), view(target_mask), int(target_mask is not None),
                           view(index), view(offset), _MODES[mask], float(level)],
                   outputs=[view(out_features), view(out_logits), view(target), view(lm_mask)])
-    return FrameWindows(index, bad_index, offset, window_K, out_features, out_logits, target, lm_mask)
+    return FrameWindows(index, bad_index, flags, offset, window_K, out_features, out_logits, target, lm_mask)
 

@@ -163,6 +163,34 @@ def test_device_validation_flags_the_bad_object_and_refines_the_others(case):
     assert torch.equal(through_refine.poses, checked.poses) and through_refine.input_errors.tolist() == [0] * 4
 
 
+def test_caller_flags_keep_their_objects_initial_poses(case):
+    """input_flags (validate="device"): a caller's nonzero flag is ORed into input_errors and keeps its object at
+    its initial pose while the others refine as without it; with a device check's own flag on the same object
+    both bits show; the next call without flags has none (the buffer is cleared); wrong flags are refused."""
+    from repose_warp.kernels import validate as V
+
+    refiner, feats, poses, fmap, Ks = _device_check_case(case)
+    plain = refiner(fmap, feats, poses, Ks, validate="device")
+    flags = torch.tensor([0, 64, 0, V.BAD_FRAME_INDEX], dtype=torch.int32, device=poses.device)
+    flagged = refiner(fmap, feats, poses, Ks, validate="device", input_flags=flags)
+    assert flagged.input_errors.tolist() == [0, 64, 0, V.BAD_FRAME_INDEX]
+    assert torch.equal(flagged.poses[[0, 2]], plain.poses[[0, 2]])
+    assert torch.equal(flagged.history[:, 1], poses[1].expand_as(flagged.history[:, 1]))
+    assert torch.equal(flagged.poses[3], poses[3]) and not flagged.converged[[1, 3]].any()
+    assert not torch.equal(plain.poses[1], poses[1]), "the unflagged call should move object 1"
+    bad = poses.clone()
+    bad[1, 1, 3] = float("nan")
+    both = refiner(fmap, feats, bad, Ks, validate="device", input_flags=flags)
+    assert both.input_errors.tolist() == [0, 64 | int(V.BAD_POSE), 0, V.BAD_FRAME_INDEX]
+    again = refiner(fmap, feats, poses, Ks, validate="device")
+    assert again.input_errors.tolist() == [0, 0, 0, 0] and torch.equal(again.poses, plain.poses)
+    for wrong in (flags.long(), flags[:3], flags.tolist()):
+        with pytest.raises(ValueError, match="input_flags"):
+            refiner(fmap, feats, poses, Ks, validate="device", input_flags=wrong)
+    with pytest.raises(ValueError, match="input_flags"):
+        refiner(fmap, feats, poses, Ks, validate=True, input_flags=flags)
+
+
 def test_device_validation_accepts_what_the_host_checks_accept(case):
     """Either side of the tolerances (a rotation scaled by 1 + 2e-4 or 1 + 5e-3, a bottom row off by 1e-7 or
     1e-5), the device checks decide as the host checks do."""

@@ -312,6 +312,31 @@ def test_inference_unet_copy_follows_the_weights():
     assert loaded is not stepped and agrees(loaded)
 
 
+def test_inference_damping_follows_its_weight():
+    """Without autograd the model's damping is one tensor from call to call, computed again after an optimiser
+    step, a load or an in-place change of the tensor given out; with autograd it is computed on every call."""
+    model = RePOSE({"blob": ellipsoid_mesh(rings=6, segments=8)}, width=8)
+    with torch.no_grad():
+        first = model._damping(3)
+        assert model._damping(3) is first and torch.equal(first, model.damping(3))
+        assert model._damping(2).shape == (2,)
+    opt = torch.optim.SGD(model.damping.parameters(), lr=0.5)
+    model.damping(1).sum().backward()
+    opt.step()
+    with torch.no_grad():
+        stepped = model._damping(3)
+        assert torch.equal(stepped, model.damping(3)) and not torch.equal(stepped, first)
+    model.load_state_dict(RePOSE({"blob": ellipsoid_mesh(rings=6, segments=8)}, width=8).state_dict())
+    with torch.no_grad():
+        loaded = model._damping(3)
+        assert torch.equal(loaded, first)
+        base = loaded._base if loaded._base is not None else loaded
+        base.mul_(2.0)  # the tensor given out, changed in place: not handed out again
+        assert torch.equal(model._damping(3), first)
+    grad = model._damping(3)
+    assert grad.requires_grad and grad is not model._damping(3)
+
+
 def test_lm_target_follows_the_mask_mode():
     g = torch.Generator().manual_seed(0)
     fmap, logits = torch.randn(2, 5, 6, 3, generator=g), torch.randn(2, 5, 6, generator=g)

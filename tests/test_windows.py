@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from repose_warp import geometry as G
+from repose_warp.kernels.validate import BAD_FRAME_INDEX
 from repose_warp.models.repose import OBJECT_LEVEL, RePOSE
 from repose_warp.windows import frame_windows
 
@@ -44,6 +45,7 @@ def reference(features, logits, target_mask, index, poses, K, window, mask):
 def assert_windows_equal(out, ref):
     index, bad, offset, K, fw, lw, target, lm_mask = ref
     assert torch.equal(out.index, index) and torch.equal(out.bad_index, bad)
+    assert out.flags.dtype == torch.int32 and torch.equal(out.flags != 0, bad)
     assert torch.equal(out.offset, offset), (out.offset, offset)
     assert torch.equal(out.K, K)
     assert torch.equal(out.features, fw) and torch.equal(out.mask_logits, lw)
@@ -85,6 +87,7 @@ def test_frame_windows_at_the_edges():
     out = frame_windows(features, logits, index, poses, K, 24, target_mask, "soft", OBJECT_LEVEL)
     assert_windows_equal(out, reference(features, logits, target_mask, index, poses, K, 24, "soft"))
     assert out.bad_index.tolist() == [False, False, False, True, True, True, False, False, False, True]
+    assert torch.equal(out.flags, out.bad_index.to(torch.int32) * BAD_FRAME_INDEX)
     assert (out.offset[:, 0] >= 0).all() and (out.offset[:, 0] <= W - 24).all()
     assert (out.offset[:, 1] >= 0).all() and (out.offset[:, 1] <= H - 24).all()
     assert out.offset[1, 0] == W - 24 and out.offset[2, 0] == 0 and out.offset[3, 1] == H - 24

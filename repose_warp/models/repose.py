@@ -179,6 +179,7 @@ class RePOSE(nn.Module):
         self.lm_graph = False  # the refiners' graph_tape: differentiable LM calls replayed as CUDA graphs (CUDA)
         self._unet_train_graphs = {}  # (shape, dtype, device, weights) -> graphed U-Net (make_graphed_callables)
         self._texture_cache = {}  # name -> (weights' versions, texture), for inference (see vertex_features)
+        self._damping_cache = None  # (key, damping, its version), for inference (see _damping)
         self._unet_graphs = {}  # (shape, dtype, device, weights) -> (graph, input buffer, outputs)
         self._inference_unet = None  # (U-Net, its tensors, their versions' key, InferenceUNet): see _unet
         # the crops the model was trained on (side in pixels, scale of the LineMOD camera): set from the training
@@ -404,6 +405,19 @@ class RePOSE(nn.Module):
             hit = self._texture_cache[name] = (key, texture, texture + OBJECT_LEVEL)
         return hit[1], hit[2]
 
+    def _damping(self, batch: int) -> torch.Tensor:
+        """``self.damping(batch)``; without autograd the same tensor from call to call while the damping's weight
+        (its storage and version) and the tensor itself (its version) stay unchanged."""
+        if torch.is_grad_enabled():
+            return self.damping(batch)
+        raw = self.damping.raw
+        key = (raw.data_ptr(), raw._version, raw.device, batch)
+        hit = self._damping_cache
+        if hit is None or hit[0] != key or hit[1]._version != hit[2]:
+            damping = self.damping(batch)
+            hit = self._damping_cache = (key, damping, damping._version)
+        return hit[1]
+
     def lm_textures(self, names: list[str], feats: list[torch.Tensor]) -> list[torch.Tensor]:
         """The textures of the LM (``feats + OBJECT_LEVEL``, see the class docstring) for ``names`` and their
         textures ``feats`` (:meth:`vertex_features`); without autograd the cached tensors of
@@ -494,9 +508,12 @@ class RePOSE(nn.Module):
 
             win = frame_windows(fmap, mask_logits, index, poses_init, K, crop, target_mask, mask, OBJECT_LEVEL)
             index, bad_index, offset, K_c = win.index, win.bad_index, win.offset, win.K
+            # "device": the refiner flags the objects of no frame itself (they keep their initial pose in the loop)
+            flags = win.flags if validate == "device" else None
             out = self._refine_target(win.features, win.mask_logits, win.target, win.lm_mask, names, poses_init,
-                                      K_c, iterations, validate)
+                                      K_c, iterations, validate, flags)
         else:
+            flags = None
             bad_index = (index < 0) | (index >= F)  # clamped for the gathers, flagged with "device"
             index = index.clamp(0, F - 1)
             Kb = K[index].to(poses_init.dtype)
@@ -509,13 +526,15 @@ class RePOSE(nn.Module):
             crops = G.gather_windows(frames.permute(0, 2, 3, 1), index, offset, crop).permute(0, 3, 1, 2)
             out = self._apply_depth_head(out, crops, names, K_c)
         if validate == "device" and out.refine is not None:  # an object of no frame keeps its initial pose
-            out.refine.input_errors |= bad_index.to(torch.int32) * BAD_FRAME_INDEX
-            keep = bad_index[:, None, None]
-            out.poses = torch.where(keep, poses_init, out.poses)
+            if flags is None:  # the refiner did not flag them: flag them and give them their initial poses here
+                out.refine.input_errors |= bad_index.to(torch.int32) * BAD_FRAME_INDEX
+                out.lm_poses = torch.where(bad_index[:, None, None], poses_init, out.lm_poses)
+            if flags is None or self._gains_active() or out.depth_percent is not None:
+                # step gains and the depth head move a pose even when the loop kept it
+                out.poses = torch.where(bad_index[:, None, None], poses_init, out.poses)
             if out.depth_percent is not None:
                 out.depth_percent = torch.where(bad_index, torch.zeros_like(out.depth_percent), out.depth_percent)
                 out.depth_applied = out.depth_applied & ~bad_index
-            out.lm_poses = torch.where(keep, poses_init, out.lm_poses)
         out.crop_K, out.crop_offsets = K_c, offset
         return out
 
@@ -558,18 +577,20 @@ class RePOSE(nn.Module):
         target, lm_mask = self.lm_target(fmap, mask_logits, target_mask, mask)
         return self._refine_target(fmap, mask_logits, target, lm_mask, names, poses_init, K, iterations, validate)
 
-    def _refine_target(self, fmap, mask_logits, target, lm_mask, names, poses_init, K, iterations, validate):
-        """:meth:`refine_features` from the LM's ``target`` and ``lm_mask`` (:meth:`lm_target`)."""
+    def _refine_target(self, fmap, mask_logits, target, lm_mask, names, poses_init, K, iterations, validate,
+                       input_flags=None):
+        """:meth:`refine_features` from the LM's ``target`` and ``lm_mask`` (:meth:`lm_target`); ``input_flags``:
+        the refiner's (``validate="device"``)."""
         feats = self.vertex_features(names)
         lm_feats = self.lm_textures(names, feats)
-        damping = self.damping(fmap.shape[0])
+        damping = self._damping(fmap.shape[0])
         iterations = self.iterations if iterations is None else int(iterations)
         if iterations == 0:  # the initial poses, for accuracy-against-iterations tables
             return RePOSEOutput(poses_init, poses_init[None], fmap, mask_logits, lm_mask, feats, damping, None,
                                 lm_poses=poses_init)
         refiner = self.refiner(names, fmap.shape[1:3], iterations, fmap.device)
         res = refiner(target.contiguous(), lm_feats, poses_init, K, damping=damping, target_mask=lm_mask,
-                      validate=validate)
+                      validate=validate, input_flags=input_flags)
         poses = res.poses
         if self._gains_active():
             key = (tuple(names), self.step_gain.device)
