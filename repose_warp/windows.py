@@ -14,6 +14,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+import warp as wp
 
 from ._warp import on_stream, warp_session, wp_device
 from .kernels import windows as K_windows
@@ -71,9 +72,11 @@ def frame_windows(features: torch.Tensor, mask_logits: torch.Tensor, frame_index
         raise ValueError(f"features: expected (F, H, W, d) float32, got {tuple(features.shape)} {features.dtype}")
     F, H, W, d = features.shape
     device = features.device
-    checks = [("mask_logits", mask_logits, (F, H, W), torch.float32), ("K", K, (F, 3, 3), torch.float32),
-              ("poses", poses, (frame_index.shape[0], 4, 4), torch.float32),
-              ("frame_index", frame_index, (frame_index.shape[0],), torch.int64)]
+    if frame_index.ndim != 1:
+        raise ValueError(f"frame_index: expected (B,) int64, got shape {tuple(frame_index.shape)}")
+    B = frame_index.shape[0]
+    checks = [("frame_index", frame_index, (B,), torch.int64), ("mask_logits", mask_logits, (F, H, W), torch.float32),
+              ("K", K, (F, 3, 3), torch.float32), ("poses", poses, (B, 4, 4), torch.float32)]
     if target_mask is not None:
         checks.append(("target_mask", target_mask, (F, H, W), torch.bool))
     for name, t, shape, dtype in checks:
@@ -82,7 +85,6 @@ def frame_windows(features: torch.Tensor, mask_logits: torch.Tensor, frame_index
                              f"{t.device}")
     if not 1 <= window <= min(H, W):
         raise ValueError(f"window: expected 1..{min(H, W)} pixels, got {window}")
-    B = frame_index.shape[0]
     index = torch.empty(B, dtype=torch.int64, device=device)
     bad_index = torch.empty(B, dtype=torch.bool, device=device)
     flags = torch.empty(B, dtype=torch.int32, device=device)
@@ -94,7 +96,6 @@ def frame_windows(features: torch.Tensor, mask_logits: torch.Tensor, frame_index
     lm_mask = torch.empty(B, window, window, dtype=torch.bool, device=device) if mask == "hard" else None
     if B == 0:
         return FrameWindows(index, bad_index, flags, offset, window_K, out_features, out_logits, target, lm_mask)
-    import warp as wp
 
     def view(t, dtype=None):
         return None if t is None else wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
