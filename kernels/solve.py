@@ -182,8 +182,9 @@ def lengthen_translation(tau: wp.vec3, position: wp.vec3, gain: float, gain_dept
     return along * gain_depth + (tau - along) * gain
 
 
-@wp.kernel
-def solve_step(
+@wp.func
+def solve_object(
+    b: int,
     normal_eqs: wp.array(dtype=neq_vector),
     damping: wp.array(dtype=float),
     min_pixels: float,
@@ -200,12 +201,11 @@ def solve_step(
     status: wp.array(dtype=wp.int32),
     gained: wp.array(dtype=wp.int32),
 ):
-    """One damped Gauss-Newton step per object into ``candidates`` (the current pose where no step is taken);
-    see the module docstring. ``gained[b]`` = the step was lengthened (``gain`` on the rotation and on the
+    """One damped Gauss-Newton step of object ``b`` into ``candidates`` (the current pose where no step is
+    taken); see the module docstring. ``gained[b]`` = the step was lengthened (``gain`` on the rotation and on the
     translation across the line of sight, ``gain_depth`` along it; not both 1): as long as every
     earlier step of the level was (``gained_before``, ones at the level's first iteration) and was accepted
     (``accepted_before``). Every output is written exactly once (Warp's adjoints of array writes need it)."""
-    b = wp.tid()
     T = poses_in[b]
     xi, code = damped_step(normal_eqs[b], wp.max(damping[b], 0.0), min_pixels, min_rcond)
     lengthen = int(0)
@@ -236,6 +236,29 @@ def solve_step(
     status[b] = code
 
 
+@wp.kernel
+def solve_step(
+    normal_eqs: wp.array(dtype=neq_vector),
+    damping: wp.array(dtype=float),
+    min_pixels: float,
+    min_rcond: float,
+    max_rotation: float,
+    max_translation: float,
+    gain: float,
+    gain_depth: float,
+    gained_before: wp.array(dtype=wp.int32),
+    accepted_before: wp.array(dtype=wp.int32),
+    poses_in: wp.array(dtype=wp.mat44),
+    candidates: wp.array(dtype=wp.mat44),
+    steps: wp.array(dtype=wp.spatial_vector),
+    status: wp.array(dtype=wp.int32),
+    gained: wp.array(dtype=wp.int32),
+):
+    """:func:`solve_object` for every object (launch dim = B)."""
+    solve_object(wp.tid(), normal_eqs, damping, min_pixels, min_rcond, max_rotation, max_translation, gain,
+                 gain_depth, gained_before, accepted_before, poses_in, candidates, steps, status, gained)
+
+
 @wp.func
 def image_cost(costs: wp.array2d(dtype=wp.float64), b: int):
     """Mean robust cost over object ``b``'s whole image, float64, from its ``(sum, count)`` row (see
@@ -243,8 +266,9 @@ def image_cost(costs: wp.array2d(dtype=wp.float64), b: int):
     return costs[b, 0] / wp.max(costs[b, 1], wp.float64(1.0))
 
 
-@wp.kernel
-def accept_step(
+@wp.func
+def accept_object(
+    b: int,
     current: wp.array(dtype=neq_vector),
     candidate: wp.array(dtype=neq_vector),
     current_cost: wp.array2d(dtype=wp.float64),
@@ -264,7 +288,7 @@ def accept_step(
     damping_out: wp.array(dtype=float),
     accepted: wp.array(dtype=wp.int32),
 ):
-    """Keep or take each object's candidate (one thread per object), with its normal equations and image cost.
+    """Keep or take object ``b``'s candidate, with its normal equations and image cost.
 
     A step that was taken (``STEP_OK`` / ``STEP_CLIPPED``) is accepted when ``step_control == 0`` (plain
     Gauss-Newton, damping unchanged), or when the candidate has at least ``min_pixels`` selected pixels and a
@@ -273,7 +297,6 @@ def accept_step(
     ``[damping_min, damping_max]``). EMPTY / SINGULAR objects keep pose and damping. Gradients flow through
     the branch taken: an accepted step's candidate, or a rejected step's current pose; the damping's through its
     scaling."""
-    b = wp.tid()
     code = status[b]
     lam = damping_in[b]
     take = int(0)
@@ -300,6 +323,78 @@ def accept_step(
             cost_out[b, k] = current_cost[b, k]
     damping_out[b] = new_lam
     accepted[b] = take
+
+
+@wp.kernel
+def accept_step(
+    current: wp.array(dtype=neq_vector),
+    candidate: wp.array(dtype=neq_vector),
+    current_cost: wp.array2d(dtype=wp.float64),
+    candidate_cost: wp.array2d(dtype=wp.float64),
+    poses_in: wp.array(dtype=wp.mat44),
+    candidates: wp.array(dtype=wp.mat44),
+    damping_in: wp.array(dtype=float),
+    status: wp.array(dtype=wp.int32),
+    step_control: int,
+    min_pixels: float,
+    damping_factor: float,
+    damping_min: float,
+    damping_max: float,
+    poses_out: wp.array(dtype=wp.mat44),
+    current_out: wp.array(dtype=neq_vector),
+    cost_out: wp.array2d(dtype=wp.float64),
+    damping_out: wp.array(dtype=float),
+    accepted: wp.array(dtype=wp.int32),
+):
+    """:func:`accept_object` for every object (launch dim = B)."""
+    accept_object(wp.tid(), current, candidate, current_cost, candidate_cost, poses_in, candidates, damping_in,
+                  status, step_control, min_pixels, damping_factor, damping_min, damping_max, poses_out,
+                  current_out, cost_out, damping_out, accepted)
+
+
+@wp.kernel
+def accept_and_solve(
+    # accept_step of iteration k
+    current: wp.array(dtype=neq_vector),
+    candidate: wp.array(dtype=neq_vector),
+    current_cost: wp.array2d(dtype=wp.float64),
+    candidate_cost: wp.array2d(dtype=wp.float64),
+    poses_in: wp.array(dtype=wp.mat44),
+    candidates: wp.array(dtype=wp.mat44),
+    damping_in: wp.array(dtype=float),
+    status: wp.array(dtype=wp.int32),
+    step_control: int,
+    min_pixels: float,
+    damping_factor: float,
+    damping_min: float,
+    damping_max: float,
+    poses_out: wp.array(dtype=wp.mat44),
+    current_out: wp.array(dtype=neq_vector),
+    cost_out: wp.array2d(dtype=wp.float64),
+    damping_out: wp.array(dtype=float),
+    accepted: wp.array(dtype=wp.int32),
+    gained: wp.array(dtype=wp.int32),
+    # solve_step of iteration k + 1, from what the accept wrote (pose, normal equations, damping, flags)
+    min_rcond: float,
+    max_rotation: float,
+    max_translation: float,
+    gain: float,
+    gain_depth: float,
+    next_candidates: wp.array(dtype=wp.mat44),
+    next_steps: wp.array(dtype=wp.spatial_vector),
+    next_status: wp.array(dtype=wp.int32),
+    next_gained: wp.array(dtype=wp.int32),
+):
+    """:func:`accept_object` of one iteration, then :func:`solve_object` of the next on the same level, by the same
+    thread (launch dim = B): one launch instead of two between two renders, the same arithmetic. The solve reads
+    the accept's outputs (``poses_out``, ``current_out``, ``damping_out``, ``accepted``; ``gained``: iteration
+    k's flags). Not for Warp's tape: the refiner launches the two kernels under it."""
+    b = wp.tid()
+    accept_object(b, current, candidate, current_cost, candidate_cost, poses_in, candidates, damping_in, status,
+                  step_control, min_pixels, damping_factor, damping_min, damping_max, poses_out, current_out, cost_out,
+                  damping_out, accepted)
+    solve_object(b, current_out, damping_out, min_pixels, min_rcond, max_rotation, max_translation, gain, gain_depth,
+                 gained, accepted, poses_out, next_candidates, next_steps, next_status, next_gained)
 
 
 @wp.func

@@ -351,7 +351,7 @@ class _Level:
 
     def launch(self, use_mask: bool, side: "_SideStreams | None" = None):
         """Image baseline, initial reduction, then per iteration: solve, render and reduce the candidate, accept
-        or reject. With ``side`` the image baseline (and the pooling) were launched on its setup stream
+        or reject (without the tape, an accept and the next iteration's solve are one launch). With ``side`` the image baseline (and the pooling) were launched on its setup stream
         (:meth:`Refiner._launch_all`), which the initial reduction waits for, and each render's rectangles run
         on its rectangle stream."""
         r, opt = self.refiner, self.refiner.options
@@ -360,21 +360,30 @@ class _Level:
             self.add_image_baseline(self.accumulated_costs, use_mask)
         self._render_and_reduce(self.initial_work, self.initial_pose, self.initial_reduced, self.initial_cost,
                                 use_mask, side, None if side is None else side.level_ready[self.index])
-        silhouette = self.rule(use_mask).silhouette
-        for it in self.iterations_buffers:
-            # the finest level, and pixel rules without the silhouette, take the plain step (LMOptions.coarse_gain)
-            gained = self.factor > 1 and silhouette
-            gain, gain_depth = (float(opt.coarse_gain), float(opt.depth_gain)) if gained else (1.0, 1.0)
-            wp.launch(solve.solve_step, dim=B, device=dev,
-                      inputs=[it.current_in, it.damping_in, float(opt.min_pixels), float(opt.min_rcond),
-                              float(opt.max_rotation), float(opt.max_translation), gain, gain_depth, it.gained_before,
-                              it.accepted_before, it.pose_in, it.candidate, it.steps, it.status, it.gained])
+        # the finest level, and pixel rules without the silhouette, take the plain step (LMOptions.coarse_gain)
+        gained = self.factor > 1 and self.rule(use_mask).silhouette
+        gain, gain_depth = (float(opt.coarse_gain), float(opt.depth_gain)) if gained else (1.0, 1.0)
+        limits = [float(opt.min_rcond), float(opt.max_rotation), float(opt.max_translation), gain, gain_depth]
+        # without the tape one launch accepts an iteration's candidate and solves the next iteration's step (the
+        # same arithmetic, one kernel fewer between two renders); under it the two kernels, whose adjoints it records
+        fused = not r.differentiable
+        its = self.iterations_buffers
+        for k, it in enumerate(its):
+            if k == 0 or not fused:
+                wp.launch(solve.solve_step, dim=B, device=dev,
+                          inputs=[it.current_in, it.damping_in, float(opt.min_pixels), *limits[:3], gain, gain_depth,
+                                  it.gained_before, it.accepted_before, it.pose_in, it.candidate, it.steps, it.status,
+                                  it.gained])
             self._render_and_reduce(it.work, it.candidate, it.reduced, it.cost_reduced, use_mask, side)
-            wp.launch(solve.accept_step, dim=B, device=dev,
-                      inputs=[it.current_in, it.reduced, it.cost_in, it.cost_reduced, it.pose_in, it.candidate,
-                              it.damping_in, it.status, int(opt.step_control), float(opt.min_pixels),
-                              float(opt.damping_factor), DAMPING_MIN, DAMPING_MAX, it.pose_out, it.current_out,
-                              it.cost_out, it.damping_out, it.accepted])
+            accept = [it.current_in, it.reduced, it.cost_in, it.cost_reduced, it.pose_in, it.candidate, it.damping_in,
+                      it.status, int(opt.step_control), float(opt.min_pixels), float(opt.damping_factor), DAMPING_MIN,
+                      DAMPING_MAX, it.pose_out, it.current_out, it.cost_out, it.damping_out, it.accepted]
+            if fused and k + 1 < len(its):
+                nxt = its[k + 1]
+                wp.launch(solve.accept_and_solve, dim=B, device=dev,
+                          inputs=accept + [it.gained, *limits, nxt.candidate, nxt.steps, nxt.status, nxt.gained])
+            else:
+                wp.launch(solve.accept_step, dim=B, device=dev, inputs=accept)
 
 
 class _SideStreams:

@@ -80,6 +80,83 @@ def test_accept_kernel_keeps_or_takes_and_passes_gradients_to_the_branch_taken()
     assert np.allclose(damping.grad.numpy(), [0.1, 10.0, 10.0, 1.0])  # d(lambda')/d(lambda)
 
 
+def test_fused_accept_and_solve_equals_the_two_kernels():
+    """``accept_and_solve`` (the loop's launch between two renders without the tape) writes exactly what
+    ``accept_step`` followed by ``solve_step`` of the next iteration write, on objects that take, reject, are
+    empty or singular, with and without lengthened steps."""
+    dev = TEST_DEVICE
+    rng = np.random.default_rng(5)
+    B = 8
+    J = rng.normal(size=(B, 40, 6)) * np.array([1, 1, 1, 30, 30, 10])
+    r = rng.normal(size=(B, 40))
+
+    def neq(scale):
+        out = np.zeros((B, NE.NORMAL_EQ_SIZE), np.float32)
+        for b in range(B):
+            H, g = J[b].T @ J[b] * scale[b], J[b].T @ r[b] * scale[b]
+            iu = np.triu_indices(6)
+            out[b, : int(NE.HESSIAN_SIZE)] = H[iu]
+            out[b, int(NE.GRADIENT_OFFSET): int(NE.GRADIENT_OFFSET) + 6] = g * 1e-3
+            out[b, int(NE.COUNT_INDEX)] = out[b, int(NE.INFORMATIVE_INDEX)] = 400
+        return out
+
+    current, candidate = neq(np.ones(B)), neq(rng.uniform(0.5, 2.0, B))
+    candidate[2, int(NE.COUNT_INDEX)] = 3  # the candidate off screen: rejected
+    current[5, int(NE.INFORMATIVE_INDEX)] = 2  # kept, then singular
+    costs = rng.uniform(0.5, 1.5, (2, B))
+    image = [np.stack([c * 100, np.full(B, 100.0)], 1) for c in costs]
+    poses = np.tile(np.eye(4, dtype=np.float32), (B, 1, 1))
+    poses[:, 2, 3] = rng.uniform(0.4, 0.9, B)
+    cand = poses.copy()
+    cand[:, 0, 3] += 0.002
+    status = np.array([0, 3, 0, 0, 3, 2, 1, 0], np.int32)
+    gained = np.array([1, 1, 0, 1, 0, 1, 1, 1], np.int32)
+    damping = rng.uniform(1e-3, 1.0, B).astype(np.float32)
+
+    def arrays():
+        return dict(current=wp.array(current, dtype=NE.neq_vector, device=dev),
+                    candidate=wp.array(candidate, dtype=NE.neq_vector, device=dev),
+                    current_cost=wp.array(image[0], dtype=wp.float64, device=dev),
+                    candidate_cost=wp.array(image[1], dtype=wp.float64, device=dev),
+                    poses_in=wp.array(poses, dtype=wp.mat44, device=dev),
+                    candidates=wp.array(cand, dtype=wp.mat44, device=dev),
+                    damping_in=wp.array(damping, dtype=float, device=dev),
+                    status=wp.array(status, dtype=wp.int32, device=dev),
+                    gained=wp.array(gained, dtype=wp.int32, device=dev),
+                    poses_out=wp.zeros(B, dtype=wp.mat44, device=dev),
+                    current_out=wp.zeros(B, dtype=NE.neq_vector, device=dev),
+                    cost_out=wp.zeros((B, NE.IMAGE_COST_SIZE), dtype=wp.float64, device=dev),
+                    damping_out=wp.zeros(B, dtype=float, device=dev), accepted=wp.zeros(B, dtype=wp.int32, device=dev),
+                    next_candidates=wp.zeros(B, dtype=wp.mat44, device=dev),
+                    next_steps=wp.zeros(B, dtype=wp.spatial_vector, device=dev),
+                    next_status=wp.zeros(B, dtype=wp.int32, device=dev),
+                    next_gained=wp.zeros(B, dtype=wp.int32, device=dev))
+
+    for gain in (1.0, 3.0):
+        limits = [1e-10, 0.2, 0.03, gain, min(gain, 2.0)]
+        two, one = arrays(), arrays()
+        accept = ["current", "candidate", "current_cost", "candidate_cost", "poses_in", "candidates", "damping_in",
+                  "status"]
+        settings = [1, 16.0, 10.0, 1e-6, 1e6]
+        outs = ["poses_out", "current_out", "cost_out", "damping_out", "accepted"]
+        wp.launch(solve.accept_step, dim=B, device=dev,
+                  inputs=[two[k] for k in accept] + settings + [two[k] for k in outs])
+        wp.launch(solve.solve_step, dim=B, device=dev,
+                  inputs=[two["current_out"], two["damping_out"], 16.0, *limits, two["gained"], two["accepted"],
+                          two["poses_out"], two["next_candidates"], two["next_steps"], two["next_status"],
+                          two["next_gained"]])
+        wp.launch(solve.accept_and_solve, dim=B, device=dev,
+                  inputs=[one[k] for k in accept] + settings + [one[k] for k in outs] + [one["gained"], *limits,
+                          one["next_candidates"], one["next_steps"], one["next_status"], one["next_gained"]])
+        for k in outs + ["next_candidates", "next_steps", "next_status", "next_gained"]:
+            assert np.array_equal(one[k].numpy(), two[k].numpy()), (gain, k)
+        acc, st = two["accepted"].numpy(), two["next_status"].numpy()
+        assert acc.tolist().count(1) >= 2 and 0 in acc[[0, 1, 3, 4, 7]], acc  # some taken, some rejected
+        assert st[5] == int(solve.STEP_SINGULAR) and (st[[0, 1, 3, 4, 7]] != int(solve.STEP_SINGULAR)).all(), st
+        if gain != 1.0:
+            assert two["next_gained"].numpy()[acc.astype(bool) & gained.astype(bool)].all()
+
+
 def test_plain_loop_takes_every_step(rwd, duck):
     feats, target, gt, init = case(rwd, duck, 4, seed=1)
     res = rwd.refine(target.features, duck, feats, init, K, iterations=4, step_control=False, robust="none",
