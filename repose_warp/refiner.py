@@ -21,6 +21,7 @@ really used; a call whose inputs require grad runs as a ``torch.autograd.Functio
 from __future__ import annotations
 
 import logging
+import math
 import weakref
 from contextlib import nullcontext
 from dataclasses import dataclass
@@ -406,6 +407,68 @@ DAMPING_MIN, DAMPING_MAX = 1e-6, 1e6  # range of the adapted Marquardt factor
 MIN_LEVEL_SIZE = 16  # pixels: coarser pyramid levels are skipped
 
 
+def _record_shapes(T: int, B: int) -> tuple:
+    """The records a result copies (T iterations, B objects): (name, shape, dtype), in the buffer's order."""
+    return (("history", (T + 1, B, 4, 4), torch.float32), ("steps", (T, B, 6), torch.float32),
+            ("floats", (3 * T + 1, B), torch.float32), ("input_errors", (B,), torch.int32),
+            ("counts", (2 * T, B), torch.int64), ("level", (T,), torch.int64),
+            ("flags", (2 * T + 1, B), torch.uint8))
+
+
+def _packed_layout(fields) -> tuple:
+    """``(name, shape, dtype, first element)`` of each of ``fields`` ((name, shape, dtype)) in a byte buffer where
+    each field starts on a 16-byte boundary (the first element counted in the field's dtype), and its size."""
+    layout, offset = [], 0
+    for name, shape, dtype in fields:
+        layout.append((name, tuple(shape), dtype, offset // dtype.itemsize))
+        offset += -(-math.prod(shape) * dtype.itemsize // 16) * 16
+    return tuple(layout), offset
+
+
+def _packed_views(buffer: torch.Tensor, layout) -> dict:
+    """Views ``{name: tensor}`` of a uint8 ``buffer`` laid out by ``layout`` (:func:`_packed_layout`)."""
+    return {name: buffer.view(dtype)[first: first + math.prod(shape)].view(shape)
+            for name, shape, dtype, first in layout}
+
+
+def _packed_records(fields, device) -> tuple[torch.Tensor, tuple, dict]:
+    """A zeroed uint8 buffer on ``device`` holding ``fields``, its layout and its views (:func:`_packed_views`)."""
+    layout, total = _packed_layout(fields)
+    buffer = torch.zeros(total, dtype=torch.uint8, device=device)
+    return buffer, layout, _packed_views(buffer, layout)
+
+
+def _result_fields(views: dict, T: int) -> dict:
+    """The :class:`RefineResult` fields as views of the records' views (``_record_shapes``' names)."""
+    floats, counts, flags = views["floats"], views["counts"], views["flags"].view(torch.bool)
+    history = views["history"]
+    return dict(poses=history[-1], history=history, residuals=floats[:T], pixels=counts[:T], status=counts[T:],
+                steps=views["steps"], accepted=flags[:T], damping=floats[2 * T + 1:], costs=floats[T: 2 * T + 1],
+                converged=flags[2 * T], level=views["level"], gained=flags[T: 2 * T],
+                input_errors=views["input_errors"])
+
+
+def _strided_layout(buffer: torch.Tensor, fields: dict) -> tuple:
+    """``(name, dtype, size, stride, storage offset)`` of each of ``fields`` (views of the uint8 ``buffer``), so
+    that the same views of a copy of the buffer take one ``as_strided`` each."""
+    out = []
+    for name, t in fields.items():
+        offset = t.storage_offset() * t.element_size() - buffer.storage_offset()
+        out.append((name, t.dtype, tuple(t.shape), t.stride(), offset // t.element_size()))
+    return tuple(out)
+
+
+def _strided_views(buffer: torch.Tensor, layout) -> dict:
+    """The views :func:`_strided_layout` describes, of ``buffer`` (a copy of the records)."""
+    typed, out = {}, {}
+    for name, dtype, size, stride, offset in layout:
+        whole = typed.get(dtype)
+        if whole is None:
+            whole = typed[dtype] = buffer.view(dtype)
+        out[name] = whole.as_strided(size, stride, offset)
+    return out
+
+
 class Refiner:
     """The unrolled LM refinement of a fixed batch layout, reusable in a loop.
 
@@ -513,15 +576,20 @@ class Refiner:
             t = torch.zeros(*shape, dtype=dtype, device=dev)
             return t, (torch.zeros_like(t) if grad and diff else None)
 
-        self.history, self.history_grad = zeros(T + 1, B, 4, 4, grad=True)
+        # the records a result copies live in one buffer (_record_shapes), so that a call's result is one copy
+        self._records, _, records = _packed_records(_record_shapes(T, B), dev)
+        self._result_layout = _strided_layout(self._records, _result_fields(records, T))
+        self.history = records["history"]
+        self.history_grad = torch.zeros_like(self.history) if diff else None
         self.neq, self.neq_grad = zeros(2 * T + L, B, normal_eqs.NORMAL_EQ_SIZE, grad=True)
         self.image_costs = zeros(2 * T + L, B, normal_eqs.IMAGE_COST_SIZE, dtype=torch.float64)[0]
         self.damping_rows, self.damping_rows_grad = zeros(T + L, B, grad=True)
+        self._damping_filled = None  # the float damping in the levels' first rows (_copy_inputs), None: none
         self.intrinsics, self.intrinsics_grad = zeros(L, B, 3, 3, grad=True)
-        self.steps = zeros(T, B, 6)[0]
+        self.steps = records["steps"]
         self.status, self.accepted, self.gained = (zeros(T, B, dtype=torch.int32)[0] for _ in range(3))
         self.converged = zeros(B, dtype=torch.int32)[0]
-        self.input_errors = zeros(B, dtype=torch.int32)[0]  # validate="device": kernels.validate's flags
+        self.input_errors = records["input_errors"]  # validate="device": kernels.validate's flags
         # validate="device": the caller's own flags (input_flags), the checks' starting value; zero unless given
         self._caller_flags = zeros(B, dtype=torch.int32)[0]
         self._caller_flags_set = False
@@ -538,11 +606,11 @@ class Refiner:
         self._damping_used = torch.tensor([starts[k] + k + j for k, (_, t) in enumerate(plan) for j in range(t)],
                                           dtype=torch.int64, device=dev)
         self._damping_starts = torch.tensor([starts[k] + k for k in range(L)], dtype=torch.int64, device=dev)
-        self._level_factors = torch.tensor([f for f, t in plan for _ in range(t)], dtype=torch.int64, device=dev)
+        self._level_factors = records["level"]
+        self._level_factors.copy_(torch.tensor([f for f, t in plan for _ in range(t)], dtype=torch.int64))
         # the result's records in its own dtypes, written by one kernel at the end of the loop (kernels.records)
-        self._result_floats = zeros(3 * T + 1, B)[0]
-        self._result_counts = zeros(2 * T, B, dtype=torch.int64)[0]
-        self._result_flags = zeros(2 * T + 1, B, dtype=torch.uint8)[0]
+        self._result_floats, self._result_counts = records["floats"], records["counts"]
+        self._result_flags = records["flags"]
         self._records_inputs = [wp_view(self.input_errors), wp_view(self.history, wp.mat44),
                                 wp_view(self.neq), wp_view(self.image_costs), wp_view(self.damping_rows),
                                 wp_view(self._result_rows), wp_view(self._damping_used), wp_view(self.status),
@@ -616,14 +684,12 @@ class Refiner:
                     self._caller_flags.zero_()
                     self._caller_flags_set = False
             self.run(use_mask, device_checks=validate is not False)
-            # the result's copies are queued behind the loop before the host waits for its flags, so that their
-            # host time overlaps the loop's GPU time
-            history = self.history.clone()
-        result = self._result(history)
+            history = None  # the result's copy of the records holds it
+        # the result's copy is queued behind the loop before the host waits for its flags, so that its host time
+        # overlaps the loop's GPU time
+        result = self._result(history, input_errors=validate == "device")
         if validate is True and not differentiable:
             self._raise_for_input_errors(args)
-        if validate == "device":
-            result.input_errors = self.input_errors.clone()
         return result
 
     def _raise_for_input_errors(self, args):
@@ -659,15 +725,15 @@ class Refiner:
         _checks.check_poses(poses_init, device=device, arg="poses_init", pending=pending)
         if poses_init.shape[0] != B:
             raise ValueError(f"poses_init: {poses_init.shape[0]} poses for a batch of {B}")
-        listed = _checks.as_feature_list(vertex_features, list(self.batch.meshes), device, finite=False)
-        if listed[0].shape[1] != d:
-            raise ValueError(f"vertex_features: width {listed[0].shape[1]} does not match feature_map's d = {d}")
         reuse = reuse and not pending.enabled and not self.differentiable
         held = self._held_textures
-        if reuse and held is not None and len(held) == len(listed) and all(
-                t is h and t._version == v for t, (h, v) in zip(listed, held)):
+        listed = self._held_list(vertex_features) if reuse and held is not None else None
+        if listed is not None:  # the tensors of the last call, unchanged: checked then, held in the buffer
             feats = None
         else:
+            listed = _checks.as_feature_list(vertex_features, list(self.batch.meshes), device, finite=False)
+            if listed[0].shape[1] != d:
+                raise ValueError(f"vertex_features: width {listed[0].shape[1]} does not match feature_map's d = {d}")
             feats = torch.cat(list(listed)) if len(listed) > 1 else listed[0]
         if pending.enabled:  # one finiteness check of the concatenated textures; the message names the culprit
             pending.add(torch.isfinite(feats).all(), lambda: _checks.first_nonfinite(listed, "vertex_features"))
@@ -685,6 +751,21 @@ class Refiner:
                 raise ValueError(f"target_mask: expected shape {(B, H, W)}, got {tuple(target_mask.shape)}")
         pending.flush()
         return feats, K, damping, listed
+
+    def _held_list(self, vertex_features) -> list | None:
+        """``vertex_features`` as the list of the textures the buffer holds (:meth:`_copy_inputs`), when it gives
+        the same tensors as the call that copied them, none changed in place since (their version counters;
+        shapes, dtypes and devices cannot change otherwise); else None."""
+        held = self._held_textures
+        if isinstance(vertex_features, torch.Tensor):
+            listed = [vertex_features] * len(held)
+        elif isinstance(vertex_features, (list, tuple)):
+            listed = list(vertex_features) * len(held) if len(vertex_features) == 1 else list(vertex_features)
+        else:
+            return None
+        if len(listed) != len(held) or not all(t is h and t._version == v for t, (h, v) in zip(listed, held)):
+            return None
+        return listed
 
     def linearize(self, feature_map, vertex_features, poses, K, target_mask=None) -> Linearization:
         """Render at ``poses`` and return the Gauss-Newton system there, pixel by pixel too (the production
@@ -721,18 +802,17 @@ class Refiner:
                              image_cost=mean_image_cost(self.image_costs[0]))
 
     # ------------------------------------------------------------------------------------------ internals
-    def _result(self, history: torch.Tensor) -> RefineResult:
-        """The call's :class:`RefineResult`: copies of the records the loop's last kernel gathered (fresh
-        tensors; no host synchronisation)."""
-        T = self.options.iterations
-        poses = history[-1]  # outside no_grad: the poses carry the history's autograd graph
+    def _result(self, history: torch.Tensor | None = None, input_errors: bool = False) -> RefineResult:
+        """The call's :class:`RefineResult`: views of one copy of the records buffer, which the loop's last kernel
+        filled (fresh tensors, one device copy, no host synchronisation). ``history``: the autograd op's output
+        (a differentiable call), else the copy's; ``input_errors``: the result carries the device checks' flags."""
         with torch.no_grad():
-            floats, counts = self._result_floats.clone(), self._result_counts.clone()
-            flags = self._result_flags.clone().view(torch.bool)
-            return RefineResult(
-                poses=poses, history=history, residuals=floats[:T], pixels=counts[:T], status=counts[T:],
-                steps=self.steps.clone(), accepted=flags[:T], damping=floats[2 * T + 1:], costs=floats[T: 2 * T + 1],
-                converged=flags[2 * T], level=self._level_factors.clone(), gained=flags[T: 2 * T])
+            fields = _strided_views(self._records.clone(), self._result_layout)
+        if history is not None:
+            fields["history"], fields["poses"] = history, history[-1]  # the poses carry its autograd graph
+        if not input_errors:
+            fields["input_errors"] = None
+        return RefineResult(**fields)
 
     def _copy_inputs(self, feature_map, target_mask, vertex_features, damping, poses_init, K, listed=None):
         """Write a call's inputs into the loop's buffers (the finest level's; the coarser levels pool them inside
@@ -746,10 +826,15 @@ class Refiner:
             # the tensors themselves (compared by identity) and their version counters (bumped by every in-place
             # change)
             self._held_textures = [(t, t._version) for t in listed] if keep else None
+        # each level's first damping row, which the loop only reads: a float damping is filled in when it
+        # differs from the one the rows hold
         if isinstance(damping, float):
-            self.damping_rows.index_fill_(0, self._damping_starts, damping)
+            if damping != self._damping_filled:
+                self.damping_rows.index_fill_(0, self._damping_starts, damping)
+                self._damping_filled = damping
         else:
             self.damping_rows.index_copy_(0, self._damping_starts, damping.expand(len(self.levels), -1))
+            self._damping_filled = None
         initial, target, mask = self._input_views  # views made once: each view is a host operation per call
         initial.copy_(poses_init)
         target.copy_(feature_map)

@@ -298,4 +298,41 @@ def test_a_refiner_reuses_textures_only_while_they_are_unchanged(rwd, duck, ape)
     assert torch.allclose(damped.damping[0], heavy)
     light = refiner(fmap, textures, init, Kd, damping=1e-3, target_mask=mask)
     assert torch.allclose(light.damping[0], torch.full((2,), 1e-3, device=dev))
+    # a float damping is filled in only when it changes: another float, then the first again
+    for value in (0.5, 0.5, 1e-3):
+        again = refiner(fmap, textures, init, Kd, damping=value, target_mask=mask)
+        assert torch.allclose(again.damping[0], torch.full((2,), value, device=dev))
+    assert torch.allclose(again.poses, light.poses, atol=atol)
     assert torch.allclose(light.poses, want, atol=atol)
+
+
+def test_a_result_is_its_own_copy_of_the_records(rwd, duck, ape):
+    """Every tensor of a result is a copy: a later call of the same refiner (other inputs, validate="device")
+    leaves the first result as it was, and its records agree with each other (the history's last pose is
+    ``poses``, its first the initial pose; one level per iteration; flags read as bools)."""
+    from conftest import TEST_DEVICE
+
+    dev = torch.device(TEST_DEVICE)
+    meshes = [duck, ape]
+    gen = torch.Generator().manual_seed(4)
+    poses_gt = random_poses(2, gen).float()
+    feats = [torch.from_numpy(m.normalized_coordinates()).float().to(dev) for m in meshes]
+    target = rwd.render(meshes, feats, poses_gt, K, SIZE)
+    init = G.perturb_poses(poses_gt, 6.0, 0.01, generator=gen).to(dev)
+    fmap, mask, Kd = target.features.to(dev), target.mask.to(dev), K.to(dev)
+    refiner = rw.Refiner(meshes, SIZE, 3, rw.LMOptions(iterations=4), device=dev)
+    first = refiner(fmap, feats, init, Kd, target_mask=mask, validate="device")
+    fields = {k: v for k, v in vars(first).items() if isinstance(v, torch.Tensor)}
+    assert set(fields) >= {"poses", "history", "residuals", "pixels", "status", "steps", "accepted", "damping",
+                           "costs", "converged", "level", "gained", "input_errors"}
+    kept = {k: v.clone() for k, v in fields.items()}
+    assert torch.equal(first.history[0], init) and torch.equal(first.history[-1], first.poses)
+    assert first.accepted.dtype == torch.bool and first.converged.shape == (2,) and first.level.shape == (4,)
+    assert first.input_errors.tolist() == [0, 0]
+    moved = init.clone()
+    moved[:, 0, 3] += 0.01
+    moved[1, 2, 3] = float("nan")
+    second = refiner(fmap * 0.5, feats, moved, Kd, target_mask=mask, validate="device")
+    assert second.input_errors[1] != 0 and not torch.equal(second.history, first.history)
+    for k, v in fields.items():
+        assert torch.equal(v, kept[k]) or (v.is_floating_point() and torch.allclose(v, kept[k], equal_nan=True)), k
