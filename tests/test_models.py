@@ -167,10 +167,17 @@ def test_refine_frames_runs_the_unet_once_per_frame_and_refines_crops(rwd):
     poses[:, 0, 3] = torch.tensor([-0.05, 0.06, 0.0])
     poses = poses.to(dev)
     calls = []
-    model.unet.register_forward_hook(lambda m, i, o: calls.append(i[0].shape))
+    run_unet = model._unet  # the U-Net or, in CUDA inference, its InferenceUNet copy
+
+    def counted(images, *args, **kwargs):
+        calls.append(tuple(images.shape))
+        return run_unet(images, *args, **kwargs)
+
+    model._unet = counted
     with torch.no_grad():
         out = model.refine_frames(frames, [0, 0, 1], ["blob"] * 3, poses, K, crop=32)
     assert calls == [(2, 3, 64, 80)]
+    del model._unet
     assert out.feature_map.shape == (3, 32, 32, 3) and out.crop_offsets.shape == (3, 2)
     assert (out.crop_offsets >= 0).all() and (out.crop_offsets[:, 0] <= 80 - 32).all()
     with torch.no_grad():
@@ -185,6 +192,17 @@ def test_refine_frames_runs_the_unet_once_per_frame_and_refines_crops(rwd):
     assert torch.allclose(single.poses, out.poses[2:], atol=1e-6)
     with pytest.raises(ValueError, match="frame_index"):
         model.refine_frames(frames, [0, 2, 1], ["blob"] * 3, poses, K, crop=32)
+    # validate=True with the indices on the device: decided by the device checks at the end of the call, with the
+    # host checks' messages; a valid call reports no flags, as a checked refinement does
+    with torch.no_grad():
+        checked = model.refine_frames(frames, torch.tensor([0, 0, 1], device=dev), ["blob"] * 3, poses, K, crop=32)
+        assert torch.equal(checked.poses, out.poses) and checked.refine.input_errors is None
+        with pytest.raises(ValueError, match=r"frame_index: indices must lie in \[0, 2\), got \[0, 2, 1\]"):
+            model.refine_frames(frames, torch.tensor([0, 2, 1], device=dev), ["blob"] * 3, poses, K, crop=32)
+        nan_pose = poses.clone()
+        nan_pose[1, 1, 3] = float("nan")
+        with pytest.raises(ValueError, match="poses_init"):
+            model.refine_frames(frames, torch.tensor([0, 0, 1], device=dev), ["blob"] * 3, nan_pose, K, crop=32)
     with pytest.raises(ValueError, match="crop"):
         model.refine_frames(frames, [0, 0, 1], ["blob"] * 3, poses, K, crop=128)
     # without host synchronisation: the same poses on valid inputs; a frame index out of range, or a NaN pose,

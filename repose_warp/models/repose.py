@@ -11,7 +11,7 @@ from ..batch import MeshBatch
 from ..kernels.validate import BAD_FRAME_INDEX
 from ..lm import LMOptions
 from ..mesh import Mesh
-from ..refiner import Refiner
+from ..refiner import Refiner, raise_for_flags
 from .damping import LearnedDamping
 from .depth_head import VIEWS, DepthHead, depth_head_inputs, input_channels, move_along_ray
 from .step_gain import apply_step_gain
@@ -475,8 +475,10 @@ class RePOSE(nn.Module):
             frame_index: (B,) int, the frame of each object. names: B object names.
             poses_init: (B,4,4) object to camera (metres). K: (F,3,3) intrinsics of the frames (pixels).
             target_mask: optional (F,H,W) bool masks of the frames (cropped like the features).
-            validate: ``True`` checks ``frame_index`` and the refiner's inputs (host synchronisations,
-                ValueError on bad values); ``"device"`` checks them without synchronising: an object whose
+            validate: ``True`` checks ``frame_index`` and the refiner's inputs (ValueError on bad values;
+                indices given on the host are checked there; in inference, without autograd, the rest is
+                decided by the device checks, read once at the end of the call, its one synchronisation);
+                ``"device"`` checks them without synchronising: an object whose
                 frame index lies outside ``[0, F)`` (its window is then taken from the nearest frame) or whose
                 values are bad keeps its initial pose and is flagged in ``out.refine.input_errors``
                 (``BAD_FRAME_INDEX`` 32 besides the refiner's bits; ``out.refine.check_inputs()`` raises);
@@ -488,12 +490,20 @@ class RePOSE(nn.Module):
         self._check_names(names)
         if frames.ndim != 4 or frames.shape[2] < crop or frames.shape[3] < crop:
             raise ValueError(f"frames: expected (F, 3, H, W) with H, W >= crop = {crop}, got {tuple(frames.shape)}")
-        F, _, H, W = frames.shape
-        index = torch.as_tensor(frame_index, device=frames.device).long()
+        F = frames.shape[0]
+        on_device = isinstance(frame_index, torch.Tensor) and frame_index.device == frames.device
+        # indices given on the host are checked there (no device synchronisation); on the frames' device, by the
+        # windows kernel's flags (inference) or on the host (one synchronisation)
+        index = frame_index.long() if on_device else torch.as_tensor(frame_index).long()
         if index.ndim != 1 or index.numel() != len(names):
             raise ValueError(f"frame_index: expected ({len(names)},) indices, one per name")
-        if validate is True and index.numel() and (int(index.min()) < 0 or int(index.max()) >= F):
-            raise ValueError(f"frame_index: indices must lie in [0, {F}), got {index.tolist()}")
+        fast = (not torch.is_grad_enabled() and poses_init.dtype == K.dtype == torch.float32
+                and (target_mask is None or target_mask.dtype == torch.bool))
+        index_checked = validate is not True or not index.numel()
+        if not index_checked and (not on_device or not fast):
+            self._check_frame_index(index, F)
+            index_checked = True
+        index = index.to(frames.device)
         if K.shape != (F, 3, 3):
             raise ValueError(f"K: expected ({F}, 3, 3) intrinsics of the frames, got {tuple(K.shape)}")
         if mask not in MASK_MODES:
@@ -501,26 +511,29 @@ class RePOSE(nn.Module):
         from .. import geometry as G
 
         fmap, mask_logits = self._features(frames, fresh=False)  # only windows of them are read (new tensors)
-        if (not torch.is_grad_enabled() and fmap.dtype == poses_init.dtype == K.dtype == torch.float32
-                and mask_logits.dtype == torch.float32 and (target_mask is None or target_mask.dtype == torch.bool)):
+        # validate=True in inference: the loop's device checks and the windows' flags, read once after every
+        # launch of the call (one synchronisation at its end); a flag makes the host checks find the message
+        late_checks = False
+        if fast and fmap.dtype == mask_logits.dtype == torch.float32:
             # inference: the windows, their intrinsics and the LM's target in two launches (no autograd needed)
             from ..windows import frame_windows
 
             win = frame_windows(fmap, mask_logits, index, poses_init, K, crop, target_mask, mask, OBJECT_LEVEL)
             index, bad_index, offset, K_c = win.index, win.bad_index, win.offset, win.K
+            late_checks = validate is True
+            checks = "device" if late_checks else validate
             # "device": the refiner flags the objects of no frame itself (they keep their initial pose in the loop)
-            flags = win.flags if validate == "device" else None
+            flags = win.flags if checks == "device" else None
             out = self._refine_target(win.features, win.mask_logits, win.target, win.lm_mask, names, poses_init,
-                                      K_c, iterations, validate, flags)
+                                      K_c, iterations, checks, flags)
         else:
+            if not index_checked:
+                self._check_frame_index(index, F)
             flags = None
             bad_index = (index < 0) | (index >= F)  # clamped for the gathers, flagged with "device"
             index = index.clamp(0, F - 1)
-            Kb = K[index].to(poses_init.dtype)
-            offset = G.window_offsets(poses_init, Kb, crop, H, W)
-            fmap_c, logits_c = (G.gather_windows(t, index, offset, crop) for t in (fmap, mask_logits))
-            mask_c = G.gather_windows(target_mask, index, offset, crop) if target_mask is not None else None
-            K_c = G.crop_intrinsics(Kb, offset.to(Kb.dtype))
+            fmap_c, logits_c, mask_c, K_c, offset = self._torch_windows(fmap, mask_logits, index, poses_init, K,
+                                                                        crop, target_mask)
             out = self.refine_features(fmap_c, logits_c, names, poses_init, K_c, iterations, mask_c, mask, validate)
         if self._depth_head_runs(out):
             crops = G.gather_windows(frames.permute(0, 2, 3, 1), index, offset, crop).permute(0, 3, 1, 2)
@@ -536,7 +549,56 @@ class RePOSE(nn.Module):
                 out.depth_percent = torch.where(bad_index, torch.zeros_like(out.depth_percent), out.depth_percent)
                 out.depth_applied = out.depth_applied & ~bad_index
         out.crop_K, out.crop_offsets = K_c, offset
+        if late_checks and out.refine is not None:
+            errors = out.refine.input_errors.cpu()  # the call's one synchronisation, after all of its launches
+            if bool(errors.any()):
+                self._raise_for_frame_errors(errors, frames, frame_index, names, poses_init, K, crop, iterations,
+                                             target_mask, mask)
+            out.refine.input_errors = None  # as a checked refinement reports it
         return out
+
+    @staticmethod
+    def _frame_index_message(index: torch.Tensor, frames: int) -> str:
+        return f"frame_index: indices must lie in [0, {frames}), got {index.tolist()}"
+
+    def _check_frame_index(self, index: torch.Tensor, frames: int):
+        """ValueError unless every frame index lies in ``[0, frames)`` (a host synchronisation for indices on a
+        GPU)."""
+        if int(index.min()) < 0 or int(index.max()) >= frames:
+            raise ValueError(self._frame_index_message(index, frames))
+
+    def _raise_for_frame_errors(self, errors, frames, frame_index, names, poses_init, K, crop, iterations,
+                                target_mask, mask):
+        """:meth:`refine_frames` with ``validate=True`` found flags (``errors``, (B,) int32 on the host): raise the
+        ValueError the host checks give for these inputs (a frame index out of range, else the refiner's message
+        naming the argument), or the flags' own message should they pass."""
+        if bool((errors & int(BAD_FRAME_INDEX)).any()):
+            raise ValueError(self._frame_index_message(torch.as_tensor(frame_index), frames.shape[0]))
+        with torch.no_grad():  # the host-checked path (torch windows, the refiner's host checks) raises
+            fmap, mask_logits = self._features(frames, fresh=False)
+            fmap_c, logits_c, mask_c, K_c, _ = self._torch_windows(
+                fmap, mask_logits, torch.as_tensor(frame_index, device=frames.device).long(), poses_init, K, crop,
+                target_mask)
+            target, lm_mask = self.lm_target(fmap_c, logits_c, mask_c, mask)
+            refiner = self.refiner(names, fmap_c.shape[1:3], self.iterations if iterations is None else iterations,
+                                   fmap_c.device)
+            refiner.check_inputs(target.contiguous(), self.lm_textures(names, self.vertex_features(names)),
+                                 poses_init, K_c, damping=self._damping(fmap_c.shape[0]), target_mask=lm_mask)
+        raise_for_flags(errors)
+
+    @staticmethod
+    def _torch_windows(fmap, mask_logits, index, poses_init, K, crop, target_mask):
+        """The windows of :meth:`refine_frames` by torch operators (under autograd, or for other dtypes): each
+        object's ``crop`` window of its frame's features, mask logits and target mask, the windows' intrinsics
+        and offsets, for ``index`` (B,) long frame indices inside ``[0, F)``."""
+        from .. import geometry as G
+
+        H, W = fmap.shape[1:3]
+        Kb = K[index].to(poses_init.dtype)
+        offset = G.window_offsets(poses_init, Kb, crop, H, W)
+        fmap_c, logits_c = (G.gather_windows(t, index, offset, crop) for t in (fmap, mask_logits))
+        mask_c = G.gather_windows(target_mask, index, offset, crop) if target_mask is not None else None
+        return fmap_c, logits_c, mask_c, G.crop_intrinsics(Kb, offset.to(Kb.dtype)), offset
 
     def _check_names(self, names):
         unknown = [n for n in names if n not in self.textures]
