@@ -267,8 +267,13 @@ class LMOptions:
         return dataclasses.replace(self, **changes)
 
     def graph_key(self) -> tuple:
-        """What a captured loop depends on (``damping`` is an input buffer, not part of the graph)."""
-        return tuple(getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "damping")
+        """What a captured loop depends on (``damping`` is an input buffer, not part of the graph); computed once
+        per instance (it is frozen), since :func:`~repose_warp.refine` asks for it on every call."""
+        key = self.__dict__.get("_graph_key")
+        if key is None:
+            key = tuple(getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "damping")
+            object.__setattr__(self, "_graph_key", key)
+        return key
 
     def parse_overrides(self, items) -> dict:
         """``{field: value}`` from ``"FIELD=VALUE"`` strings (command lines' ``--set``), each value read as the

@@ -51,6 +51,14 @@ def test_lm_options_are_frozen_and_checked():
         rw.LMOptions(region="everything")
     assert set(rw.REGIONS) == {"auto", "interior", "mask", "mask_ring"}
     assert opt.resolved_region(True) == "interior" and opt.resolved_region(False) == "mask_ring"
+    # the captured loop's key: every field but the damping, the same after a copy, kept off equality and pickles
+    import pickle
+
+    key = opt.graph_key()
+    assert key is opt.graph_key() and opt.replace(damping=0.5).graph_key() == key
+    assert opt.replace(iterations=3).graph_key() != key and opt.replace(robust="huber").graph_key() != key
+    again = pickle.loads(pickle.dumps(opt))
+    assert again == opt and hash(again) == hash(rw.LMOptions()) and again.graph_key() == key
 
 
 def test_render_rejects_non_finite_background_and_near(case):
