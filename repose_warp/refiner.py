@@ -372,9 +372,8 @@ class _Level:
         for k, it in enumerate(its):
             if k == 0 or not fused:
                 wp.launch(solve.solve_step, dim=B, device=dev,
-                          inputs=[it.current_in, it.damping_in, float(opt.min_pixels), *limits[:3], gain, gain_depth,
-                                  it.gained_before, it.accepted_before, it.pose_in, it.candidate, it.steps, it.status,
-                                  it.gained])
+                          inputs=[it.current_in, it.damping_in, float(opt.min_pixels), *limits, it.gained_before,
+                                  it.accepted_before, it.pose_in, it.candidate, it.steps, it.status, it.gained])
             self._render_and_reduce(it.work, it.candidate, it.reduced, it.cost_reduced, use_mask, side)
             accept = [it.current_in, it.reduced, it.cost_in, it.cost_reduced, it.pose_in, it.candidate, it.damping_in,
                       it.status, int(opt.step_control), float(opt.min_pixels), float(opt.damping_factor), DAMPING_MIN,

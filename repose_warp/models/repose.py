@@ -532,8 +532,11 @@ class RePOSE(nn.Module):
             flags = None
             bad_index = (index < 0) | (index >= F)  # clamped for the gathers, flagged with "device"
             index = index.clamp(0, F - 1)
-            fmap_c, logits_c, mask_c, K_c, offset = self._torch_windows(fmap, mask_logits, index, poses_init, K,
-                                                                        crop, target_mask)
+            Kb = K[index].to(poses_init.dtype)
+            offset = G.window_offsets(poses_init, Kb, crop, *fmap.shape[1:3])
+            fmap_c, logits_c = (G.gather_windows(t, index, offset, crop) for t in (fmap, mask_logits))
+            mask_c = G.gather_windows(target_mask, index, offset, crop) if target_mask is not None else None
+            K_c = G.crop_intrinsics(Kb, offset.to(Kb.dtype))
             out = self.refine_features(fmap_c, logits_c, names, poses_init, K_c, iterations, mask_c, mask, validate)
         if self._depth_head_runs(out):
             crops = G.gather_windows(frames.permute(0, 2, 3, 1), index, offset, crop).permute(0, 3, 1, 2)
@@ -552,8 +555,7 @@ class RePOSE(nn.Module):
         if late_checks and out.refine is not None:
             errors = out.refine.input_errors.cpu()  # the call's one synchronisation, after all of its launches
             if bool(errors.any()):
-                self._raise_for_frame_errors(errors, frames, frame_index, names, poses_init, K, crop, iterations,
-                                             target_mask, mask)
+                self._raise_for_frame_errors(errors, win, frame_index, F, names, poses_init, iterations)
             out.refine.input_errors = None  # as a checked refinement reports it
         return out
 
@@ -567,38 +569,17 @@ class RePOSE(nn.Module):
         if int(index.min()) < 0 or int(index.max()) >= frames:
             raise ValueError(self._frame_index_message(index, frames))
 
-    def _raise_for_frame_errors(self, errors, frames, frame_index, names, poses_init, K, crop, iterations,
-                                target_mask, mask):
-        """:meth:`refine_frames` with ``validate=True`` found flags (``errors``, (B,) int32 on the host): raise the
-        ValueError the host checks give for these inputs (a frame index out of range, else the refiner's message
-        naming the argument), or the flags' own message should they pass."""
+    def _raise_for_frame_errors(self, errors, win, frame_index, frames: int, names, poses_init, iterations):
+        """:meth:`refine_frames` with ``validate=True`` found flags (``errors``, (B,) int32 on the host) in the
+        refinement of the windows ``win``: raise the ValueError the host checks give for these inputs (a frame index
+        out of range, else the refiner's message naming the argument), or the flags' own message should they pass."""
         if bool((errors & int(BAD_FRAME_INDEX)).any()):
-            raise ValueError(self._frame_index_message(torch.as_tensor(frame_index), frames.shape[0]))
-        with torch.no_grad():  # the host-checked path (torch windows, the refiner's host checks) raises
-            fmap, mask_logits = self._features(frames, fresh=False)
-            fmap_c, logits_c, mask_c, K_c, _ = self._torch_windows(
-                fmap, mask_logits, torch.as_tensor(frame_index, device=frames.device).long(), poses_init, K, crop,
-                target_mask)
-            target, lm_mask = self.lm_target(fmap_c, logits_c, mask_c, mask)
-            refiner = self.refiner(names, fmap_c.shape[1:3], self.iterations if iterations is None else iterations,
-                                   fmap_c.device)
-            refiner.check_inputs(target.contiguous(), self.lm_textures(names, self.vertex_features(names)),
-                                 poses_init, K_c, damping=self._damping(fmap_c.shape[0]), target_mask=lm_mask)
+            raise ValueError(self._frame_index_message(torch.as_tensor(frame_index), frames))
+        refiner = self.refiner(names, win.target.shape[1:3], self.iterations if iterations is None else iterations,
+                               win.target.device)
+        refiner.check_inputs(win.target, self.lm_textures(names, self.vertex_features(names)), poses_init, win.K,
+                             damping=self._damping(win.target.shape[0]), target_mask=win.lm_mask)
         raise_for_flags(errors)
-
-    @staticmethod
-    def _torch_windows(fmap, mask_logits, index, poses_init, K, crop, target_mask):
-        """The windows of :meth:`refine_frames` by torch operators (under autograd, or for other dtypes): each
-        object's ``crop`` window of its frame's features, mask logits and target mask, the windows' intrinsics
-        and offsets, for ``index`` (B,) long frame indices inside ``[0, F)``."""
-        from .. import geometry as G
-
-        H, W = fmap.shape[1:3]
-        Kb = K[index].to(poses_init.dtype)
-        offset = G.window_offsets(poses_init, Kb, crop, H, W)
-        fmap_c, logits_c = (G.gather_windows(t, index, offset, crop) for t in (fmap, mask_logits))
-        mask_c = G.gather_windows(target_mask, index, offset, crop) if target_mask is not None else None
-        return fmap_c, logits_c, mask_c, G.crop_intrinsics(Kb, offset.to(Kb.dtype)), offset
 
     def _check_names(self, names):
         unknown = [n for n in names if n not in self.textures]
