@@ -12,6 +12,7 @@ Modules, in pipeline order: :mod:`.camera` (pose, projection and its Jacobian: t
 :mod:`.pyramid` (coarse-to-fine levels), :mod:`.project`, :mod:`.bounds` (per-object pixel rectangles),
 :mod:`.rasterize`, :mod:`.interpolate`,
 :mod:`.gradient`, :mod:`.robust` (M-estimator weights), :mod:`.normal_eqs` (region rules, residual and Jacobian,
-reduction), :mod:`.solve` (damped solve, trust region, step acceptance, convergence flags), :mod:`.records`
+reduction), :mod:`.solve` (damped solve, trust region, step acceptance, convergence flags), :mod:`.reduce_step` (the
+reduction with the step after it, in one launch), :mod:`.records`
 (the result's records, gathered in one launch), :mod:`.validate` (the inputs' value checks on the device, per object).
 """

@@ -332,26 +332,9 @@ def make_image_baseline_kernel(channels: int, pixels_per_thread: int = 1):
 
 
 @functools.lru_cache(maxsize=None)
-def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1, strided: bool = False):
-    """Kernel reducing per-object normal equations for feature width ``channels`` (unrolled at compile time).
-
-    Launch with ``dim = B * threads`` and ``block_dim = block``, where ``threads`` is
-    :func:`reduction_threads` ``(H * W, block, pixels_per_thread)``. The pixels visited are those of the render's
-    rectangle ``rects[b]`` grown by one pixel (:mod:`.bounds`), numbered row-major: block ``k`` of an object covers
-    its pixels ``[k * block * pixels_per_thread, (k + 1) * block * pixels_per_thread)`` (blocks past the
-    rectangle return at once); each thread adds ``pixels_per_thread`` pixels, ``block`` apart (neighbouring
-    threads read neighbouring pixels), in registers, then the block sums its vectors in shared memory
-    (``wp.tile_sum``) and adds them to ``normal_eqs[b]`` with one atomic per entry: the shared-memory reduction,
-    the costly part, runs once per ``pixels_per_thread`` pixels. ``normal_eqs`` must be zeroed first, and
-    ``image_cost`` ((B, IMAGE_COST_SIZE) float64) hold the image baseline (:func:`make_image_baseline_kernel`):
-    the reduction adds the covered pixels' change of the image cost.
-
-    ``strided`` (no adjoint: refiners without Warp's tape): the object's threads may cover fewer pixels than its
-    rectangle (:func:`reduction_threads` with ``max_pixels``); they then go over it in passes of ``threads *
-    pixels_per_thread`` pixels, block ``k`` adding its span of each pass in registers before its one tile sum. A
-    rectangle that one pass covers is summed exactly as without ``strided``; launches over large images (full
-    frames with small objects) then start far fewer blocks that would find nothing to do.
-    """
+def make_pixel_terms(channels: int):
+    """``pixel_terms(...) -> (neq_vector, float64)``: the normal-equation terms and the image cost's change of one
+    pixel of a rectangle, for feature width ``channels`` (the reductions' per-pixel work)."""
 
     @wp.func
     def pixel_terms(
@@ -430,6 +413,83 @@ def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1, stri
                     out[INFORMATIVE_INDEX] += 1.0
         return out, cost_change
 
+    return pixel_terms
+
+
+@functools.lru_cache(maxsize=None)
+def make_strided_terms(channels: int, pixels_per_thread: int):
+    """``strided_terms(...) -> (neq_vector, float64)``: one thread's sums over its pixels of a rectangle of ``area``
+    pixels, from pixel ``first``, in passes of ``threads_per_object * pixels_per_thread`` pixels (``pixels_per_thread``
+    pixels ``block`` apart in each pass): the per-thread part of the strided reduction
+    (:func:`make_normal_equations_kernel`) and of :func:`repose_warp.kernels.reduce_step.make_reduce_and_step_kernel`.
+    A dynamic loop that accumulates, hence no adjoint."""
+    pixel_terms = make_pixel_terms(channels)
+
+    @wp.func
+    def strided_terms(
+        face_id: wp.array(dtype=wp.int32),
+        target_mask: wp.array(dtype=wp.uint8),
+        use_target_mask: int,
+        region: int,
+        max_gap: float,
+        points_obj: wp.array2d(dtype=float),
+        rendered: wp.array2d(dtype=float),
+        target: wp.array2d(dtype=float),
+        poses: wp.array(dtype=wp.mat44),
+        intrinsics: wp.array(dtype=wp.mat33),
+        rect: wp.vec4i,
+        area: int,
+        first: int,
+        b: int,
+        height: int,
+        width: int,
+        replicate_border: int,
+        threads_per_object: int,
+        block: int,
+        robust: int,
+        robust_scale: float,
+        min_gradient: float,
+    ):
+        out = neq_vector()
+        cost_change = wp.float64(0.0)
+        for base in range(first, area, threads_per_object * wp.static(pixels_per_thread)):
+            for k in range(wp.static(pixels_per_thread)):
+                n = base + k * block
+                if n < area:
+                    terms, change = pixel_terms(face_id, target_mask, use_target_mask, region, max_gap, points_obj,
+                                                rendered, target, poses, intrinsics, rect, n, b, height, width,
+                                                replicate_border, robust, robust_scale, min_gradient)
+                    out += terms
+                    cost_change += change
+        return out, cost_change
+
+    return strided_terms
+
+
+@functools.lru_cache(maxsize=None)
+def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1, strided: bool = False):
+    """Kernel reducing per-object normal equations for feature width ``channels`` (unrolled at compile time).
+
+    Launch with ``dim = B * threads`` and ``block_dim = block``, where ``threads`` is
+    :func:`reduction_threads` ``(H * W, block, pixels_per_thread)``. The pixels visited are those of the render's
+    rectangle ``rects[b]`` grown by one pixel (:mod:`.bounds`), numbered row-major: block ``k`` of an object covers
+    its pixels ``[k * block * pixels_per_thread, (k + 1) * block * pixels_per_thread)`` (blocks past the
+    rectangle return at once); each thread adds ``pixels_per_thread`` pixels, ``block`` apart (neighbouring
+    threads read neighbouring pixels), in registers, then the block sums its vectors in shared memory
+    (``wp.tile_sum``) and adds them to ``normal_eqs[b]`` with one atomic per entry: the shared-memory reduction,
+    the costly part, runs once per ``pixels_per_thread`` pixels. ``normal_eqs`` must be zeroed first, and
+    ``image_cost`` ((B, IMAGE_COST_SIZE) float64) hold the image baseline (:func:`make_image_baseline_kernel`):
+    the reduction adds the covered pixels' change of the image cost.
+
+    ``strided`` (no adjoint: refiners without Warp's tape): the object's threads may cover fewer pixels than its
+    rectangle (:func:`reduction_threads` with ``max_pixels``); they then go over it in passes of ``threads *
+    pixels_per_thread`` pixels, block ``k`` adding its span of each pass in registers before its one tile sum. A
+    rectangle that one pass covers is summed exactly as without ``strided``; launches over large images (full
+    frames with small objects) then start far fewer blocks that would find nothing to do.
+    """
+    pixel_terms = make_pixel_terms(channels)
+    strided_terms = make_strided_terms(channels, pixels_per_thread) if strided else None
+
     @wp.kernel(module="unique", enable_backward=not strided)
     def accumulate_normal_equations(
         face_id: wp.array(dtype=wp.int32),
@@ -468,18 +528,11 @@ def make_normal_equations_kernel(channels: int, pixels_per_thread: int = 1, stri
         out = neq_vector()
         cost_change = wp.float64(0.0)
         if wp.static(strided):
-            # passes of the object's threads over its rectangle (one where they cover it at once); a dynamic loop
-            # that accumulates, hence no adjoint
-            for base in range(first, area, threads_per_object * wp.static(pixels_per_thread)):
-                for k in range(wp.static(pixels_per_thread)):
-                    n = base + k * block
-                    if n < area:
-                        terms, change = pixel_terms(face_id, target_mask, use_target_mask, region, max_gap,
-                                                    points_obj, rendered, target, poses, intrinsics, rect, n, b,
-                                                    height, width, replicate_border, robust, robust_scale,
-                                                    min_gradient)
-                        out += terms
-                        cost_change += change
+            # passes of the object's threads over its rectangle (one where they cover it at once)
+            out, cost_change = strided_terms(face_id, target_mask, use_target_mask, region, max_gap, points_obj,
+                                             rendered, target, poses, intrinsics, rect, area, first, b, height, width,
+                                             replicate_border, threads_per_object, block, robust, robust_scale,
+                                             min_gradient)
         else:
             for k in range(wp.static(pixels_per_thread)):
                 n = first + k * block

@@ -352,51 +352,6 @@ def accept_step(
                   current_out, cost_out, damping_out, accepted)
 
 
-@wp.kernel
-def accept_and_solve(
-    # accept_step of iteration k
-    current: wp.array(dtype=neq_vector),
-    candidate: wp.array(dtype=neq_vector),
-    current_cost: wp.array2d(dtype=wp.float64),
-    candidate_cost: wp.array2d(dtype=wp.float64),
-    poses_in: wp.array(dtype=wp.mat44),
-    candidates: wp.array(dtype=wp.mat44),
-    damping_in: wp.array(dtype=float),
-    status: wp.array(dtype=wp.int32),
-    step_control: int,
-    min_pixels: float,
-    damping_factor: float,
-    damping_min: float,
-    damping_max: float,
-    poses_out: wp.array(dtype=wp.mat44),
-    current_out: wp.array(dtype=neq_vector),
-    cost_out: wp.array2d(dtype=wp.float64),
-    damping_out: wp.array(dtype=float),
-    accepted: wp.array(dtype=wp.int32),
-    gained: wp.array(dtype=wp.int32),
-    # solve_step of iteration k + 1, from what the accept wrote (pose, normal equations, damping, flags)
-    min_rcond: float,
-    max_rotation: float,
-    max_translation: float,
-    gain: float,
-    gain_depth: float,
-    next_candidates: wp.array(dtype=wp.mat44),
-    next_steps: wp.array(dtype=wp.spatial_vector),
-    next_status: wp.array(dtype=wp.int32),
-    next_gained: wp.array(dtype=wp.int32),
-):
-    """:func:`accept_object` of one iteration, then :func:`solve_object` of the next on the same level, by the same
-    thread (launch dim = B): one launch instead of two between two renders, the same arithmetic. The solve reads
-    the accept's outputs (``poses_out``, ``current_out``, ``damping_out``, ``accepted``; ``gained``: iteration
-    k's flags). Not for Warp's tape: the refiner launches the two kernels under it."""
-    b = wp.tid()
-    accept_object(b, current, candidate, current_cost, candidate_cost, poses_in, candidates, damping_in, status,
-                  step_control, min_pixels, damping_factor, damping_min, damping_max, poses_out, current_out, cost_out,
-                  damping_out, accepted)
-    solve_object(b, current_out, damping_out, min_pixels, min_rcond, max_rotation, max_translation, gain, gain_depth,
-                 gained, accepted, poses_out, next_candidates, next_steps, next_status, next_gained)
-
-
 @wp.func
 def convergence_flag(
     b: int,

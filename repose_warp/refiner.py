@@ -9,8 +9,9 @@ thread (its calls also hold a process-wide launch lock, see :mod:`repose_warp._w
 Per pyramid level (coarse levels pool the finest level's image inside the loop), a render and reduction at the
 level's initial pose, then per iteration ``i`` (:class:`IterationBuffers`): the damped solve for a candidate pose,
 its render (:class:`~repose_warp.render.RenderBuffers`) and reduced normal equations (the central-difference
-image gradient computed inside the reduction), then the accept / reject kernel into ``history[i + 1]``,
-``steps[i]``, ``status[i]``. The records of all levels share one set of buffers (:meth:`Refiner._allocate_records`),
+image gradient computed inside the reduction), then the accept / reject step into ``history[i + 1]``,
+``steps[i]``, ``status[i]`` (without the tape, each solve and accept runs at the end of the reduction before it:
+:mod:`repose_warp.kernels.reduce_step`). The records of all levels share one set of buffers (:meth:`Refiner._allocate_records`),
 so a call reads its :class:`RefineResult` with a few tensor operations and no host synchronisation.
 
 ``differentiable=True`` (training): every iteration gets its own render buffers, each float
@@ -32,7 +33,7 @@ import warp as wp
 from . import _checks
 from ._warp import DeviceArray, on_stream, torch_stream, warp_session, wp_device, wp_view
 from .batch import MeshBatch
-from .kernels import normal_eqs, pyramid, rasterize, records, solve, validate
+from .kernels import normal_eqs, pyramid, rasterize, records, reduce_step, solve, validate
 from .kernels.solve import STEP_CLIPPED, STEP_EMPTY, STEP_OK, STEP_SINGULAR
 from .lm import (LMOptions, NormalEquations, mean_image_cost, pyramid_levels,
                  unpack_normal_equations)
@@ -331,59 +332,89 @@ class _Level:
                           self.baseline_threads, BLOCK_DIM, rule.robust_code, rule.robust_scale, rows])
 
     def _render_and_reduce(self, work: RenderBuffers, pose: wp.array, out: wp.array, cost: wp.array,
-                           use_mask: bool, side: "_SideStreams | None" = None, ready=None):
+                           use_mask: bool, side: "_SideStreams | None" = None, ready=None, step=None):
         """Render at ``pose`` and add its normal equations into ``out`` (zeroed beforehand) and its image cost's
         change into ``cost`` (zeroed, then given the image baseline by :meth:`add_image_baseline`). ``side``: the
         render's rectangles on its side stream; ``ready``: an event the reduction waits for (this level's target
-        and image baseline, made on the side stream)."""
+        and image baseline, made on the side stream); ``step``: the reduction is
+        :func:`~repose_warp.kernels.reduce_step.make_reduce_and_step_kernel`'s, with these step arguments after
+        its own (:meth:`_step_inputs`)."""
         r, opt = self.refiner, self.refiner.options
         rule = self.rule(use_mask)
         work.launch(pose, self.intrinsics, r.vertex_features.w, float(opt.near), 0.0,
                     rect_stream=None if side is None else side.rects)
         if ready is not None:
             wp.get_stream(wp_device(r.batch.device)).wait_event(ready)
-        wp.launch(r.accumulate, dim=r.batch.batch * self.reduce_threads, block_dim=BLOCK_DIM,
-                  device=wp_device(r.batch.device),
+        wp.launch(r.accumulate if step is None else r.reduce_and_step, dim=r.batch.batch * self.reduce_threads,
+                  block_dim=BLOCK_DIM, device=wp_device(r.batch.device),
                   inputs=[work.face_id.w, self.target_mask.w, int(use_mask), rule.region_code,
                           float(opt.max_stencil_gap), work.points.w,
                           work.features.w, self.target.w, pose, self.intrinsics, work.rects.w, self.height,
                           self.width, int(opt.border == "replicate"), self.reduce_threads, BLOCK_DIM,
-                          rule.robust_code, rule.robust_scale, float(opt.min_gradient), out, cost])
+                          rule.robust_code, rule.robust_scale, float(opt.min_gradient), out, cost]
+                  + ([] if step is None else step))
+
+    def _limits(self, use_mask: bool) -> list:
+        """The solve's settings after ``min_pixels``: ``min_rcond``, the trust region, the step gains (the finest
+        level, and pixel rules without the silhouette, take the plain step: :attr:`LMOptions.coarse_gain`)."""
+        opt = self.refiner.options
+        gained = self.factor > 1 and self.rule(use_mask).silhouette
+        gain, gain_depth = (float(opt.coarse_gain), float(opt.depth_gain)) if gained else (1.0, 1.0)
+        return [float(opt.min_rcond), float(opt.max_rotation), float(opt.max_translation), gain, gain_depth]
+
+    def _accept_inputs(self, it: IterationBuffers) -> list:
+        """:func:`~repose_warp.kernels.solve.accept_step`'s arguments for iteration ``it``."""
+        opt = self.refiner.options
+        return [it.current_in, it.reduced, it.cost_in, it.cost_reduced, it.pose_in, it.candidate, it.damping_in,
+                it.status, int(opt.step_control), float(opt.min_pixels), float(opt.damping_factor), DAMPING_MIN,
+                DAMPING_MAX, it.pose_out, it.current_out, it.cost_out, it.damping_out, it.accepted]
+
+    def _solve_inputs(self, it: IterationBuffers, use_mask: bool) -> list:
+        """:func:`~repose_warp.kernels.solve.solve_step`'s arguments for iteration ``it``."""
+        return [it.current_in, it.damping_in, float(self.refiner.options.min_pixels), *self._limits(use_mask),
+                it.gained_before, it.accepted_before, it.pose_in, it.candidate, it.steps, it.status, it.gained]
+
+    def _step_inputs(self, tail: int, it: IterationBuffers, nxt: IterationBuffers | None, use_mask: bool) -> list:
+        """The step arguments of :func:`~repose_warp.kernels.reduce_step.make_reduce_and_step_kernel` after the
+        reduction of ``it``'s candidate (``TAIL_ACCEPT``, ``TAIL_ACCEPT_SOLVE`` with ``nxt``, the next iteration)
+        or of the level's initial pose (``TAIL_SOLVE``: ``it`` is the first iteration). A step the tail does not
+        run gets ``it``'s arrays, which it does not read."""
+        accept = self._accept_inputs(it)
+        accept = accept[:1] + accept[2:3] + accept[4:]  # less the candidate's normal equations and image cost
+        # the next iteration's solve reads what this accept writes: nxt's inputs are views of it's outputs
+        solve = self._solve_inputs(it if nxt is None else nxt, use_mask)
+        solve = solve[:2] + solve[3:]  # less min_pixels (the accept's)
+        return [int(tail), self.refiner._arrivals_w] + accept + solve
 
     def launch(self, use_mask: bool, side: "_SideStreams | None" = None):
         """Image baseline, initial reduction, then per iteration: solve, render and reduce the candidate, accept
-        or reject (without the tape, an accept and the next iteration's solve are one launch). With ``side`` the image baseline (and the pooling) were launched on its setup stream
+        or reject. Without the tape the solves and accepts are the tails of the reductions before them
+        (:mod:`repose_warp.kernels.reduce_step`: per render, rasterisation, resolve and the reduction with its step
+        on the chain, the rectangles beside them);
+        under it they are the kernels of :mod:`repose_warp.kernels.solve`, whose adjoints it records. With
+        ``side`` the image baseline (and the pooling) were launched on its setup stream
         (:meth:`Refiner._launch_all`), which the initial reduction waits for, and each render's rectangles run
         on its rectangle stream."""
-        r, opt = self.refiner, self.refiner.options
+        r = self.refiner
         dev, B = wp_device(r.batch.device), r.batch.batch
         if side is None:
             self.add_image_baseline(self.accumulated_costs, use_mask)
-        self._render_and_reduce(self.initial_work, self.initial_pose, self.initial_reduced, self.initial_cost,
-                                use_mask, side, None if side is None else side.level_ready[self.index])
-        # the finest level, and pixel rules without the silhouette, take the plain step (LMOptions.coarse_gain)
-        gained = self.factor > 1 and self.rule(use_mask).silhouette
-        gain, gain_depth = (float(opt.coarse_gain), float(opt.depth_gain)) if gained else (1.0, 1.0)
-        limits = [float(opt.min_rcond), float(opt.max_rotation), float(opt.max_translation), gain, gain_depth]
-        # without the tape one launch accepts an iteration's candidate and solves the next iteration's step (the
-        # same arithmetic, one kernel fewer between two renders); under it the two kernels, whose adjoints it records
-        fused = not r.differentiable
         its = self.iterations_buffers
+        fused = r._steps_in_reduction and len(its) > 0
+        ready = None if side is None else side.level_ready[self.index]
+        step = self._step_inputs(reduce_step.TAIL_SOLVE, its[0], None, use_mask) if fused else None
+        self._render_and_reduce(self.initial_work, self.initial_pose, self.initial_reduced, self.initial_cost,
+                                use_mask, side, ready, step)
         for k, it in enumerate(its):
-            if k == 0 or not fused:
-                wp.launch(solve.solve_step, dim=B, device=dev,
-                          inputs=[it.current_in, it.damping_in, float(opt.min_pixels), *limits, it.gained_before,
-                                  it.accepted_before, it.pose_in, it.candidate, it.steps, it.status, it.gained])
-            self._render_and_reduce(it.work, it.candidate, it.reduced, it.cost_reduced, use_mask, side)
-            accept = [it.current_in, it.reduced, it.cost_in, it.cost_reduced, it.pose_in, it.candidate, it.damping_in,
-                      it.status, int(opt.step_control), float(opt.min_pixels), float(opt.damping_factor), DAMPING_MIN,
-                      DAMPING_MAX, it.pose_out, it.current_out, it.cost_out, it.damping_out, it.accepted]
-            if fused and k + 1 < len(its):
-                nxt = its[k + 1]
-                wp.launch(solve.accept_and_solve, dim=B, device=dev,
-                          inputs=accept + [it.gained, *limits, nxt.candidate, nxt.steps, nxt.status, nxt.gained])
-            else:
-                wp.launch(solve.accept_step, dim=B, device=dev, inputs=accept)
+            if not fused:
+                wp.launch(solve.solve_step, dim=B, device=dev, inputs=self._solve_inputs(it, use_mask))
+                self._render_and_reduce(it.work, it.candidate, it.reduced, it.cost_reduced, use_mask, side)
+                wp.launch(solve.accept_step, dim=B, device=dev, inputs=self._accept_inputs(it))
+                continue
+            nxt = its[k + 1] if k + 1 < len(its) else None
+            tail = reduce_step.TAIL_ACCEPT if nxt is None else reduce_step.TAIL_ACCEPT_SOLVE
+            self._render_and_reduce(it.work, it.candidate, it.reduced, it.cost_reduced, use_mask, side,
+                                    step=self._step_inputs(tail, it, nxt, use_mask))
 
 
 class _SideStreams:
@@ -529,6 +560,14 @@ class Refiner:
         self.accumulate = normal_eqs.make_normal_equations_kernel(channels, self.pixels_per_thread,
                                                                   strided=not self.differentiable)
         self.image_baseline = normal_eqs.make_image_baseline_kernel(channels, self.pixels_per_thread)
+        # without the tape each reduction's last block per object runs the step after it (kernels/reduce_step.py;
+        # tests turn it off before the first call to compare with the step kernels); arrivals counts each object's
+        # blocks done (every launch leaves it zero)
+        self._steps_in_reduction = not self.differentiable
+        self.reduce_and_step = (reduce_step.make_reduce_and_step_kernel(channels, self.pixels_per_thread)
+                                if self._steps_in_reduction else None)
+        self.arrivals = torch.zeros(batch.batch, dtype=torch.int32, device=dev)
+        self._arrivals_w = wp_view(self.arrivals)
         # levels whose image would be smaller than MIN_LEVEL_SIZE pixels are skipped (their iterations go to the others)
         factors = tuple(f for f in self.options.pyramid if min(H, W) // f >= MIN_LEVEL_SIZE) or (1,)
         self.level_plan = pyramid_levels(self.options.iterations, factors, self.options.pyramid_split)

@@ -80,81 +80,48 @@ def test_accept_kernel_keeps_or_takes_and_passes_gradients_to_the_branch_taken()
     assert np.allclose(damping.grad.numpy(), [0.1, 10.0, 10.0, 1.0])  # d(lambda')/d(lambda)
 
 
-def test_fused_accept_and_solve_equals_the_two_kernels():
-    """``accept_and_solve`` (the loop's launch between two renders without the tape) writes exactly what
-    ``accept_step`` followed by ``solve_step`` of the next iteration write, on objects that take, reject, are
-    empty or singular, with and without lengthened steps."""
-    dev = TEST_DEVICE
-    rng = np.random.default_rng(5)
-    B = 8
-    J = rng.normal(size=(B, 40, 6)) * np.array([1, 1, 1, 30, 30, 10])
-    r = rng.normal(size=(B, 40))
+@pytest.mark.parametrize("pass_pixels", [None, 512])
+def test_steps_in_the_reductions_equal_the_step_kernels(rwd, duck, ape, monkeypatch, pass_pixels):
+    """A refiner without the tape runs each solve and accept as the tail of the reduction before it (its last
+    block per object: kernels/reduce_step.py). Its records equal those of the same loop with the step kernels of
+    kernels/solve.py, over two calls (the block counts start from zero again), for objects that take and reject
+    steps and one off screen (only its first block runs: the step still happens, EMPTY); ``pass_pixels`` 512:
+    each object's threads are one block, which goes over the rectangle in passes."""
+    from repose_warp.kernels import rasterize
 
-    def neq(scale):
-        out = np.zeros((B, NE.NORMAL_EQ_SIZE), np.float32)
-        for b in range(B):
-            H, g = J[b].T @ J[b] * scale[b], J[b].T @ r[b] * scale[b]
-            iu = np.triu_indices(6)
-            out[b, : int(NE.HESSIAN_SIZE)] = H[iu]
-            out[b, int(NE.GRADIENT_OFFSET): int(NE.GRADIENT_OFFSET) + 6] = g * 1e-3
-            out[b, int(NE.COUNT_INDEX)] = out[b, int(NE.INFORMATIVE_INDEX)] = 400
-        return out
-
-    current, candidate = neq(np.ones(B)), neq(rng.uniform(0.5, 2.0, B))
-    candidate[2, int(NE.COUNT_INDEX)] = 3  # the candidate off screen: rejected
-    current[5, int(NE.INFORMATIVE_INDEX)] = 2  # kept, then singular
-    costs = rng.uniform(0.5, 1.5, (2, B))
-    image = [np.stack([c * 100, np.full(B, 100.0)], 1) for c in costs]
-    poses = np.tile(np.eye(4, dtype=np.float32), (B, 1, 1))
-    poses[:, 2, 3] = rng.uniform(0.4, 0.9, B)
-    cand = poses.copy()
-    cand[:, 0, 3] += 0.002
-    status = np.array([0, 3, 0, 0, 3, 2, 1, 0], np.int32)
-    gained = np.array([1, 1, 0, 1, 0, 1, 1, 1], np.int32)
-    damping = rng.uniform(1e-3, 1.0, B).astype(np.float32)
-
-    def arrays():
-        return dict(current=wp.array(current, dtype=NE.neq_vector, device=dev),
-                    candidate=wp.array(candidate, dtype=NE.neq_vector, device=dev),
-                    current_cost=wp.array(image[0], dtype=wp.float64, device=dev),
-                    candidate_cost=wp.array(image[1], dtype=wp.float64, device=dev),
-                    poses_in=wp.array(poses, dtype=wp.mat44, device=dev),
-                    candidates=wp.array(cand, dtype=wp.mat44, device=dev),
-                    damping_in=wp.array(damping, dtype=float, device=dev),
-                    status=wp.array(status, dtype=wp.int32, device=dev),
-                    gained=wp.array(gained, dtype=wp.int32, device=dev),
-                    poses_out=wp.zeros(B, dtype=wp.mat44, device=dev),
-                    current_out=wp.zeros(B, dtype=NE.neq_vector, device=dev),
-                    cost_out=wp.zeros((B, NE.IMAGE_COST_SIZE), dtype=wp.float64, device=dev),
-                    damping_out=wp.zeros(B, dtype=float, device=dev), accepted=wp.zeros(B, dtype=wp.int32, device=dev),
-                    next_candidates=wp.zeros(B, dtype=wp.mat44, device=dev),
-                    next_steps=wp.zeros(B, dtype=wp.spatial_vector, device=dev),
-                    next_status=wp.zeros(B, dtype=wp.int32, device=dev),
-                    next_gained=wp.zeros(B, dtype=wp.int32, device=dev))
-
-    for gain in (1.0, 3.0):
-        limits = [1e-10, 0.2, 0.03, gain, min(gain, 2.0)]
-        two, one = arrays(), arrays()
-        accept = ["current", "candidate", "current_cost", "candidate_cost", "poses_in", "candidates", "damping_in",
-                  "status"]
-        settings = [1, 16.0, 10.0, 1e-6, 1e6]
-        outs = ["poses_out", "current_out", "cost_out", "damping_out", "accepted"]
-        wp.launch(solve.accept_step, dim=B, device=dev,
-                  inputs=[two[k] for k in accept] + settings + [two[k] for k in outs])
-        wp.launch(solve.solve_step, dim=B, device=dev,
-                  inputs=[two["current_out"], two["damping_out"], 16.0, *limits, two["gained"], two["accepted"],
-                          two["poses_out"], two["next_candidates"], two["next_steps"], two["next_status"],
-                          two["next_gained"]])
-        wp.launch(solve.accept_and_solve, dim=B, device=dev,
-                  inputs=[one[k] for k in accept] + settings + [one[k] for k in outs] + [one["gained"], *limits,
-                          one["next_candidates"], one["next_steps"], one["next_status"], one["next_gained"]])
-        for k in outs + ["next_candidates", "next_steps", "next_status", "next_gained"]:
-            assert np.array_equal(one[k].numpy(), two[k].numpy()), (gain, k)
-        acc, st = two["accepted"].numpy(), two["next_status"].numpy()
-        assert acc.tolist().count(1) >= 2 and 0 in acc[[0, 1, 3, 4, 7]], acc  # some taken, some rejected
-        assert st[5] == int(solve.STEP_SINGULAR) and (st[[0, 1, 3, 4, 7]] != int(solve.STEP_SINGULAR)).all(), st
-        if gain != 1.0:
-            assert two["next_gained"].numpy()[acc.astype(bool) & gained.astype(bool)].all()
+    if pass_pixels is not None:
+        monkeypatch.setattr(rasterize, "PASS_PIXELS", pass_pixels)
+    dev = torch.device(TEST_DEVICE)
+    meshes = [duck, ape, duck]
+    gen = torch.Generator().manual_seed(11)
+    gt = random_poses(3, gen, dist=(0.45, 0.7)).float()
+    gt[2, 0, 3] = 2.0  # far to the side: off screen
+    feats = [torch.from_numpy(m.normalized_coordinates()).float().to(dev) for m in meshes]
+    target = rwd.render(meshes, feats, gt, K, SIZE)
+    # a noisy target, so that steps near the optimum get rejected
+    noise = 0.1 * torch.randn(target.features.shape, generator=torch.Generator().manual_seed(0))
+    fmap, mask, Kd = (target.features + noise).to(dev), target.mask.to(dev), K.to(dev)
+    options = rw.LMOptions(iterations=5)
+    fused = rw.Refiner(meshes, SIZE, 3, options, device=dev)
+    kernels = rw.Refiner(meshes, SIZE, 3, options, device=dev)
+    assert fused._steps_in_reduction
+    kernels._steps_in_reduction = False
+    exact = dev.type == "cpu"  # CUDA float atomics add in any order
+    for seed in (1, 2):
+        init = G.perturb_poses(gt, 4.0, 0.01, generator=torch.Generator().manual_seed(seed), exact=True).to(dev)
+        one, two = (r(fmap, feats, init, Kd, target_mask=mask) for r in (fused, kernels))
+        assert torch.equal(one.status, two.status) and torch.equal(one.accepted, two.accepted), seed
+        for name in ("history", "steps", "damping", "costs", "residuals", "pixels"):
+            a, b = getattr(one, name), getattr(two, name)
+            tol = dict(rtol=0.0, atol=0.0) if exact else dict(rtol=1e-4, atol=1e-6)
+            assert torch.equal(a, b) or (a.is_floating_point() and torch.allclose(a, b, equal_nan=True, **tol)), \
+                (seed, name)
+        assert torch.count_nonzero(fused.arrivals) == 0
+        status = one.status.cpu()
+        assert (status[:, 2] == solve.STEP_EMPTY).all() and (status[:, :2] != solve.STEP_EMPTY).all(), status
+        assert 0 < int(one.accepted[:, :2].sum()) < 10, one.accepted  # steps taken and steps rejected
+        err = G.rotation_error_deg(one.poses[:2, :3, :3].cpu(), gt[:2, :3, :3])
+        assert (err < G.rotation_error_deg(init[:2, :3, :3].cpu(), gt[:2, :3, :3])).all(), err
 
 
 def test_plain_loop_takes_every_step(rwd, duck):
